@@ -1,0 +1,29 @@
+//! # auv-plugins: the simulation as pure, deterministic components
+//!
+//! Each plugin is one small struct with a `reset` and a `step` over the typed messages of
+//! [`auv_schemas`]. Plugins do no I/O, read no clocks and spawn no threads: given the same scene,
+//! parameters and seed they produce the same messages, wherever they run. The bridge composes them
+//! in tick order (in-process, or over Zenoh / iceoryx2):
+//!
+//! | plugin | module | consumes | produces |
+//! |---|---|---|---|
+//! | vehicle | [`vehicle`] | action | pose |
+//! | obstacles | [`obstacles`] | tick | obstacle truth |
+//! | sonar | [`sonar`] | pose, truth | sonar frame |
+//! | CPM | [`cpm`] | pose, sonar frame | ratings |
+//! | reward | [`reward`] | pose, truth, ratings | reward, outcome |
+//! | observation | [`observation`] | pose, frame, ratings | observation, action mask |
+//!
+//! [`scene`] loads scenes from data files, [`policy`] holds the scripted yardsticks, [`seed`]
+//! derives every random stream from an explicit seed.
+
+pub mod cpm;
+pub mod geometry;
+pub mod obstacles;
+pub mod observation;
+pub mod policy;
+pub mod reward;
+pub mod scene;
+pub mod seed;
+pub mod sonar;
+pub mod vehicle;

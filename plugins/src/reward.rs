@@ -1,0 +1,160 @@
+//! Reward and termination (SPEC §7, eq 19-23).
+
+use crate::geometry::{sphere_hits_box, v3, V3};
+use crate::scene::Scene;
+use auv_schemas::{CpmRatings, ObstacleTruth, Outcome, Pose, Rating, RewardMsg};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewardParams {
+    /// R1 when the distance to the target decreased / did not.
+    pub closer: f64,
+    pub not_closer: f64,
+    /// R2 per rating A, B, C, D (summed over the collision prediction set).
+    pub rating: [f64; 4],
+    /// Include R2 (the CPM term). `lstm-ppo` turns it off.
+    pub use_cpm: bool,
+    /// R3 on success and on failure.
+    pub success: f64,
+    pub failure: f64,
+    /// Success when the distance to the target is below this, metres.
+    pub success_radius: f64,
+}
+
+impl Default for RewardParams {
+    fn default() -> Self {
+        Self {
+            closer: 3.0,
+            not_closer: -4.0,
+            rating: [0.2, 0.1, -10.0, -30.0],
+            use_cpm: true,
+            success: 30000.0,
+            failure: -30000.0,
+            success_radius: 0.1,
+        }
+    }
+}
+
+impl RewardParams {
+    pub fn r2(&self, ratings: &[Rating]) -> f64 {
+        ratings
+            .iter()
+            .map(|r| match r {
+                Rating::A => self.rating[0],
+                Rating::B => self.rating[1],
+                Rating::C => self.rating[2],
+                Rating::D => self.rating[3],
+            })
+            .sum()
+    }
+}
+
+/// The reward plugin: judges each tick against the ground truth.
+#[derive(Debug, Clone)]
+pub struct Reward {
+    params: RewardParams,
+    target: V3,
+    world: crate::geometry::Aabb,
+    radius: f64,
+    step_limit: u32,
+    prev_dist: f64,
+}
+
+impl Reward {
+    pub fn new(scene: &Scene, params: RewardParams) -> Self {
+        Self {
+            params,
+            target: scene.target_m(),
+            world: scene.world,
+            radius: scene.auv_radius,
+            step_limit: scene.step_limit,
+            prev_dist: 0.0,
+        }
+    }
+
+    pub fn params(&self) -> &RewardParams {
+        &self.params
+    }
+
+    pub fn reset(&mut self, pose: &Pose) {
+        self.prev_dist = (v3(pose.position) - self.target).norm();
+    }
+
+    /// The outcome of the tick: collision, then leaving the box, then success, then the limit.
+    pub fn outcome(&self, pose: &Pose, truth: &ObstacleTruth, dist: f64) -> Outcome {
+        let p = v3(pose.position);
+        if truth.obstacles.iter().any(|o| sphere_hits_box(&p, self.radius, &v3(o.center), &v3(o.half_extents))) {
+            Outcome::Collision
+        } else if !self.world.contains(&p) {
+            Outcome::OutOfBounds
+        } else if dist < self.params.success_radius {
+            Outcome::Success
+        } else if pose.stamp.tick >= self.step_limit {
+            Outcome::TimeLimit
+        } else {
+            Outcome::Running
+        }
+    }
+
+    pub fn step(&mut self, pose: &Pose, truth: &ObstacleTruth, ratings: &CpmRatings) -> RewardMsg {
+        let dist = (v3(pose.position) - self.target).norm();
+        let p = &self.params;
+        let r1 = if dist < self.prev_dist { p.closer } else { p.not_closer };
+        self.prev_dist = dist;
+        let r2 = if p.use_cpm { ratings.ratings.iter().map(|r| p.r2(&[r.rating])).sum() } else { 0.0 };
+        let outcome = self.outcome(pose, truth, dist);
+        let r3 = match outcome {
+            Outcome::Success => p.success,
+            Outcome::Collision | Outcome::OutOfBounds => p.failure,
+            Outcome::Running | Outcome::TimeLimit => 0.0,
+        };
+        RewardMsg { stamp: pose.stamp, r1, r2, r3, total: r1 + r2 + r3, outcome, dist_end: dist }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use auv_schemas::{ObstacleState, Stamp, TrackRating};
+
+    fn pose(tick: u32, p: [f64; 3]) -> Pose {
+        Pose { stamp: Stamp::new(0, 0, tick), lattice: [0; 3], position: p, last_action: Some(2) }
+    }
+
+    fn ratings(rs: &[Rating]) -> CpmRatings {
+        CpmRatings {
+            stamp: Stamp::default(),
+            ratings: rs.iter().map(|r| TrackRating { track: 0, g: 0.0, rating: *r, velocity: [0.0; 3] }).collect(),
+            action_g: [0.0; 6],
+        }
+    }
+
+    #[test]
+    fn reward_parts_follow_eq_19_to_22() {
+        let scene = Scene::load("multi-dynamic").unwrap();
+        let mut r = Reward::new(&scene, RewardParams::default());
+        let empty = ObstacleTruth { stamp: Stamp::default(), obstacles: vec![] };
+        r.reset(&pose(0, [0.0, 0.0, 6.0]));
+        let m = r.step(&pose(1, [0.0, 0.2, 6.0]), &empty, &ratings(&[Rating::A, Rating::C, Rating::D]));
+        assert_eq!((m.r1, m.r3, m.outcome), (3.0, 0.0, Outcome::Running));
+        assert!((m.r2 - (0.2 - 10.0 - 30.0)).abs() < 1e-12);
+        let m = r.step(&pose(2, [0.2, 0.2, 6.0]), &empty, &ratings(&[]));
+        assert_eq!(m.r1, -4.0);
+        let m = r.step(&pose(3, [0.0, 50.0, 6.0]), &empty, &ratings(&[]));
+        assert_eq!((m.r3, m.outcome), (30000.0, Outcome::Success));
+        let m = r.step(&pose(4, [0.0, 60.0, 6.0]), &empty, &ratings(&[]));
+        assert_eq!((m.r3, m.outcome), (-30000.0, Outcome::OutOfBounds));
+        let hit = ObstacleTruth {
+            stamp: Stamp::default(),
+            obstacles: vec![ObstacleState { id: 0, center: [0.0, 5.0, 6.0], half_extents: [1.0; 3], velocity: [0.0; 3] }],
+        };
+        let m = r.step(&pose(5, [0.0, 3.6, 6.0]), &hit, &ratings(&[]));
+        assert_eq!(m.outcome, Outcome::Collision);
+        let m = r.step(&pose(scene.step_limit, [0.0, 3.0, 6.0]), &empty, &ratings(&[]));
+        assert_eq!((m.outcome, m.r3), (Outcome::TimeLimit, 0.0));
+        let mut no_cpm = Reward::new(&scene, RewardParams { use_cpm: false, ..RewardParams::default() });
+        no_cpm.reset(&pose(0, [0.0, 0.0, 6.0]));
+        assert_eq!(no_cpm.step(&pose(1, [0.0, 0.2, 6.0]), &empty, &ratings(&[Rating::D])).r2, 0.0);
+    }
+}

@@ -1,0 +1,170 @@
+//! Sonar emulation (SPEC §4). With the default settings it is exact: every obstacle within range
+//! is reported with its true centre and size. Noise, detection probability, field of view and
+//! occlusion are opt-in and all draw from the episode's sonar stream.
+
+use crate::geometry::{arr, point_box_distance, segment_hits_box, v3, V3};
+use crate::seed::{self, Stream};
+use auv_schemas::{Detection, ObstacleTruth, Pose, SonarFrame};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SonarConfig {
+    /// Maximum range to the obstacle surface, metres.
+    pub range: f64,
+    /// Half-angle of the view cone around +y, degrees; `None` sees all directions.
+    pub fov_half_angle_deg: Option<f64>,
+    /// Standard deviation of Gaussian noise on each centre coordinate, metres.
+    pub noise_std: f64,
+    /// Probability that an obstacle in view is reported.
+    pub detection_probability: f64,
+    /// Hide obstacles whose centre is behind another obstacle.
+    pub occlusion: bool,
+}
+
+impl Default for SonarConfig {
+    fn default() -> Self {
+        Self { range: 15.0, fov_half_angle_deg: None, noise_std: 0.0, detection_probability: 1.0, occlusion: false }
+    }
+}
+
+impl SonarConfig {
+    /// The realistic sonar of the harder evaluation tier.
+    pub fn realistic() -> Self {
+        Self { noise_std: 0.1, detection_probability: 0.95, occlusion: true, ..Self::default() }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.range.is_finite() && self.range > 0.0) {
+            return Err(format!("sonar range {} must be > 0", self.range));
+        }
+        if !(self.noise_std.is_finite() && self.noise_std >= 0.0) {
+            return Err(format!("sonar noise {} must be >= 0", self.noise_std));
+        }
+        if !(0.0..=1.0).contains(&self.detection_probability) {
+            return Err(format!("detection probability {} must be in [0, 1]", self.detection_probability));
+        }
+        if let Some(a) = self.fov_half_angle_deg {
+            if !(a > 0.0 && a <= 180.0) {
+                return Err(format!("field-of-view half angle {a} must be in (0, 180]"));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Sonar {
+    config: SonarConfig,
+    rng: ChaCha8Rng,
+}
+
+impl Sonar {
+    pub fn new(config: SonarConfig) -> Self {
+        Self { config, rng: seed::rng(0, Stream::Sonar) }
+    }
+
+    pub fn config(&self) -> &SonarConfig {
+        &self.config
+    }
+
+    pub fn reset(&mut self, episode_seed: u64) {
+        self.rng = seed::rng(episode_seed, Stream::Sonar);
+    }
+
+    pub fn step(&mut self, pose: &Pose, truth: &ObstacleTruth) -> SonarFrame {
+        let origin = v3(pose.position);
+        let c = &self.config;
+        let noise = Normal::new(0.0, c.noise_std.max(0.0)).expect("std validated >= 0");
+        let cos_fov = c.fov_half_angle_deg.map(|a| a.to_radians().cos());
+        let mut detections = Vec::with_capacity(truth.obstacles.len());
+        for o in &truth.obstacles {
+            let center = v3(o.center);
+            let half = v3(o.half_extents);
+            // Draw every random number for every obstacle, so streams stay aligned.
+            let p_draw: f64 = self.rng.random();
+            let n = V3::new(noise.sample(&mut self.rng), noise.sample(&mut self.rng), noise.sample(&mut self.rng));
+            if point_box_distance(&origin, &center, &half) > c.range {
+                continue;
+            }
+            if let Some(cos_fov) = cos_fov {
+                let to = center - origin;
+                let n2 = to.norm();
+                if n2 > 0.0 && to.y / n2 < cos_fov {
+                    continue;
+                }
+            }
+            if c.occlusion
+                && truth.obstacles.iter().any(|other| {
+                    other.id != o.id && segment_hits_box(&origin, &center, &v3(other.center), &v3(other.half_extents))
+                })
+            {
+                continue;
+            }
+            if p_draw >= c.detection_probability {
+                continue;
+            }
+            let measured = if c.noise_std > 0.0 { center + n } else { center };
+            detections.push(Detection { track: o.id, center: arr(&measured), half_extents: o.half_extents });
+        }
+        SonarFrame { stamp: pose.stamp, origin: pose.position, detections }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use auv_schemas::{ObstacleState, Stamp};
+
+    fn pose() -> Pose {
+        Pose { stamp: Stamp::default(), lattice: [0, 0, 0], position: [0.0, 0.0, 0.0], last_action: None }
+    }
+
+    fn cube(id: u32, c: [f64; 3]) -> ObstacleState {
+        ObstacleState { id, center: c, half_extents: [0.5; 3], velocity: [0.0; 3] }
+    }
+
+    #[test]
+    fn exact_by_default_and_limited_by_range_to_the_surface() {
+        let truth = ObstacleTruth {
+            stamp: Stamp::default(),
+            obstacles: vec![cube(0, [0.0, 15.4, 0.0]), cube(1, [0.0, 15.6, 0.0]), cube(2, [3.0, 0.0, 0.0])],
+        };
+        let f = Sonar::new(SonarConfig::default()).step(&pose(), &truth);
+        let ids: Vec<u32> = f.detections.iter().map(|d| d.track).collect();
+        assert_eq!(ids, vec![0, 2]);
+        assert_eq!(f.detections[0].center, [0.0, 15.4, 0.0]);
+    }
+
+    #[test]
+    fn field_of_view_and_occlusion_hide_obstacles() {
+        let truth = ObstacleTruth {
+            stamp: Stamp::default(),
+            obstacles: vec![cube(0, [0.0, 5.0, 0.0]), cube(1, [0.0, 10.0, 0.0]), cube(2, [0.0, -5.0, 0.0])],
+        };
+        let cfg = SonarConfig { fov_half_angle_deg: Some(60.0), occlusion: true, ..SonarConfig::default() };
+        let f = Sonar::new(cfg).step(&pose(), &truth);
+        let ids: Vec<u32> = f.detections.iter().map(|d| d.track).collect();
+        assert_eq!(ids, vec![0], "1 is occluded by 0, 2 is behind the AUV");
+    }
+
+    #[test]
+    fn noise_and_dropouts_are_seeded() {
+        let truth = ObstacleTruth {
+            stamp: Stamp::default(),
+            obstacles: (0..20).map(|i| cube(i, [i as f64 * 0.5 - 5.0, 4.0, 0.0])).collect(),
+        };
+        let cfg = SonarConfig { noise_std: 0.1, detection_probability: 0.5, ..SonarConfig::default() };
+        let mut a = Sonar::new(cfg);
+        let mut b = Sonar::new(cfg);
+        a.reset(5);
+        b.reset(5);
+        let fa = a.step(&pose(), &truth);
+        assert_eq!(fa, b.step(&pose(), &truth));
+        assert!(fa.detections.len() < 20 && !fa.detections.is_empty());
+        assert!(fa.detections.iter().any(|d| d.center[1] != 4.0));
+    }
+}

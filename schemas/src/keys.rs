@@ -1,0 +1,64 @@
+//! Key expressions of the co-simulation bus.
+//!
+//! Every channel of simulation `<sim>` lives under `auv/<sim>/`. A plugin peer announces itself
+//! with a liveliness token at `auv/<sim>/@alive/<plugin>`; the master waits on those tokens, never
+//! on sleeps.
+//!
+//! | channel          | key                         | message                    |
+//! |------------------|-----------------------------|----------------------------|
+//! | control          | `auv/<sim>/control`         | [`crate::Control`]         |
+//! | action           | `auv/<sim>/action`          | [`crate::ActionMsg`]       |
+//! | vehicle pose     | `auv/<sim>/vehicle/pose`    | [`crate::Pose`]            |
+//! | obstacle truth   | `auv/<sim>/obstacles/truth` | [`crate::ObstacleTruth`]   |
+//! | sonar frame      | `auv/<sim>/sonar/frame`     | [`crate::SonarFrame`]      |
+//! | CPM ratings      | `auv/<sim>/cpm/ratings`     | [`crate::CpmRatings`]      |
+//! | reward           | `auv/<sim>/reward`          | [`crate::RewardMsg`]       |
+//! | observation      | `auv/<sim>/obs`             | [`crate::ObservationMsg`]  |
+
+pub const CONTROL: &str = "control";
+pub const ACTION: &str = "action";
+pub const POSE: &str = "vehicle/pose";
+pub const TRUTH: &str = "obstacles/truth";
+pub const SONAR: &str = "sonar/frame";
+pub const CPM: &str = "cpm/ratings";
+pub const REWARD: &str = "reward";
+pub const OBS: &str = "obs";
+
+/// All data channels, in tick order.
+pub const CHANNELS: [&str; 8] = [CONTROL, POSE, TRUTH, SONAR, CPM, REWARD, OBS, ACTION];
+
+/// `auv/<sim>/<channel>`.
+pub fn key(sim: &str, channel: &str) -> String {
+    format!("auv/{sim}/{channel}")
+}
+
+/// Liveliness token of one plugin peer: `auv/<sim>/@alive/<plugin>`.
+pub fn alive(sim: &str, plugin: &str) -> String {
+    format!("auv/{sim}/@alive/{plugin}")
+}
+
+/// Matches every liveliness token of a simulation.
+pub fn alive_all(sim: &str) -> String {
+    format!("auv/{sim}/@alive/*")
+}
+
+/// True when `sim` can be embedded in a key expression without wildcards or separators.
+pub fn is_valid_sim_name(sim: &str) -> bool {
+    !sim.is_empty()
+        && sim.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_are_scoped_by_simulation() {
+        assert_eq!(key("s1", SONAR), "auv/s1/sonar/frame");
+        assert_eq!(alive("s1", "cpm"), "auv/s1/@alive/cpm");
+        assert!(is_valid_sim_name("train-0"));
+        assert!(!is_valid_sim_name("a/b"));
+        assert!(!is_valid_sim_name("*"));
+        assert!(!is_valid_sim_name(""));
+    }
+}
