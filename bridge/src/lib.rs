@@ -1,1 +1,20 @@
-//! placeholder
+//! # auv-bridge: the co-simulation master
+//!
+//! The bridge composes the plugins of [`auv_plugins`] into environments and drives them in
+//! lockstep. It offers one environment interface, [`env::VecEnv`]: `reset(seeds)` and
+//! `step(actions)` over a batch of environments, with Gymnasium's terminated/truncated
+//! semantics. Agents program against that trait; whether the plugins run in this process or as
+//! peers on a bus is the bridge's business.
+//!
+//! - [`sim`]: one environment, the plugins in tick order, every message of a tick in [`sim::Tick`].
+//! - [`env`]: the batched interface and [`env::InProcessEnv`], the in-process implementation.
+//! - [`eval`]: running episodes with a [`eval::Policy`], outcome counts, Wilson intervals.
+//! - [`episode`]: one recorded episode (paths and obstacle tracks) for `auv run` and plots.
+
+pub mod env;
+pub mod episode;
+pub mod eval;
+pub mod sim;
+
+pub use env::{InProcessEnv, StepBatch, StepInfo, VecEnv};
+pub use sim::{Sim, SimConfig, Tick};

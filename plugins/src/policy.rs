@@ -4,7 +4,7 @@ use crate::cpm::CpmParams;
 use crate::geometry::metres_from_lattice;
 use crate::scene::Scene;
 use crate::seed::{self, Stream};
-use auv_schemas::{Action, CpmRatings, Pose, Rating};
+use auv_schemas::{Action, Pose, Rating, NUM_ACTIONS};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -63,11 +63,11 @@ impl Scripted {
     }
 
     /// The next action from the vehicle's pose and the CPM's action-conditioned scores.
-    pub fn act(&mut self, pose: &Pose, ratings: &CpmRatings) -> Action {
+    pub fn act(&mut self, pose: &Pose, action_g: &[f64; NUM_ACTIONS]) -> Action {
         match self.kind {
             ScriptedKind::Random => Action::ALL[self.rng.random_range(0..6)],
             ScriptedKind::Greedy => self.greedy_order(pose)[0].1,
-            ScriptedKind::CpmGreedy => self.cpm_greedy(pose, ratings),
+            ScriptedKind::CpmGreedy => self.cpm_greedy(pose, action_g),
         }
     }
 
@@ -92,9 +92,9 @@ impl Scripted {
         self.scene.world.contains(&metres_from_lattice(next))
     }
 
-    fn cpm_greedy(&self, pose: &Pose, ratings: &CpmRatings) -> Action {
+    fn cpm_greedy(&self, pose: &Pose, action_g: &[f64; NUM_ACTIONS]) -> Action {
         let order = self.greedy_order(pose);
-        let g = |a: Action| ratings.action_g[a.index() as usize];
+        let g = |a: Action| action_g[a.index() as usize];
         let safe = |a: Action| matches!(self.cpm.rating(g(a)), Rating::A | Rating::B);
         // Closer moves first: the best-rated safe one, ties going to the larger gain.
         let mut best: Option<Action> = None;
@@ -125,8 +125,8 @@ mod tests {
         Pose { stamp: Stamp::default(), lattice: l, position: crate::geometry::arr(&metres_from_lattice(l)), last_action: None }
     }
 
-    fn ratings(action_g: [f64; 6]) -> CpmRatings {
-        CpmRatings { stamp: Stamp::default(), ratings: vec![], action_g }
+    fn ratings(action_g: [f64; 6]) -> [f64; 6] {
+        action_g
     }
 
     #[test]

@@ -1,0 +1,175 @@
+//! Episodes and evaluation: drive a [`VecEnv`] with a [`Policy`], count outcomes, and report
+//! success with a Wilson 95 % interval and path efficiency (SPEC §9).
+
+use crate::env::{EnvError, StepBatch, VecEnv};
+use auv_plugins::cpm::CpmParams;
+use auv_plugins::policy::{Scripted, ScriptedKind};
+use auv_plugins::scene::Scene;
+use auv_plugins::seed::episode_seed;
+use auv_schemas::Outcome;
+use serde::Serialize;
+
+/// Anything that chooses actions for a batch of environments.
+pub trait Policy {
+    /// Environment `env` starts a new episode with `seed` (reset recurrent state here).
+    fn begin(&mut self, env: usize, seed: u64);
+    /// Writes one action per environment; entries of done environments are ignored.
+    fn act(&mut self, batch: &StepBatch, actions: &mut [u8]);
+}
+
+/// A batch of scripted planners, one per environment.
+pub struct ScriptedPolicy {
+    planners: Vec<Scripted>,
+}
+
+impl ScriptedPolicy {
+    pub fn new(kind: ScriptedKind, scene: &Scene, cpm: &CpmParams, num_envs: usize) -> Self {
+        Self { planners: (0..num_envs).map(|_| Scripted::new(kind, scene, cpm.clone())).collect() }
+    }
+}
+
+impl Policy for ScriptedPolicy {
+    fn begin(&mut self, env: usize, seed: u64) {
+        self.planners[env].reset(seed);
+    }
+
+    fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
+        for (i, p) in self.planners.iter_mut().enumerate() {
+            let info = &batch.info[i];
+            actions[i] = p.act(&info.pose, &info.action_g).index();
+        }
+    }
+}
+
+/// One finished episode.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeResult {
+    pub index: u64,
+    pub seed: u64,
+    pub outcome: Outcome,
+    pub steps: u32,
+    #[serde(rename = "return")]
+    pub ret: f64,
+}
+
+/// Outcome counts and rates of an evaluation, in the shape `auv eval --json` prints.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalSummary {
+    pub episodes: u64,
+    pub success: u64,
+    pub collision: u64,
+    pub out_of_bounds: u64,
+    pub time_limit: u64,
+    pub success_rate: f64,
+    pub ci95: [f64; 2],
+    /// Mean steps of successful episodes; `null` without successes.
+    pub avg_steps_success: Option<f64>,
+    /// `avg_steps_success` / minimum lattice steps from start to target.
+    pub path_efficiency: Option<f64>,
+}
+
+/// Wilson score interval for `k` successes in `n` trials at 95 %.
+pub fn wilson95(k: u64, n: u64) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let z = 1.959_963_984_540_054_f64;
+    let (k, n) = (k as f64, n as f64);
+    let p = k / n;
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+impl EvalSummary {
+    pub fn from_results(results: &[EpisodeResult], min_steps: u32) -> Self {
+        let count = |o: Outcome| results.iter().filter(|r| r.outcome == o).count() as u64;
+        let success = count(Outcome::Success);
+        let n = results.len() as u64;
+        let succ_steps: Vec<f64> =
+            results.iter().filter(|r| r.outcome == Outcome::Success).map(|r| r.steps as f64).collect();
+        let avg = (!succ_steps.is_empty()).then(|| succ_steps.iter().sum::<f64>() / succ_steps.len() as f64);
+        EvalSummary {
+            episodes: n,
+            success,
+            collision: count(Outcome::Collision),
+            out_of_bounds: count(Outcome::OutOfBounds),
+            time_limit: count(Outcome::TimeLimit),
+            success_rate: if n == 0 { 0.0 } else { success as f64 / n as f64 },
+            ci95: wilson95(success, n),
+            avg_steps_success: avg,
+            path_efficiency: avg.map(|a| a / min_steps as f64),
+        }
+    }
+}
+
+/// Runs `episodes` episodes; episode j uses `episode_seed(base_seed, j)` whatever the batch
+/// size, so results do not depend on how episodes are spread over environments. Results come
+/// back in episode order.
+pub fn run_episodes(
+    env: &mut dyn VecEnv,
+    policy: &mut dyn Policy,
+    episodes: u64,
+    base_seed: u64,
+    mut on_episode: impl FnMut(&EpisodeResult),
+) -> Result<Vec<EpisodeResult>, EnvError> {
+    let b = env.num_envs();
+    let mut next = 0u64;
+    // (episode index, seed, return) running in each env, None when idle.
+    let mut running: Vec<Option<(u64, u64, f64)>> = vec![None; b];
+    let mut results = Vec::with_capacity(episodes as usize);
+    for (i, slot) in running.iter_mut().enumerate() {
+        if next < episodes {
+            let seed = episode_seed(base_seed, next);
+            env.reset_one(i, seed)?;
+            policy.begin(i, seed);
+            *slot = Some((next, seed, 0.0));
+            next += 1;
+        }
+    }
+    let mut actions = vec![0u8; b];
+    while running.iter().any(Option::is_some) {
+        policy.act(env.batch(), &mut actions);
+        let batch = env.step(&actions)?;
+        let mut finished = Vec::new();
+        for (i, slot) in running.iter_mut().enumerate() {
+            if let Some((index, seed, ret)) = slot {
+                *ret += batch.reward[i];
+                if batch.done(i) {
+                    let r = EpisodeResult { index: *index, seed: *seed, outcome: batch.info[i].outcome, steps: batch.info[i].tick, ret: *ret };
+                    on_episode(&r);
+                    results.push(r);
+                    finished.push(i);
+                    *slot = None;
+                }
+            }
+        }
+        for i in finished {
+            if next < episodes {
+                let seed = episode_seed(base_seed, next);
+                env.reset_one(i, seed)?;
+                policy.begin(i, seed);
+                running[i] = Some((next, seed, 0.0));
+                next += 1;
+            }
+        }
+    }
+    results.sort_by_key(|r| r.index);
+    Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_interval_matches_reference_values() {
+        // Reference: 70 of 100 -> [0.6042, 0.7811]; 0 of 10 -> [0, 0.2775].
+        let [lo, hi] = wilson95(70, 100);
+        assert!((lo - 0.6042).abs() < 1e-3 && (hi - 0.7811).abs() < 1e-3, "{lo} {hi}");
+        let [lo, hi] = wilson95(0, 10);
+        assert!(lo == 0.0 && (hi - 0.2775).abs() < 1e-3);
+        assert_eq!(wilson95(10, 10)[1], 1.0);
+    }
+}
