@@ -1,0 +1,181 @@
+//! In-process transport: values move through shared queues, no serialisation. The speed
+//! reference, and the default for single-machine training.
+
+use super::{
+    BusError, BusKind, Payload, Presence, Qos, RawPublisher, RawSubscriber, Signal, Token,
+    Transport,
+};
+use std::any::Any;
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
+use std::sync::{Arc, Mutex, Weak};
+
+struct Queue {
+    items: Mutex<VecDeque<Payload>>,
+    newest: bool,
+    signal: Arc<Signal>,
+}
+
+#[derive(Default)]
+struct Hub {
+    subs: Mutex<HashMap<String, Vec<Weak<Queue>>>>,
+    tokens: Mutex<BTreeMap<String, usize>>,
+    watchers: Mutex<Vec<Weak<Signal>>>,
+}
+
+/// The in-process transport. Clone the `Arc` to share it between threads.
+#[derive(Default, Clone)]
+pub struct InProcess {
+    hub: Arc<Hub>,
+}
+
+impl InProcess {
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+struct Pub {
+    hub: Arc<Hub>,
+    key: String,
+}
+
+impl Pub {
+    fn deliver(&self, make: impl Fn() -> Payload) {
+        let mut subs = lock(&self.hub.subs);
+        let Some(list) = subs.get_mut(&self.key) else {
+            return;
+        };
+        list.retain(|w| w.strong_count() > 0);
+        for q in list.iter().filter_map(Weak::upgrade) {
+            {
+                let mut items = lock(&q.items);
+                if q.newest {
+                    items.clear();
+                }
+                items.push_back(make());
+            }
+            q.signal.notify();
+        }
+    }
+}
+
+impl RawPublisher for Pub {
+    fn put_bytes(&mut self, bytes: &[u8]) -> Result<(), BusError> {
+        self.deliver(|| Payload::Bytes(bytes.to_vec()));
+        Ok(())
+    }
+
+    fn put_value(&mut self, value: Arc<dyn Any + Send + Sync>) -> Result<(), BusError> {
+        self.deliver(|| Payload::Value(value.clone()));
+        Ok(())
+    }
+}
+
+struct Sub {
+    queue: Arc<Queue>,
+}
+
+impl RawSubscriber for Sub {
+    fn try_recv(&mut self) -> Result<Option<Payload>, BusError> {
+        Ok(lock(&self.queue.items).pop_front())
+    }
+}
+
+struct TokenGuard {
+    hub: Arc<Hub>,
+    key: String,
+}
+
+impl Drop for TokenGuard {
+    fn drop(&mut self) {
+        {
+            let mut t = lock(&self.hub.tokens);
+            if let Some(n) = t.get_mut(&self.key) {
+                *n -= 1;
+                if *n == 0 {
+                    t.remove(&self.key);
+                }
+            }
+        }
+        notify_watchers(&self.hub);
+    }
+}
+
+fn notify_watchers(hub: &Hub) {
+    let mut w = lock(&hub.watchers);
+    w.retain(|s| s.strong_count() > 0);
+    for s in w.iter().filter_map(Weak::upgrade) {
+        s.notify();
+    }
+}
+
+struct Watch {
+    hub: Arc<Hub>,
+    prefix: String,
+}
+
+impl Presence for Watch {
+    fn alive(&mut self) -> Result<BTreeSet<String>, BusError> {
+        Ok(lock(&self.hub.tokens)
+            .keys()
+            .filter(|k| k.starts_with(&self.prefix))
+            .cloned()
+            .collect())
+    }
+}
+
+impl Transport for InProcess {
+    fn kind(&self) -> BusKind {
+        BusKind::InProcess
+    }
+
+    fn carries_values(&self) -> bool {
+        true
+    }
+
+    fn publisher(&self, key: &str, _qos: Qos) -> Result<Box<dyn RawPublisher>, BusError> {
+        Ok(Box::new(Pub {
+            hub: self.hub.clone(),
+            key: key.into(),
+        }))
+    }
+
+    fn subscriber(
+        &self,
+        key: &str,
+        qos: Qos,
+        signal: Arc<Signal>,
+    ) -> Result<Box<dyn RawSubscriber>, BusError> {
+        let queue = Arc::new(Queue {
+            items: Mutex::new(VecDeque::new()),
+            newest: qos == Qos::Newest,
+            signal,
+        });
+        lock(&self.hub.subs)
+            .entry(key.into())
+            .or_default()
+            .push(Arc::downgrade(&queue));
+        Ok(Box::new(Sub { queue }))
+    }
+
+    fn declare_token(&self, key: &str) -> Result<Token, BusError> {
+        *lock(&self.hub.tokens).entry(key.into()).or_default() += 1;
+        notify_watchers(&self.hub);
+        Ok(Box::new(TokenGuard {
+            hub: self.hub.clone(),
+            key: key.into(),
+        }))
+    }
+
+    fn presence(&self, prefix: &str, signal: Arc<Signal>) -> Result<Box<dyn Presence>, BusError> {
+        lock(&self.hub.watchers).push(Arc::downgrade(&signal));
+        Ok(Box::new(Watch {
+            hub: self.hub.clone(),
+            prefix: prefix.into(),
+        }))
+    }
+}

@@ -1,0 +1,579 @@
+//! The transport interface of the co-simulation bus.
+//!
+//! A [`Bus`] carries batched, stamped schema messages ([`auv_schemas::Batch`]) on channels named
+//! by [`auv_schemas::keys`]. Three transports implement [`Transport`]:
+//!
+//! | transport | module | payload | readiness and peer loss |
+//! |---|---|---|---|
+//! | in-process | [`inproc`] | the `Batch<T>` itself, behind an `Arc` (no serialisation) | token registry |
+//! | Zenoh | [`zenoh_bus`] | CBOR on `auv/<sim>/<channel>` | liveliness tokens |
+//! | iceoryx2 | [`iox`] | CBOR in a `[u8]` shared-memory slice | iceoryx2 nodes named after the token |
+//!
+//! Typed access goes through [`Publisher`] and [`Subscriber`]. A subscriber never panics on bad
+//! input: a payload that fails [`auv_schemas::decode`] is dropped, counted in [`DropCounts`] and
+//! logged once per kind and key.
+//!
+//! Readiness is never a sleep: a peer declares `auv/<sim>/@alive/<name>` once its subscribers
+//! exist, waits until it sees the tokens of everyone it talks to, then declares
+//! `auv/<sim>/@ready/<name>` (see [`Presence`]).
+
+pub mod inproc;
+pub mod iox;
+pub mod zenoh_bus;
+
+use auv_schemas::{decode, encode_into, Batch, DecodeError, Message, Stamp};
+use serde::Serialize;
+use std::any::Any;
+use std::collections::BTreeSet;
+use std::marker::PhantomData;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+/// Which transport carries the bus.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum BusKind {
+    InProcess,
+    Zenoh,
+    Iceoryx2,
+}
+
+impl BusKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            BusKind::InProcess => "in-process",
+            BusKind::Zenoh => "zenoh",
+            BusKind::Iceoryx2 => "iceoryx2",
+        }
+    }
+}
+
+impl std::str::FromStr for BusKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "in-process" | "inprocess" | "inproc" => Ok(BusKind::InProcess),
+            "zenoh" => Ok(BusKind::Zenoh),
+            "iceoryx2" | "iox2" => Ok(BusKind::Iceoryx2),
+            _ => Err(format!("unknown bus `{s}` (in-process, zenoh, iceoryx2)")),
+        }
+    }
+}
+
+/// Per-channel delivery policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Qos {
+    /// Reliable, blocking on congestion, express (no batching delay), high priority: lockstep
+    /// control, actions and rewards.
+    Lockstep,
+    /// Reliable and blocking, normal priority: the other plugin outputs.
+    Reliable,
+    /// Newest wins: the subscriber keeps only the latest sample and the publisher drops on
+    /// congestion (external sonar frames).
+    Newest,
+}
+
+impl Qos {
+    /// The default policy of a channel.
+    pub fn for_channel(channel: &str) -> Qos {
+        use auv_schemas::keys::*;
+        match channel {
+            c if c == CONTROL || c == ACTION || c == REWARD => Qos::Lockstep,
+            _ => Qos::Reliable,
+        }
+    }
+}
+
+/// Why a bus operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("cannot open the {transport} transport: {detail}")]
+    Open {
+        transport: &'static str,
+        detail: String,
+    },
+    #[error("cannot declare `{key}` on {transport}: {detail}")]
+    Declare {
+        transport: &'static str,
+        key: String,
+        detail: String,
+    },
+    #[error("cannot send on `{key}`: {detail}")]
+    Send { key: String, detail: String },
+    #[error("cannot receive on `{key}`: {detail}")]
+    Receive { key: String, detail: String },
+    #[error("simulation name `{0}` is not usable in a key (letters, digits, - and _ only)")]
+    BadSimName(String),
+    #[error("timed out after {waited:?} waiting for {what}")]
+    Timeout { what: String, waited: Duration },
+}
+
+/// A received payload: bytes from a wire transport, or the value itself in-process.
+pub enum Payload {
+    Bytes(Vec<u8>),
+    Value(Arc<dyn Any + Send + Sync>),
+}
+
+/// Wakes a thread waiting on several subscribers at once.
+#[derive(Default)]
+pub struct Signal {
+    epoch: Mutex<u64>,
+    cv: Condvar,
+}
+
+impl Signal {
+    pub fn notify(&self) {
+        let mut e = self.epoch.lock().unwrap_or_else(|p| p.into_inner());
+        *e = e.wrapping_add(1);
+        self.cv.notify_all();
+    }
+
+    pub fn epoch(&self) -> u64 {
+        *self.epoch.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Waits until the epoch differs from `seen` or `timeout` passes.
+    pub fn wait(&self, seen: u64, timeout: Duration) {
+        let guard = self.epoch.lock().unwrap_or_else(|p| p.into_inner());
+        let _ = self.cv.wait_timeout_while(guard, timeout, |e| *e == seen);
+    }
+}
+
+/// Raw sending side of one key.
+pub trait RawPublisher: Send {
+    fn put_bytes(&mut self, bytes: &[u8]) -> Result<(), BusError>;
+    /// In-process transports take the value itself; others never see this call.
+    fn put_value(&mut self, _value: Arc<dyn Any + Send + Sync>) -> Result<(), BusError> {
+        unreachable!("only value-carrying transports receive values")
+    }
+}
+
+/// Raw receiving side of one key. Arrivals notify the [`Signal`] it was created with (except
+/// on polled transports, see [`Transport::polled`]).
+pub trait RawSubscriber: Send {
+    fn try_recv(&mut self) -> Result<Option<Payload>, BusError>;
+}
+
+/// Which tokens under a prefix are alive now.
+pub trait Presence: Send {
+    /// The full keys of the live tokens under the prefix.
+    fn alive(&mut self) -> Result<BTreeSet<String>, BusError>;
+}
+
+/// A declared token; dropping it withdraws it.
+pub type Token = Box<dyn Any + Send>;
+
+/// One transport. Implementations: [`inproc::InProcess`], [`zenoh_bus::ZenohTransport`],
+/// [`iox::Iceoryx2Transport`].
+pub trait Transport: Send + Sync {
+    fn kind(&self) -> BusKind;
+    /// True when payloads travel as values, without serialisation.
+    fn carries_values(&self) -> bool {
+        false
+    }
+    /// True when arrivals do not notify and waiting means polling.
+    fn polled(&self) -> bool {
+        false
+    }
+    fn publisher(&self, key: &str, qos: Qos) -> Result<Box<dyn RawPublisher>, BusError>;
+    fn subscriber(
+        &self,
+        key: &str,
+        qos: Qos,
+        signal: Arc<Signal>,
+    ) -> Result<Box<dyn RawSubscriber>, BusError>;
+    fn declare_token(&self, key: &str) -> Result<Token, BusError>;
+    /// Watches the tokens whose keys start with `prefix` (which ends with `/`).
+    fn presence(&self, prefix: &str, signal: Arc<Signal>) -> Result<Box<dyn Presence>, BusError>;
+}
+
+/// Opens a transport of `kind` with default options (Zenoh: peer on loopback, see
+/// [`zenoh_bus::ZenohOptions`]).
+pub fn open_transport(
+    kind: BusKind,
+    zenoh: &zenoh_bus::ZenohOptions,
+) -> Result<Arc<dyn Transport>, BusError> {
+    Ok(match kind {
+        BusKind::InProcess => Arc::new(inproc::InProcess::new()),
+        BusKind::Zenoh => Arc::new(zenoh_bus::ZenohTransport::open(zenoh)?),
+        BusKind::Iceoryx2 => Arc::new(iox::Iceoryx2Transport::open()?),
+    })
+}
+
+/// Bad input dropped by a subscriber or the lockstep logic, by kind.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct DropCounts {
+    pub truncated: u64,
+    pub malformed: u64,
+    pub wrong_version: u64,
+    pub non_finite: u64,
+    pub out_of_range: u64,
+    /// A batch whose stamps are not those of the tick being assembled.
+    pub wrong_stamp: u64,
+    /// A batch already consumed.
+    pub duplicate: u64,
+}
+
+impl DropCounts {
+    pub fn total(&self) -> u64 {
+        self.truncated
+            + self.malformed
+            + self.wrong_version
+            + self.non_finite
+            + self.out_of_range
+            + self.wrong_stamp
+            + self.duplicate
+    }
+
+    pub fn add(&mut self, o: &DropCounts) {
+        self.truncated += o.truncated;
+        self.malformed += o.malformed;
+        self.wrong_version += o.wrong_version;
+        self.non_finite += o.non_finite;
+        self.out_of_range += o.out_of_range;
+        self.wrong_stamp += o.wrong_stamp;
+        self.duplicate += o.duplicate;
+    }
+}
+
+/// What a [`DropLog`] counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DropKind {
+    Decode,
+    WrongStamp,
+    Duplicate,
+}
+
+/// Counts drops and logs the first of each kind per key.
+#[derive(Debug, Default)]
+pub struct DropLog {
+    pub counts: DropCounts,
+    logged: u8,
+}
+
+impl DropLog {
+    fn once(&mut self, bit: u8, key: &str, what: &dyn std::fmt::Display) {
+        if self.logged & (1 << bit) == 0 {
+            self.logged |= 1 << bit;
+            tracing::warn!(key, "dropped bad input: {what} (further drops of this kind on this key are only counted)");
+        }
+    }
+
+    pub fn decode_error(&mut self, key: &str, e: &DecodeError) {
+        let (slot, bit) = match e {
+            DecodeError::Truncated(_) => (&mut self.counts.truncated, 0),
+            DecodeError::Malformed(_) => (&mut self.counts.malformed, 1),
+            DecodeError::WrongVersion { .. } => (&mut self.counts.wrong_version, 2),
+            DecodeError::NonFinite { .. } => (&mut self.counts.non_finite, 3),
+            DecodeError::OutOfRange { .. } => (&mut self.counts.out_of_range, 4),
+        };
+        *slot += 1;
+        self.once(bit, key, e);
+    }
+
+    pub fn wrong_stamp(&mut self, key: &str, detail: &str) {
+        self.counts.wrong_stamp += 1;
+        self.once(5, key, &format!("wrong stamp: {detail}"));
+    }
+
+    pub fn duplicate(&mut self, key: &str) {
+        self.counts.duplicate += 1;
+        self.once(6, key, &"duplicate batch");
+    }
+}
+
+/// A handle on the bus of one simulation: typed publishers and subscribers, tokens, presence.
+/// Cheap to clone; every clone shares the transport and the wake-up signal.
+#[derive(Clone)]
+pub struct Bus {
+    transport: Arc<dyn Transport>,
+    sim: String,
+    signal: Arc<Signal>,
+}
+
+impl Bus {
+    pub fn new(transport: Arc<dyn Transport>, sim: &str) -> Result<Self, BusError> {
+        if !auv_schemas::keys::is_valid_sim_name(sim) {
+            return Err(BusError::BadSimName(sim.into()));
+        }
+        Ok(Self {
+            transport,
+            sim: sim.into(),
+            signal: Arc::new(Signal::default()),
+        })
+    }
+
+    /// A handle sharing the transport but with its own wake-up signal (one per thread).
+    pub fn fork(&self) -> Bus {
+        Bus {
+            transport: self.transport.clone(),
+            sim: self.sim.clone(),
+            signal: Arc::new(Signal::default()),
+        }
+    }
+
+    pub fn sim(&self) -> &str {
+        &self.sim
+    }
+
+    pub fn kind(&self) -> BusKind {
+        self.transport.kind()
+    }
+
+    pub fn transport(&self) -> &Arc<dyn Transport> {
+        &self.transport
+    }
+
+    pub fn key(&self, channel: &str) -> String {
+        auv_schemas::keys::key(&self.sim, channel)
+    }
+
+    pub fn publisher<T: Message>(&self) -> Result<Publisher<T>, BusError> {
+        self.publisher_with::<T>(Qos::for_channel(T::CHANNEL))
+    }
+
+    pub fn publisher_with<T: Message>(&self, qos: Qos) -> Result<Publisher<T>, BusError> {
+        let key = self.key(T::CHANNEL);
+        let raw = self.transport.publisher(&key, qos)?;
+        Ok(Publisher {
+            raw,
+            key,
+            values: self.transport.carries_values(),
+            buf: Vec::new(),
+            _t: PhantomData,
+        })
+    }
+
+    /// Bytes on a channel, for drivers and bad-input tests (in-process: unsupported, the
+    /// in-process bus never serialises).
+    pub fn raw_publisher(&self, channel: &str) -> Result<Box<dyn RawPublisher>, BusError> {
+        self.transport
+            .publisher(&self.key(channel), Qos::for_channel(channel))
+    }
+
+    pub fn subscriber<T: Message>(&self) -> Result<Subscriber<T>, BusError> {
+        self.subscriber_with::<T>(Qos::for_channel(T::CHANNEL))
+    }
+
+    pub fn subscriber_with<T: Message>(&self, qos: Qos) -> Result<Subscriber<T>, BusError> {
+        let key = self.key(T::CHANNEL);
+        let raw = self.transport.subscriber(&key, qos, self.signal.clone())?;
+        Ok(Subscriber {
+            raw,
+            key,
+            log: DropLog::default(),
+            _t: PhantomData,
+        })
+    }
+
+    /// Declares `auv/<sim>/@alive/<name>`.
+    pub fn alive_token(&self, name: &str) -> Result<Token, BusError> {
+        self.transport
+            .declare_token(&auv_schemas::keys::alive(&self.sim, name))
+    }
+
+    /// Declares `auv/<sim>/@ready/<name>`.
+    pub fn ready_token(&self, name: &str) -> Result<Token, BusError> {
+        self.transport.declare_token(&ready_key(&self.sim, name))
+    }
+
+    /// Watches `@alive` (`ready == false`) or `@ready` tokens; yields bare names.
+    pub fn presence(&self, ready: bool) -> Result<PresenceWatch, BusError> {
+        let prefix = if ready {
+            format!("auv/{}/@ready/", self.sim)
+        } else {
+            format!("auv/{}/@alive/", self.sim)
+        };
+        let inner = self.transport.presence(&prefix, self.signal.clone())?;
+        Ok(PresenceWatch { inner, prefix })
+    }
+
+    /// Blocks until something arrives on one of this handle's subscribers, or `timeout`.
+    /// `epoch` comes from [`Bus::epoch`], read before the last poll.
+    pub fn wait(&self, epoch: u64, timeout: Duration, idle: &mut Backoff) {
+        if self.transport.polled() {
+            idle.pause(timeout);
+        } else {
+            self.signal.wait(epoch, timeout);
+        }
+    }
+
+    pub fn epoch(&self) -> u64 {
+        self.signal.epoch()
+    }
+
+    /// Waits until every name in `names` has a token (alive or ready), or fails after `timeout`.
+    pub fn wait_for(&self, names: &[&str], ready: bool, timeout: Duration) -> Result<(), BusError> {
+        let mut watch = self.presence(ready)?;
+        let start = Instant::now();
+        let mut idle = Backoff::default();
+        loop {
+            let epoch = self.epoch();
+            let alive = watch.names()?;
+            let missing: Vec<&str> = names
+                .iter()
+                .copied()
+                .filter(|n| !alive.contains(*n))
+                .collect();
+            if missing.is_empty() {
+                return Ok(());
+            }
+            let waited = start.elapsed();
+            if waited >= timeout {
+                let kind = if ready { "@ready" } else { "@alive" };
+                return Err(BusError::Timeout {
+                    what: format!("{kind} tokens of {}", missing.join(", ")),
+                    waited,
+                });
+            }
+            // Presence on polled transports is polled too; don't hammer it.
+            let slice = if self.transport.polled() {
+                Duration::from_millis(5)
+            } else {
+                Duration::from_millis(100)
+            };
+            self.wait(epoch, slice.min(timeout - waited), &mut idle);
+            if self.transport.polled() {
+                std::thread::sleep(slice);
+            }
+        }
+    }
+}
+
+pub fn ready_key(sim: &str, name: &str) -> String {
+    format!("auv/{sim}/@ready/{name}")
+}
+
+/// Live tokens of a simulation, as bare names.
+pub struct PresenceWatch {
+    inner: Box<dyn Presence>,
+    prefix: String,
+}
+
+impl PresenceWatch {
+    pub fn names(&mut self) -> Result<BTreeSet<String>, BusError> {
+        Ok(self
+            .inner
+            .alive()?
+            .into_iter()
+            .filter_map(|k| k.strip_prefix(&self.prefix).map(str::to_owned))
+            .collect())
+    }
+}
+
+/// Polling pause for transports without notifications: yield first, then short sleeps.
+#[derive(Debug, Default)]
+pub struct Backoff {
+    idle: u32,
+}
+
+impl Backoff {
+    pub fn reset(&mut self) {
+        self.idle = 0;
+    }
+
+    pub fn pause(&mut self, max: Duration) {
+        self.idle = self.idle.saturating_add(1);
+        if self.idle < 64 {
+            std::thread::yield_now();
+        } else {
+            let us = (self.idle as u64 - 63).min(50) * 2;
+            std::thread::sleep(Duration::from_micros(us).min(max));
+        }
+    }
+}
+
+/// Typed sending side of a channel.
+pub struct Publisher<T> {
+    raw: Box<dyn RawPublisher>,
+    key: String,
+    values: bool,
+    buf: Vec<u8>,
+    _t: PhantomData<fn(T)>,
+}
+
+impl<T: Message> Publisher<T> {
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    pub fn publish(&mut self, batch: Batch<T>) -> Result<(), BusError> {
+        if self.values {
+            self.raw.put_value(Arc::new(batch))
+        } else {
+            encode_into(&batch, &mut self.buf);
+            self.raw.put_bytes(&self.buf)
+        }
+    }
+}
+
+/// Typed receiving side of a channel. Bad payloads are dropped and counted, never returned.
+pub struct Subscriber<T> {
+    raw: Box<dyn RawSubscriber>,
+    key: String,
+    pub log: DropLog,
+    _t: PhantomData<fn() -> T>,
+}
+
+impl<T: Message> Subscriber<T> {
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    pub fn drops(&self) -> DropCounts {
+        self.log.counts
+    }
+
+    pub fn note_duplicate(&mut self) {
+        self.log.duplicate(&self.key);
+    }
+
+    pub fn note_wrong_stamp(&mut self, detail: &str) {
+        self.log.wrong_stamp(&self.key, detail);
+    }
+
+    /// The next good batch, if one is queued.
+    pub fn try_recv(&mut self) -> Result<Option<Batch<T>>, BusError> {
+        loop {
+            match self.raw.try_recv()? {
+                None => return Ok(None),
+                Some(Payload::Bytes(b)) => match decode::<T>(&b) {
+                    Ok(batch) => return Ok(Some(batch)),
+                    Err(e) => self.log.decode_error(&self.key, &e),
+                },
+                Some(Payload::Value(v)) => match v.downcast::<Batch<T>>() {
+                    Ok(b) => return Ok(Some(Arc::try_unwrap(b).unwrap_or_else(|a| (*a).clone()))),
+                    Err(_) => self.log.decode_error(
+                        &self.key,
+                        &DecodeError::Malformed("value of another type".into()),
+                    ),
+                },
+            }
+        }
+    }
+
+    /// Blocks until a good batch arrives or `timeout` passes. Needs the [`Bus`] that made it.
+    pub fn recv_timeout(
+        &mut self,
+        bus: &Bus,
+        timeout: Duration,
+    ) -> Result<Option<Batch<T>>, BusError> {
+        let deadline = Instant::now() + timeout;
+        let mut idle = Backoff::default();
+        loop {
+            let epoch = bus.epoch();
+            if let Some(b) = self.try_recv()? {
+                return Ok(Some(b));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            bus.wait(epoch, deadline - now, &mut idle);
+        }
+    }
+}
+
+/// The stamps of a batch, for matching the outputs of one tick.
+pub fn stamps<T: Message>(batch: &Batch<T>) -> Vec<Stamp> {
+    batch.items.iter().map(|m| m.stamp()).collect()
+}

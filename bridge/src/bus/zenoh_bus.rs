@@ -1,0 +1,283 @@
+//! Zenoh transport: CBOR payloads on `auv/<sim>/<channel>`, liveliness tokens for presence.
+//!
+//! By default a session is a **peer on loopback**: multicast scouting off, explicit endpoints
+//! (`listen` and `connect` of [`ZenohOptions`]). Router or client mode, TLS and anything else
+//! zenoh offers come from a config file (`--zenoh-config F`; `bridge/zenoh.json5` is a
+//! commented reference); the options given on the command line are applied on top of it.
+//!
+//! QoS per channel ([`Qos`]): control, action and reward are reliable, block on congestion and
+//! are sent express at real-time priority; external sonar frames are newest-wins (drop on
+//! congestion, the subscriber keeps one sample).
+
+use super::{
+    BusError, BusKind, Payload, Presence, Qos, RawPublisher, RawSubscriber, Signal, Token,
+    Transport,
+};
+use std::collections::{BTreeSet, VecDeque};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::sample::SampleKind;
+use zenoh::Wait;
+
+const T: &str = "zenoh";
+
+/// How a Zenoh session is opened.
+#[derive(Debug, Clone, Default)]
+pub struct ZenohOptions {
+    /// A zenoh JSON5 config file; the fields below override it.
+    pub config_file: Option<PathBuf>,
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`. Empty: `tcp/127.0.0.1:0`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to.
+    pub connect: Vec<String>,
+}
+
+impl ZenohOptions {
+    /// A peer listening on `tcp/127.0.0.1:port`.
+    pub fn listen_on(port: u16) -> Self {
+        Self {
+            listen: vec![format!("tcp/127.0.0.1:{port}")],
+            ..Self::default()
+        }
+    }
+
+    /// A peer connecting to `tcp/127.0.0.1:port` (and listening on an ephemeral loopback port
+    /// so that other peers can reach it directly).
+    pub fn connect_to(port: u16) -> Self {
+        Self {
+            connect: vec![format!("tcp/127.0.0.1:{port}")],
+            ..Self::default()
+        }
+    }
+
+    pub fn config(&self) -> Result<zenoh::Config, BusError> {
+        let err = |detail: String| BusError::Open {
+            transport: T,
+            detail,
+        };
+        let mut c = match &self.config_file {
+            Some(p) => {
+                zenoh::Config::from_file(p).map_err(|e| err(format!("{}: {e}", p.display())))?
+            }
+            None => {
+                let mut c = zenoh::Config::default();
+                c.insert_json5("mode", r#""peer""#)
+                    .map_err(|e| err(e.to_string()))?;
+                c.insert_json5("scouting/multicast/enabled", "false")
+                    .map_err(|e| err(e.to_string()))?;
+                c
+            }
+        };
+        let listen = if self.listen.is_empty() && self.config_file.is_none() {
+            vec!["tcp/127.0.0.1:0".to_string()]
+        } else {
+            self.listen.clone()
+        };
+        if !listen.is_empty() {
+            let v = serde_json::to_string(&listen).expect("strings serialise");
+            c.insert_json5("listen/endpoints", &v)
+                .map_err(|e| err(e.to_string()))?;
+        }
+        if !self.connect.is_empty() {
+            let v = serde_json::to_string(&self.connect).expect("strings serialise");
+            c.insert_json5("connect/endpoints", &v)
+                .map_err(|e| err(e.to_string()))?;
+        }
+        Ok(c)
+    }
+}
+
+/// A free TCP port on 127.0.0.1 (bound and released; good enough for tests and spawning).
+pub fn free_port() -> std::io::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+/// One Zenoh session on its own tokio multi-thread runtime.
+pub struct ZenohTransport {
+    session: zenoh::Session,
+    _rt: tokio::runtime::Runtime,
+}
+
+impl ZenohTransport {
+    pub fn open(opts: &ZenohOptions) -> Result<Self, BusError> {
+        let err = |detail: String| BusError::Open {
+            transport: T,
+            detail,
+        };
+        let config = opts.config()?;
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .thread_name("auv-zenoh")
+            .build()
+            .map_err(|e| err(e.to_string()))?;
+        let session = rt
+            .block_on(async { zenoh::open(config).await })
+            .map_err(|e| err(e.to_string()))?;
+        Ok(Self { session, _rt: rt })
+    }
+
+    pub fn session(&self) -> &zenoh::Session {
+        &self.session
+    }
+}
+
+impl Drop for ZenohTransport {
+    fn drop(&mut self) {
+        let _ = self.session.close().wait();
+    }
+}
+
+struct Pub {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    key: String,
+}
+
+impl RawPublisher for Pub {
+    fn put_bytes(&mut self, bytes: &[u8]) -> Result<(), BusError> {
+        self.publisher
+            .put(bytes.to_vec())
+            .wait()
+            .map_err(|e| BusError::Send {
+                key: self.key.clone(),
+                detail: e.to_string(),
+            })
+    }
+}
+
+struct Sub {
+    queue: Arc<Mutex<VecDeque<Vec<u8>>>>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl RawSubscriber for Sub {
+    fn try_recv(&mut self) -> Result<Option<Payload>, BusError> {
+        Ok(self
+            .queue
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .pop_front()
+            .map(Payload::Bytes))
+    }
+}
+
+struct Watch {
+    alive: Arc<Mutex<BTreeSet<String>>>,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Presence for Watch {
+    fn alive(&mut self) -> Result<BTreeSet<String>, BusError> {
+        Ok(self.alive.lock().unwrap_or_else(|p| p.into_inner()).clone())
+    }
+}
+
+impl Transport for ZenohTransport {
+    fn kind(&self) -> BusKind {
+        BusKind::Zenoh
+    }
+
+    fn publisher(&self, key: &str, qos: Qos) -> Result<Box<dyn RawPublisher>, BusError> {
+        let b = self.session.declare_publisher(key.to_string());
+        let b = match qos {
+            Qos::Lockstep => b
+                .congestion_control(CongestionControl::Block)
+                .express(true)
+                .priority(Priority::RealTime),
+            Qos::Reliable => b
+                .congestion_control(CongestionControl::Block)
+                .priority(Priority::Data),
+            Qos::Newest => b
+                .congestion_control(CongestionControl::Drop)
+                .express(true)
+                .priority(Priority::DataHigh),
+        };
+        let publisher = b.wait().map_err(|e| BusError::Declare {
+            transport: T,
+            key: key.into(),
+            detail: e.to_string(),
+        })?;
+        Ok(Box::new(Pub {
+            publisher,
+            key: key.into(),
+        }))
+    }
+
+    fn subscriber(
+        &self,
+        key: &str,
+        qos: Qos,
+        signal: Arc<Signal>,
+    ) -> Result<Box<dyn RawSubscriber>, BusError> {
+        let queue: Arc<Mutex<VecDeque<Vec<u8>>>> = Arc::default();
+        let q = queue.clone();
+        let newest = qos == Qos::Newest;
+        let sub = self
+            .session
+            .declare_subscriber(key.to_string())
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes().into_owned();
+                {
+                    let mut q = q.lock().unwrap_or_else(|p| p.into_inner());
+                    if newest {
+                        q.clear();
+                    }
+                    q.push_back(bytes);
+                }
+                signal.notify();
+            })
+            .wait()
+            .map_err(|e| BusError::Declare {
+                transport: T,
+                key: key.into(),
+                detail: e.to_string(),
+            })?;
+        Ok(Box::new(Sub { queue, _sub: sub }))
+    }
+
+    fn declare_token(&self, key: &str) -> Result<Token, BusError> {
+        let t = self
+            .session
+            .liveliness()
+            .declare_token(key.to_string())
+            .wait()
+            .map_err(|e| BusError::Declare {
+                transport: T,
+                key: key.into(),
+                detail: e.to_string(),
+            })?;
+        Ok(Box::new(t))
+    }
+
+    fn presence(&self, prefix: &str, signal: Arc<Signal>) -> Result<Box<dyn Presence>, BusError> {
+        let alive: Arc<Mutex<BTreeSet<String>>> = Arc::default();
+        let a = alive.clone();
+        let pattern = format!("{prefix}*");
+        let sub = self
+            .session
+            .liveliness()
+            .declare_subscriber(pattern.clone())
+            .history(true)
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str().to_string();
+                {
+                    let mut a = a.lock().unwrap_or_else(|p| p.into_inner());
+                    match sample.kind() {
+                        SampleKind::Put => a.insert(key),
+                        SampleKind::Delete => a.remove(&key),
+                    };
+                }
+                signal.notify();
+            })
+            .wait()
+            .map_err(|e| BusError::Declare {
+                transport: T,
+                key: pattern,
+                detail: e.to_string(),
+            })?;
+        Ok(Box::new(Watch { alive, _sub: sub }))
+    }
+}

@@ -1,0 +1,676 @@
+//! The lockstep co-simulation master and [`BusEnv`], the [`VecEnv`] whose plugins are bus peers.
+//!
+//! Per tick the master publishes the agent's `action` batch and a `control` batch (one item per
+//! environment being reset or stepped), then collects exactly one batch per plugin output with
+//! the same stamps. A missing output fails the tick after `tick_timeout` with an error naming
+//! the peer and key; a peer whose `@alive` token disappears aborts the tick at once
+//! ([`MasterError::PeerLost`]) and every running episode with it.
+
+use crate::bus::{
+    stamps, Backoff, Bus, BusError, DropCounts, DropLog, PresenceWatch, Publisher, Subscriber,
+    Token,
+};
+use crate::env::{EnvError, StepBatch, StepInfo, VecEnv};
+use crate::eval::{EpisodeResult, Policy};
+use crate::peer::{PluginKind, MASTER};
+use crate::sim::{SimConfig, Tick};
+use auv_plugins::seed::episode_seed;
+use auv_schemas::{
+    keys, Action, ActionMsg, Batch, Control, ControlKind, CpmRatings, Message, ObservationMsg,
+    ObstacleTruth, Outcome, Pose, RewardMsg, SonarFrame, Stamp,
+};
+use std::time::{Duration, Instant};
+
+/// Why a tick failed.
+#[derive(Debug, thiserror::Error)]
+pub enum MasterError {
+    #[error("tick {tick}: no output from peer `{peer}` on `{key}` within {waited:?}")]
+    Timeout {
+        peer: String,
+        key: String,
+        tick: u32,
+        waited: Duration,
+    },
+    #[error("peer `{peer}` is gone (its liveliness token disappeared); running episodes aborted")]
+    PeerLost { peer: String },
+    #[error(transparent)]
+    Bus(#[from] BusError),
+}
+
+impl From<MasterError> for EnvError {
+    fn from(e: MasterError) -> Self {
+        EnvError::Transport(e.to_string())
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct MasterOptions {
+    pub tick_timeout: Duration,
+    pub ready_timeout: Duration,
+    /// The plugin peers this master needs (all six, or five with an external sonar).
+    pub plugins: Vec<PluginKind>,
+    /// How often presence is re-read while waiting (bounds the peer-loss detection delay).
+    pub presence_period: Duration,
+}
+
+impl Default for MasterOptions {
+    fn default() -> Self {
+        Self {
+            tick_timeout: Duration::from_secs(5),
+            ready_timeout: Duration::from_secs(30),
+            plugins: PluginKind::ALL.to_vec(),
+            presence_period: Duration::from_millis(50),
+        }
+    }
+}
+
+/// A [`VecEnv`] over the bus: the same rows as [`crate::InProcessEnv`], bit for bit.
+pub struct BusEnv {
+    bus: Bus,
+    opts: MasterOptions,
+    n: usize,
+    ctl: Publisher<Control>,
+    act: Publisher<ActionMsg>,
+    pose: Subscriber<Pose>,
+    truth: Subscriber<ObstacleTruth>,
+    frame: Subscriber<SonarFrame>,
+    ratings: Subscriber<CpmRatings>,
+    reward: Subscriber<RewardMsg>,
+    obs: Subscriber<ObservationMsg>,
+    presence: PresenceWatch,
+    last_presence: Instant,
+    _alive: Token,
+    log: DropLog,
+    ticks: Vec<Option<Tick>>,
+    stamps: Vec<Stamp>,
+    episodes: Vec<u64>,
+    started: Vec<bool>,
+    batch: StepBatch,
+    last_done: Vec<Stamp>,
+    aborted: Option<String>,
+    /// Ticks completed, for benchmarks.
+    pub rounds: u64,
+}
+
+fn blank_batch(config: &SimConfig, n: usize) -> StepBatch {
+    let obs_len = config.obs.len();
+    let blank = StepInfo {
+        outcome: Outcome::Running,
+        tick: 0,
+        pose: Pose {
+            stamp: Default::default(),
+            lattice: config.scene.start,
+            position: [0.0; 3],
+            last_action: None,
+        },
+        r1: 0.0,
+        r2: 0.0,
+        r3: 0.0,
+        dist_end: 0.0,
+        action_g: None,
+    };
+    StepBatch {
+        obs_len,
+        obs: vec![0.0; n * obs_len],
+        action_mask: vec![0; n],
+        reward: vec![0.0; n],
+        terminated: vec![false; n],
+        truncated: vec![false; n],
+        info: vec![blank; n],
+    }
+}
+
+/// Same as `InProcessEnv::write_row`.
+fn write_row(batch: &mut StepBatch, i: usize, tick: &Tick) {
+    let l = batch.obs_len;
+    batch.obs[i * l..(i + 1) * l].copy_from_slice(&tick.obs.values);
+    batch.action_mask[i] = tick.obs.action_mask;
+    let outcome = tick.outcome();
+    let (r1, r2, r3, total, dist_end) = match tick.reward {
+        Some(r) => (r.r1, r.r2, r.r3, r.total, r.dist_end),
+        None => (0.0, 0.0, 0.0, 0.0, 0.0),
+    };
+    batch.reward[i] = total;
+    batch.terminated[i] = outcome.is_terminal();
+    batch.truncated[i] = outcome.is_truncated();
+    batch.info[i] = StepInfo {
+        outcome,
+        tick: tick.pose.stamp.tick,
+        pose: tick.pose,
+        r1,
+        r2,
+        r3,
+        dist_end,
+        action_g: tick.ratings.action_g,
+    };
+}
+
+impl BusEnv {
+    /// Subscribes, announces `@alive/master` and waits until every plugin peer is ready.
+    pub fn connect(
+        bus: Bus,
+        config: &SimConfig,
+        num_envs: usize,
+        opts: MasterOptions,
+    ) -> Result<Self, MasterError> {
+        let pose = bus.subscriber()?;
+        let truth = bus.subscriber()?;
+        let frame = bus.subscriber()?;
+        let ratings = bus.subscriber()?;
+        let reward = bus.subscriber()?;
+        let obs = bus.subscriber()?;
+        let ctl = bus.publisher()?;
+        let act = bus.publisher()?;
+        let presence = bus.presence(false)?;
+        let alive = bus.alive_token(MASTER)?;
+        let names: Vec<&str> = opts.plugins.iter().map(|k| k.name()).collect();
+        bus.wait_for(&names, true, opts.ready_timeout)?;
+        Ok(Self {
+            bus,
+            n: num_envs,
+            ctl,
+            act,
+            pose,
+            truth,
+            frame,
+            ratings,
+            reward,
+            obs,
+            presence,
+            last_presence: Instant::now(),
+            _alive: alive,
+            log: DropLog::default(),
+            ticks: vec![None; num_envs],
+            stamps: vec![Stamp::default(); num_envs],
+            episodes: vec![0; num_envs],
+            started: vec![false; num_envs],
+            batch: blank_batch(config, num_envs),
+            last_done: Vec::new(),
+            aborted: None,
+            rounds: 0,
+            opts,
+        })
+    }
+
+    pub fn bus(&self) -> &Bus {
+        &self.bus
+    }
+
+    /// All messages of environment `i`'s last tick.
+    pub fn last_tick(&self, i: usize) -> Option<&Tick> {
+        self.ticks.get(i).and_then(Option::as_ref)
+    }
+
+    /// Set when the last tick was aborted by a lost peer (its name); cleared by a good tick.
+    pub fn aborted(&self) -> Option<&str> {
+        self.aborted.as_deref()
+    }
+
+    /// Bad input the master dropped (decode failures, wrong stamps, duplicates).
+    pub fn drops(&self) -> DropCounts {
+        let mut d = self.log.counts;
+        for s in [
+            self.pose.drops(),
+            self.truth.drops(),
+            self.frame.drops(),
+            self.ratings.drops(),
+            self.reward.drops(),
+            self.obs.drops(),
+        ] {
+            d.add(&s);
+        }
+        d
+    }
+
+    /// Waits until every plugin is ready again (after [`MasterError::PeerLost`]).
+    pub fn wait_ready(&mut self, timeout: Duration) -> Result<(), MasterError> {
+        let names: Vec<&str> = self.opts.plugins.iter().map(|k| k.name()).collect();
+        self.bus.wait_for(&names, true, timeout)?;
+        self.aborted = None;
+        Ok(())
+    }
+
+    fn check_presence(&mut self) -> Result<(), MasterError> {
+        self.last_presence = Instant::now();
+        let alive = self.presence.names()?;
+        if let Some(k) = self.opts.plugins.iter().find(|k| !alive.contains(k.name())) {
+            let peer = k.name().to_string();
+            self.aborted = Some(peer.clone());
+            for s in self.started.iter_mut() {
+                *s = false;
+            }
+            return Err(MasterError::PeerLost { peer });
+        }
+        Ok(())
+    }
+
+    fn collect<T: Message>(
+        bus: &Bus,
+        sub: &mut Subscriber<T>,
+        log: &mut DropLog,
+        want: &[Stamp],
+        done: &[Stamp],
+        deadline: Instant,
+        tick: u32,
+        mut presence: impl FnMut() -> Result<(), MasterError>,
+        period: Duration,
+    ) -> Result<Batch<T>, MasterError> {
+        let start = Instant::now();
+        let mut idle = Backoff::default();
+        let mut next_check = Instant::now() + period;
+        loop {
+            let epoch = bus.epoch();
+            while let Some(b) = sub.try_recv()? {
+                let s = stamps(&b);
+                if s == want {
+                    return Ok(b);
+                }
+                if s == done {
+                    log.duplicate(sub.key());
+                } else {
+                    log.wrong_stamp(
+                        sub.key(),
+                        &format!("{:?} while assembling {:?}", s.first(), want.first()),
+                    );
+                }
+            }
+            let now = Instant::now();
+            if now >= next_check {
+                presence()?;
+                next_check = now + period;
+            }
+            if now >= deadline {
+                let channel = sub
+                    .key()
+                    .rsplit_once(&format!("auv/{}/", bus.sim()))
+                    .map(|(_, c)| c.to_string())
+                    .unwrap_or_default();
+                let peer = PluginKind::of_channel(&channel)
+                    .map(|k| k.name().to_string())
+                    .unwrap_or(channel);
+                return Err(MasterError::Timeout {
+                    peer,
+                    key: sub.key().into(),
+                    tick,
+                    waited: now - start,
+                });
+            }
+            bus.wait(epoch, (deadline - now).min(period), &mut idle);
+        }
+    }
+
+    /// One lockstep round: publish, then collect every output of these stamps.
+    fn round(&mut self, items: Vec<Control>, actions: Vec<ActionMsg>) -> Result<(), MasterError> {
+        let all: Vec<Stamp> = items.iter().map(|c| c.stamp).collect();
+        let steps: Vec<Stamp> = items
+            .iter()
+            .filter(|c| c.kind == ControlKind::Step)
+            .map(|c| c.stamp)
+            .collect();
+        let tick = all.iter().map(|s| s.tick).max().unwrap_or(0);
+        if self.last_presence.elapsed() >= self.opts.presence_period {
+            self.check_presence()?;
+        }
+        self.act.publish(Batch::new(actions))?;
+        self.ctl.publish(Batch::new(items))?;
+        let deadline = Instant::now() + self.opts.tick_timeout;
+        let period = self.opts.presence_period;
+        let done = std::mem::take(&mut self.last_done);
+        macro_rules! get {
+            ($sub:ident, $want:expr) => {{
+                let (bus, sub, log) = (&self.bus, &mut self.$sub, &mut self.log);
+                let presence = &mut self.presence;
+                let plugins = &self.opts.plugins;
+                let mut lost: Option<String> = None;
+                let r = Self::collect(
+                    bus,
+                    sub,
+                    log,
+                    $want,
+                    &done,
+                    deadline,
+                    tick,
+                    || {
+                        let alive = presence.names()?;
+                        if let Some(k) = plugins.iter().find(|k| !alive.contains(k.name())) {
+                            lost = Some(k.name().to_string());
+                            return Err(MasterError::PeerLost {
+                                peer: k.name().to_string(),
+                            });
+                        }
+                        Ok(())
+                    },
+                    period,
+                );
+                if let Some(peer) = lost {
+                    self.aborted = Some(peer);
+                    for s in self.started.iter_mut() {
+                        *s = false;
+                    }
+                }
+                r?
+            }};
+        }
+        let pose = get!(pose, &all);
+        let truth = get!(truth, &all);
+        let frame = get!(frame, &all);
+        let ratings = get!(ratings, &all);
+        let reward = get!(reward, &steps);
+        let obs = get!(obs, &all);
+        self.last_done = all;
+        self.aborted = None;
+        self.rounds += 1;
+        let mut rewards = reward.items.into_iter();
+        let parts = pose
+            .items
+            .into_iter()
+            .zip(truth.items)
+            .zip(frame.items)
+            .zip(ratings.items)
+            .zip(obs.items);
+        for ((((pose, truth), frame), ratings), obs) in parts {
+            let i = pose.stamp.env as usize;
+            let reward = if pose.stamp.tick == 0 {
+                None
+            } else {
+                rewards.next()
+            };
+            let t = Tick {
+                pose,
+                truth,
+                frame,
+                ratings,
+                reward,
+                obs,
+            };
+            write_row(&mut self.batch, i, &t);
+            if t.reward.is_none() {
+                self.batch.reward[i] = 0.0;
+            }
+            self.ticks[i] = Some(t);
+        }
+        Ok(())
+    }
+}
+
+impl VecEnv for BusEnv {
+    fn num_envs(&self) -> usize {
+        self.n
+    }
+
+    fn obs_len(&self) -> usize {
+        self.batch.obs_len
+    }
+
+    fn reset(&mut self, seeds: &[u64]) -> Result<&StepBatch, EnvError> {
+        if seeds.len() != self.n {
+            return Err(EnvError::BatchSize {
+                expected: self.n,
+                got: seeds.len(),
+            });
+        }
+        let items = (0..self.n).map(|i| self.reset_item(i, seeds[i])).collect();
+        self.round(items, Vec::new())?;
+        self.started.iter_mut().for_each(|s| *s = true);
+        Ok(&self.batch)
+    }
+
+    fn reset_one(&mut self, i: usize, seed: u64) -> Result<&StepBatch, EnvError> {
+        if i >= self.n {
+            return Err(EnvError::Index(i));
+        }
+        let item = self.reset_item(i, seed);
+        self.round(vec![item], Vec::new())?;
+        self.started[i] = true;
+        Ok(&self.batch)
+    }
+
+    fn step(&mut self, actions: &[u8]) -> Result<&StepBatch, EnvError> {
+        if actions.len() != self.n {
+            return Err(EnvError::BatchSize {
+                expected: self.n,
+                got: actions.len(),
+            });
+        }
+        for (i, &a) in actions.iter().enumerate() {
+            if !self.started[i] {
+                return Err(EnvError::NotReset(i));
+            }
+            if Action::from_index(a).is_none() {
+                return Err(EnvError::BadAction { env: i, action: a });
+            }
+        }
+        let mut items = Vec::new();
+        let mut acts = Vec::new();
+        for (i, &a) in actions.iter().enumerate() {
+            if self.batch.done(i) {
+                continue;
+            }
+            let s = &mut self.stamps[i];
+            s.tick += 1;
+            items.push(Control {
+                stamp: *s,
+                kind: ControlKind::Step,
+                seed: 0,
+            });
+            acts.push(ActionMsg {
+                stamp: *s,
+                action: a,
+            });
+        }
+        if items.is_empty() {
+            return Ok(&self.batch);
+        }
+        let stepped: Vec<usize> = items.iter().map(|c| c.stamp.env as usize).collect();
+        if let Err(e) = self.round(items, acts) {
+            for i in stepped {
+                self.stamps[i].tick -= 1;
+            }
+            return Err(e.into());
+        }
+        Ok(&self.batch)
+    }
+
+    fn batch(&self) -> &StepBatch {
+        &self.batch
+    }
+}
+
+impl BusEnv {
+    fn reset_item(&mut self, i: usize, seed: u64) -> Control {
+        let stamp = Stamp::new(i as u32, self.episodes[i], 0);
+        self.episodes[i] += 1;
+        self.stamps[i] = stamp;
+        Control {
+            stamp,
+            kind: ControlKind::Reset,
+            seed,
+        }
+    }
+}
+
+/// Environments whose last tick can be read in full (for recording episodes).
+pub trait LastTick: VecEnv {
+    fn last_tick(&self, i: usize) -> Option<&Tick>;
+}
+
+impl LastTick for BusEnv {
+    fn last_tick(&self, i: usize) -> Option<&Tick> {
+        BusEnv::last_tick(self, i)
+    }
+}
+
+impl LastTick for crate::InProcessEnv {
+    fn last_tick(&self, i: usize) -> Option<&Tick> {
+        crate::InProcessEnv::last_tick(self, i)
+    }
+}
+
+/// [`crate::episode::record_episode`] on any environment with readable ticks (env 0 only).
+pub fn record_episode_on(
+    env: &mut dyn LastTick,
+    seed: u64,
+    policy: &mut dyn Policy,
+    with_tracks: bool,
+) -> Result<crate::episode::EpisodeRecord, EnvError> {
+    use crate::episode::{EpisodeRecord, Track};
+    env.reset_one(0, seed)?;
+    policy.begin(0, seed);
+    let mut record = EpisodeRecord {
+        outcome: Outcome::Running,
+        steps: 0,
+        ret: 0.0,
+        path: Vec::new(),
+        obstacles: Vec::new(),
+    };
+    let push = |env: &dyn LastTick, record: &mut EpisodeRecord| {
+        let tick = env.last_tick(0).expect("env was reset");
+        record.path.push(tick.pose.position);
+        if with_tracks {
+            if record.obstacles.is_empty() {
+                record.obstacles = tick
+                    .truth
+                    .obstacles
+                    .iter()
+                    .map(|o| Track {
+                        half_extents: o.half_extents,
+                        centers: Vec::new(),
+                    })
+                    .collect();
+            }
+            for (t, o) in record.obstacles.iter_mut().zip(&tick.truth.obstacles) {
+                t.centers.push(o.center);
+            }
+        }
+    };
+    push(env, &mut record);
+    let mut action = [0u8];
+    loop {
+        policy.act(env.batch(), &mut action);
+        let batch = env.step(&action)?;
+        record.ret += batch.reward[0];
+        let (done, info) = (batch.done(0), batch.info[0]);
+        push(env, &mut record);
+        if done {
+            record.outcome = info.outcome;
+            record.steps = info.tick;
+            return Ok(record);
+        }
+    }
+}
+
+/// Results of [`run_episodes_resilient`]: finished episodes in order, and aborted attempts.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct ResilientRun {
+    pub results: Vec<EpisodeResult>,
+    /// Episode indices whose attempt was aborted by a lost peer (re-run from their seed).
+    pub aborted: Vec<u64>,
+    pub peer_losses: Vec<String>,
+}
+
+/// Like [`crate::eval::run_episodes`], but a lost peer aborts the running episodes (never
+/// counted, never returned as results), waits up to `resume_timeout` for the peer to come
+/// back and re-runs them from their seeds.
+pub fn run_episodes_resilient(
+    env: &mut BusEnv,
+    policy: &mut dyn Policy,
+    episodes: u64,
+    base_seed: u64,
+    resume_timeout: Duration,
+    mut on_episode: impl FnMut(&EpisodeResult),
+) -> Result<ResilientRun, EnvError> {
+    let b = env.num_envs();
+    let mut out = ResilientRun::default();
+    let mut queue: std::collections::VecDeque<u64> = (0..episodes).collect();
+    let mut running: Vec<Option<(u64, u64, f64)>> = vec![None; b];
+    let mut actions = vec![0u8; b];
+    'outer: loop {
+        for i in 0..b {
+            if running[i].is_none() {
+                if let Some(idx) = queue.pop_front() {
+                    let seed = episode_seed(base_seed, idx);
+                    match env.reset_one(i, seed) {
+                        Ok(_) => {}
+                        Err(e) => {
+                            queue.push_front(idx);
+                            recover(env, &mut running, &mut queue, &mut out, resume_timeout, e)?;
+                            continue 'outer;
+                        }
+                    }
+                    policy.begin(i, seed);
+                    running[i] = Some((idx, seed, 0.0));
+                }
+            }
+        }
+        if running.iter().all(Option::is_none) {
+            break;
+        }
+        policy.act(env.batch(), &mut actions);
+        if let Err(e) = env.step(&actions) {
+            recover(env, &mut running, &mut queue, &mut out, resume_timeout, e)?;
+            continue;
+        }
+        let batch = env.batch();
+        for (i, slot) in running.iter_mut().enumerate() {
+            if let Some((index, seed, ret)) = slot {
+                *ret += batch.reward[i];
+                if batch.done(i) {
+                    let r = EpisodeResult {
+                        index: *index,
+                        seed: *seed,
+                        outcome: batch.info[i].outcome,
+                        steps: batch.info[i].tick,
+                        ret: *ret,
+                    };
+                    on_episode(&r);
+                    out.results.push(r);
+                    *slot = None;
+                }
+            }
+        }
+    }
+    out.results.sort_by_key(|r| r.index);
+    Ok(out)
+}
+
+fn recover(
+    env: &mut BusEnv,
+    running: &mut [Option<(u64, u64, f64)>],
+    queue: &mut std::collections::VecDeque<u64>,
+    out: &mut ResilientRun,
+    resume_timeout: Duration,
+    e: EnvError,
+) -> Result<(), EnvError> {
+    let Some(peer) = env.aborted().map(str::to_owned) else {
+        return Err(e);
+    };
+    tracing::warn!(
+        peer,
+        "peer lost: aborting running episodes and waiting for it to come back"
+    );
+    out.peer_losses.push(peer);
+    let mut lost: Vec<u64> = running
+        .iter_mut()
+        .filter_map(|s| s.take().map(|(i, _, _)| i))
+        .collect();
+    lost.sort_unstable();
+    for &i in lost.iter().rev() {
+        queue.push_front(i);
+    }
+    out.aborted.extend(lost);
+    env.wait_ready(resume_timeout)?;
+    // Done envs keep their final row; the next reset overwrites it.
+    Ok(())
+}
+
+/// The channel names a master collects, with their publishing peer, for docs and errors.
+pub fn outputs() -> [(&'static str, &'static str); 6] {
+    [
+        (keys::POSE, "vehicle"),
+        (keys::TRUTH, "obstacles"),
+        (keys::SONAR, "sonar"),
+        (keys::CPM, "cpm"),
+        (keys::REWARD, "reward"),
+        (keys::OBS, "observation"),
+    ]
+}

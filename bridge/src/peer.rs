@@ -1,0 +1,597 @@
+//! Plugin peers: one pure plugin of [`auv_plugins`] hosted on the bus, unchanged.
+//!
+//! A peer hosts its plugin for every environment of the batch. Per tick it waits for the
+//! master's `control` batch and for its input batches carrying the same stamps, steps the
+//! plugin once per environment exactly as [`crate::sim::Sim`] does, and publishes one output
+//! batch. Inputs with other stamps are held back (they may belong to the next tick) and dropped
+//! when a newer control supersedes them; bad payloads are dropped by the subscribers.
+
+use crate::bus::{stamps, Backoff, Bus, BusError, DropCounts, Qos, Subscriber, Token};
+use crate::sim::SimConfig;
+use auv_plugins::cpm::Cpm;
+use auv_plugins::observation::Observer;
+use auv_plugins::obstacles::Obstacles;
+use auv_plugins::reward::Reward;
+use auv_plugins::sonar::Sonar;
+use auv_plugins::vehicle::Vehicle;
+use auv_schemas::{
+    Action, ActionMsg, Batch, Control, ControlKind, CpmRatings, Message, ObservationMsg,
+    ObstacleTruth, Pose, RewardMsg, SonarFrame, Stamp,
+};
+use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The plugins that can run as peers, in tick order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PluginKind {
+    Vehicle,
+    Obstacles,
+    Sonar,
+    Cpm,
+    Reward,
+    Observation,
+}
+
+impl PluginKind {
+    pub const ALL: [PluginKind; 6] = [
+        PluginKind::Vehicle,
+        PluginKind::Obstacles,
+        PluginKind::Sonar,
+        PluginKind::Cpm,
+        PluginKind::Reward,
+        PluginKind::Observation,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            PluginKind::Vehicle => "vehicle",
+            PluginKind::Obstacles => "obstacles",
+            PluginKind::Sonar => "sonar",
+            PluginKind::Cpm => "cpm",
+            PluginKind::Reward => "reward",
+            PluginKind::Observation => "observation",
+        }
+    }
+
+    /// The channel this plugin publishes.
+    pub fn output(self) -> &'static str {
+        use auv_schemas::keys::*;
+        match self {
+            PluginKind::Vehicle => POSE,
+            PluginKind::Obstacles => TRUTH,
+            PluginKind::Sonar => SONAR,
+            PluginKind::Cpm => CPM,
+            PluginKind::Reward => REWARD,
+            PluginKind::Observation => OBS,
+        }
+    }
+
+    /// Who publishes `channel`, for error messages.
+    pub fn of_channel(channel: &str) -> Option<PluginKind> {
+        Self::ALL.into_iter().find(|k| k.output() == channel)
+    }
+}
+
+impl std::str::FromStr for PluginKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| {
+                format!(
+                    "unknown plugin `{s}` (vehicle, obstacles, sonar, cpm, reward, observation)"
+                )
+            })
+    }
+}
+
+/// The name under which the master announces itself.
+pub const MASTER: &str = "master";
+
+/// Input batches of one channel waiting for their tick.
+struct Inbox<T: Message> {
+    sub: Subscriber<T>,
+    pending: VecDeque<Batch<T>>,
+}
+
+impl<T: Message> Inbox<T> {
+    fn new(bus: &Bus) -> Result<Self, BusError> {
+        Ok(Self {
+            sub: bus.subscriber::<T>()?,
+            pending: VecDeque::new(),
+        })
+    }
+
+    fn with_qos(bus: &Bus, qos: Qos) -> Result<Self, BusError> {
+        Ok(Self {
+            sub: bus.subscriber_with::<T>(qos)?,
+            pending: VecDeque::new(),
+        })
+    }
+
+    fn poll(&mut self) -> Result<bool, BusError> {
+        let mut got = false;
+        while let Some(b) = self.sub.try_recv()? {
+            self.pending.push_back(b);
+            got = true;
+            if self.pending.len() > 16 {
+                self.pending.pop_front();
+                self.sub
+                    .note_wrong_stamp("too many batches ahead of their tick");
+            }
+        }
+        Ok(got)
+    }
+
+    /// Removes and returns the batch whose stamps are `want`; older mismatching ones are dropped.
+    fn take(&mut self, want: &[Stamp], done: &[Stamp]) -> Option<Batch<T>> {
+        let pos = self.pending.iter().position(|b| stamps(b) == want)?;
+        for b in self.pending.drain(..pos).collect::<Vec<_>>() {
+            let s = stamps(&b);
+            if s == done {
+                self.sub.note_duplicate();
+            } else {
+                self.sub.note_wrong_stamp(&format!(
+                    "{:?} while assembling {:?}",
+                    s.first(),
+                    want.first()
+                ));
+            }
+        }
+        self.pending.pop_front()
+    }
+
+    /// After a tick is done nothing of a later tick can be queued yet (lockstep): whatever is
+    /// left is a duplicate or a stray.
+    fn clear_after(&mut self, done: &[Stamp]) {
+        for b in std::mem::take(&mut self.pending) {
+            if stamps(&b) == done {
+                self.sub.note_duplicate();
+            } else {
+                self.sub.note_wrong_stamp("batch matches no tick");
+            }
+        }
+    }
+}
+
+/// Per-environment plugin state, created on the first reset of that environment.
+enum State {
+    Vehicle(Vehicle),
+    Obstacles(Obstacles),
+    Sonar(Sonar),
+    Cpm(Cpm),
+    Reward(Reward),
+    Observation(Observer),
+}
+
+fn new_state(kind: PluginKind, config: &SimConfig) -> State {
+    let scene = &config.scene;
+    match kind {
+        PluginKind::Vehicle => State::Vehicle(Vehicle::new(scene)),
+        PluginKind::Obstacles => State::Obstacles(Obstacles::new(scene)),
+        PluginKind::Sonar => State::Sonar(Sonar::new(config.sonar)),
+        PluginKind::Cpm => {
+            // As `Sim::new`: the action-conditioned CPM runs whenever something reads it.
+            let cpm = auv_plugins::cpm::CpmParams {
+                action_conditioned: config.action_conditioned_cpm(),
+                ..config.cpm.clone()
+            };
+            State::Cpm(Cpm::new(cpm))
+        }
+        PluginKind::Reward => State::Reward(Reward::new(scene, config.reward.clone())),
+        PluginKind::Observation => State::Observation(Observer::new(
+            scene,
+            config.obs,
+            config.sonar.range,
+            config.cpm.clone(),
+        )),
+    }
+}
+
+/// What a peer saw while it ran.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct PeerReport {
+    pub ticks: u64,
+    pub drops: DropCounts,
+    /// Control batches rejected (unknown environment, tick out of sequence, duplicate).
+    pub bad_control: u64,
+}
+
+/// Options of a peer.
+#[derive(Debug, Clone)]
+pub struct PeerOptions {
+    /// Everyone this peer must see before it declares itself ready.
+    pub wait_for: Vec<String>,
+    pub ready_timeout: Duration,
+}
+
+impl Default for PeerOptions {
+    fn default() -> Self {
+        let mut wait_for: Vec<String> = PluginKind::ALL
+            .iter()
+            .map(|k| k.name().to_string())
+            .collect();
+        wait_for.push(MASTER.into());
+        Self {
+            wait_for,
+            ready_timeout: Duration::from_secs(30),
+        }
+    }
+}
+
+/// Runs plugin `kind` on `bus` until `stop` is set. Declares `@alive/<name>` once subscribed,
+/// `@ready/<name>` once everyone in `opts.wait_for` is alive.
+pub fn run_peer(
+    kind: PluginKind,
+    bus: &Bus,
+    config: &SimConfig,
+    opts: &PeerOptions,
+    stop: &AtomicBool,
+) -> Result<PeerReport, BusError> {
+    let mut control = Inbox::<Control>::new(bus)?;
+    let mut action = (kind == PluginKind::Vehicle)
+        .then(|| Inbox::<ActionMsg>::new(bus))
+        .transpose()?;
+    let needs_pose = matches!(
+        kind,
+        PluginKind::Sonar | PluginKind::Cpm | PluginKind::Reward | PluginKind::Observation
+    );
+    let mut pose = needs_pose.then(|| Inbox::<Pose>::new(bus)).transpose()?;
+    let mut truth = matches!(kind, PluginKind::Sonar | PluginKind::Reward)
+        .then(|| Inbox::<ObstacleTruth>::new(bus))
+        .transpose()?;
+    let mut frame = matches!(kind, PluginKind::Cpm | PluginKind::Observation)
+        .then(|| Inbox::<SonarFrame>::new(bus))
+        .transpose()?;
+    let mut ratings = matches!(kind, PluginKind::Reward | PluginKind::Observation)
+        .then(|| Inbox::<CpmRatings>::new(bus))
+        .transpose()?;
+    let mut out = Outputs::new(kind, bus)?;
+
+    let _alive: Token = bus.alive_token(kind.name())?;
+    let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
+    bus.wait_for(&names, false, opts.ready_timeout)?;
+    let _ready: Token = bus.ready_token(kind.name())?;
+    tracing::info!(
+        plugin = kind.name(),
+        bus = bus.kind().name(),
+        sim = bus.sim(),
+        "peer ready"
+    );
+
+    let mut states: HashMap<u32, (State, Stamp)> = HashMap::new();
+    let mut report = PeerReport::default();
+    let mut current: Option<Batch<Control>> = None;
+    let mut done: Vec<Stamp> = Vec::new();
+    let mut idle = Backoff::default();
+    while !stop.load(Ordering::Relaxed) {
+        let epoch = bus.epoch();
+        control.poll()?;
+        if let Some(a) = action.as_mut() {
+            a.poll()?;
+        }
+        if let Some(x) = pose.as_mut() {
+            x.poll()?;
+        }
+        if let Some(x) = truth.as_mut() {
+            x.poll()?;
+        }
+        if let Some(x) = frame.as_mut() {
+            x.poll()?;
+        }
+        if let Some(x) = ratings.as_mut() {
+            x.poll()?;
+        }
+        // The master sends tick t+1 only after all outputs of t: a newer control means the older
+        // one was abandoned (peer loss), so only the newest counts.
+        while let Some(c) = control.pending.pop_front() {
+            let s = stamps(&c);
+            if s == done {
+                control.sub.note_duplicate();
+                continue;
+            }
+            if current.is_some() {
+                tracing::debug!(
+                    plugin = kind.name(),
+                    "tick superseded before its inputs were complete"
+                );
+            }
+            current = Some(c);
+        }
+        let Some(c) = current.as_ref() else {
+            bus.wait(epoch, Duration::from_millis(50), &mut idle);
+            continue;
+        };
+        let all = stamps(c);
+        let steps: Vec<Stamp> = c
+            .items
+            .iter()
+            .filter(|i| i.kind == ControlKind::Step)
+            .map(|i| i.stamp)
+            .collect();
+        let ready = action
+            .as_ref()
+            .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == steps))
+            && pose
+                .as_ref()
+                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
+            && truth
+                .as_ref()
+                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
+            && frame
+                .as_ref()
+                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
+            && ratings
+                .as_ref()
+                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all));
+        if !ready {
+            bus.wait(epoch, Duration::from_millis(50), &mut idle);
+            continue;
+        }
+        idle.reset();
+        let c = current.take().expect("checked above");
+        let acts = action.as_mut().and_then(|a| a.take(&steps, &done));
+        let poses = pose.as_mut().and_then(|a| a.take(&all, &done));
+        let truths = truth.as_mut().and_then(|a| a.take(&all, &done));
+        let frames = frame.as_mut().and_then(|a| a.take(&all, &done));
+        let rates = ratings.as_mut().and_then(|a| a.take(&all, &done));
+        match step_plugin(
+            kind,
+            config,
+            &mut states,
+            &c,
+            acts.as_ref(),
+            poses.as_ref(),
+            truths.as_ref(),
+            frames.as_ref(),
+            rates.as_ref(),
+            &mut out,
+        ) {
+            Ok(()) => {
+                out.publish()?;
+                report.ticks += 1;
+            }
+            Err(why) => {
+                report.bad_control += 1;
+                if report.bad_control == 1 {
+                    tracing::warn!(
+                        plugin = kind.name(),
+                        "rejected a control batch: {why} (further rejections are only counted)"
+                    );
+                }
+                out.clear();
+            }
+        }
+        done = all;
+        if let Some(a) = action.as_mut() {
+            a.clear_after(&steps);
+        }
+        if let Some(x) = pose.as_mut() {
+            x.clear_after(&done);
+        }
+        if let Some(x) = truth.as_mut() {
+            x.clear_after(&done);
+        }
+        if let Some(x) = frame.as_mut() {
+            x.clear_after(&done);
+        }
+        if let Some(x) = ratings.as_mut() {
+            x.clear_after(&done);
+        }
+    }
+    let mut drops = control.sub.drops();
+    for d in [
+        action.map(|a| a.sub.drops()),
+        pose.map(|a| a.sub.drops()),
+        truth.map(|a| a.sub.drops()),
+        frame.map(|a| a.sub.drops()),
+        ratings.map(|a| a.sub.drops()),
+    ]
+    .into_iter()
+    .flatten()
+    {
+        drops.add(&d);
+    }
+    report.drops = drops;
+    Ok(report)
+}
+
+/// The one output channel of a peer, with its batch under construction.
+enum Outputs {
+    Pose(crate::bus::Publisher<Pose>, Vec<Pose>),
+    Truth(crate::bus::Publisher<ObstacleTruth>, Vec<ObstacleTruth>),
+    Frame(crate::bus::Publisher<SonarFrame>, Vec<SonarFrame>),
+    Ratings(crate::bus::Publisher<CpmRatings>, Vec<CpmRatings>),
+    Reward(crate::bus::Publisher<RewardMsg>, Vec<RewardMsg>),
+    Obs(crate::bus::Publisher<ObservationMsg>, Vec<ObservationMsg>),
+}
+
+impl Outputs {
+    fn new(kind: PluginKind, bus: &Bus) -> Result<Self, BusError> {
+        Ok(match kind {
+            PluginKind::Vehicle => Outputs::Pose(bus.publisher()?, Vec::new()),
+            PluginKind::Obstacles => Outputs::Truth(bus.publisher()?, Vec::new()),
+            PluginKind::Sonar => Outputs::Frame(bus.publisher()?, Vec::new()),
+            PluginKind::Cpm => Outputs::Ratings(bus.publisher()?, Vec::new()),
+            PluginKind::Reward => Outputs::Reward(bus.publisher()?, Vec::new()),
+            PluginKind::Observation => Outputs::Obs(bus.publisher()?, Vec::new()),
+        })
+    }
+
+    fn publish(&mut self) -> Result<(), BusError> {
+        match self {
+            Outputs::Pose(p, v) => p.publish(Batch::new(std::mem::take(v))),
+            Outputs::Truth(p, v) => p.publish(Batch::new(std::mem::take(v))),
+            Outputs::Frame(p, v) => p.publish(Batch::new(std::mem::take(v))),
+            Outputs::Ratings(p, v) => p.publish(Batch::new(std::mem::take(v))),
+            Outputs::Reward(p, v) => p.publish(Batch::new(std::mem::take(v))),
+            Outputs::Obs(p, v) => p.publish(Batch::new(std::mem::take(v))),
+        }
+    }
+
+    fn clear(&mut self) {
+        match self {
+            Outputs::Pose(_, v) => v.clear(),
+            Outputs::Truth(_, v) => v.clear(),
+            Outputs::Frame(_, v) => v.clear(),
+            Outputs::Ratings(_, v) => v.clear(),
+            Outputs::Reward(_, v) => v.clear(),
+            Outputs::Obs(_, v) => v.clear(),
+        }
+    }
+}
+
+/// Steps the plugin for every item of control batch `c`, mirroring [`crate::sim::Sim`].
+#[allow(clippy::too_many_arguments)]
+fn step_plugin(
+    kind: PluginKind,
+    config: &SimConfig,
+    states: &mut HashMap<u32, (State, Stamp)>,
+    c: &Batch<Control>,
+    acts: Option<&Batch<ActionMsg>>,
+    poses: Option<&Batch<Pose>>,
+    truths: Option<&Batch<ObstacleTruth>>,
+    frames: Option<&Batch<SonarFrame>>,
+    rates: Option<&Batch<CpmRatings>>,
+    out: &mut Outputs,
+) -> Result<(), String> {
+    // Validate the whole batch first so that a bad one leaves no state half-stepped.
+    for item in &c.items {
+        let s = item.stamp;
+        match item.kind {
+            ControlKind::Reset => {
+                if s.tick != 0 {
+                    return Err(format!("reset of env {} at tick {}", s.env, s.tick));
+                }
+            }
+            ControlKind::Step => match states.get(&s.env) {
+                Some((_, last)) if last.episode == s.episode && last.tick + 1 == s.tick => {}
+                Some((_, last)) => {
+                    return Err(format!("env {} step to {:?} after {:?}", s.env, s, last))
+                }
+                None => return Err(format!("env {} stepped before its reset", s.env)),
+            },
+            ControlKind::Close => {}
+        }
+    }
+    let mut a_iter = acts.map(|b| b.items.iter());
+    for (k, item) in c.items.iter().enumerate() {
+        let s = item.stamp;
+        if item.kind == ControlKind::Close {
+            states.remove(&s.env);
+            continue;
+        }
+        let reset = item.kind == ControlKind::Reset;
+        let entry = states
+            .entry(s.env)
+            .or_insert_with(|| (new_state(kind, config), s));
+        entry.1 = s;
+        let pose = poses.map(|b| &b.items[k]);
+        let truth = truths.map(|b| &b.items[k]);
+        let frame = frames.map(|b| &b.items[k]);
+        let rating = rates.map(|b| &b.items[k]);
+        match (&mut entry.0, &mut *out) {
+            (State::Vehicle(v), Outputs::Pose(_, o)) => {
+                if reset {
+                    o.push(v.reset(s));
+                } else {
+                    let a = a_iter
+                        .as_mut()
+                        .and_then(|i| i.next())
+                        .ok_or("missing action")?;
+                    o.push(v.step(s, Action::from_index(a.action).ok_or("bad action")?));
+                }
+            }
+            (State::Obstacles(ob), Outputs::Truth(_, o)) => o.push(if reset {
+                ob.reset(s, item.seed)
+            } else {
+                ob.step(s)
+            }),
+            (State::Sonar(so), Outputs::Frame(_, o)) => {
+                if reset {
+                    so.reset(item.seed);
+                }
+                o.push(so.step(pose.ok_or("no pose")?, truth.ok_or("no truth")?));
+            }
+            (State::Cpm(cp), Outputs::Ratings(_, o)) => {
+                if reset {
+                    cp.reset();
+                }
+                o.push(cp.step(pose.ok_or("no pose")?, frame.ok_or("no frame")?));
+            }
+            (State::Reward(r), Outputs::Reward(_, o)) => {
+                if reset {
+                    r.reset(pose.ok_or("no pose")?);
+                } else {
+                    o.push(r.step(
+                        pose.ok_or("no pose")?,
+                        truth.ok_or("no truth")?,
+                        rating.ok_or("no ratings")?,
+                    ));
+                }
+            }
+            (State::Observation(ob), Outputs::Obs(_, o)) => o.push(ob.step(
+                pose.ok_or("no pose")?,
+                frame.ok_or("no frame")?,
+                rating.ok_or("no ratings")?,
+            )),
+            _ => unreachable!("state and output are made for the same plugin"),
+        }
+    }
+    Ok(())
+}
+
+/// A peer running on its own thread (tests, `auv run` without spawned processes).
+pub struct PeerThread {
+    pub kind: PluginKind,
+    stop: Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<Result<PeerReport, BusError>>>,
+}
+
+impl PeerThread {
+    pub fn spawn(kind: PluginKind, bus: Bus, config: SimConfig, opts: PeerOptions) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let handle = std::thread::Builder::new()
+            .name(format!("peer-{}", kind.name()))
+            .spawn(move || run_peer(kind, &bus, &config, &opts, &s))
+            .expect("spawning a thread");
+        Self {
+            kind,
+            stop,
+            handle: Some(handle),
+        }
+    }
+
+    /// Stops the peer and returns what it saw.
+    pub fn stop(mut self) -> Result<PeerReport, BusError> {
+        self.stop.store(true, Ordering::Relaxed);
+        self.handle
+            .take()
+            .expect("joined once")
+            .join()
+            .unwrap_or_else(|_| {
+                Err(BusError::Receive {
+                    key: "peer".into(),
+                    detail: "peer thread panicked".into(),
+                })
+            })
+    }
+}
+
+impl Drop for PeerThread {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+#[allow(dead_code)]
+fn _qos_is_used(bus: &Bus) -> Result<Inbox<SonarFrame>, BusError> {
+    Inbox::with_qos(bus, Qos::Newest)
+}
