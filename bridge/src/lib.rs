@@ -11,9 +11,12 @@
 //! - [`eval`]: running episodes with a [`eval::Policy`], outcome counts, Wilson intervals.
 //! - [`episode`]: one recorded episode (paths and obstacle tracks) for `auv run` and plots.
 
+pub mod bus;
 pub mod env;
 pub mod episode;
 pub mod eval;
+pub mod master;
+pub mod peer;
 pub mod sim;
 
 pub use env::{InProcessEnv, StepBatch, StepInfo, VecEnv};
