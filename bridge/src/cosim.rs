@@ -1,0 +1,201 @@
+//! Starting a co-simulation over a bus: the master's [`BusEnv`] plus its plugin peers, hosted
+//! as threads of this process, as child processes, or already running elsewhere.
+
+use crate::bus::inproc::InProcess;
+use crate::bus::iox::Iceoryx2Transport;
+use crate::bus::zenoh_bus::{free_port, ZenohOptions, ZenohTransport};
+use crate::bus::{Bus, BusError, BusKind, Transport};
+use crate::master::{BusEnv, MasterError, MasterOptions};
+use crate::peer::{PeerOptions, PeerThread, PluginKind};
+use crate::sim::SimConfig;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+
+/// Where the plugin peers run.
+#[derive(Debug, Clone)]
+pub enum Hosting {
+    /// One thread per plugin in this process, each with its own session or node.
+    Threads,
+    /// One child process per plugin: `exe plugin <name> --bus <kind> --sim <sim> [--connect E]
+    /// <extra...>`; `extra` carries the world options (see [`crate::cli::PeerWorld`]).
+    Processes { exe: PathBuf, extra: Vec<String> },
+    /// The peers are already running (or will be started by someone else); just wait for them.
+    Join,
+}
+
+#[derive(Debug, Clone)]
+pub struct CosimOptions {
+    pub kind: BusKind,
+    pub sim: String,
+    pub num_envs: usize,
+    pub hosting: Hosting,
+    /// Zenoh options of the master session (listen defaults to a free loopback port).
+    pub zenoh: ZenohOptions,
+    pub master: MasterOptions,
+    /// Plugins to host (default: all; five with an external sonar).
+    pub plugins: Vec<PluginKind>,
+}
+
+impl CosimOptions {
+    pub fn new(kind: BusKind, sim: &str, num_envs: usize) -> Self {
+        Self {
+            kind,
+            sim: sim.into(),
+            num_envs,
+            hosting: Hosting::Threads,
+            zenoh: ZenohOptions::default(),
+            master: MasterOptions::default(),
+            plugins: PluginKind::ALL.to_vec(),
+        }
+    }
+}
+
+/// A running co-simulation. Dropping it stops thread peers and kills child peers.
+pub struct Cosim {
+    pub env: BusEnv,
+    threads: Vec<PeerThread>,
+    pub children: Vec<(PluginKind, Child)>,
+    /// Zenoh endpoint the peers connect to, if any.
+    pub endpoint: Option<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CosimError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error(transparent)]
+    Master(#[from] MasterError),
+    #[error("cannot spawn peer `{peer}` from {exe}: {source}")]
+    Spawn {
+        peer: &'static str,
+        exe: String,
+        source: std::io::Error,
+    },
+}
+
+/// Opens a peer-side transport of `kind` that reaches a master listening on `endpoint`.
+pub fn peer_transport(
+    kind: BusKind,
+    inproc: Option<&Arc<dyn Transport>>,
+    endpoint: Option<&str>,
+) -> Result<Arc<dyn Transport>, BusError> {
+    Ok(match kind {
+        BusKind::InProcess => inproc
+            .cloned()
+            .unwrap_or_else(|| Arc::new(InProcess::new())),
+        BusKind::Zenoh => {
+            let opts = ZenohOptions {
+                connect: endpoint.map(|e| vec![e.to_string()]).unwrap_or_default(),
+                ..ZenohOptions::default()
+            };
+            Arc::new(ZenohTransport::open(&opts)?)
+        }
+        BusKind::Iceoryx2 => Arc::new(Iceoryx2Transport::open()?),
+    })
+}
+
+impl Cosim {
+    pub fn start(config: &SimConfig, mut o: CosimOptions) -> Result<Cosim, CosimError> {
+        let mut endpoint = None;
+        let master_t: Arc<dyn Transport> = match o.kind {
+            BusKind::InProcess => Arc::new(InProcess::new()),
+            BusKind::Zenoh => {
+                if o.zenoh.listen.is_empty() && o.zenoh.config_file.is_none() {
+                    o.zenoh.listen = vec![format!(
+                        "tcp/127.0.0.1:{}",
+                        free_port().map_err(|e| BusError::Open {
+                            transport: "zenoh",
+                            detail: e.to_string()
+                        })?
+                    )];
+                }
+                endpoint = o.zenoh.listen.first().cloned();
+                Arc::new(ZenohTransport::open(&o.zenoh)?)
+            }
+            BusKind::Iceoryx2 => Arc::new(Iceoryx2Transport::open()?),
+        };
+        let master_bus = Bus::new(master_t.clone(), &o.sim)?;
+        let mut peer_opts = PeerOptions::default();
+        peer_opts.wait_for = o
+            .plugins
+            .iter()
+            .map(|k| k.name().to_string())
+            .chain([crate::peer::MASTER.to_string()])
+            .collect();
+        let mut threads = Vec::new();
+        let mut children = Vec::new();
+        match &o.hosting {
+            Hosting::Threads => {
+                for &k in &o.plugins {
+                    let t = peer_transport(o.kind, Some(&master_t), endpoint.as_deref())?;
+                    threads.push(PeerThread::spawn(
+                        k,
+                        Bus::new(t, &o.sim)?,
+                        config.clone(),
+                        peer_opts.clone(),
+                    ));
+                }
+            }
+            Hosting::Processes { exe, extra } => {
+                for &k in &o.plugins {
+                    let mut cmd = Command::new(exe);
+                    cmd.arg("plugin")
+                        .arg(k.name())
+                        .arg("--bus")
+                        .arg(o.kind.name())
+                        .arg("--sim")
+                        .arg(&o.sim);
+                    if let Some(e) = &endpoint {
+                        cmd.arg("--connect").arg(e);
+                    }
+                    if o.plugins.len() != PluginKind::ALL.len() {
+                        for w in &peer_opts.wait_for {
+                            cmd.arg("--wait-for").arg(w);
+                        }
+                    }
+                    cmd.args(extra).stdin(Stdio::null());
+                    let child = cmd.spawn().map_err(|source| CosimError::Spawn {
+                        peer: k.name(),
+                        exe: exe.display().to_string(),
+                        source,
+                    })?;
+                    children.push((k, child));
+                }
+            }
+            Hosting::Join => {}
+        }
+        let mut mo = o.master.clone();
+        mo.plugins = o.plugins.clone();
+        let env = match BusEnv::connect(master_bus, config, o.num_envs, mo) {
+            Ok(e) => e,
+            Err(e) => {
+                for (_, c) in children.iter_mut() {
+                    let _ = c.kill();
+                    let _ = c.wait();
+                }
+                return Err(e.into());
+            }
+        };
+        Ok(Cosim {
+            env,
+            threads,
+            children,
+            endpoint,
+        })
+    }
+
+    /// Stops thread peers and returns their reports.
+    pub fn stop_threads(&mut self) -> Vec<(PluginKind, Result<crate::peer::PeerReport, BusError>)> {
+        self.threads.drain(..).map(|t| (t.kind, t.stop())).collect()
+    }
+}
+
+impl Drop for Cosim {
+    fn drop(&mut self) {
+        for (_, c) in self.children.iter_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
