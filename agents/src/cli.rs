@@ -1,0 +1,375 @@
+//! The agents' part of the `auv` command line: clap argument structs and their entry points,
+//! so the binary only dispatches.
+
+use crate::checkpoint::{Checkpoint, CheckpointPolicy};
+use crate::config::PpoConfig;
+use crate::error::{AgentError, Result};
+use crate::plot::{self, RecordFile};
+use crate::train::{self, load_scene, TrainOptions};
+use auv_bridge::env::InProcessEnv;
+use auv_bridge::episode::record_episode;
+use auv_bridge::eval::{run_episodes, EpisodeResult, EvalSummary, Policy, ScriptedPolicy};
+use auv_bridge::SimConfig;
+use auv_plugins::policy::ScriptedKind;
+use auv_plugins::seed::episode_seed;
+use clap::{Args, Subcommand};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+/// Hyper-parameter overrides shared by `train` and `bench train`.
+#[derive(Debug, Clone, Args)]
+pub struct ConfigArgs {
+    /// Algorithm preset: cpm-lstm-ppo, lstm-ppo or cpm-lstm-ppo+.
+    #[arg(long, default_value = "cpm-lstm-ppo+")]
+    pub algo: String,
+    /// TOML file of hyper-parameter overrides (keys as in the run's config.json).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// One override, `key=value` (TOML value syntax); repeatable, applied after --config.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Number of environments stepped together.
+    #[arg(long)]
+    pub envs: Option<usize>,
+}
+
+impl ConfigArgs {
+    pub fn resolve(&self) -> Result<PpoConfig> {
+        let mut cfg = PpoConfig::preset(&self.algo)?;
+        if let Some(p) = &self.config {
+            let text = std::fs::read_to_string(p).map_err(|e| AgentError::io(p, e))?;
+            cfg = cfg.merge_toml(&text, &p.display().to_string())?;
+        }
+        for kv in &self.set {
+            cfg = cfg.set(kv)?;
+        }
+        if let Some(e) = self.envs {
+            cfg.envs = e;
+        }
+        cfg.algo = self.algo.clone();
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+/// `auv train`: recurrent PPO on a scene.
+#[derive(Debug, Clone, Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    /// Scene name or path to a scene file.
+    #[arg(long, default_value = "multi-dynamic")]
+    pub scene: String,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Run directory (logs, checkpoints, config).
+    #[arg(long, required_unless_present = "resume")]
+    pub out: Option<PathBuf>,
+    /// Total environment steps.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub steps: u64,
+    /// Continue the interrupted run in this directory from its newest checkpoint.
+    #[arg(long, conflicts_with_all = ["init", "out"])]
+    pub resume: Option<PathBuf>,
+    /// Initialise weights from this checkpoint or run directory (transfer learning).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Print the final report as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
+    let cfg = args.cfg.resolve()?;
+    let out = args
+        .resume
+        .clone()
+        .or_else(|| args.out.clone())
+        .ok_or_else(|| AgentError::Other("--out is required".into()))?;
+    let opts = TrainOptions {
+        scene: args.scene.clone(),
+        seed: args.seed,
+        out,
+        total_steps: args.steps,
+        resume: args.resume.is_some(),
+        init: args.init.clone(),
+        progress: !args.quiet,
+    };
+    let report = train::train(cfg, &opts)?;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).unwrap_or_default()
+        );
+    } else {
+        println!(
+            "trained {} steps ({} updates, {} episodes) in {:.1} s, {:.0} env-steps/s; checkpoint {}",
+            report.global_step,
+            report.updates,
+            report.episodes,
+            report.wall_s,
+            report.env_steps_per_s,
+            report.final_checkpoint.display()
+        );
+    }
+    Ok(report)
+}
+
+/// `auv bench train`: end-to-end training throughput.
+#[derive(Debug, Clone, Args)]
+pub struct BenchTrainArgs {
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    #[arg(long, default_value = "multi-dynamic")]
+    pub scene: String,
+    /// PPO updates to time (each = one rollout + its epochs).
+    #[arg(long, default_value_t = 3)]
+    pub updates: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn bench_train(args: &BenchTrainArgs) -> Result<train::BenchReport> {
+    let cfg = args.cfg.resolve()?;
+    let r = train::bench(cfg, &args.scene, args.seed, args.updates)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+    } else {
+        println!(
+            "{}: {:.0} env-steps/s ({} steps in {:.2} s; rollout {:.2} s = {:.0} %, update {:.2} s)",
+            r.algo,
+            r.env_steps_per_s,
+            r.env_steps,
+            r.wall_s,
+            r.rollout_s,
+            100.0 * r.rollout_fraction,
+            r.update_s
+        );
+    }
+    Ok(r)
+}
+
+/// The environment and policy `auv eval --checkpoint` runs: the checkpoint's own observation,
+/// shield and reward settings on `scene` (default: the scene it was trained on).
+pub fn checkpoint_eval_setup(
+    checkpoint: &Path,
+    scene: Option<&str>,
+    envs: usize,
+    stochastic: bool,
+) -> Result<(SimConfig, CheckpointPolicy)> {
+    let ck = Checkpoint::load(checkpoint)?;
+    let scene = load_scene(scene.unwrap_or(&ck.meta.scene))?;
+    let sim = ck.sim_config(scene);
+    Ok((sim, ck.into_policy(envs.max(1), stochastic)))
+}
+
+/// Evaluates a checkpoint over `episodes` episodes with seeds `episode_seed(seed, j)`.
+pub fn eval_checkpoint(
+    checkpoint: &Path,
+    scene: Option<&str>,
+    episodes: u64,
+    seed: u64,
+    envs: usize,
+    stochastic: bool,
+    fixed_phase: bool,
+) -> Result<(EvalSummary, Vec<EpisodeResult>)> {
+    let (mut sim, mut policy) = checkpoint_eval_setup(checkpoint, scene, envs, stochastic)?;
+    sim.scene.fixed_phase |= fixed_phase;
+    let min_steps = sim.scene.min_steps();
+    let mut env = InProcessEnv::new(sim, envs.max(1));
+    let results = run_episodes(&mut env, &mut policy, episodes, seed, |_| {})?;
+    Ok((EvalSummary::from_results(&results, min_steps), results))
+}
+
+/// Arguments of an evaluation of a checkpoint (for `auv eval --checkpoint`).
+#[derive(Debug, Clone, Args)]
+pub struct EvalCheckpointArgs {
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Scene (default: the one the checkpoint was trained on).
+    #[arg(long)]
+    pub scene: Option<String>,
+    #[arg(long, default_value_t = 1000)]
+    pub episodes: u64,
+    /// Base seed of the evaluation episodes (training episodes use a disjoint derivation).
+    #[arg(long, default_value_t = 1_000_003)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 8)]
+    pub envs: usize,
+    /// Sample actions instead of taking the argmax.
+    #[arg(long)]
+    pub stochastic: bool,
+    #[arg(long)]
+    pub fixed_phase: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub policy: String,
+    pub checkpoint: PathBuf,
+    pub scene: String,
+    pub seed: u64,
+    pub stochastic: bool,
+    pub fixed_phase: bool,
+    pub wall_s: f64,
+    #[serde(flatten)]
+    pub summary: EvalSummary,
+}
+
+pub fn eval(args: &EvalCheckpointArgs) -> Result<EvalReport> {
+    let t = std::time::Instant::now();
+    let ck_meta = crate::checkpoint::read_meta(&crate::checkpoint::resolve(&args.checkpoint)?)?;
+    let (summary, _) = eval_checkpoint(
+        &args.checkpoint,
+        args.scene.as_deref(),
+        args.episodes,
+        args.seed,
+        args.envs,
+        args.stochastic,
+        args.fixed_phase,
+    )?;
+    let report = EvalReport {
+        policy: ck_meta.config.algo.clone(),
+        checkpoint: args.checkpoint.clone(),
+        scene: args.scene.clone().unwrap_or(ck_meta.scene),
+        seed: args.seed,
+        stochastic: args.stochastic,
+        fixed_phase: args.fixed_phase,
+        wall_s: t.elapsed().as_secs_f64(),
+        summary,
+    };
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).unwrap_or_default()
+        );
+    } else {
+        let s = &report.summary;
+        println!(
+            "{} on {}: {}/{} success ({:.2} %, 95 % CI {:.2}-{:.2}), collision {}, out of bounds {}, time limit {}, avg steps {}, path efficiency {}",
+            report.policy,
+            report.scene,
+            s.success,
+            s.episodes,
+            100.0 * s.success_rate,
+            100.0 * s.ci95[0],
+            100.0 * s.ci95[1],
+            s.collision,
+            s.out_of_bounds,
+            s.time_limit,
+            s.avg_steps_success.map(|a| format!("{a:.1}")).unwrap_or("-".into()),
+            s.path_efficiency.map(|a| format!("{a:.3}")).unwrap_or("-".into()),
+        );
+    }
+    Ok(report)
+}
+
+/// `auv plot RUN_DIR... --out DIR` or `auv plot path ...`.
+#[derive(Debug, Clone, Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct PlotArgs {
+    #[command(subcommand)]
+    pub command: Option<PlotCommand>,
+    /// Run directories to overlay (each holds episodes.jsonl).
+    #[arg(required = true)]
+    pub runs: Vec<PathBuf>,
+    #[arg(long, default_value = "plots")]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Clone, Subcommand)]
+pub enum PlotCommand {
+    /// 3D path diagram of one episode with the obstacles' tracks.
+    Path(PlotPathArgs),
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct PlotPathArgs {
+    /// Policy from a checkpoint (or run directory)...
+    #[arg(long, conflicts_with_all = ["policy", "record"])]
+    pub checkpoint: Option<PathBuf>,
+    /// ...or a scripted policy (greedy, cpm-greedy, random)...
+    #[arg(long, conflicts_with = "record")]
+    pub policy: Option<String>,
+    /// ...or an episode recorded as JSON (`EpisodeRecord`).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Scene (default: the checkpoint's; required with --policy or --record).
+    #[arg(long)]
+    pub scene: Option<String>,
+    /// Base seed and episode index: the episode seed is `episode_seed(seed, episode)`.
+    #[arg(long, default_value_t = 1_000_003)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 0)]
+    pub episode: u64,
+    #[arg(long)]
+    pub stochastic: bool,
+    #[arg(long, default_value = "plots")]
+    pub out: PathBuf,
+    /// File stem of the figure.
+    #[arg(long, default_value = "path")]
+    pub name: String,
+}
+
+pub fn plot(args: &PlotArgs) -> Result<Vec<PathBuf>> {
+    let files = match &args.command {
+        Some(PlotCommand::Path(p)) => plot_path(p)?,
+        None => plot::plot_runs(&args.runs, &args.out)?,
+    };
+    for f in &files {
+        println!("{}", f.display());
+    }
+    Ok(files)
+}
+
+fn plot_path(a: &PlotPathArgs) -> Result<Vec<PathBuf>> {
+    let seed = episode_seed(a.seed, a.episode);
+    let (rec, world, label) = if let Some(path) = &a.record {
+        let scene = load_scene(
+            a.scene
+                .as_deref()
+                .ok_or_else(|| AgentError::Other("--record needs --scene".into()))?,
+        )?;
+        let text = std::fs::read_to_string(path).map_err(|e| AgentError::io(path, e))?;
+        let rec: RecordFile = serde_json::from_str(&text)
+            .map_err(|e| AgentError::Other(format!("{}: {e}", path.display())))?;
+        (rec, scene.world, path.display().to_string())
+    } else {
+        let (sim, mut policy, label): (SimConfig, Box<dyn Policy>, String) =
+            if let Some(ck) = &a.checkpoint {
+                let (sim, pol) = checkpoint_eval_setup(ck, a.scene.as_deref(), 1, a.stochastic)?;
+                (sim, Box::new(pol), ck.display().to_string())
+            } else {
+                let name = a.policy.as_deref().ok_or_else(|| {
+                    AgentError::Other("give --checkpoint, --policy or --record".into())
+                })?;
+                let kind: ScriptedKind = name.parse().map_err(AgentError::Other)?;
+                let scene = load_scene(
+                    a.scene
+                        .as_deref()
+                        .ok_or_else(|| AgentError::Other("--policy needs --scene".into()))?,
+                )?;
+                let mut sim = SimConfig::new(scene);
+                sim.cpm.action_conditioned = true;
+                let pol = ScriptedPolicy::new(kind, &sim, 1).map_err(AgentError::Other)?;
+                (sim, Box::new(pol), name.to_string())
+            };
+        let r = record_episode(&sim, seed, policy.as_mut(), true)?;
+        let rec: RecordFile = serde_json::from_value(
+            serde_json::to_value(&r).map_err(|e| AgentError::Other(e.to_string()))?,
+        )
+        .map_err(|e| AgentError::Other(e.to_string()))?;
+        (rec, sim.scene.world, label)
+    };
+    let w = (world.min, world.max);
+    let w = ([w.0[0], w.0[1], w.0[2]], [w.1[0], w.1[1], w.1[2]]);
+    let title = format!("{label}: {} in {} steps", rec.outcome, rec.steps);
+    plot::plot_path(&rec, w, &a.out, &a.name, &title)
+}

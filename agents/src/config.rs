@@ -1,0 +1,238 @@
+//! Training configuration: the named algorithm presets (SPEC §8) and every hyper-parameter,
+//! serialisable so that the effective configuration is written next to each run.
+
+use auv_bridge::SimConfig;
+use auv_plugins::observation::ObsConfig;
+use auv_plugins::scene::Scene;
+use auv_schemas::ObsMode;
+use serde::{Deserialize, Serialize};
+
+pub const ALGOS: [&str; 3] = ["cpm-lstm-ppo", "lstm-ppo", "cpm-lstm-ppo+"];
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoConfig {
+    pub algo: String,
+    /// Total transitions collected per update, over all environments (Table 1: 2048).
+    pub rollout_steps: usize,
+    pub envs: usize,
+    /// Transitions per minibatch (Table 1: 64); sequences are packed up to this many steps.
+    pub minibatch: usize,
+    /// Longest sequence fed to the LSTM in one call during the update (truncated BPTT).
+    pub seq_len: usize,
+    pub epochs: usize,
+    pub lr: f64,
+    /// Linear decay of the learning rate to 0 over the run.
+    pub anneal_lr: bool,
+    pub gamma: f64,
+    pub gae_lambda: f64,
+    pub clip: f64,
+    pub ent_coef: f64,
+    pub vf_coef: f64,
+    pub max_grad_norm: f64,
+    pub norm_adv: bool,
+    /// Stop an update's epochs early when approx KL exceeds this (None: never).
+    pub target_kl: Option<f64>,
+    /// Multiply rewards by this before learning.
+    pub reward_scale: f64,
+    /// Divide rewards by a running std of the discounted return (CleanRL NormalizeReward).
+    pub norm_reward: bool,
+    pub reward_clip: f64,
+    /// Running mean/std normalisation of observations.
+    pub norm_obs: bool,
+    pub obs_clip: f64,
+    pub lstm_hidden: usize,
+    pub lstm_layers: usize,
+    /// Width of each of the three tanh layers (actor and critic heads each have three).
+    pub fc_hidden: usize,
+    pub obs_mode: ObsMode,
+    pub obs_k: usize,
+    pub shield: bool,
+    /// The CPM reward term R2 (off for `lstm-ppo`).
+    pub use_cpm_reward: bool,
+    pub torch_threads: usize,
+    pub checkpoint_every: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            algo: "cpm-lstm-ppo".into(),
+            rollout_steps: 2048,
+            envs: 8,
+            minibatch: 64,
+            seq_len: 16,
+            epochs: 10,
+            lr: 3e-4,
+            anneal_lr: false,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip: 0.2,
+            ent_coef: 0.0,
+            vf_coef: 0.5,
+            max_grad_norm: 0.5,
+            norm_adv: true,
+            target_kl: None,
+            reward_scale: 1.0,
+            norm_reward: false,
+            reward_clip: 10.0,
+            norm_obs: false,
+            obs_clip: 10.0,
+            lstm_hidden: 64,
+            lstm_layers: 1,
+            fc_hidden: 64,
+            obs_mode: ObsMode::Paper,
+            obs_k: 7,
+            shield: false,
+            use_cpm_reward: true,
+            torch_threads: 1,
+            checkpoint_every: 20,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("unknown algorithm `{0}` (expected one of cpm-lstm-ppo, lstm-ppo, cpm-lstm-ppo+)")]
+    UnknownAlgo(String),
+    #[error("invalid configuration: {0}")]
+    Invalid(String),
+    #[error("config file {path}: {msg}")]
+    File { path: String, msg: String },
+}
+
+impl PpoConfig {
+    /// The preset of a named algorithm.
+    pub fn preset(algo: &str) -> Result<Self, ConfigError> {
+        let base = Self {
+            algo: algo.to_string(),
+            ..Self::default()
+        };
+        match algo {
+            // The paper's method: paper observation, full reward, Table-1 PPO.
+            "cpm-lstm-ppo" => Ok(base),
+            // Same without the CPM reward term.
+            "lstm-ppo" => Ok(Self {
+                use_cpm_reward: false,
+                ..base
+            }),
+            // Ours: rich observation, the safety shield in the distribution, normalisation.
+            "cpm-lstm-ppo+" => Ok(Self {
+                obs_mode: ObsMode::Rich,
+                shield: true,
+                norm_obs: true,
+                norm_reward: true,
+                ..base
+            }),
+            other => Err(ConfigError::UnknownAlgo(other.to_string())),
+        }
+    }
+
+    /// Applies `key = value` pairs of a TOML table on top of `self`.
+    pub fn merge_toml(&self, text: &str, path: &str) -> Result<Self, ConfigError> {
+        let err = |msg: String| ConfigError::File {
+            path: path.to_string(),
+            msg,
+        };
+        let overrides: toml::Table = toml::from_str(text).map_err(|e| err(e.to_string()))?;
+        let mut me = toml::Table::try_from(self).map_err(|e| err(e.to_string()))?;
+        for (k, v) in overrides {
+            if !me.contains_key(&k) && k != "target_kl" {
+                return Err(err(format!("unknown key `{k}`")));
+            }
+            me.insert(k, v);
+        }
+        toml::Value::Table(me)
+            .try_into()
+            .map_err(|e: toml::de::Error| err(e.to_string()))
+    }
+
+    /// Applies one `key=value` override (the `--set` flag), value in TOML syntax.
+    pub fn set(&self, kv: &str) -> Result<Self, ConfigError> {
+        let (k, v) = kv
+            .split_once('=')
+            .ok_or_else(|| ConfigError::Invalid(format!("`{kv}` is not key=value")))?;
+        let (k, v) = (k.trim(), v.trim());
+        let quoted = if v.parse::<toml::Value>().is_ok()
+            || toml::from_str::<toml::Table>(&format!("x = {v}")).is_ok()
+        {
+            v.to_string()
+        } else {
+            format!("\"{v}\"")
+        };
+        self.merge_toml(&format!("{k} = {quoted}"), "--set")
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |m: &str| Err(ConfigError::Invalid(m.to_string()));
+        if !ALGOS.contains(&self.algo.as_str()) {
+            return Err(ConfigError::UnknownAlgo(self.algo.clone()));
+        }
+        if self.envs == 0 || self.rollout_steps < self.envs {
+            return bad("need envs >= 1 and rollout_steps >= envs");
+        }
+        if self.minibatch == 0 || self.seq_len == 0 || self.epochs == 0 {
+            return bad("minibatch, seq_len and epochs must be positive");
+        }
+        if self.lstm_hidden == 0 || self.fc_hidden == 0 || self.lstm_layers == 0 {
+            return bad("network widths and layers must be positive");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad("lr must be positive");
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
+            return bad("gamma and gae_lambda must lie in [0, 1]");
+        }
+        if self.clip <= 0.0 || self.max_grad_norm <= 0.0 {
+            return bad("clip and max_grad_norm must be positive");
+        }
+        Ok(())
+    }
+
+    pub fn steps_per_env(&self) -> usize {
+        self.rollout_steps.div_ceil(self.envs)
+    }
+
+    pub fn obs_config(&self) -> ObsConfig {
+        ObsConfig {
+            mode: self.obs_mode,
+            k: self.obs_k,
+            shield: self.shield,
+        }
+    }
+
+    /// The environment this configuration trains on, for `scene`.
+    pub fn sim_config(&self, scene: Scene) -> SimConfig {
+        let mut sim = SimConfig::new(scene);
+        sim.obs = self.obs_config();
+        sim.reward.use_cpm = self.use_cpm_reward;
+        sim
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_and_overrides() {
+        let p = PpoConfig::preset("cpm-lstm-ppo+").unwrap();
+        assert!(p.shield && p.norm_obs && p.obs_mode == ObsMode::Rich);
+        assert!(!PpoConfig::preset("lstm-ppo").unwrap().use_cpm_reward);
+        assert!(matches!(
+            PpoConfig::preset("dqn++"),
+            Err(ConfigError::UnknownAlgo(_))
+        ));
+        let q = p
+            .set("lr=1e-3")
+            .unwrap()
+            .set("envs = 4")
+            .unwrap()
+            .set("target_kl=0.02")
+            .unwrap();
+        assert_eq!((q.lr, q.envs, q.target_kl), (1e-3, 4, Some(0.02)));
+        assert!(p.set("nonsense=1").is_err());
+        assert!(p.set("lr=abc").is_err());
+        assert!(p.set("obs_mode=\"paper\"").unwrap().obs_mode == ObsMode::Paper);
+    }
+}

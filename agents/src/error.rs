@@ -1,0 +1,40 @@
+use crate::config::ConfigError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error("environment: {0}")]
+    Env(#[from] auv_bridge::env::EnvError),
+    #[error("scene: {0}")]
+    Scene(String),
+    #[error("torch: {0}")]
+    Torch(#[from] tch::TchError),
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("checkpoint {path}: {msg}")]
+    Checkpoint { path: String, msg: String },
+    #[error("{0}")]
+    Other(String),
+}
+
+impl AgentError {
+    pub fn io(path: impl AsRef<std::path::Path>, source: std::io::Error) -> Self {
+        AgentError::Io {
+            path: path.as_ref().display().to_string(),
+            source,
+        }
+    }
+
+    pub fn ckpt(path: impl AsRef<std::path::Path>, msg: impl Into<String>) -> Self {
+        AgentError::Checkpoint {
+            path: path.as_ref().display().to_string(),
+            msg: msg.into(),
+        }
+    }
+}
+
+pub type Result<T, E = AgentError> = std::result::Result<T, E>;

@@ -1,0 +1,170 @@
+//! The recurrent actor-critic: one LSTM shared by both heads, then three tanh layers each for the
+//! actor (logits over the six actions) and the critic (a scalar value).
+//!
+//! Sharing the LSTM keeps one recurrent call per sequence for both heads; separate tanh stacks
+//! keep the value loss from dominating the policy features.
+
+use tch::nn::{self, Module, RNN};
+use tch::{Kind, Tensor};
+
+/// Logit given to masked actions: `exp` underflows to exactly 0 in f32 and, unlike `-inf`,
+/// `0 * logit` in the entropy stays finite.
+pub const MASKED_LOGIT: f64 = -1e8;
+
+pub struct Net {
+    lstm: nn::LSTM,
+    actor: nn::Sequential,
+    critic: nn::Sequential,
+    pub layers: i64,
+    pub hidden: i64,
+}
+
+/// (h, c), each `[layers, batch, hidden]`.
+pub type State = nn::LSTMState;
+
+fn mlp(p: nn::Path, input: i64, width: i64, out: i64, out_gain: f64) -> nn::Sequential {
+    let cfg = |gain: f64| nn::LinearConfig {
+        ws_init: nn::Init::Orthogonal { gain },
+        bs_init: Some(nn::Init::Const(0.0)),
+        bias: true,
+    };
+    let g = 2f64.sqrt();
+    nn::seq()
+        .add(nn::linear(&p / "l0", input, width, cfg(g)))
+        .add_fn(|x| x.tanh())
+        .add(nn::linear(&p / "l1", width, width, cfg(g)))
+        .add_fn(|x| x.tanh())
+        .add(nn::linear(&p / "l2", width, width, cfg(g)))
+        .add_fn(|x| x.tanh())
+        .add(nn::linear(&p / "out", width, out, cfg(out_gain)))
+}
+
+impl Net {
+    pub fn new(
+        p: &nn::Path,
+        obs_len: i64,
+        lstm_hidden: i64,
+        lstm_layers: i64,
+        fc_hidden: i64,
+    ) -> Self {
+        let rnn_cfg = nn::RNNConfig {
+            num_layers: lstm_layers,
+            batch_first: true,
+            ..Default::default()
+        };
+        let lstm = nn::lstm(p / "lstm", obs_len, lstm_hidden, rnn_cfg);
+        // Small initial logits: a near-uniform policy to start (CleanRL's 0.01 gain).
+        let actor = mlp(
+            p / "actor",
+            lstm_hidden,
+            fc_hidden,
+            auv_schemas::NUM_ACTIONS as i64,
+            0.01,
+        );
+        let critic = mlp(p / "critic", lstm_hidden, fc_hidden, 1, 1.0);
+        Self {
+            lstm,
+            actor,
+            critic,
+            layers: lstm_layers,
+            hidden: lstm_hidden,
+        }
+    }
+
+    pub fn zero_state(&self, batch: i64) -> State {
+        self.lstm.zero_state(batch)
+    }
+
+    /// A whole batch of sequences in one LSTM call. `x: [N, T, obs]`; returns logits `[N, T, 6]`,
+    /// values `[N, T]` and the state after the last step.
+    pub fn forward_seq(&self, x: &Tensor, state: &State) -> (Tensor, Tensor, State) {
+        let (out, state) = self.lstm.seq_init(x, state);
+        let logits = self.actor.forward(&out);
+        let value = self.critic.forward(&out).squeeze_dim(-1);
+        (logits, value, state)
+    }
+}
+
+/// Zeroes the state of the rows where `starts` (`[N]`, 1.0 = a new episode begins) is set.
+pub fn reset_state(state: &State, starts: &Tensor) -> State {
+    let keep = (starts.ones_like() - starts).view([1, -1, 1]);
+    nn::LSTMState((&state.0 .0 * &keep, &state.0 .1 * &keep))
+}
+
+/// Masked log-probabilities: masked actions get probability 0 and no gradient. `mask` is a bool
+/// tensor broadcastable to `logits`, true = allowed.
+pub fn masked_log_softmax(logits: &Tensor, mask: &Tensor) -> Tensor {
+    logits
+        .masked_fill(&mask.logical_not(), MASKED_LOGIT)
+        .log_softmax(-1, Kind::Float)
+}
+
+/// Entropy of the categorical distribution from masked log-probabilities.
+pub fn entropy(logp: &Tensor) -> Tensor {
+    -(logp.exp() * logp).sum_dim_intlist(-1, false, Kind::Float)
+}
+
+/// Bool mask `[.., 6]` from the env's bit masks (bit i = action i allowed).
+pub fn mask_tensor(bits: &[u8]) -> Tensor {
+    let v: Vec<bool> = bits
+        .iter()
+        .flat_map(|m| (0..6).map(move |a| m & (1 << a) != 0))
+        .collect();
+    Tensor::from_slice(&v).view([bits.len() as i64, 6])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn masked_action_has_zero_probability_and_zero_gradient() {
+        let logits = Tensor::from_slice(&[1.0f32, 2.0, 3.0, 0.5, -1.0, 0.0])
+            .view([1, 6])
+            .set_requires_grad(true);
+        let mask = mask_tensor(&[0b110111]); // action 3 masked
+        let logp = masked_log_softmax(&logits, &mask);
+        let p: Vec<f32> = Vec::try_from(logp.exp().view([-1])).unwrap();
+        assert_eq!(p[3], 0.0);
+        // The five remaining actions share the softmax of their own logits.
+        let z: f32 = [1.0f32, 2.0, 3.0, -1.0, 0.0].iter().map(|x| x.exp()).sum();
+        assert!((p[2] - 3f32.exp() / z).abs() < 1e-6);
+        let ent = entropy(&logp);
+        assert!(f64::try_from(&ent).unwrap().is_finite());
+        // Loss touching every log-prob, including the masked one.
+        let loss = logp.sum(Kind::Float) + ent.sum(Kind::Float);
+        loss.backward();
+        let g: Vec<f32> = Vec::try_from(logits.grad().view([-1])).unwrap();
+        assert_eq!(g[3], 0.0, "gradient flowed into a masked logit: {g:?}");
+        assert!(g[0] != 0.0);
+    }
+
+    #[test]
+    fn state_reset_zeroes_only_started_rows() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = Net::new(&vs.root(), 3, 4, 1, 8);
+        let s = nn::LSTMState((
+            Tensor::ones([1, 3, 4], (Kind::Float, Device::Cpu)),
+            Tensor::full([1, 3, 4], 2.0, (Kind::Float, Device::Cpu)),
+        ));
+        let r = reset_state(&s, &Tensor::from_slice(&[0.0f32, 1.0, 0.0]));
+        let h: Vec<f32> =
+            Vec::try_from(r.0 .0.sum_dim_intlist(-1, false, Kind::Float).view([-1])).unwrap();
+        let c: Vec<f32> =
+            Vec::try_from(r.0 .1.sum_dim_intlist(-1, false, Kind::Float).view([-1])).unwrap();
+        assert_eq!(h, vec![4.0, 0.0, 4.0]);
+        assert_eq!(c, vec![8.0, 0.0, 8.0]);
+        // After a reset, the output equals that of a fresh zero state.
+        let x = Tensor::randn([3, 5, 3], (Kind::Float, Device::Cpu));
+        let (l1, _, _) = net.forward_seq(&x, &r);
+        let (l0, _, _) = net.forward_seq(&x.narrow(0, 1, 1), &net.zero_state(1));
+        let diff = f64::try_from((l1.narrow(0, 1, 1) - &l0).abs().max()).unwrap();
+        assert!(diff < 1e-6);
+        let (l2, _, _) = net.forward_seq(&x.narrow(0, 0, 1), &net.zero_state(1));
+        assert!(
+            f64::try_from((l1.narrow(0, 0, 1) - l2).abs().max()).unwrap() > 1e-6,
+            "row 0 kept its state"
+        );
+    }
+}

@@ -1,0 +1,344 @@
+//! Figures with plotters, regenerated from run logs (PNG and SVG): average return per 10
+//! episodes, steps per successful episode (several runs overlaid), and a 3D path diagram of one
+//! episode with the obstacles' tracks.
+
+use crate::error::{AgentError, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct EpisodeLine {
+    #[serde(rename = "return")]
+    pub ret: f64,
+    pub length: u32,
+    pub outcome: String,
+}
+
+/// One run's episode log and its label.
+pub struct RunLog {
+    pub label: String,
+    pub episodes: Vec<EpisodeLine>,
+}
+
+pub fn read_run(dir: &Path) -> Result<RunLog> {
+    let p = dir.join("episodes.jsonl");
+    let text = std::fs::read_to_string(&p).map_err(|e| AgentError::io(&p, e))?;
+    let mut episodes = Vec::new();
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let e: EpisodeLine = serde_json::from_str(line)
+            .map_err(|e| AgentError::Other(format!("{}:{}: {e}", p.display(), i + 1)))?;
+        episodes.push(e);
+    }
+    // Label: the algorithm from config.json if present, else the directory name.
+    let name = dir
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| dir.display().to_string());
+    let algo = std::fs::read_to_string(dir.join("config.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("algo").and_then(|a| a.as_str()).map(str::to_string));
+    let label = match algo {
+        Some(a) if a != name => format!("{name} ({a})"),
+        _ => name,
+    };
+    Ok(RunLog { label, episodes })
+}
+
+/// Mean return of consecutive blocks of `block` episodes: (block index × block, mean).
+pub fn block_means(eps: &[EpisodeLine], block: usize) -> Vec<(f64, f64)> {
+    eps.chunks(block)
+        .enumerate()
+        .filter(|(_, c)| c.len() == block)
+        .map(|(i, c)| {
+            (
+                ((i + 1) * block) as f64,
+                c.iter().map(|e| e.ret).sum::<f64>() / block as f64,
+            )
+        })
+        .collect()
+}
+
+/// (episode index, length) of successful episodes.
+pub fn success_lengths(eps: &[EpisodeLine]) -> Vec<(f64, f64)> {
+    eps.iter()
+        .enumerate()
+        .filter(|(_, e)| e.outcome == "success")
+        .map(|(i, e)| (i as f64, e.length as f64))
+        .collect()
+}
+
+fn err<E: std::fmt::Display>(e: E) -> AgentError {
+    AgentError::Other(format!("plot: {e}"))
+}
+
+type Series = (String, Vec<(f64, f64)>);
+
+fn line_chart<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+    points: bool,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(err)?;
+    let all = series.iter().flat_map(|s| s.1.iter());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for &(x, y) in all {
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        y0 = y0.min(y);
+        y1 = y1.max(y);
+    }
+    if x0 > x1 {
+        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
+    }
+    let pad = ((y1 - y0) * 0.05).max(1e-6);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .draw()
+        .map_err(err)?;
+    for (i, (label, pts)) in series.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        if points {
+            chart
+                .draw_series(pts.iter().map(|&p| Circle::new(p, 2, color.filled())))
+                .map_err(err)?
+                .label(label.as_str())
+                .legend(move |(x, y)| Circle::new((x + 10, y), 3, color.filled()));
+        } else {
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
+                .map_err(err)?
+                .label(label.as_str())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+        }
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// Draws the same figure into `stem.png` and `stem.svg`.
+macro_rules! render {
+    ($out:expr, $stem:expr, $w:expr, $h:expr, |$root:ident| $body:expr) => {{
+        let png = $out.join(format!("{}.png", $stem));
+        let svg = $out.join(format!("{}.svg", $stem));
+        {
+            let $root = BitMapBackend::new(&png, ($w, $h)).into_drawing_area();
+            $body?;
+        }
+        {
+            let $root = SVGBackend::new(&svg, ($w, $h)).into_drawing_area();
+            $body?;
+        }
+        vec![png, svg]
+    }};
+}
+
+/// Learning-curve figures for one or more runs; returns the files written.
+pub fn plot_runs(runs: &[PathBuf], out: &Path) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out).map_err(|e| AgentError::io(out, e))?;
+    let logs = runs
+        .iter()
+        .map(|r| read_run(r))
+        .collect::<Result<Vec<_>>>()?;
+    let reward: Vec<Series> = logs
+        .iter()
+        .map(|l| (l.label.clone(), block_means(&l.episodes, 10)))
+        .collect();
+    let steps: Vec<Series> = logs
+        .iter()
+        .map(|l| (l.label.clone(), success_lengths(&l.episodes)))
+        .collect();
+    let mut files = render!(out, "reward_per_10_episodes", 900, 560, |root| line_chart(
+        root,
+        "Average return per 10 episodes",
+        "episode",
+        "mean return",
+        &reward,
+        false
+    ));
+    files.extend(render!(
+        out,
+        "steps_per_successful_episode",
+        900,
+        560,
+        |root| line_chart(
+            root,
+            "Steps per successful episode",
+            "episode",
+            "steps",
+            &steps,
+            true
+        )
+    ));
+    Ok(files)
+}
+
+/// A recorded episode as `auv_bridge::episode::EpisodeRecord` serialises it.
+#[derive(Debug, Clone, Deserialize)]
+pub struct RecordFile {
+    pub outcome: String,
+    pub steps: u32,
+    pub path: Vec<[f64; 3]>,
+    #[serde(default)]
+    pub obstacles: Vec<TrackFile>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct TrackFile {
+    pub half_extents: [f64; 3],
+    pub centers: Vec<[f64; 3]>,
+}
+
+fn wire_box(c: [f64; 3], h: [f64; 3]) -> Vec<Vec<(f64, f64, f64)>> {
+    let corner = |sx: f64, sy: f64, sz: f64| (c[0] + sx * h[0], c[1] + sy * h[1], c[2] + sz * h[2]);
+    let mut edges = Vec::new();
+    for &s in &[-1.0, 1.0] {
+        for &t in &[-1.0, 1.0] {
+            edges.push(vec![corner(-1.0, s, t), corner(1.0, s, t)]);
+            edges.push(vec![corner(s, -1.0, t), corner(s, 1.0, t)]);
+            edges.push(vec![corner(s, t, -1.0), corner(s, t, 1.0)]);
+        }
+    }
+    edges
+}
+
+fn path_chart<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    rec: &RecordFile,
+    world: ([f64; 3], [f64; 3]),
+    title: &str,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(err)?;
+    let (lo, hi) = world;
+    // Plot axes: x (right), y (forward, the long axis) drawn as depth, z up.
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(10)
+        .build_cartesian_3d(lo[0]..hi[0], lo[2]..hi[2], lo[1]..hi[1])
+        .map_err(err)?;
+    chart.with_projection(|mut p| {
+        p.pitch = 0.45;
+        p.yaw = 0.75;
+        p.scale = 0.9;
+        p.into_matrix()
+    });
+    chart.configure_axes().draw().map_err(err)?;
+    let map = |p: &[f64; 3]| (p[0], p[2], p[1]);
+    for (i, t) in rec.obstacles.iter().enumerate() {
+        let color = Palette99::pick(i + 1).to_rgba();
+        chart
+            .draw_series(LineSeries::new(
+                t.centers.iter().map(map),
+                color.mix(0.6).stroke_width(1),
+            ))
+            .map_err(err)?;
+        // The obstacle at the end of the episode, as a wire box.
+        if let Some(c) = t.centers.last() {
+            for e in wire_box(*c, t.half_extents) {
+                chart
+                    .draw_series(LineSeries::new(
+                        e.iter().map(|p| (p.0, p.2, p.1)),
+                        color.stroke_width(1),
+                    ))
+                    .map_err(err)?;
+            }
+        }
+    }
+    chart
+        .draw_series(LineSeries::new(
+            rec.path.iter().map(map),
+            RED.stroke_width(3),
+        ))
+        .map_err(err)?
+        .label(format!("AUV path ({}, {} steps)", rec.outcome, rec.steps))
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(3)));
+    if let (Some(s), Some(e)) = (rec.path.first(), rec.path.last()) {
+        chart
+            .draw_series([
+                Circle::new(map(s), 5, GREEN.filled()),
+                Circle::new(map(e), 5, BLUE.filled()),
+            ])
+            .map_err(err)?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// The 3D path diagram of one episode; `world` is the scene's box (min, max).
+pub fn plot_path(
+    rec: &RecordFile,
+    world: ([f64; 3], [f64; 3]),
+    out: &Path,
+    stem: &str,
+    title: &str,
+) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out).map_err(|e| AgentError::io(out, e))?;
+    if rec.path.is_empty() {
+        return Err(AgentError::Other("the episode has no path".into()));
+    }
+    Ok(render!(out, stem, 900, 800, |root| path_chart(
+        root, rec, world, title
+    )))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn block_means_and_success_lengths() {
+        let eps: Vec<EpisodeLine> = (0..25)
+            .map(|i| EpisodeLine {
+                ret: i as f64,
+                length: 100 + i,
+                outcome: if i % 2 == 0 {
+                    "success".into()
+                } else {
+                    "collision".into()
+                },
+            })
+            .collect();
+        assert_eq!(block_means(&eps, 10), vec![(10.0, 4.5), (20.0, 14.5)]);
+        let s = success_lengths(&eps);
+        assert_eq!(s.len(), 13);
+        assert_eq!(s[1], (2.0, 102.0));
+    }
+}
