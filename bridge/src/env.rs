@@ -28,8 +28,9 @@ pub struct StepInfo {
     pub r2: f64,
     pub r3: f64,
     pub dist_end: f64,
-    /// Action-conditioned CPM (worst G per action), what scripted planners read.
-    pub action_g: [f64; NUM_ACTIONS],
+    /// Action-conditioned CPM (worst G per action), what scripted planners read; `None` when
+    /// the configuration does not compute it.
+    pub action_g: Option<[f64; NUM_ACTIONS]>,
 }
 
 /// The state of a batch after `reset` or `step`: row i belongs to environment i.
@@ -88,12 +89,17 @@ impl InProcessEnv {
         let blank = StepInfo {
             outcome: Outcome::Running,
             tick: 0,
-            pose: Pose { stamp: Default::default(), lattice: config.scene.start, position: [0.0; 3], last_action: None },
+            pose: Pose {
+                stamp: Default::default(),
+                lattice: config.scene.start,
+                position: [0.0; 3],
+                last_action: None,
+            },
             r1: 0.0,
             r2: 0.0,
             r3: 0.0,
             dist_end: 0.0,
-            action_g: [0.0; NUM_ACTIONS],
+            action_g: None,
         };
         let batch = StepBatch {
             obs_len,
@@ -104,7 +110,13 @@ impl InProcessEnv {
             truncated: vec![false; num_envs],
             info: vec![blank; num_envs],
         };
-        Self { config, sims, episodes: vec![0; num_envs], batch, started: vec![false; num_envs] }
+        Self {
+            config,
+            sims,
+            episodes: vec![0; num_envs],
+            batch,
+            started: vec![false; num_envs],
+        }
     }
 
     pub fn config(&self) -> &SimConfig {
@@ -152,7 +164,10 @@ impl VecEnv for InProcessEnv {
 
     fn reset(&mut self, seeds: &[u64]) -> Result<&StepBatch, EnvError> {
         if seeds.len() != self.sims.len() {
-            return Err(EnvError::BatchSize { expected: self.sims.len(), got: seeds.len() });
+            return Err(EnvError::BatchSize {
+                expected: self.sims.len(),
+                got: seeds.len(),
+            });
         }
         for (i, seed) in seeds.iter().enumerate() {
             self.reset_one(i, *seed)?;
@@ -174,7 +189,10 @@ impl VecEnv for InProcessEnv {
 
     fn step(&mut self, actions: &[u8]) -> Result<&StepBatch, EnvError> {
         if actions.len() != self.sims.len() {
-            return Err(EnvError::BatchSize { expected: self.sims.len(), got: actions.len() });
+            return Err(EnvError::BatchSize {
+                expected: self.sims.len(),
+                got: actions.len(),
+            });
         }
         for (i, &a) in actions.iter().enumerate() {
             if !self.started[i] {

@@ -1,8 +1,8 @@
 //! One episode recorded in full: the AUV's path and every obstacle's track.
 
+use crate::env::{EnvError, InProcessEnv, VecEnv};
 use crate::eval::Policy;
 use crate::sim::SimConfig;
-use crate::env::{InProcessEnv, VecEnv, EnvError};
 use auv_schemas::Outcome;
 use serde::Serialize;
 
@@ -26,17 +26,36 @@ pub struct Track {
 }
 
 /// Runs one episode in-process and records it.
-pub fn record_episode(config: &SimConfig, seed: u64, policy: &mut dyn Policy, with_tracks: bool) -> Result<EpisodeRecord, EnvError> {
+pub fn record_episode(
+    config: &SimConfig,
+    seed: u64,
+    policy: &mut dyn Policy,
+    with_tracks: bool,
+) -> Result<EpisodeRecord, EnvError> {
     let mut env = InProcessEnv::new(config.clone(), 1);
     env.reset_one(0, seed)?;
     policy.begin(0, seed);
-    let mut record = EpisodeRecord { outcome: Outcome::Running, steps: 0, ret: 0.0, path: Vec::new(), obstacles: Vec::new() };
+    let mut record = EpisodeRecord {
+        outcome: Outcome::Running,
+        steps: 0,
+        ret: 0.0,
+        path: Vec::new(),
+        obstacles: Vec::new(),
+    };
     let push = |env: &InProcessEnv, record: &mut EpisodeRecord| {
         let tick = env.last_tick(0).expect("env was reset");
         record.path.push(tick.pose.position);
         if with_tracks {
             if record.obstacles.is_empty() {
-                record.obstacles = tick.truth.obstacles.iter().map(|o| Track { half_extents: o.half_extents, centers: Vec::new() }).collect();
+                record.obstacles = tick
+                    .truth
+                    .obstacles
+                    .iter()
+                    .map(|o| Track {
+                        half_extents: o.half_extents,
+                        centers: Vec::new(),
+                    })
+                    .collect();
             }
             for (t, o) in record.obstacles.iter_mut().zip(&tick.truth.obstacles) {
                 t.centers.push(o.center);

@@ -2,9 +2,8 @@
 //! success with a Wilson 95 % interval and path efficiency (SPEC §9).
 
 use crate::env::{EnvError, StepBatch, VecEnv};
-use auv_plugins::cpm::CpmParams;
+use crate::sim::SimConfig;
 use auv_plugins::policy::{Scripted, ScriptedKind};
-use auv_plugins::scene::Scene;
 use auv_plugins::seed::episode_seed;
 use auv_schemas::Outcome;
 use serde::Serialize;
@@ -23,8 +22,19 @@ pub struct ScriptedPolicy {
 }
 
 impl ScriptedPolicy {
-    pub fn new(kind: ScriptedKind, scene: &Scene, cpm: &CpmParams, num_envs: usize) -> Self {
-        Self { planners: (0..num_envs).map(|_| Scripted::new(kind, scene, cpm.clone())).collect() }
+    /// Planners for `config`; `cpm-greedy` needs `config.cpm.action_conditioned` (or an
+    /// observation that turns it on), else this is an error rather than a silent `greedy`.
+    pub fn new(kind: ScriptedKind, config: &SimConfig, num_envs: usize) -> Result<Self, String> {
+        let planners: Vec<Scripted> = (0..num_envs)
+            .map(|_| Scripted::new(kind, &config.scene, config.cpm.clone()))
+            .collect();
+        if planners[0].needs_action_conditioned_cpm() && !config.action_conditioned_cpm() {
+            return Err(format!(
+                "{} reads the action-conditioned CPM: set cpm.action_conditioned",
+                kind.name()
+            ));
+        }
+        Ok(Self { planners })
     }
 }
 
@@ -36,7 +46,7 @@ impl Policy for ScriptedPolicy {
     fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
         for (i, p) in self.planners.iter_mut().enumerate() {
             let info = &batch.info[i];
-            actions[i] = p.act(&info.pose, &info.action_g).index();
+            actions[i] = p.act(&info.pose, info.action_g.as_ref()).index();
         }
     }
 }
@@ -87,16 +97,24 @@ impl EvalSummary {
         let count = |o: Outcome| results.iter().filter(|r| r.outcome == o).count() as u64;
         let success = count(Outcome::Success);
         let n = results.len() as u64;
-        let succ_steps: Vec<f64> =
-            results.iter().filter(|r| r.outcome == Outcome::Success).map(|r| r.steps as f64).collect();
-        let avg = (!succ_steps.is_empty()).then(|| succ_steps.iter().sum::<f64>() / succ_steps.len() as f64);
+        let succ_steps: Vec<f64> = results
+            .iter()
+            .filter(|r| r.outcome == Outcome::Success)
+            .map(|r| r.steps as f64)
+            .collect();
+        let avg = (!succ_steps.is_empty())
+            .then(|| succ_steps.iter().sum::<f64>() / succ_steps.len() as f64);
         EvalSummary {
             episodes: n,
             success,
             collision: count(Outcome::Collision),
             out_of_bounds: count(Outcome::OutOfBounds),
             time_limit: count(Outcome::TimeLimit),
-            success_rate: if n == 0 { 0.0 } else { success as f64 / n as f64 },
+            success_rate: if n == 0 {
+                0.0
+            } else {
+                success as f64 / n as f64
+            },
             ci95: wilson95(success, n),
             avg_steps_success: avg,
             path_efficiency: avg.map(|a| a / min_steps as f64),
@@ -137,7 +155,13 @@ pub fn run_episodes(
             if let Some((index, seed, ret)) = slot {
                 *ret += batch.reward[i];
                 if batch.done(i) {
-                    let r = EpisodeResult { index: *index, seed: *seed, outcome: batch.info[i].outcome, steps: batch.info[i].tick, ret: *ret };
+                    let r = EpisodeResult {
+                        index: *index,
+                        seed: *seed,
+                        outcome: batch.info[i].outcome,
+                        steps: batch.info[i].tick,
+                        ret: *ret,
+                    };
                     on_episode(&r);
                     results.push(r);
                     finished.push(i);
@@ -167,7 +191,10 @@ mod tests {
     fn wilson_interval_matches_reference_values() {
         // Reference: 70 of 100 -> [0.6042, 0.7811]; 0 of 10 -> [0, 0.2775].
         let [lo, hi] = wilson95(70, 100);
-        assert!((lo - 0.6042).abs() < 1e-3 && (hi - 0.7811).abs() < 1e-3, "{lo} {hi}");
+        assert!(
+            (lo - 0.6042).abs() < 1e-3 && (hi - 0.7811).abs() < 1e-3,
+            "{lo} {hi}"
+        );
         let [lo, hi] = wilson95(0, 10);
         assert!(lo == 0.0 && (hi - 0.2775).abs() < 1e-3);
         assert_eq!(wilson95(10, 10)[1], 1.0);

@@ -8,13 +8,16 @@
 //! any two plugins without a plugin changing.
 
 use auv_plugins::cpm::{Cpm, CpmParams};
-use auv_plugins::obstacles::Obstacles;
 use auv_plugins::observation::{ObsConfig, Observer};
+use auv_plugins::obstacles::Obstacles;
 use auv_plugins::reward::{Reward, RewardParams};
 use auv_plugins::scene::Scene;
 use auv_plugins::sonar::{Sonar, SonarConfig};
 use auv_plugins::vehicle::Vehicle;
-use auv_schemas::{Action, CpmRatings, ObservationMsg, ObstacleTruth, Outcome, Pose, RewardMsg, SonarFrame, Stamp};
+use auv_schemas::{
+    Action, CpmRatings, ObsMode, ObservationMsg, ObstacleTruth, Outcome, Pose, RewardMsg,
+    SonarFrame, Stamp,
+};
 
 /// Everything that configures an environment. Each plugin takes its part.
 #[derive(Debug, Clone)]
@@ -29,8 +32,23 @@ pub struct SimConfig {
 impl SimConfig {
     /// Paper defaults on `scene`; `cpm.auv_radius` follows the scene.
     pub fn new(scene: Scene) -> Self {
-        let cpm = CpmParams { auv_radius: scene.auv_radius, ..CpmParams::default() };
-        Self { scene, obs: ObsConfig::default(), sonar: SonarConfig::default(), cpm, reward: RewardParams::default() }
+        let cpm = CpmParams {
+            auv_radius: scene.auv_radius,
+            ..CpmParams::default()
+        };
+        Self {
+            scene,
+            obs: ObsConfig::default(),
+            sonar: SonarConfig::default(),
+            cpm,
+            reward: RewardParams::default(),
+        }
+    }
+
+    /// The action-conditioned CPM runs when asked for, or when the rich observation or the
+    /// shield reads it.
+    pub fn action_conditioned_cpm(&self) -> bool {
+        self.cpm.action_conditioned || self.obs.mode == ObsMode::Rich || self.obs.shield
     }
 
     pub fn validate(&self) -> Result<(), String> {
@@ -78,6 +96,10 @@ pub struct Sim {
 impl Sim {
     pub fn new(config: &SimConfig, env: u32) -> Self {
         let scene = &config.scene;
+        let cpm = CpmParams {
+            action_conditioned: config.action_conditioned_cpm(),
+            ..config.cpm.clone()
+        };
         Self {
             env,
             episode: 0,
@@ -85,7 +107,7 @@ impl Sim {
             vehicle: Vehicle::new(scene),
             obstacles: Obstacles::new(scene),
             sonar: Sonar::new(config.sonar),
-            cpm: Cpm::new(config.cpm.clone()),
+            cpm: Cpm::new(cpm),
             reward: Reward::new(scene, config.reward.clone()),
             observer: Observer::new(scene, config.obs, config.sonar.range, config.cpm.clone()),
             last: None,
@@ -109,7 +131,14 @@ impl Sim {
         let ratings = self.cpm.step(&pose, &frame);
         self.reward.reset(&pose);
         let obs = self.observer.step(&pose, &frame, &ratings);
-        self.last.insert(Tick { pose, truth, frame, ratings, reward: None, obs })
+        self.last.insert(Tick {
+            pose,
+            truth,
+            frame,
+            ratings,
+            reward: None,
+            obs,
+        })
     }
 
     /// One tick with `action`.
@@ -122,7 +151,14 @@ impl Sim {
         let ratings = self.cpm.step(&pose, &frame);
         let reward = self.reward.step(&pose, &truth, &ratings);
         let obs = self.observer.step(&pose, &frame, &ratings);
-        self.last.insert(Tick { pose, truth, frame, ratings, reward: Some(reward), obs })
+        self.last.insert(Tick {
+            pose,
+            truth,
+            frame,
+            ratings,
+            reward: Some(reward),
+            obs,
+        })
     }
 
     pub fn last(&self) -> Option<&Tick> {

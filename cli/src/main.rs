@@ -1,1 +1,57 @@
-fn main() {}
+//! `auv`: train, evaluate, run and inspect the AUV obstacle-avoidance co-simulation.
+
+mod cmd;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "auv",
+    version,
+    about = "3D dynamic obstacle avoidance for an AUV: CPM-LSTM-PPO on a plugin co-simulation bridge"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the built-in scenes or show one.
+    #[command(subcommand)]
+    Scene(cmd::scene::SceneCommand),
+    /// Evaluate the collision prediction model on one situation read as JSON from stdin.
+    Cpm(cmd::cpm::CpmArgs),
+    /// Run one episode and print its outcome and path.
+    Run(cmd::run::RunArgs),
+    /// Evaluate a policy over many seeded episodes.
+    Eval(cmd::eval::EvalArgs),
+    /// Measure speed; prints JSON.
+    #[command(subcommand)]
+    Bench(cmd::bench::BenchCommand),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("AUV_LOG")
+                .unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Scene(c) => cmd::scene::run(c),
+        Command::Cpm(a) => cmd::cpm::run(a),
+        Command::Run(a) => cmd::run::run(a),
+        Command::Eval(a) => cmd::eval::run(a),
+        Command::Bench(c) => cmd::bench::run(c),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(1)
+        }
+    }
+}

@@ -5,8 +5,10 @@
 //! scores each predicted distance, and sums the scores with discount `gamma` into `G`. `G` is
 //! rated A (safe) to D (collision predicted), with thresholds kept as fractions of the maximum.
 
-use crate::geometry::{v3, V3, LATTICE_M};
-use auv_schemas::{Action, CpmRatings, Detection, Pose, Rating, SonarFrame, TrackRating, NUM_ACTIONS};
+use crate::geometry::{v3, LATTICE_M, V3};
+use auv_schemas::{
+    Action, CpmRatings, Detection, Pose, Rating, SonarFrame, TrackRating, NUM_ACTIONS,
+};
 use serde::{Deserialize, Serialize};
 
 /// How the predicted distance between AUV and obstacle is measured.
@@ -33,6 +35,9 @@ pub struct CpmParams {
     pub fractions: [f64; 3],
     pub distance: DistanceMode,
     pub auv_radius: f64,
+    /// Also compute the action-conditioned CPM (worst G per action). The environment turns it
+    /// on whenever the observation, the shield or a planner reads it.
+    pub action_conditioned: bool,
 }
 
 impl Default for CpmParams {
@@ -45,6 +50,7 @@ impl Default for CpmParams {
             fractions: [0.8, 0.6, 0.2],
             distance: DistanceMode::Surface,
             auv_radius: 0.5,
+            action_conditioned: false,
         }
     }
 }
@@ -63,7 +69,13 @@ impl CpmParams {
         if !(self.auv_radius.is_finite() && self.auv_radius >= 0.0) {
             return Err(format!("auv_radius {} must be >= 0", self.auv_radius));
         }
-        if self.scores.iter().chain(&self.levels).chain(&self.fractions).any(|x| !x.is_finite()) {
+        if self
+            .scores
+            .iter()
+            .chain(&self.levels)
+            .chain(&self.fractions)
+            .any(|x| !x.is_finite())
+        {
             return Err("levels, scores and fractions must be finite".into());
         }
         Ok(())
@@ -103,7 +115,11 @@ impl CpmParams {
 }
 
 fn discount_sum(gamma: f64, m: u32) -> f64 {
-    (0..m).map(|k| gamma.powi(k as i32)).sum()
+    if gamma == 1.0 {
+        m as f64
+    } else {
+        (1.0 - gamma.powi(m as i32)) / (1.0 - gamma)
+    }
 }
 
 /// Speed, yaw and pitch of a per-step displacement (eq 8-10, with the quadrant kept).
@@ -113,7 +129,11 @@ pub fn heading(v: &V3) -> (f64, f64, f64) {
 
 /// The displacement per step of a (speed, yaw, pitch) heading (eq 13); inverse of [`heading`].
 pub fn displacement(speed: f64, yaw: f64, pitch: f64) -> V3 {
-    V3::new(speed * pitch.cos() * yaw.cos(), speed * pitch.cos() * yaw.sin(), speed * pitch.sin())
+    V3::new(
+        speed * pitch.cos() * yaw.cos(),
+        speed * pitch.cos() * yaw.sin(),
+        speed * pitch.sin(),
+    )
 }
 
 /// Per-step AUV displacement when repeating `action`; `None` holds still.
@@ -128,18 +148,66 @@ pub fn auv_step(action: Option<Action>) -> V3 {
 }
 
 /// Precomputed roll-out constants.
+///
+/// The roll-out only compares distances with thresholds, so it works on squared distances to
+/// the obstacle box inflated by nothing (the AUV radius moves into the thresholds). The centre
+/// mode is the same computation with a zero-size box. [`Predictor::g_reference`] is the literal
+/// eq 11-14 with parry3d distances; tests check that both agree.
 #[derive(Debug, Clone)]
 pub struct Predictor {
     params: CpmParams,
     discounts: Vec<f64>,
+    /// Squared thresholds on the point-to-box distance for "d <= level j"; negative: never.
+    t2: [f64; 3],
+    /// Score steps of the nested-interval form: G = s0 W + sum_j (s_{j+1} - s_j) W(d <= level j).
+    steps: [f64; 3],
+    w_all: f64,
     g_max: f64,
+    /// Rating thresholds on G (eq 15), absolute.
+    g_cuts: [f64; 3],
 }
 
 impl Predictor {
     pub fn new(params: CpmParams) -> Self {
-        let discounts = (0..params.m).map(|k| params.gamma.powi(k as i32)).collect();
+        let discounts: Vec<f64> = (0..params.m).map(|k| params.gamma.powi(k as i32)).collect();
+        let r = match params.distance {
+            DistanceMode::Surface => params.auv_radius,
+            DistanceMode::Centre => 0.0,
+        };
+        let t2 = params.levels.map(|l| {
+            if l + r >= 0.0 {
+                (l + r) * (l + r)
+            } else {
+                -1.0
+            }
+        });
+        let s = params.scores;
+        let steps = [s[1] - s[0], s[2] - s[1], s[3] - s[2]];
+        let w_all = discounts.iter().sum();
         let g_max = params.g_max();
-        Self { params, discounts, g_max }
+        let g_cuts = params.fractions.map(|f| f * g_max);
+        Self {
+            params,
+            discounts,
+            t2,
+            steps,
+            w_all,
+            g_max,
+            g_cuts,
+        }
+    }
+
+    /// eq 15 with the thresholds precomputed.
+    pub fn rating(&self, g: f64) -> Rating {
+        if g > self.g_cuts[0] {
+            Rating::A
+        } else if g > self.g_cuts[1] {
+            Rating::B
+        } else if g > self.g_cuts[2] {
+            Rating::C
+        } else {
+            Rating::D
+        }
     }
 
     pub fn params(&self) -> &CpmParams {
@@ -150,20 +218,84 @@ impl Predictor {
         self.g_max
     }
 
+    fn box_half(&self, half_extents: &V3) -> V3 {
+        match self.params.distance {
+            DistanceMode::Surface => *half_extents,
+            DistanceMode::Centre => V3::zeros(),
+        }
+    }
+
     /// eq 11-14: the discounted distance score of one obstacle if the AUV keeps moving by
     /// `auv_step` and the obstacle by `velocity`, both per step.
     pub fn g(&self, auv: &V3, auv_step: &V3, center: &V3, velocity: &V3, half_extents: &V3) -> f64 {
-        let mut g = 0.0;
-        let rel_step = auv_step - velocity;
-        for (k, w) in self.discounts.iter().enumerate() {
-            let rel = auv - center + rel_step * (k + 1) as f64;
-            let d = match self.params.distance {
-                DistanceMode::Centre => rel.norm(),
-                DistanceMode::Surface => {
-                    crate::geometry::sphere_box_distance(&rel, self.params.auv_radius, &V3::zeros(), half_extents)
+        let h = self.box_half(half_extents);
+        let r0 = auv - center;
+        let dr = auv_step - velocity;
+        let far = self.params.scores[0] * self.w_all;
+        if self.t2[0] < 0.0 {
+            return far;
+        }
+        // Slab test: a step can be within the widest band only if, on every axis, the relative
+        // position is within h + level of the box. On each axis that is an interval of k (the
+        // motion is linear), so only the steps in the intersection need the exact distance.
+        let reach = self.t2[0].sqrt();
+        let (mut lo, mut hi) = (1.0f64, self.params.m as f64);
+        for i in 0..3 {
+            let lim = h[i] + reach;
+            if dr[i] == 0.0 {
+                if r0[i].abs() > lim {
+                    return far;
                 }
+            } else {
+                let (k1, k2) = ((-lim - r0[i]) / dr[i], (lim - r0[i]) / dr[i]);
+                lo = lo.max(k1.min(k2));
+                hi = hi.min(k1.max(k2));
+            }
+        }
+        if lo > hi {
+            return far;
+        }
+        // Widen by a hair so rounding in the slab bounds can only add steps, never drop one.
+        let first = ((lo - 1e-9).ceil().max(1.0)) as usize;
+        let last = ((hi + 1e-9).floor() as usize).min(self.params.m as usize);
+        let mut w = [0.0f64; 3];
+        for k in first..=last {
+            let kf = k as f64;
+            let ex = ((r0.x + dr.x * kf).abs() - h.x).max(0.0);
+            let ey = ((r0.y + dr.y * kf).abs() - h.y).max(0.0);
+            let ez = ((r0.z + dr.z * kf).abs() - h.z).max(0.0);
+            let d2 = ex * ex + ey * ey + ez * ez;
+            let wk = self.discounts[k - 1];
+            for j in 0..3 {
+                w[j] += if d2 <= self.t2[j] { wk } else { 0.0 };
+            }
+        }
+        far + self.steps[0] * w[0] + self.steps[1] * w[1] + self.steps[2] * w[2]
+    }
+
+    /// The literal eq 11-14 with parry3d distances, step by step (slow; the reference for tests).
+    pub fn g_reference(
+        &self,
+        auv: &V3,
+        auv_step: &V3,
+        center: &V3,
+        velocity: &V3,
+        half_extents: &V3,
+    ) -> f64 {
+        let mut g = 0.0;
+        for k in 1..=self.params.m {
+            let a = auv + auv_step * k as f64;
+            let c = center + velocity * k as f64;
+            let d = match self.params.distance {
+                DistanceMode::Centre => (a - c).norm(),
+                DistanceMode::Surface => crate::geometry::sphere_box_distance(
+                    &a,
+                    self.params.auv_radius,
+                    &c,
+                    half_extents,
+                ),
             };
-            g += w * self.params.score(d);
+            g += self.params.gamma.powi(k as i32 - 1) * self.params.score(d);
         }
         g
     }
@@ -196,7 +328,11 @@ pub struct Estimate {
 
 impl Cpm {
     pub fn new(params: CpmParams) -> Self {
-        Self { predictor: Predictor::new(params), tracks: Vec::new(), scratch: Vec::new() }
+        Self {
+            predictor: Predictor::new(params),
+            tracks: Vec::new(),
+            scratch: Vec::new(),
+        }
     }
 
     pub fn predictor(&self) -> &Predictor {
@@ -212,27 +348,50 @@ impl Cpm {
     pub fn step(&mut self, pose: &Pose, frame: &SonarFrame) -> CpmRatings {
         let tick = frame.stamp.tick;
         let auv = v3(pose.position);
-        let taken = auv_step(pose.last_action.and_then(Action::from_index));
+        let taken_action = pose.last_action.and_then(Action::from_index);
+        let taken = auv_step(taken_action);
         let steps: [V3; NUM_ACTIONS] = Action::ALL.map(|a| auv_step(Some(a)));
+        let conditioned = self.predictor.params.action_conditioned;
         let mut action_g = [self.predictor.g_max; NUM_ACTIONS];
         let mut ratings = Vec::with_capacity(frame.detections.len());
         self.scratch.clear();
         for d in &frame.detections {
             let e = self.estimate(d, tick);
-            self.scratch.push(Track { id: d.track, center: e.center, tick });
-            let g = self.predictor.g(&auv, &taken, &e.center, &e.velocity, &e.half_extents);
+            self.scratch.push(Track {
+                id: d.track,
+                center: e.center,
+                tick,
+            });
+            let mut per_action = [0.0; NUM_ACTIONS];
+            if conditioned {
+                for ((slot, worst), step) in
+                    per_action.iter_mut().zip(action_g.iter_mut()).zip(&steps)
+                {
+                    *slot = self
+                        .predictor
+                        .g(&auv, step, &e.center, &e.velocity, &e.half_extents);
+                    *worst = worst.min(*slot);
+                }
+            }
+            let g = match taken_action {
+                Some(a) if conditioned => per_action[a.index() as usize],
+                _ => self
+                    .predictor
+                    .g(&auv, &taken, &e.center, &e.velocity, &e.half_extents),
+            };
             ratings.push(TrackRating {
                 track: d.track,
                 g,
-                rating: self.predictor.params.rating(g),
+                rating: self.predictor.rating(g),
                 velocity: [e.velocity.x, e.velocity.y, e.velocity.z],
             });
-            for (slot, step) in action_g.iter_mut().zip(&steps) {
-                *slot = slot.min(self.predictor.g(&auv, step, &e.center, &e.velocity, &e.half_extents));
-            }
         }
         std::mem::swap(&mut self.tracks, &mut self.scratch);
-        CpmRatings { stamp: frame.stamp, ratings, action_g }
+        CpmRatings {
+            stamp: frame.stamp,
+            ratings,
+            action_g: conditioned.then_some(action_g),
+        }
     }
 
     fn estimate(&self, d: &Detection, tick: u32) -> Estimate {
@@ -241,7 +400,12 @@ impl Cpm {
             Some(t) if tick > t.tick => (center - t.center) / (tick - t.tick) as f64,
             _ => V3::zeros(),
         };
-        Estimate { track: d.track, center, velocity, half_extents: v3(d.half_extents) }
+        Estimate {
+            track: d.track,
+            center,
+            velocity,
+            half_extents: v3(d.half_extents),
+        }
     }
 }
 
@@ -254,7 +418,12 @@ pub struct CpmCase {
 }
 
 /// Evaluates the CPM on one situation, without state: returns (G, rating) per obstacle.
-pub fn evaluate(params: &CpmParams, auv: &V3, action: Action, obstacles: &[CpmCase]) -> Vec<(f64, Rating)> {
+pub fn evaluate(
+    params: &CpmParams,
+    auv: &V3,
+    action: Action,
+    obstacles: &[CpmCase],
+) -> Vec<(f64, Rating)> {
     let p = Predictor::new(params.clone());
     let step = auv_step(Some(action));
     obstacles
@@ -270,6 +439,112 @@ pub fn evaluate(params: &CpmParams, auv: &V3, action: Action, obstacles: &[CpmCa
 mod tests {
     use super::*;
     use auv_schemas::Stamp;
+
+    use proptest::prelude::*;
+
+    fn both_modes() -> [CpmParams; 2] {
+        [
+            CpmParams::default(),
+            CpmParams {
+                distance: DistanceMode::Centre,
+                ..CpmParams::default()
+            },
+        ]
+    }
+
+    /// Static obstacle at a fixed distance d ahead, AUV holding still: every step scores the
+    /// same band, so G = score * sum of discounts.
+    #[test]
+    fn one_case_in_each_rating_band_in_both_distance_modes() {
+        for p in both_modes() {
+            let pred = Predictor::new(p.clone());
+            let w: f64 = (0..30).map(|k| 0.95f64.powi(k)).sum();
+            let half = V3::repeat(0.5);
+            // Surface distance = centre gap - 0.5 (box) - 0.5 (sphere); centre distance = gap.
+            let offset = if p.distance == DistanceMode::Surface {
+                1.0
+            } else {
+                0.0
+            };
+            for (d, score, rating) in [
+                (6.0, 2.0, Rating::A),
+                (4.0, 1.0, Rating::C),
+                (3.0, -1.0, Rating::D),
+                (1.0, -2.0, Rating::D),
+            ] {
+                let center = V3::new(0.0, d + offset, 0.0);
+                let g = pred.g(&V3::zeros(), &V3::zeros(), &center, &V3::zeros(), &half);
+                assert!((g - score * w).abs() < 1e-9, "{:?} d={d}: {g}", p.distance);
+                assert_eq!(p.rating(g), rating);
+            }
+            // B: an obstacle closing at 0.05 m/step from 5.425 m is beyond 5 m for 8 steps, then
+            // within (3.5, 5] for the remaining 22: G = 2 S(8) + (S(30) - S(8)) = 22.44.
+            let center = V3::new(0.0, 5.0 + offset + 0.05 * 8.5, 0.0);
+            let g = pred.g(
+                &V3::zeros(),
+                &V3::zeros(),
+                &center,
+                &V3::new(0.0, -0.05, 0.0),
+                &half,
+            );
+            let expect: f64 = (1..=30)
+                .map(|k| 0.95f64.powi(k - 1) * if k <= 8 { 2.0 } else { 1.0 })
+                .sum();
+            assert!((g - expect).abs() < 1e-9, "{g} vs {expect}");
+            assert_eq!(p.rating(g), Rating::B);
+        }
+    }
+
+    #[test]
+    fn surface_mode_sees_a_long_bar_that_centre_mode_misses() {
+        // A 20 m bar 1.5 m to the side of the AUV's path, centred 8 m away along it.
+        let bar = V3::new(10.0, 0.5, 0.5);
+        let center = V3::new(8.0, 1.5 + 0.5, 0.0);
+        let [surface, centre] = both_modes().map(|p| {
+            let pred = Predictor::new(p.clone());
+            p.rating(pred.g(
+                &V3::zeros(),
+                &V3::new(0.0, 0.0, 0.0),
+                &center,
+                &V3::zeros(),
+                &bar,
+            ))
+        });
+        assert_eq!(surface, Rating::D);
+        assert_eq!(centre, Rating::A);
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 3000, ..ProptestConfig::default() })]
+        #[test]
+        fn fast_rollout_agrees_with_the_parry3d_reference(
+            auv in proptest::array::uniform3(-10.0f64..10.0),
+            center in proptest::array::uniform3(-10.0f64..10.0),
+            vel in proptest::array::uniform3(-0.3f64..0.3),
+            half in proptest::array::uniform3(0.1f64..3.0),
+            action in 0u8..6,
+            centre_mode in any::<bool>(),
+        ) {
+            let p = if centre_mode { both_modes()[1].clone() } else { both_modes()[0].clone() };
+            let pred = Predictor::new(p.clone());
+            let (auv, center, vel, half) = (v3(auv), v3(center), v3(vel), v3(half));
+            let step = auv_step(Action::from_index(action));
+            let fast = pred.g(&auv, &step, &center, &vel, &half);
+            let reference = pred.g_reference(&auv, &step, &center, &vel, &half);
+            if (fast - reference).abs() > 1e-9 {
+                // parry3d works in f32: a step within 1e-4 m of a level may fall either side.
+                let near_level = (1..=p.m).any(|k| {
+                    let a = auv + step * k as f64;
+                    let c = center + vel * k as f64;
+                    let d = if centre_mode { (a - c).norm() } else {
+                        crate::geometry::sphere_box_distance(&a, p.auv_radius, &c, &half)
+                    };
+                    p.levels.iter().any(|l| (d - l).abs() < 1e-4)
+                });
+                prop_assert!(near_level, "fast {fast} vs reference {reference}");
+            }
+        }
+    }
 
     #[test]
     fn g_max_and_thresholds_match_the_paper() {
@@ -290,7 +565,11 @@ mod tests {
 
     #[test]
     fn heading_keeps_the_quadrant_and_reproduces_the_displacement() {
-        for v in [V3::new(-0.1, -0.05, 0.02), V3::new(0.0, 0.1, -0.1), V3::new(0.03, -0.2, 0.0)] {
+        for v in [
+            V3::new(-0.1, -0.05, 0.02),
+            V3::new(0.0, 0.1, -0.1),
+            V3::new(0.03, -0.2, 0.0),
+        ] {
             let (s, yaw, pitch) = heading(&v);
             assert!((displacement(s, yaw, pitch) - v).norm() < 1e-12, "{v:?}");
         }
@@ -298,19 +577,38 @@ mod tests {
 
     #[test]
     fn far_obstacle_is_a_and_head_on_collision_is_d() {
-        let p = CpmParams { distance: DistanceMode::Centre, ..CpmParams::default() };
+        let p = CpmParams {
+            distance: DistanceMode::Centre,
+            ..CpmParams::default()
+        };
         let auv = V3::new(0.0, 0.0, 6.0);
-        let far = CpmCase { prev: V3::new(12.0, 0.0, 6.0), cur: V3::new(12.0, 0.0, 6.0), half_extents: V3::repeat(0.5) };
+        let far = CpmCase {
+            prev: V3::new(12.0, 0.0, 6.0),
+            cur: V3::new(12.0, 0.0, 6.0),
+            half_extents: V3::repeat(0.5),
+        };
         let r = evaluate(&p, &auv, Action::MinusX, &[far]);
         assert!((r[0].0 - p.g_max()).abs() < 1e-9 && r[0].1 == Rating::A);
         // Head-on: obstacle 6 m ahead closing at 0.1 m/step while the AUV moves +y at 0.2.
-        let head_on = CpmCase { prev: V3::new(0.0, 6.1, 6.0), cur: V3::new(0.0, 6.0, 6.0), half_extents: V3::repeat(0.5) };
+        let head_on = CpmCase {
+            prev: V3::new(0.0, 6.1, 6.0),
+            cur: V3::new(0.0, 6.0, 6.0),
+            half_extents: V3::repeat(0.5),
+        };
         let (g, rating) = evaluate(&p, &auv, Action::PlusY, &[head_on])[0];
         // Centre distance after k steps: |6 - 0.3k|.
         let mut expect = 0.0;
         for k in 1..=30u32 {
             let d: f64 = (6.0 - 0.3 * k as f64).abs(); // passes through at k = 20
-            let s = if d > 5.0 { 2.0 } else if d > 3.5 { 1.0 } else if d > 2.0 { -1.0 } else { -2.0 };
+            let s = if d > 5.0 {
+                2.0
+            } else if d > 3.5 {
+                1.0
+            } else if d > 2.0 {
+                -1.0
+            } else {
+                -2.0
+            };
             expect += 0.95f64.powi(k as i32 - 1) * s;
         }
         assert!((g - expect).abs() < 1e-9, "{g} vs {expect}");
@@ -319,19 +617,32 @@ mod tests {
 
     #[test]
     fn velocity_comes_from_consecutive_frames_and_is_zero_on_first_sight() {
-        let mut cpm = Cpm::new(CpmParams::default());
-        let pose = Pose { stamp: Stamp::default(), lattice: [0; 3], position: [0.0, 0.0, 6.0], last_action: Some(2) };
+        let mut cpm = Cpm::new(CpmParams {
+            action_conditioned: true,
+            ..CpmParams::default()
+        });
+        let pose = Pose {
+            stamp: Stamp::default(),
+            lattice: [0; 3],
+            position: [0.0, 0.0, 6.0],
+            last_action: Some(2),
+        };
         let frame = |tick: u32, y: f64| SonarFrame {
             stamp: Stamp::new(0, 0, tick),
             origin: pose.position,
-            detections: vec![Detection { track: 3, center: [0.0, y, 6.0], half_extents: [0.5; 3] }],
+            detections: vec![Detection {
+                track: 3,
+                center: [0.0, y, 6.0],
+                half_extents: [0.5; 3],
+            }],
         };
         let r0 = cpm.step(&pose, &frame(0, 10.0));
         assert_eq!(r0.ratings[0].velocity, [0.0; 3]);
         let r1 = cpm.step(&pose, &frame(1, 9.9));
         assert!((r1.ratings[0].velocity[1] + 0.1).abs() < 1e-12);
         // Moving into it (+y) is worse than moving away (-y).
-        assert!(r1.action_g[2] < r1.action_g[3]);
-        assert!(r1.action_g.iter().all(|g| *g <= cpm.predictor().g_max()));
+        let g = r1.action_g.expect("action-conditioned CPM requested");
+        assert!(g[2] < g[3]);
+        assert!(g.iter().all(|g| *g <= cpm.predictor().g_max()));
     }
 }

@@ -19,7 +19,11 @@ pub fn arr(v: &V3) -> [f64; 3] {
 }
 
 pub fn metres_from_lattice(l: [i32; 3]) -> V3 {
-    V3::new(l[0] as f64 * LATTICE_M, l[1] as f64 * LATTICE_M, l[2] as f64 * LATTICE_M)
+    V3::new(
+        l[0] as f64 * LATTICE_M,
+        l[1] as f64 * LATTICE_M,
+        l[2] as f64 * LATTICE_M,
+    )
 }
 
 /// The lattice point at `p`, or `None` if `p` is not on the lattice (within 1e-6 lattice units).
@@ -98,7 +102,10 @@ mod tests {
         let p = metres_from_lattice([0, 250, 30]);
         assert_eq!(lattice_from_metres(&p), Some([0, 250, 30]));
         assert_eq!(lattice_from_metres(&V3::new(0.1, 0.0, 0.0)), None);
-        assert_eq!(lattice_from_metres(&V3::new(-9.0, 53.0, 14.0)), Some([-45, 265, 70]));
+        assert_eq!(
+            lattice_from_metres(&V3::new(-9.0, 53.0, 14.0)),
+            Some([-45, 265, 70])
+        );
     }
 
     #[test]
@@ -120,7 +127,17 @@ mod tests {
         let from = V3::new(0.0, 0.0, 0.0);
         let to = V3::new(0.0, 10.0, 0.0);
         assert!(segment_hits_box(&from, &to, &V3::new(0.0, 5.0, 0.0), &half));
-        assert!(!segment_hits_box(&from, &to, &V3::new(2.0, 5.0, 0.0), &half));
-        assert!(!segment_hits_box(&from, &to, &V3::new(0.0, 12.0, 0.0), &half));
+        assert!(!segment_hits_box(
+            &from,
+            &to,
+            &V3::new(2.0, 5.0, 0.0),
+            &half
+        ));
+        assert!(!segment_hits_box(
+            &from,
+            &to,
+            &V3::new(0.0, 12.0, 0.0),
+            &half
+        ));
     }
 }

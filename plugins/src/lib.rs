@@ -19,8 +19,8 @@
 
 pub mod cpm;
 pub mod geometry;
-pub mod obstacles;
 pub mod observation;
+pub mod obstacles;
 pub mod policy;
 pub mod reward;
 pub mod scene;

@@ -22,7 +22,9 @@
 
 use crate::geometry::{point_box_distance, v3, V3};
 use crate::scene::Scene;
-use auv_schemas::{Action, CpmRatings, ObsMode, ObservationMsg, Pose, Rating, SonarFrame, NUM_ACTIONS};
+use auv_schemas::{
+    Action, CpmRatings, ObsMode, ObservationMsg, Pose, Rating, SonarFrame, NUM_ACTIONS,
+};
 
 pub const PAPER_LEN: usize = 6;
 pub const RICH_BASE: usize = 21;
@@ -42,7 +44,11 @@ pub struct ObsConfig {
 
 impl Default for ObsConfig {
     fn default() -> Self {
-        Self { mode: ObsMode::Paper, k: 7, shield: false }
+        Self {
+            mode: ObsMode::Paper,
+            k: 7,
+            shield: false,
+        }
     }
 }
 
@@ -79,8 +85,19 @@ pub struct Observer {
 }
 
 impl Observer {
-    pub fn new(scene: &Scene, config: ObsConfig, sonar_range: f64, cpm: crate::cpm::CpmParams) -> Self {
-        Self { config, scene: scene.clone(), sonar_range, cpm, order: Vec::new() }
+    pub fn new(
+        scene: &Scene,
+        config: ObsConfig,
+        sonar_range: f64,
+        cpm: crate::cpm::CpmParams,
+    ) -> Self {
+        Self {
+            config,
+            scene: scene.clone(),
+            sonar_range,
+            cpm,
+            order: Vec::new(),
+        }
     }
 
     pub fn config(&self) -> &ObsConfig {
@@ -93,9 +110,10 @@ impl Observer {
             return (1 << NUM_ACTIONS) - 1;
         }
         let inside = self.inside_mask(pose);
+        let g = ratings.action_g.unwrap_or([self.cpm.g_max(); NUM_ACTIONS]);
         let mut safe = 0u8;
         for a in 0..NUM_ACTIONS {
-            if inside & (1 << a) != 0 && self.cpm.rating(ratings.action_g[a]) != Rating::D {
+            if inside & (1 << a) != 0 && self.cpm.rating(g[a]) != Rating::D {
                 safe |= 1 << a;
             }
         }
@@ -113,15 +131,28 @@ impl Observer {
         let mut m = 0;
         for a in Action::ALL {
             let d = a.lattice_delta();
-            let next = [pose.lattice[0] + d[0], pose.lattice[1] + d[1], pose.lattice[2] + d[2]];
-            if self.scene.world.contains(&crate::geometry::metres_from_lattice(next)) {
+            let next = [
+                pose.lattice[0] + d[0],
+                pose.lattice[1] + d[1],
+                pose.lattice[2] + d[2],
+            ];
+            if self
+                .scene
+                .world
+                .contains(&crate::geometry::metres_from_lattice(next))
+            {
                 m |= 1 << a.index();
             }
         }
         m
     }
 
-    pub fn step(&mut self, pose: &Pose, frame: &SonarFrame, ratings: &CpmRatings) -> ObservationMsg {
+    pub fn step(
+        &mut self,
+        pose: &Pose,
+        frame: &SonarFrame,
+        ratings: &CpmRatings,
+    ) -> ObservationMsg {
         let mut values = Vec::with_capacity(self.config.len());
         let p = v3(pose.position);
         let w = &self.scene.world;
@@ -137,18 +168,27 @@ impl Observer {
         values.push(worst.map(rating_value).unwrap_or(1.0));
 
         if self.config.mode == ObsMode::Rich {
-            let dir = if dist > 0.0 { to_target / dist } else { V3::zeros() };
+            let dir = if dist > 0.0 {
+                to_target / dist
+            } else {
+                V3::zeros()
+            };
             values.extend([dir.x as f32, dir.y as f32, dir.z as f32]);
             let g_max = self.cpm.g_max();
-            values.extend(ratings.action_g.iter().map(|g| (g / g_max) as f32));
+            let g = ratings.action_g.unwrap_or([g_max; NUM_ACTIONS]);
+            values.extend(g.iter().map(|g| (g / g_max) as f32));
             let inside = self.inside_mask(pose);
             values.extend((0..NUM_ACTIONS).map(|a| ((inside >> a) & 1) as f32));
 
             self.order.clear();
             for (i, d) in frame.detections.iter().enumerate() {
-                self.order.push((point_box_distance(&p, &v3(d.center), &v3(d.half_extents)), i));
+                self.order.push((
+                    point_box_distance(&p, &v3(d.center), &v3(d.half_extents)),
+                    i,
+                ));
             }
-            self.order.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            self.order
+                .sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             for slot in 0..self.config.k {
                 match self.order.get(slot) {
                     Some(&(_, i)) => {
@@ -162,7 +202,11 @@ impl Observer {
                             .unwrap_or((V3::zeros(), Rating::A));
                         values.push(1.0);
                         values.extend([rel.x as f32, rel.y as f32, rel.z as f32]);
-                        values.extend([(vel.x * 5.0) as f32, (vel.y * 5.0) as f32, (vel.z * 5.0) as f32]);
+                        values.extend([
+                            (vel.x * 5.0) as f32,
+                            (vel.y * 5.0) as f32,
+                            (vel.z * 5.0) as f32,
+                        ]);
                         values.extend(d.half_extents.iter().map(|h| (h / 5.0) as f32));
                         values.extend(Rating::ALL.iter().map(|r| (*r == rating) as u8 as f32));
                     }
@@ -171,7 +215,12 @@ impl Observer {
             }
         }
         debug_assert_eq!(values.len(), self.config.len());
-        ObservationMsg { stamp: pose.stamp, mode: self.config.mode, values, action_mask: self.action_mask(pose, ratings) }
+        ObservationMsg {
+            stamp: pose.stamp,
+            mode: self.config.mode,
+            values,
+            action_mask: self.action_mask(pose, ratings),
+        }
     }
 }
 
@@ -183,8 +232,18 @@ mod tests {
 
     fn setup(mode: ObsMode, shield: bool) -> (Observer, Pose) {
         let scene = Scene::load("multi-dynamic").unwrap();
-        let obs = Observer::new(&scene, ObsConfig { mode, k: 2, shield }, 15.0, CpmParams::default());
-        let pose = Pose { stamp: Stamp::new(0, 0, 693), lattice: [-45, 0, 30], position: [-9.0, 0.0, 6.0], last_action: Some(1) };
+        let obs = Observer::new(
+            &scene,
+            ObsConfig { mode, k: 2, shield },
+            15.0,
+            CpmParams::default(),
+        );
+        let pose = Pose {
+            stamp: Stamp::new(0, 0, 693),
+            lattice: [-45, 0, 30],
+            position: [-9.0, 0.0, 6.0],
+            last_action: Some(1),
+        };
         (obs, pose)
     }
 
@@ -193,17 +252,35 @@ mod tests {
             stamp: pose.stamp,
             origin: pose.position,
             detections: vec![
-                Detection { track: 5, center: [-9.0, 10.0, 6.0], half_extents: [1.0; 3] },
-                Detection { track: 2, center: [-9.0, 3.0, 6.0], half_extents: [1.0; 3] },
+                Detection {
+                    track: 5,
+                    center: [-9.0, 10.0, 6.0],
+                    half_extents: [1.0; 3],
+                },
+                Detection {
+                    track: 2,
+                    center: [-9.0, 3.0, 6.0],
+                    half_extents: [1.0; 3],
+                },
             ],
         };
         let ratings = CpmRatings {
             stamp: pose.stamp,
             ratings: vec![
-                TrackRating { track: 5, g: 30.0, rating: Rating::A, velocity: [0.0; 3] },
-                TrackRating { track: 2, g: 10.0, rating: Rating::C, velocity: [0.0, -0.1, 0.0] },
+                TrackRating {
+                    track: 5,
+                    g: 30.0,
+                    rating: Rating::A,
+                    velocity: [0.0; 3],
+                },
+                TrackRating {
+                    track: 2,
+                    g: 10.0,
+                    rating: Rating::C,
+                    velocity: [0.0, -0.1, 0.0],
+                },
             ],
-            action_g: [31.4, 31.4, 1.0, 31.4, 31.4, 31.4],
+            action_g: Some([31.4, 31.4, 1.0, 31.4, 31.4, 31.4]),
         };
         (frame, ratings)
     }
@@ -230,7 +307,10 @@ mod tests {
         assert_eq!(m.values.len(), RICH_BASE + 2 * SLOT_LEN);
         let slot0 = &m.values[RICH_BASE..RICH_BASE + SLOT_LEN];
         assert_eq!(slot0[0], 1.0);
-        assert!((slot0[2] - 0.2).abs() < 1e-6, "nearest (track 2, 3 m ahead) first: {slot0:?}");
+        assert!(
+            (slot0[2] - 0.2).abs() < 1e-6,
+            "nearest (track 2, 3 m ahead) first: {slot0:?}"
+        );
         assert!((slot0[5] + 0.5).abs() < 1e-6);
         assert_eq!(&slot0[10..14], &[0.0, 0.0, 1.0, 0.0]);
         // -x leaves the box (x = -9), +y is rated D.

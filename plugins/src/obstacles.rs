@@ -20,8 +20,17 @@ struct Body {
 enum Law {
     Static,
     /// `s` is the arc length travelled along the round trip from `from`, in [0, 2L).
-    Shuttle { from: V3, dir: V3, length: f64, speed: f64, s: f64 },
-    Bounce { region_min: V3, region_max: V3 },
+    Shuttle {
+        from: V3,
+        dir: V3,
+        length: f64,
+        speed: f64,
+        s: f64,
+    },
+    Bounce {
+        region_min: V3,
+        region_max: V3,
+    },
 }
 
 impl Law {
@@ -40,7 +49,10 @@ pub struct Obstacles {
 
 impl Obstacles {
     pub fn new(scene: &Scene) -> Self {
-        Self { scene: scene.clone(), bodies: Vec::new() }
+        Self {
+            scene: scene.clone(),
+            bodies: Vec::new(),
+        }
     }
 
     /// Draws the episode's initial obstacles from `episode_seed` and returns their truth at tick 0.
@@ -48,7 +60,8 @@ impl Obstacles {
         self.bodies.clear();
         let mut phase_rng = seed::rng(episode_seed, Stream::Phase);
         for spec in &self.scene.obstacles {
-            self.bodies.push(body_from_spec(spec, self.scene.fixed_phase, &mut phase_rng));
+            self.bodies
+                .push(body_from_spec(spec, self.scene.fixed_phase, &mut phase_rng));
         }
         if let Some(random) = &self.scene.random {
             let mut rng = seed::rng(episode_seed, Stream::Scene);
@@ -59,7 +72,9 @@ impl Obstacles {
                 let mut center = V3::zeros();
                 for _ in 0..1000 {
                     center = V3::from_fn(|i, _| rng.random_range(region.min[i]..=region.max[i]));
-                    if (center - start).norm() >= random.clearance && (center - target).norm() >= random.clearance {
+                    if (center - start).norm() >= random.clearance
+                        && (center - target).norm() >= random.clearance
+                    {
                         break;
                     }
                 }
@@ -69,7 +84,10 @@ impl Obstacles {
                     center,
                     half_extents: random.half_extents,
                     velocity,
-                    law: Law::Bounce { region_min: self.scene.world.min, region_max: self.scene.world.max },
+                    law: Law::Bounce {
+                        region_min: self.scene.world.min,
+                        region_max: self.scene.world.max,
+                    },
                 });
             }
         }
@@ -82,11 +100,20 @@ impl Obstacles {
             let before = b.center;
             match &mut b.law {
                 Law::Static => {}
-                Law::Shuttle { from, dir, length, speed, s } => {
+                Law::Shuttle {
+                    from,
+                    dir,
+                    length,
+                    speed,
+                    s,
+                } => {
                     *s = (*s + *speed) % (2.0 * *length);
                     b.center = Law::shuttle_point(from, dir, *length, *s);
                 }
-                Law::Bounce { region_min, region_max } => {
+                Law::Bounce {
+                    region_min,
+                    region_max,
+                } => {
                     b.center += b.velocity;
                     for i in 0..3 {
                         let lo = region_min[i] + b.half_extents[i];
@@ -127,7 +154,12 @@ impl Obstacles {
 
 fn body_from_spec(spec: &ObstacleSpec, fixed_phase: bool, rng: &mut impl Rng) -> Body {
     match spec.motion {
-        Motion::Static => Body { center: spec.center, half_extents: spec.half_extents, velocity: V3::zeros(), law: Law::Static },
+        Motion::Static => Body {
+            center: spec.center,
+            half_extents: spec.half_extents,
+            velocity: V3::zeros(),
+            law: Law::Static,
+        },
         Motion::Shuttle { from, to, speed } => {
             let length = (to - from).norm();
             let dir = (to - from) / length;
@@ -135,14 +167,32 @@ fn body_from_spec(spec: &ObstacleSpec, fixed_phase: bool, rng: &mut impl Rng) ->
             let drawn = rng.random_range(0.0..2.0 * length);
             let s = if fixed_phase { 0.0 } else { drawn };
             let center = Law::shuttle_point(&from, &dir, length, s);
-            let velocity = if s < length { dir * speed } else { -dir * speed };
-            Body { center, half_extents: spec.half_extents, velocity, law: Law::Shuttle { from, dir, length, speed, s } }
+            let velocity = if s < length {
+                dir * speed
+            } else {
+                -dir * speed
+            };
+            Body {
+                center,
+                half_extents: spec.half_extents,
+                velocity,
+                law: Law::Shuttle {
+                    from,
+                    dir,
+                    length,
+                    speed,
+                    s,
+                },
+            }
         }
         Motion::Bounce { velocity, region } => Body {
             center: spec.center,
             half_extents: spec.half_extents,
             velocity,
-            law: Law::Bounce { region_min: region.min, region_max: region.max },
+            law: Law::Bounce {
+                region_min: region.min,
+                region_max: region.max,
+            },
         },
     }
 }
@@ -183,7 +233,9 @@ motion = { kind = "shuttle", to = [1, 0, 0], speed = 0.25 }
         let mut o = Obstacles::new(&scene(SHUTTLE));
         let t0 = o.reset(Stamp::default(), 1);
         assert_eq!(t0.obstacles[0].center, [0.0, 0.0, 0.0]);
-        let xs: Vec<f64> = (1..=9).map(|k| o.step(Stamp::new(0, 0, k)).obstacles[0].center[0]).collect();
+        let xs: Vec<f64> = (1..=9)
+            .map(|k| o.step(Stamp::new(0, 0, k)).obstacles[0].center[0])
+            .collect();
         let expect = [0.25, 0.5, 0.75, 1.0, 0.75, 0.5, 0.25, 0.0, 0.25];
         for (x, e) in xs.iter().zip(expect) {
             assert!((x - e).abs() < 1e-12, "{xs:?}");

@@ -84,7 +84,11 @@ impl Reward {
     /// The outcome of the tick: collision, then leaving the box, then success, then the limit.
     pub fn outcome(&self, pose: &Pose, truth: &ObstacleTruth, dist: f64) -> Outcome {
         let p = v3(pose.position);
-        if truth.obstacles.iter().any(|o| sphere_hits_box(&p, self.radius, &v3(o.center), &v3(o.half_extents))) {
+        if truth
+            .obstacles
+            .iter()
+            .any(|o| sphere_hits_box(&p, self.radius, &v3(o.center), &v3(o.half_extents)))
+        {
             Outcome::Collision
         } else if !self.world.contains(&p) {
             Outcome::OutOfBounds
@@ -100,16 +104,32 @@ impl Reward {
     pub fn step(&mut self, pose: &Pose, truth: &ObstacleTruth, ratings: &CpmRatings) -> RewardMsg {
         let dist = (v3(pose.position) - self.target).norm();
         let p = &self.params;
-        let r1 = if dist < self.prev_dist { p.closer } else { p.not_closer };
+        let r1 = if dist < self.prev_dist {
+            p.closer
+        } else {
+            p.not_closer
+        };
         self.prev_dist = dist;
-        let r2 = if p.use_cpm { ratings.ratings.iter().map(|r| p.r2(&[r.rating])).sum() } else { 0.0 };
+        let r2 = if p.use_cpm {
+            ratings.ratings.iter().map(|r| p.r2(&[r.rating])).sum()
+        } else {
+            0.0
+        };
         let outcome = self.outcome(pose, truth, dist);
         let r3 = match outcome {
             Outcome::Success => p.success,
             Outcome::Collision | Outcome::OutOfBounds => p.failure,
             Outcome::Running | Outcome::TimeLimit => 0.0,
         };
-        RewardMsg { stamp: pose.stamp, r1, r2, r3, total: r1 + r2 + r3, outcome, dist_end: dist }
+        RewardMsg {
+            stamp: pose.stamp,
+            r1,
+            r2,
+            r3,
+            total: r1 + r2 + r3,
+            outcome,
+            dist_end: dist,
+        }
     }
 }
 
@@ -119,14 +139,27 @@ mod tests {
     use auv_schemas::{ObstacleState, Stamp, TrackRating};
 
     fn pose(tick: u32, p: [f64; 3]) -> Pose {
-        Pose { stamp: Stamp::new(0, 0, tick), lattice: [0; 3], position: p, last_action: Some(2) }
+        Pose {
+            stamp: Stamp::new(0, 0, tick),
+            lattice: [0; 3],
+            position: p,
+            last_action: Some(2),
+        }
     }
 
     fn ratings(rs: &[Rating]) -> CpmRatings {
         CpmRatings {
             stamp: Stamp::default(),
-            ratings: rs.iter().map(|r| TrackRating { track: 0, g: 0.0, rating: *r, velocity: [0.0; 3] }).collect(),
-            action_g: [0.0; 6],
+            ratings: rs
+                .iter()
+                .map(|r| TrackRating {
+                    track: 0,
+                    g: 0.0,
+                    rating: *r,
+                    velocity: [0.0; 3],
+                })
+                .collect(),
+            action_g: None,
         }
     }
 
@@ -134,9 +167,16 @@ mod tests {
     fn reward_parts_follow_eq_19_to_22() {
         let scene = Scene::load("multi-dynamic").unwrap();
         let mut r = Reward::new(&scene, RewardParams::default());
-        let empty = ObstacleTruth { stamp: Stamp::default(), obstacles: vec![] };
+        let empty = ObstacleTruth {
+            stamp: Stamp::default(),
+            obstacles: vec![],
+        };
         r.reset(&pose(0, [0.0, 0.0, 6.0]));
-        let m = r.step(&pose(1, [0.0, 0.2, 6.0]), &empty, &ratings(&[Rating::A, Rating::C, Rating::D]));
+        let m = r.step(
+            &pose(1, [0.0, 0.2, 6.0]),
+            &empty,
+            &ratings(&[Rating::A, Rating::C, Rating::D]),
+        );
         assert_eq!((m.r1, m.r3, m.outcome), (3.0, 0.0, Outcome::Running));
         assert!((m.r2 - (0.2 - 10.0 - 30.0)).abs() < 1e-12);
         let m = r.step(&pose(2, [0.2, 0.2, 6.0]), &empty, &ratings(&[]));
@@ -147,14 +187,34 @@ mod tests {
         assert_eq!((m.r3, m.outcome), (-30000.0, Outcome::OutOfBounds));
         let hit = ObstacleTruth {
             stamp: Stamp::default(),
-            obstacles: vec![ObstacleState { id: 0, center: [0.0, 5.0, 6.0], half_extents: [1.0; 3], velocity: [0.0; 3] }],
+            obstacles: vec![ObstacleState {
+                id: 0,
+                center: [0.0, 5.0, 6.0],
+                half_extents: [1.0; 3],
+                velocity: [0.0; 3],
+            }],
         };
         let m = r.step(&pose(5, [0.0, 3.6, 6.0]), &hit, &ratings(&[]));
         assert_eq!(m.outcome, Outcome::Collision);
-        let m = r.step(&pose(scene.step_limit, [0.0, 3.0, 6.0]), &empty, &ratings(&[]));
+        let m = r.step(
+            &pose(scene.step_limit, [0.0, 3.0, 6.0]),
+            &empty,
+            &ratings(&[]),
+        );
         assert_eq!((m.outcome, m.r3), (Outcome::TimeLimit, 0.0));
-        let mut no_cpm = Reward::new(&scene, RewardParams { use_cpm: false, ..RewardParams::default() });
+        let mut no_cpm = Reward::new(
+            &scene,
+            RewardParams {
+                use_cpm: false,
+                ..RewardParams::default()
+            },
+        );
         no_cpm.reset(&pose(0, [0.0, 0.0, 6.0]));
-        assert_eq!(no_cpm.step(&pose(1, [0.0, 0.2, 6.0]), &empty, &ratings(&[Rating::D])).r2, 0.0);
+        assert_eq!(
+            no_cpm
+                .step(&pose(1, [0.0, 0.2, 6.0]), &empty, &ratings(&[Rating::D]))
+                .r2,
+            0.0
+        );
     }
 }

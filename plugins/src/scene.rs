@@ -4,14 +4,17 @@
 //! `multi-dynamic`, `random`) together with small and hard extras; any other name is read as a
 //! path. See `scenes/README.md` for the format.
 
-use crate::geometry::{lattice_from_metres, v3, Aabb, V3, LATTICE_M};
+use crate::geometry::{lattice_from_metres, v3, Aabb, LATTICE_M, V3};
 use serde::Deserialize;
 use std::path::Path;
 
 /// Built-in scenes: (name, file contents).
 pub const BUILTIN: &[(&str, &str)] = &[
     ("basic", include_str!("../../scenes/basic.toml")),
-    ("multi-dynamic", include_str!("../../scenes/multi-dynamic.toml")),
+    (
+        "multi-dynamic",
+        include_str!("../../scenes/multi-dynamic.toml"),
+    ),
     ("random", include_str!("../../scenes/random.toml")),
     ("dense", include_str!("../../scenes/dense.toml")),
     ("corridor", include_str!("../../scenes/corridor.toml")),
@@ -20,11 +23,18 @@ pub const BUILTIN: &[(&str, &str)] = &[
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
     #[error("cannot read scene file {file}: {source}")]
-    Io { file: String, source: std::io::Error },
+    Io {
+        file: String,
+        source: std::io::Error,
+    },
     #[error("{file}: {message}")]
     Parse { file: String, message: String },
     #[error("{file}: field `{field}`: {problem}")]
-    Invalid { file: String, field: String, problem: String },
+    Invalid {
+        file: String,
+        field: String,
+        problem: String,
+    },
     #[error("unknown scene `{0}`: not a built-in scene ({1}) and no such file")]
     Unknown(String, String),
 }
@@ -81,7 +91,11 @@ enum MotionFile {
     Static,
     /// Round trip between `center` and `to`.
     Shuttle { to: [f64; 3], speed: f64 },
-    Bounce { velocity: [f64; 3], region_min: Option<[f64; 3]>, region_max: Option<[f64; 3]> },
+    Bounce {
+        velocity: [f64; 3],
+        region_min: Option<[f64; 3]>,
+        region_max: Option<[f64; 3]>,
+    },
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -105,9 +119,16 @@ fn default_clearance() -> f64 {
 pub enum Motion {
     Static,
     /// Uniform round trip between `from` and `to` at `speed` m/step.
-    Shuttle { from: V3, to: V3, speed: f64 },
+    Shuttle {
+        from: V3,
+        to: V3,
+        speed: f64,
+    },
     /// Constant velocity, reflected at the faces of `region` (the world box by default).
-    Bounce { velocity: V3, region: Aabb },
+    Bounce {
+        velocity: V3,
+        region: Aabb,
+    },
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -154,8 +175,10 @@ impl Scene {
             let names: Vec<&str> = BUILTIN.iter().map(|(n, _)| *n).collect();
             return Err(SceneError::Unknown(name_or_path.into(), names.join(", ")));
         }
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| SceneError::Io { file: name_or_path.into(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+            file: name_or_path.into(),
+            source,
+        })?;
         Scene::parse(&text, name_or_path)
     }
 
@@ -165,8 +188,10 @@ impl Scene {
 
     /// Parses and validates scene text; `file` names the source in errors.
     pub fn parse(text: &str, file: &str) -> Result<Scene, SceneError> {
-        let raw: SceneFile = toml::from_str(text)
-            .map_err(|e| SceneError::Parse { file: file.into(), message: e.to_string().trim_end().into() })?;
+        let raw: SceneFile = toml::from_str(text).map_err(|e| SceneError::Parse {
+            file: file.into(),
+            message: e.to_string().trim_end().into(),
+        })?;
         let invalid = |field: &str, problem: String| SceneError::Invalid {
             file: file.into(),
             field: field.into(),
@@ -180,12 +205,26 @@ impl Scene {
             }
         };
         let w = &raw.world;
-        for (f, xs) in [("world.min", &w.min), ("world.max", &w.max), ("world.start", &w.start), ("world.target", &w.target)] {
+        for (f, xs) in [
+            ("world.min", &w.min),
+            ("world.max", &w.max),
+            ("world.start", &w.start),
+            ("world.target", &w.target),
+        ] {
             finite(f, xs)?;
         }
-        let world = Aabb { min: v3(w.min), max: v3(w.max) };
+        let world = Aabb {
+            min: v3(w.min),
+            max: v3(w.max),
+        };
         if (0..3).any(|i| world.max[i] <= world.min[i]) {
-            return Err(invalid("world.max", format!("{:?} must exceed world.min {:?} on every axis", w.max, w.min)));
+            return Err(invalid(
+                "world.max",
+                format!(
+                    "{:?} must exceed world.min {:?} on every axis",
+                    w.max, w.min
+                ),
+            ));
         }
         let on_lattice = |field: &str, p: [f64; 3]| {
             let v = v3(p);
@@ -201,7 +240,10 @@ impl Scene {
             return Err(invalid("world.target", "equals world.start".into()));
         }
         if !(w.auv_radius.is_finite() && w.auv_radius > 0.0) {
-            return Err(invalid("world.auv_radius", format!("{} must be > 0", w.auv_radius)));
+            return Err(invalid(
+                "world.auv_radius",
+                format!("{} must be > 0", w.auv_radius),
+            ));
         }
         let size = world.size();
         let step_limit = match w.step_limit {
@@ -214,11 +256,15 @@ impl Scene {
                 (w.lambda * size.x * size.y * size.z).floor() as u32
             }
         };
-        let min_steps = (0..3).map(|i| (target[i] - start[i]).unsigned_abs()).sum::<u32>();
+        let min_steps = (0..3)
+            .map(|i| (target[i] - start[i]).unsigned_abs())
+            .sum::<u32>();
         if step_limit < min_steps {
             return Err(invalid(
                 "world.step_limit",
-                format!("{step_limit} steps cannot reach the target ({min_steps} lattice steps away)"),
+                format!(
+                    "{step_limit} steps cannot reach the target ({min_steps} lattice steps away)"
+                ),
             ));
         }
 
@@ -228,21 +274,38 @@ impl Scene {
             finite(&field("center"), &o.center)?;
             finite(&field("half_extents"), &o.half_extents)?;
             if o.half_extents.iter().any(|h| *h <= 0.0) {
-                return Err(invalid(&field("half_extents"), format!("{:?} must be > 0", o.half_extents)));
+                return Err(invalid(
+                    &field("half_extents"),
+                    format!("{:?} must be > 0", o.half_extents),
+                ));
             }
             let motion = match &o.motion {
                 MotionFile::Static => Motion::Static,
                 MotionFile::Shuttle { to, speed } => {
                     finite(&field("motion.to"), to)?;
                     if !(speed.is_finite() && *speed > 0.0) {
-                        return Err(invalid(&field("motion.speed"), format!("{speed} must be > 0 (m/step)")));
+                        return Err(invalid(
+                            &field("motion.speed"),
+                            format!("{speed} must be > 0 (m/step)"),
+                        ));
                     }
                     if v3(*to) == v3(o.center) {
-                        return Err(invalid(&field("motion.to"), "equals the centre: the path is empty".into()));
+                        return Err(invalid(
+                            &field("motion.to"),
+                            "equals the centre: the path is empty".into(),
+                        ));
                     }
-                    Motion::Shuttle { from: v3(o.center), to: v3(*to), speed: *speed }
+                    Motion::Shuttle {
+                        from: v3(o.center),
+                        to: v3(*to),
+                        speed: *speed,
+                    }
                 }
-                MotionFile::Bounce { velocity, region_min, region_max } => {
+                MotionFile::Bounce {
+                    velocity,
+                    region_min,
+                    region_max,
+                } => {
                     finite(&field("motion.velocity"), velocity)?;
                     let region = Aabb {
                         min: region_min.map(v3).unwrap_or(world.min),
@@ -250,12 +313,22 @@ impl Scene {
                     };
                     let he = v3(o.half_extents);
                     if (0..3).any(|k| region.max[k] - region.min[k] <= 2.0 * he[k]) {
-                        return Err(invalid(&field("motion"), "bounce region is smaller than the obstacle".into()));
+                        return Err(invalid(
+                            &field("motion"),
+                            "bounce region is smaller than the obstacle".into(),
+                        ));
                     }
-                    Motion::Bounce { velocity: v3(*velocity), region }
+                    Motion::Bounce {
+                        velocity: v3(*velocity),
+                        region,
+                    }
                 }
             };
-            obstacles.push(ObstacleSpec { center: v3(o.center), half_extents: v3(o.half_extents), motion });
+            obstacles.push(ObstacleSpec {
+                center: v3(o.center),
+                half_extents: v3(o.half_extents),
+                motion,
+            });
         }
 
         let random = match &raw.random {
@@ -267,21 +340,36 @@ impl Scene {
                 if r.half_extents.iter().any(|h| *h <= 0.0) {
                     return Err(invalid("random.half_extents", "must be > 0".into()));
                 }
-                let region = Aabb { min: v3(r.center_min), max: v3(r.center_max) };
+                let region = Aabb {
+                    min: v3(r.center_min),
+                    max: v3(r.center_max),
+                };
                 if (0..3).any(|i| region.max[i] < region.min[i]) {
-                    return Err(invalid("random.center_max", "must be >= random.center_min".into()));
+                    return Err(invalid(
+                        "random.center_max",
+                        "must be >= random.center_min".into(),
+                    ));
                 }
                 if !world.contains(&region.min) || !world.contains(&region.max) {
-                    return Err(invalid("random.center_min", "the centre region must lie inside the world box".into()));
+                    return Err(invalid(
+                        "random.center_min",
+                        "the centre region must lie inside the world box".into(),
+                    ));
                 }
                 if !(r.speed[0] >= 0.0 && r.speed[1] >= r.speed[0] && r.speed[1].is_finite()) {
-                    return Err(invalid("random.speed", format!("{:?} must be [lo, hi] with 0 <= lo <= hi", r.speed)));
+                    return Err(invalid(
+                        "random.speed",
+                        format!("{:?} must be [lo, hi] with 0 <= lo <= hi", r.speed),
+                    ));
                 }
                 if !(r.clearance.is_finite() && r.clearance >= 0.0) {
                     return Err(invalid("random.clearance", "must be >= 0".into()));
                 }
                 if r.count > 256 {
-                    return Err(invalid("random.count", format!("{} is more than 256", r.count)));
+                    return Err(invalid(
+                        "random.count",
+                        format!("{} is more than 256", r.count),
+                    ));
                 }
                 Some(RandomSpec {
                     count: r.count,
@@ -309,7 +397,9 @@ impl Scene {
 
     /// Minimum number of lattice moves from start to target (the path-efficiency denominator).
     pub fn min_steps(&self) -> u32 {
-        (0..3).map(|i| (self.target[i] - self.start[i]).unsigned_abs()).sum()
+        (0..3)
+            .map(|i| (self.target[i] - self.start[i]).unsigned_abs())
+            .sum()
     }
 
     pub fn start_m(&self) -> V3 {
@@ -370,9 +460,15 @@ motion = { kind = "shuttle", to = [2, 4, 3], speed = 0.05 }
     #[test]
     fn errors_name_the_file_the_field_and_the_problem() {
         let e = err(&OK.replace("target = [0, 8, 3]", "target = [0, 8.1, 3]"));
-        assert!(e.contains("bad.toml") && e.contains("world.target") && e.contains("lattice"), "{e}");
+        assert!(
+            e.contains("bad.toml") && e.contains("world.target") && e.contains("lattice"),
+            "{e}"
+        );
         let e = err(&OK.replace("speed = 0.05", "speed = -1"));
-        assert!(e.contains("obstacle[0].motion.speed") && e.contains("> 0"), "{e}");
+        assert!(
+            e.contains("obstacle[0].motion.speed") && e.contains("> 0"),
+            "{e}"
+        );
         let e = err(&OK.replace("half_extents", "half_extent"));
         assert!(e.contains("bad.toml") && e.contains("half_extent"), "{e}");
         let e = err(&OK.replace("start = [0, 0, 3]", "start = [0, 0, 30]"));
@@ -382,6 +478,9 @@ motion = { kind = "shuttle", to = [2, 4, 3], speed = 0.05 }
         let e = err("name = ");
         assert!(e.contains("bad.toml"), "{e}");
         let e = Scene::load("no-such-scene").unwrap_err().to_string();
-        assert!(e.contains("no-such-scene") && e.contains("multi-dynamic"), "{e}");
+        assert!(
+            e.contains("no-such-scene") && e.contains("multi-dynamic"),
+            "{e}"
+        );
     }
 }

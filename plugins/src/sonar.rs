@@ -27,14 +27,25 @@ pub struct SonarConfig {
 
 impl Default for SonarConfig {
     fn default() -> Self {
-        Self { range: 15.0, fov_half_angle_deg: None, noise_std: 0.0, detection_probability: 1.0, occlusion: false }
+        Self {
+            range: 15.0,
+            fov_half_angle_deg: None,
+            noise_std: 0.0,
+            detection_probability: 1.0,
+            occlusion: false,
+        }
     }
 }
 
 impl SonarConfig {
     /// The realistic sonar of the harder evaluation tier.
     pub fn realistic() -> Self {
-        Self { noise_std: 0.1, detection_probability: 0.95, occlusion: true, ..Self::default() }
+        Self {
+            noise_std: 0.1,
+            detection_probability: 0.95,
+            occlusion: true,
+            ..Self::default()
+        }
     }
 
     pub fn validate(&self) -> Result<(), String> {
@@ -45,7 +56,10 @@ impl SonarConfig {
             return Err(format!("sonar noise {} must be >= 0", self.noise_std));
         }
         if !(0.0..=1.0).contains(&self.detection_probability) {
-            return Err(format!("detection probability {} must be in [0, 1]", self.detection_probability));
+            return Err(format!(
+                "detection probability {} must be in [0, 1]",
+                self.detection_probability
+            ));
         }
         if let Some(a) = self.fov_half_angle_deg {
             if !(a > 0.0 && a <= 180.0) {
@@ -64,7 +78,10 @@ pub struct Sonar {
 
 impl Sonar {
     pub fn new(config: SonarConfig) -> Self {
-        Self { config, rng: seed::rng(0, Stream::Sonar) }
+        Self {
+            config,
+            rng: seed::rng(0, Stream::Sonar),
+        }
     }
 
     pub fn config(&self) -> &SonarConfig {
@@ -84,9 +101,22 @@ impl Sonar {
         for o in &truth.obstacles {
             let center = v3(o.center);
             let half = v3(o.half_extents);
-            // Draw every random number for every obstacle, so streams stay aligned.
-            let p_draw: f64 = self.rng.random();
-            let n = V3::new(noise.sample(&mut self.rng), noise.sample(&mut self.rng), noise.sample(&mut self.rng));
+            // Draw for every obstacle, in or out of view, so that one obstacle's visibility does
+            // not shift the others' draws. An exact sonar draws nothing.
+            let p_draw: f64 = if c.detection_probability < 1.0 {
+                self.rng.random()
+            } else {
+                0.0
+            };
+            let n = if c.noise_std > 0.0 {
+                V3::new(
+                    noise.sample(&mut self.rng),
+                    noise.sample(&mut self.rng),
+                    noise.sample(&mut self.rng),
+                )
+            } else {
+                V3::zeros()
+            };
             if point_box_distance(&origin, &center, &half) > c.range {
                 continue;
             }
@@ -99,7 +129,13 @@ impl Sonar {
             }
             if c.occlusion
                 && truth.obstacles.iter().any(|other| {
-                    other.id != o.id && segment_hits_box(&origin, &center, &v3(other.center), &v3(other.half_extents))
+                    other.id != o.id
+                        && segment_hits_box(
+                            &origin,
+                            &center,
+                            &v3(other.center),
+                            &v3(other.half_extents),
+                        )
                 })
             {
                 continue;
@@ -107,10 +143,18 @@ impl Sonar {
             if p_draw >= c.detection_probability {
                 continue;
             }
-            let measured = if c.noise_std > 0.0 { center + n } else { center };
-            detections.push(Detection { track: o.id, center: arr(&measured), half_extents: o.half_extents });
+            let measured = center + n;
+            detections.push(Detection {
+                track: o.id,
+                center: arr(&measured),
+                half_extents: o.half_extents,
+            });
         }
-        SonarFrame { stamp: pose.stamp, origin: pose.position, detections }
+        SonarFrame {
+            stamp: pose.stamp,
+            origin: pose.position,
+            detections,
+        }
     }
 }
 
@@ -120,18 +164,32 @@ mod tests {
     use auv_schemas::{ObstacleState, Stamp};
 
     fn pose() -> Pose {
-        Pose { stamp: Stamp::default(), lattice: [0, 0, 0], position: [0.0, 0.0, 0.0], last_action: None }
+        Pose {
+            stamp: Stamp::default(),
+            lattice: [0, 0, 0],
+            position: [0.0, 0.0, 0.0],
+            last_action: None,
+        }
     }
 
     fn cube(id: u32, c: [f64; 3]) -> ObstacleState {
-        ObstacleState { id, center: c, half_extents: [0.5; 3], velocity: [0.0; 3] }
+        ObstacleState {
+            id,
+            center: c,
+            half_extents: [0.5; 3],
+            velocity: [0.0; 3],
+        }
     }
 
     #[test]
     fn exact_by_default_and_limited_by_range_to_the_surface() {
         let truth = ObstacleTruth {
             stamp: Stamp::default(),
-            obstacles: vec![cube(0, [0.0, 15.4, 0.0]), cube(1, [0.0, 15.6, 0.0]), cube(2, [3.0, 0.0, 0.0])],
+            obstacles: vec![
+                cube(0, [0.0, 15.4, 0.0]),
+                cube(1, [0.0, 15.6, 0.0]),
+                cube(2, [3.0, 0.0, 0.0]),
+            ],
         };
         let f = Sonar::new(SonarConfig::default()).step(&pose(), &truth);
         let ids: Vec<u32> = f.detections.iter().map(|d| d.track).collect();
@@ -143,9 +201,17 @@ mod tests {
     fn field_of_view_and_occlusion_hide_obstacles() {
         let truth = ObstacleTruth {
             stamp: Stamp::default(),
-            obstacles: vec![cube(0, [0.0, 5.0, 0.0]), cube(1, [0.0, 10.0, 0.0]), cube(2, [0.0, -5.0, 0.0])],
+            obstacles: vec![
+                cube(0, [0.0, 5.0, 0.0]),
+                cube(1, [0.0, 10.0, 0.0]),
+                cube(2, [0.0, -5.0, 0.0]),
+            ],
         };
-        let cfg = SonarConfig { fov_half_angle_deg: Some(60.0), occlusion: true, ..SonarConfig::default() };
+        let cfg = SonarConfig {
+            fov_half_angle_deg: Some(60.0),
+            occlusion: true,
+            ..SonarConfig::default()
+        };
         let f = Sonar::new(cfg).step(&pose(), &truth);
         let ids: Vec<u32> = f.detections.iter().map(|d| d.track).collect();
         assert_eq!(ids, vec![0], "1 is occluded by 0, 2 is behind the AUV");
@@ -155,9 +221,15 @@ mod tests {
     fn noise_and_dropouts_are_seeded() {
         let truth = ObstacleTruth {
             stamp: Stamp::default(),
-            obstacles: (0..20).map(|i| cube(i, [i as f64 * 0.5 - 5.0, 4.0, 0.0])).collect(),
+            obstacles: (0..20)
+                .map(|i| cube(i, [i as f64 * 0.5 - 5.0, 4.0, 0.0]))
+                .collect(),
         };
-        let cfg = SonarConfig { noise_std: 0.1, detection_probability: 0.5, ..SonarConfig::default() };
+        let cfg = SonarConfig {
+            noise_std: 0.1,
+            detection_probability: 0.5,
+            ..SonarConfig::default()
+        };
         let mut a = Sonar::new(cfg);
         let mut b = Sonar::new(cfg);
         a.reset(5);

@@ -13,7 +13,10 @@ pub struct Vehicle {
 
 impl Vehicle {
     pub fn new(scene: &Scene) -> Self {
-        Self { start: scene.start, lattice: scene.start }
+        Self {
+            start: scene.start,
+            lattice: scene.start,
+        }
     }
 
     pub fn reset(&mut self, stamp: Stamp) -> Pose {
@@ -30,7 +33,12 @@ impl Vehicle {
     }
 
     fn pose(&self, stamp: Stamp, last_action: Option<u8>) -> Pose {
-        Pose { stamp, lattice: self.lattice, position: arr(&metres_from_lattice(self.lattice)), last_action }
+        Pose {
+            stamp,
+            lattice: self.lattice,
+            position: arr(&metres_from_lattice(self.lattice)),
+            last_action,
+        }
     }
 }
 

@@ -45,7 +45,9 @@ pub fn alive_all(sim: &str) -> String {
 /// True when `sim` can be embedded in a key expression without wildcards or separators.
 pub fn is_valid_sim_name(sim: &str) -> bool {
     !sim.is_empty()
-        && sim.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        && sim
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
 }
 
 #[cfg(test)]

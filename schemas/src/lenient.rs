@@ -44,7 +44,10 @@ impl<'de> Visitor<'de> for Vec3 {
     fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<[f64; 3], A::Error> {
         let mut out = [0.0; 3];
         for (i, slot) in out.iter_mut().enumerate() {
-            *slot = seq.next_element::<Elem>()?.ok_or_else(|| A::Error::invalid_length(i, &self))?.0;
+            *slot = seq
+                .next_element::<Elem>()?
+                .ok_or_else(|| A::Error::invalid_length(i, &self))?
+                .0;
         }
         if seq.next_element::<serde::de::IgnoredAny>()?.is_some() {
             return Err(A::Error::invalid_length(4, &self));

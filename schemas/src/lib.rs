@@ -46,7 +46,9 @@ pub const SCHEMA_VERSION: u16 = 1;
 pub const NUM_ACTIONS: usize = 6;
 
 /// Where a message belongs: which environment of a batch, which episode, which step.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize,
+)]
 pub struct Stamp {
     pub env: u32,
     pub episode: u64,
@@ -68,7 +70,10 @@ pub struct Batch<T> {
 
 impl<T> Batch<T> {
     pub fn new(items: Vec<T>) -> Self {
-        Self { v: SCHEMA_VERSION, items }
+        Self {
+            v: SCHEMA_VERSION,
+            items,
+        }
     }
 }
 
@@ -229,7 +234,8 @@ pub struct CpmRatings {
     /// The collision prediction set S (eq 16) for the action just taken.
     pub ratings: Vec<TrackRating>,
     /// Action-conditioned CPM: the worst G over all detections if action i were repeated.
-    pub action_g: [f64; NUM_ACTIONS],
+    /// `None` when the configuration does not ask for it (it costs six roll-outs per detection).
+    pub action_g: Option<[f64; NUM_ACTIONS]>,
 }
 
 /// How an episode stands after a tick.
@@ -256,7 +262,10 @@ impl Outcome {
 
     /// A terminal state in the Gymnasium sense: no bootstrapping past it.
     pub fn is_terminal(self) -> bool {
-        matches!(self, Outcome::Success | Outcome::Collision | Outcome::OutOfBounds)
+        matches!(
+            self,
+            Outcome::Success | Outcome::Collision | Outcome::OutOfBounds
+        )
     }
 
     /// Ended by the step limit: the learner bootstraps the value.
@@ -331,7 +340,10 @@ fn action_in_range(field: &'static str, a: u8) -> Result<(), DecodeError> {
     if (a as usize) < NUM_ACTIONS {
         Ok(())
     } else {
-        Err(DecodeError::OutOfRange { field, detail: format!("{a} is not an action 0..=5") })
+        Err(DecodeError::OutOfRange {
+            field,
+            detail: format!("{a} is not an action 0..=5"),
+        })
     }
 }
 
@@ -340,7 +352,10 @@ fn non_negative(field: &'static str, xs: &[f64]) -> Result<(), DecodeError> {
     if xs.iter().all(|x| *x >= 0.0) {
         Ok(())
     } else {
-        Err(DecodeError::OutOfRange { field, detail: "must be >= 0".into() })
+        Err(DecodeError::OutOfRange {
+            field,
+            detail: "must be >= 0".into(),
+        })
     }
 }
 
@@ -390,7 +405,9 @@ impl Validate for SonarFrame {
 
 impl Validate for CpmRatings {
     fn validate(&self) -> Result<(), DecodeError> {
-        finite("action_g", &self.action_g)?;
+        if let Some(g) = &self.action_g {
+            finite("action_g", g)?;
+        }
         for r in &self.ratings {
             finite("ratings.g", &[r.g])?;
             finite("ratings.velocity", &r.velocity)?;
@@ -484,7 +501,10 @@ pub fn decode<T: Message>(bytes: &[u8]) -> Result<Batch<T>, DecodeError> {
     }
     let probe: VersionProbe = cbor4ii::serde::from_slice(bytes).map_err(classify)?;
     if probe.v != SCHEMA_VERSION {
-        return Err(DecodeError::WrongVersion { found: probe.v, expected: SCHEMA_VERSION });
+        return Err(DecodeError::WrongVersion {
+            found: probe.v,
+            expected: SCHEMA_VERSION,
+        });
     }
     let batch: Batch<T> = cbor4ii::serde::from_slice(bytes).map_err(classify)?;
     for item in &batch.items {

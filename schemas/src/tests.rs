@@ -9,7 +9,11 @@ fn sonar() -> SonarFrame {
     SonarFrame {
         stamp: stamp(),
         origin: [0.0, 1.2, 6.0],
-        detections: vec![Detection { track: 4, center: [1.0, 8.5, 6.0], half_extents: [0.5; 3] }],
+        detections: vec![Detection {
+            track: 4,
+            center: [1.0, 8.5, 6.0],
+            half_extents: [0.5; 3],
+        }],
     }
 }
 
@@ -17,14 +21,34 @@ fn every_message_encoded() -> Vec<(&'static str, Vec<u8>)> {
     vec![
         (
             "control-batch",
-            encode(&Batch::new(vec![Control { stamp: stamp(), kind: ControlKind::Reset, seed: 99 }])),
+            encode(&Batch::new(vec![Control {
+                stamp: stamp(),
+                kind: ControlKind::Reset,
+                seed: 99,
+            }])),
         ),
-        ("action-batch", encode(&Batch::new(vec![ActionMsg { stamp: stamp(), action: 5 }]))),
+        (
+            "action-batch",
+            encode(&Batch::new(vec![ActionMsg {
+                stamp: stamp(),
+                action: 5,
+            }])),
+        ),
         (
             "pose-batch",
             encode(&Batch::new(vec![
-                Pose { stamp: stamp(), lattice: [0, 5, 30], position: [0.0, 1.0, 6.0], last_action: Some(2) },
-                Pose { stamp: stamp(), lattice: [-1, 0, 30], position: [-0.2, 0.0, 6.0], last_action: None },
+                Pose {
+                    stamp: stamp(),
+                    lattice: [0, 5, 30],
+                    position: [0.0, 1.0, 6.0],
+                    last_action: Some(2),
+                },
+                Pose {
+                    stamp: stamp(),
+                    lattice: [-1, 0, 30],
+                    position: [-0.2, 0.0, 6.0],
+                    last_action: None,
+                },
             ])),
         ),
         (
@@ -44,8 +68,13 @@ fn every_message_encoded() -> Vec<(&'static str, Vec<u8>)> {
             "cpm-batch",
             encode(&Batch::new(vec![CpmRatings {
                 stamp: stamp(),
-                ratings: vec![TrackRating { track: 4, g: 12.5, rating: Rating::C, velocity: [0.0, -0.1, 0.0] }],
-                action_g: [31.4, 31.4, 12.5, 31.4, 20.0, 25.0],
+                ratings: vec![TrackRating {
+                    track: 4,
+                    g: 12.5,
+                    rating: Rating::C,
+                    velocity: [0.0, -0.1, 0.0],
+                }],
+                action_g: Some([31.4, 31.4, 12.5, 31.4, 20.0, 25.0]),
             }])),
         ),
         (
@@ -86,9 +115,15 @@ fn every_message_matches_the_published_cddl() {
 
 #[test]
 fn cddl_rejects_a_message_of_the_wrong_shape() {
-    let bytes = encode(&Batch::new(vec![ActionMsg { stamp: stamp(), action: 1 }]));
+    let bytes = encode(&Batch::new(vec![ActionMsg {
+        stamp: stamp(),
+        action: 1,
+    }]));
     assert!(cddl::validate_cbor_from_slice(&cddl_for("sonar-batch"), &bytes, None).is_err());
-    let bad_action = encode(&Batch::new(vec![ActionMsg { stamp: stamp(), action: 9 }]));
+    let bad_action = encode(&Batch::new(vec![ActionMsg {
+        stamp: stamp(),
+        action: 9,
+    }]));
     assert!(cddl::validate_cbor_from_slice(&cddl_for("action-batch"), &bad_action, None).is_err());
 }
 
@@ -103,7 +138,13 @@ const ACTION_VECTOR: &[u8] = &[
 #[test]
 fn hand_written_vector_decodes_and_reencodes_byte_for_byte() {
     let batch: Batch<ActionMsg> = decode(ACTION_VECTOR).unwrap();
-    assert_eq!(batch.items, vec![ActionMsg { stamp: Stamp::new(0, 1, 2), action: 2 }]);
+    assert_eq!(
+        batch.items,
+        vec![ActionMsg {
+            stamp: Stamp::new(0, 1, 2),
+            action: 2
+        }]
+    );
     assert_eq!(encode(&batch), ACTION_VECTOR);
 }
 
@@ -119,7 +160,9 @@ fn foreign_float_widths_and_key_order_are_accepted() {
     b.push(0x07);
     b.push(0x66);
     b.extend(b"center");
-    b.extend([0x83, 0xf9, 0x3c, 0x00, 0xfa, 0x41, 0x08, 0x00, 0x00, 0xf9, 0x46, 0x00]); // 1.0, 8.5, 6.0
+    b.extend([
+        0x83, 0xf9, 0x3c, 0x00, 0xfa, 0x41, 0x08, 0x00, 0x00, 0xf9, 0x46, 0x00,
+    ]); // 1.0, 8.5, 6.0
     b.push(0x6c);
     b.extend(b"half_extents");
     b.extend([0x83, 0xf9, 0x38, 0x00, 0xf9, 0x38, 0x00, 0xf9, 0x38, 0x00]); // 0.5 x3
@@ -171,22 +214,43 @@ fn truncated_input_is_a_truncation_error() {
             other => panic!("cut at {cut}: expected Truncated, got {other:?}"),
         }
     }
-    assert!(matches!(decode::<SonarFrame>(&[]), Err(DecodeError::Truncated(_))));
+    assert!(matches!(
+        decode::<SonarFrame>(&[]),
+        Err(DecodeError::Truncated(_))
+    ));
 }
 
 #[test]
 fn garbage_and_wrong_types_are_malformed() {
-    assert!(matches!(decode::<SonarFrame>(b"hello world"), Err(DecodeError::Malformed(_))));
-    let action = encode(&Batch::new(vec![ActionMsg { stamp: stamp(), action: 1 }]));
-    assert!(matches!(decode::<SonarFrame>(&action), Err(DecodeError::Malformed(_))));
+    assert!(matches!(
+        decode::<SonarFrame>(b"hello world"),
+        Err(DecodeError::Malformed(_))
+    ));
+    let action = encode(&Batch::new(vec![ActionMsg {
+        stamp: stamp(),
+        action: 1,
+    }]));
+    assert!(matches!(
+        decode::<SonarFrame>(&action),
+        Err(DecodeError::Malformed(_))
+    ));
 }
 
 #[test]
 fn wrong_version_is_reported_with_both_versions() {
-    let mut b = Batch::new(vec![ActionMsg { stamp: stamp(), action: 1 }]);
+    let mut b = Batch::new(vec![ActionMsg {
+        stamp: stamp(),
+        action: 1,
+    }]);
     b.v = 2;
     let e = decode::<ActionMsg>(&encode(&b)).unwrap_err();
-    assert_eq!(e, DecodeError::WrongVersion { found: 2, expected: SCHEMA_VERSION });
+    assert_eq!(
+        e,
+        DecodeError::WrongVersion {
+            found: 2,
+            expected: SCHEMA_VERSION
+        }
+    );
     assert!(e.to_string().contains("version 2"));
 }
 
@@ -196,23 +260,40 @@ fn non_finite_and_out_of_range_fields_are_rejected() {
     f.detections[0].center[1] = f64::NAN;
     assert_eq!(
         decode::<SonarFrame>(&encode(&Batch::new(vec![f]))).unwrap_err(),
-        DecodeError::NonFinite { field: "detections.center" }
+        DecodeError::NonFinite {
+            field: "detections.center"
+        }
     );
     let mut f = sonar();
     f.detections[0].half_extents[0] = -1.0;
     assert!(matches!(
         decode::<SonarFrame>(&encode(&Batch::new(vec![f]))),
-        Err(DecodeError::OutOfRange { field: "detections.half_extents", .. })
+        Err(DecodeError::OutOfRange {
+            field: "detections.half_extents",
+            ..
+        })
     ));
-    let a = Batch::new(vec![ActionMsg { stamp: stamp(), action: 6 }]);
-    assert!(matches!(decode::<ActionMsg>(&encode(&a)), Err(DecodeError::OutOfRange { field: "action", .. })));
+    let a = Batch::new(vec![ActionMsg {
+        stamp: stamp(),
+        action: 6,
+    }]);
+    assert!(matches!(
+        decode::<ActionMsg>(&encode(&a)),
+        Err(DecodeError::OutOfRange {
+            field: "action",
+            ..
+        })
+    ));
     let o = Batch::new(vec![ObservationMsg {
         stamp: stamp(),
         mode: ObsMode::Paper,
         values: vec![f32::INFINITY],
         action_mask: 63,
     }]);
-    assert_eq!(decode::<ObservationMsg>(&encode(&o)).unwrap_err(), DecodeError::NonFinite { field: "values" });
+    assert_eq!(
+        decode::<ObservationMsg>(&encode(&o)).unwrap_err(),
+        DecodeError::NonFinite { field: "values" }
+    );
 }
 
 proptest! {

@@ -1,0 +1,113 @@
+//! `auv eval`: many seeded episodes, outcome counts, success with a 95 % interval, path efficiency.
+
+use super::common::{print_json, WorldArgs};
+use anyhow::{bail, Result};
+use auv_bridge::eval::{run_episodes, EvalSummary, ScriptedPolicy};
+use auv_bridge::InProcessEnv;
+use auv_plugins::policy::ScriptedKind;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    pub world: WorldArgs,
+    /// Scripted policy: greedy, cpm-greedy or random.
+    #[arg(long, default_value = "cpm-greedy")]
+    pub policy: ScriptedKind,
+    /// Number of episodes; episode i uses a seed derived from --seed and i.
+    #[arg(long, default_value_t = 1000)]
+    pub episodes: u64,
+    /// Base seed of the evaluation (keep it disjoint from training seeds).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub seed: u64,
+    /// Environments stepped together.
+    #[arg(long, default_value_t = 16)]
+    pub envs: usize,
+    /// Write one JSON line per episode to this file.
+    #[arg(long)]
+    pub episodes_out: Option<std::path::PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn progress(total: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(total);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}, eta {eta})",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
+    );
+    pb.set_prefix(what.to_string());
+    pb
+}
+
+pub fn run(a: EvalArgs) -> Result<()> {
+    if a.envs == 0 {
+        bail!("--envs must be at least 1");
+    }
+    let mut config = a.world.config()?;
+    config.cpm.action_conditioned |= a.policy == ScriptedKind::CpmGreedy;
+    let min_steps = config.scene.min_steps();
+    let mut env = InProcessEnv::new(config.clone(), a.envs.min(a.episodes.max(1) as usize));
+    let mut policy =
+        ScriptedPolicy::new(a.policy, &config, env_len(&env)).map_err(anyhow::Error::msg)?;
+    let pb = progress(a.episodes, a.policy.name());
+    let mut successes = 0u64;
+    let mut done = 0u64;
+    let results = run_episodes(&mut env, &mut policy, a.episodes, a.seed, |r| {
+        done += 1;
+        successes += (r.outcome == auv_schemas::Outcome::Success) as u64;
+        pb.inc(1);
+        pb.set_message(format!(
+            "success {:.1} %",
+            100.0 * successes as f64 / done as f64
+        ));
+    })?;
+    pb.finish_and_clear();
+    if let Some(path) = &a.episodes_out {
+        let mut out = String::new();
+        for r in &results {
+            out.push_str(&serde_json::to_string(r)?);
+            out.push('\n');
+        }
+        std::fs::write(path, out)
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
+    }
+    report(
+        &EvalSummary::from_results(&results, min_steps),
+        a.json,
+        &format!("{} on {}", a.policy.name(), config.scene.name),
+    )
+}
+
+fn env_len(env: &InProcessEnv) -> usize {
+    use auv_bridge::VecEnv;
+    env.num_envs()
+}
+
+/// Prints a summary as JSON or as a short table.
+pub fn report(s: &EvalSummary, json: bool, what: &str) -> Result<()> {
+    if json {
+        return print_json(s);
+    }
+    println!("{what}: {} episodes", s.episodes);
+    println!(
+        "  success {} ({:.2} %, 95 % CI {:.2}-{:.2} %)",
+        s.success,
+        100.0 * s.success_rate,
+        100.0 * s.ci95[0],
+        100.0 * s.ci95[1]
+    );
+    println!(
+        "  collision {}, out of bounds {}, time limit {}",
+        s.collision, s.out_of_bounds, s.time_limit
+    );
+    match (s.avg_steps_success, s.path_efficiency) {
+        (Some(a), Some(e)) => println!("  avg steps of successes {a:.1}, path efficiency {e:.3}"),
+        _ => println!("  no successful episode"),
+    }
+    Ok(())
+}

@@ -1,0 +1,8 @@
+//! One module per subcommand. Shared options live in [`common`].
+
+pub mod bench;
+pub mod common;
+pub mod cpm;
+pub mod eval;
+pub mod run;
+pub mod scene;
