@@ -21,6 +21,7 @@ pub mod cpm;
 pub mod geometry;
 pub mod observation;
 pub mod obstacles;
+pub mod oracle;
 pub mod policy;
 pub mod reward;
 pub mod scene;
