@@ -89,7 +89,18 @@ pub fn wilson95(k: u64, n: u64) -> [f64; 2] {
     let denom = 1.0 + z * z / n;
     let centre = (p + z * z / (2.0 * n)) / denom;
     let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
-    [(centre - half).max(0.0), (centre + half).min(1.0)]
+    // The bounds are exactly 0 and 1 at the extremes; the formula leaves rounding dust there.
+    let lo = if k == 0.0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let hi = if k == n {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
+    [lo, hi]
 }
 
 impl EvalSummary {
@@ -197,6 +208,7 @@ mod tests {
         );
         let [lo, hi] = wilson95(0, 10);
         assert!(lo == 0.0 && (hi - 0.2775).abs() < 1e-3);
+        assert_eq!(wilson95(0, 1000)[0], 0.0);
         assert_eq!(wilson95(10, 10)[1], 1.0);
     }
 }
