@@ -74,23 +74,17 @@ pub enum CosimError {
     },
 }
 
-/// Opens a peer-side transport of `kind` that reaches a master listening on `endpoint`.
+/// Opens a peer-side transport of `kind` (Zenoh: with `zenoh`'s endpoints).
 pub fn peer_transport(
     kind: BusKind,
     inproc: Option<&Arc<dyn Transport>>,
-    endpoint: Option<&str>,
+    zenoh: &ZenohOptions,
 ) -> Result<Arc<dyn Transport>, BusError> {
     Ok(match kind {
         BusKind::InProcess => inproc
             .cloned()
             .unwrap_or_else(|| Arc::new(InProcess::new())),
-        BusKind::Zenoh => {
-            let opts = ZenohOptions {
-                connect: endpoint.map(|e| vec![e.to_string()]).unwrap_or_default(),
-                ..ZenohOptions::default()
-            };
-            Arc::new(ZenohTransport::open(&opts)?)
-        }
+        BusKind::Zenoh => Arc::new(ZenohTransport::open(zenoh)?),
         BusKind::Iceoryx2 => Arc::new(Iceoryx2Transport::open()?),
     })
 }
@@ -98,19 +92,27 @@ pub fn peer_transport(
 impl Cosim {
     pub fn start(config: &SimConfig, mut o: CosimOptions) -> Result<Cosim, CosimError> {
         let mut endpoint = None;
+        let port = || {
+            free_port().map_err(|e| BusError::Open {
+                transport: "zenoh",
+                detail: e.to_string(),
+            })
+        };
+        let spawning = !matches!(o.hosting, Hosting::Join);
+        // Spawned Zenoh peers form an explicit full mesh on loopback: the master listens first,
+        // peer i listens on its own port and connects to the master and to peers 0..i.
+        let mut mesh: Vec<String> = Vec::new();
         let master_t: Arc<dyn Transport> = match o.kind {
             BusKind::InProcess => Arc::new(InProcess::new()),
             BusKind::Zenoh => {
                 if o.zenoh.listen.is_empty() && o.zenoh.config_file.is_none() {
-                    o.zenoh.listen = vec![format!(
-                        "tcp/127.0.0.1:{}",
-                        free_port().map_err(|e| BusError::Open {
-                            transport: "zenoh",
-                            detail: e.to_string()
-                        })?
-                    )];
+                    o.zenoh.listen = vec![format!("tcp/127.0.0.1:{}", port()?)];
+                }
+                if spawning {
+                    o.zenoh.no_gossip = true;
                 }
                 endpoint = o.zenoh.listen.first().cloned();
+                mesh.extend(endpoint.clone());
                 Arc::new(ZenohTransport::open(&o.zenoh)?)
             }
             BusKind::Iceoryx2 => Arc::new(Iceoryx2Transport::open()?),
@@ -128,7 +130,20 @@ impl Cosim {
         match &o.hosting {
             Hosting::Threads => {
                 for &k in &o.plugins {
-                    let t = peer_transport(o.kind, Some(&master_t), endpoint.as_deref())?;
+                    let z = if o.kind == BusKind::Zenoh {
+                        let own = format!("tcp/127.0.0.1:{}", port()?);
+                        let z = ZenohOptions {
+                            listen: vec![own.clone()],
+                            connect: mesh.clone(),
+                            no_gossip: true,
+                            config_file: None,
+                        };
+                        mesh.push(own);
+                        z
+                    } else {
+                        ZenohOptions::default()
+                    };
+                    let t = peer_transport(o.kind, Some(&master_t), &z)?;
                     threads.push(PeerThread::spawn(
                         k,
                         Bus::new(t, &o.sim)?,
@@ -146,8 +161,13 @@ impl Cosim {
                         .arg(o.kind.name())
                         .arg("--sim")
                         .arg(&o.sim);
-                    if let Some(e) = &endpoint {
-                        cmd.arg("--connect").arg(e);
+                    if o.kind == BusKind::Zenoh {
+                        let own = format!("tcp/127.0.0.1:{}", port()?);
+                        for e in &mesh {
+                            cmd.arg("--connect").arg(e);
+                        }
+                        cmd.arg("--listen").arg(&own).arg("--no-gossip");
+                        mesh.push(own);
                     }
                     if o.plugins.len() != PluginKind::ALL.len() {
                         for w in &peer_opts.wait_for {

@@ -12,6 +12,7 @@
 //! - [`episode`]: one recorded episode (paths and obstacle tracks) for `auv run` and plots.
 
 pub mod bus;
+pub mod cli;
 pub mod cosim;
 pub mod env;
 pub mod episode;

@@ -206,6 +206,8 @@ pub struct PeerOptions {
     /// Everyone this peer must see before it declares itself ready.
     pub wait_for: Vec<String>,
     pub ready_timeout: Duration,
+    /// Exit when the master's `@alive` token goes (peer processes: no orphans).
+    pub exit_without_master: bool,
 }
 
 impl Default for PeerOptions {
@@ -218,6 +220,7 @@ impl Default for PeerOptions {
         Self {
             wait_for,
             ready_timeout: Duration::from_secs(30),
+            exit_without_master: false,
         }
     }
 }
@@ -251,6 +254,10 @@ pub fn run_peer(
         .transpose()?;
     let mut out = Outputs::new(kind, bus)?;
 
+    let mut master_watch = opts
+        .exit_without_master
+        .then(|| bus.presence(false))
+        .transpose()?;
     let _alive: Token = bus.alive_token(kind.name())?;
     let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
@@ -267,8 +274,21 @@ pub fn run_peer(
     let mut current: Option<Batch<Control>> = None;
     let mut done: Vec<Stamp> = Vec::new();
     let mut idle = Backoff::default();
+    let mut next_master_check = std::time::Instant::now();
+    let mut seen_master = false;
     while !stop.load(Ordering::Relaxed) {
         let epoch = bus.epoch();
+        if let Some(w) = master_watch.as_mut() {
+            if std::time::Instant::now() >= next_master_check {
+                next_master_check = std::time::Instant::now() + Duration::from_millis(500);
+                let here = w.names()?.contains(MASTER);
+                seen_master |= here;
+                if seen_master && !here {
+                    tracing::info!(plugin = kind.name(), "master gone, exiting");
+                    break;
+                }
+            }
+        }
         control.poll()?;
         if let Some(a) = action.as_mut() {
             a.poll()?;

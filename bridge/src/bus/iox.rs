@@ -36,6 +36,9 @@ fn node(name: Option<&str>) -> Result<Node<S>, String> {
 
 impl Iceoryx2Transport {
     pub fn open() -> Result<Self, BusError> {
+        // iceoryx2 warns on stderr that it runs without a config file; its defaults are fine.
+        static QUIET: std::sync::Once = std::sync::Once::new();
+        QUIET.call_once(|| set_log_level(LogLevel::Error));
         let n = node(None).map_err(|detail| BusError::Open {
             transport: T,
             detail,

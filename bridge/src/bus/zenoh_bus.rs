@@ -31,6 +31,9 @@ pub struct ZenohOptions {
     pub listen: Vec<String>,
     /// Endpoints to connect to.
     pub connect: Vec<String>,
+    /// Turn gossip scouting off: only the explicit endpoints are used (a full mesh given
+    /// endpoint by endpoint, as [`crate::cosim`] does).
+    pub no_gossip: bool,
 }
 
 impl ZenohOptions {
@@ -77,6 +80,10 @@ impl ZenohOptions {
         if !listen.is_empty() {
             let v = serde_json::to_string(&listen).expect("strings serialise");
             c.insert_json5("listen/endpoints", &v)
+                .map_err(|e| err(e.to_string()))?;
+        }
+        if self.no_gossip {
+            c.insert_json5("scouting/gossip/enabled", "false")
                 .map_err(|e| err(e.to_string()))?;
         }
         if !self.connect.is_empty() {

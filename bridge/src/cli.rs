@@ -1,0 +1,386 @@
+//! Command-line pieces of the bus: `plugin <name>` (one plugin as its own peer process) and
+//! `run --bus ...` (one episode over a bus). The `auv` binary mounts them; `auv-peer` is the
+//! same without libtorch.
+
+use crate::bus::zenoh_bus::{ZenohOptions, ZenohTransport};
+use crate::bus::{iox::Iceoryx2Transport, Bus, BusKind, Transport};
+use crate::cosim::{Cosim, CosimOptions, Hosting};
+use crate::episode::{record_episode, EpisodeRecord};
+use crate::eval::ScriptedPolicy;
+use crate::master::record_episode_on;
+use crate::peer::{run_peer, PeerOptions, PluginKind};
+use crate::sim::SimConfig;
+use anyhow::{bail, Context, Result};
+use auv_plugins::cpm::DistanceMode;
+use auv_plugins::observation::ObsConfig;
+use auv_plugins::policy::ScriptedKind;
+use auv_plugins::scene::Scene;
+use auv_plugins::sonar::SonarConfig;
+use auv_schemas::ObsMode;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum ObsArg {
+    Paper,
+    Rich,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum DistanceArg {
+    Surface,
+    Centre,
+}
+
+/// The world of an episode: the same flags as `auv run`, so a master can hand them to the
+/// peers it spawns and every process builds the same [`SimConfig`].
+#[derive(Args, Clone, Debug)]
+pub struct PeerWorld {
+    /// Built-in scene name (basic, multi-dynamic, random, dense, corridor) or a scene file path.
+    #[arg(long, default_value = "multi-dynamic")]
+    pub scene: String,
+    /// Start shuttles at their first end point instead of a seeded phase.
+    #[arg(long)]
+    pub fixed_phase: bool,
+    #[arg(long, value_enum, default_value = "paper")]
+    pub obs: ObsArg,
+    /// Mask moves that leave the box or that the action-conditioned CPM rates D.
+    #[arg(long)]
+    pub shield: bool,
+    #[arg(long, value_enum, default_value = "surface")]
+    pub distance: DistanceArg,
+    #[arg(long)]
+    pub realistic_sonar: bool,
+    #[arg(long)]
+    pub sonar_range: Option<f64>,
+    #[arg(long)]
+    pub sonar_noise: Option<f64>,
+    #[arg(long)]
+    pub sonar_pd: Option<f64>,
+    #[arg(long)]
+    pub no_cpm_reward: bool,
+    /// Compute the action-conditioned CPM (what `cpm-greedy` reads).
+    #[arg(long)]
+    pub action_conditioned: bool,
+}
+
+impl PeerWorld {
+    pub fn config(&self) -> Result<SimConfig> {
+        let mut scene = Scene::load(&self.scene)?;
+        scene.fixed_phase |= self.fixed_phase;
+        let mut c = SimConfig::new(scene);
+        let mode = match self.obs {
+            ObsArg::Paper => ObsMode::Paper,
+            ObsArg::Rich => ObsMode::Rich,
+        };
+        c.obs = ObsConfig {
+            mode,
+            shield: self.shield,
+            ..ObsConfig::default()
+        };
+        c.cpm.distance = match self.distance {
+            DistanceArg::Surface => DistanceMode::Surface,
+            DistanceArg::Centre => DistanceMode::Centre,
+        };
+        c.cpm.action_conditioned |= self.action_conditioned;
+        if self.realistic_sonar {
+            c.sonar = SonarConfig::realistic();
+        }
+        if let Some(r) = self.sonar_range {
+            c.sonar.range = r;
+        }
+        if let Some(n) = self.sonar_noise {
+            c.sonar.noise_std = n;
+        }
+        if let Some(p) = self.sonar_pd {
+            c.sonar.detection_probability = p;
+        }
+        c.reward.use_cpm = !self.no_cpm_reward;
+        if let Err(e) = c.validate() {
+            bail!("invalid configuration: {e}");
+        }
+        Ok(c)
+    }
+
+    /// The flags that reproduce this world in another process.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut a = vec!["--scene".to_string(), self.scene.clone()];
+        let flag = |a: &mut Vec<String>, on: bool, f: &str| {
+            if on {
+                a.push(f.into())
+            }
+        };
+        flag(&mut a, self.fixed_phase, "--fixed-phase");
+        a.extend([
+            "--obs".into(),
+            if self.obs == ObsArg::Rich {
+                "rich"
+            } else {
+                "paper"
+            }
+            .into(),
+        ]);
+        flag(&mut a, self.shield, "--shield");
+        a.extend([
+            "--distance".into(),
+            if self.distance == DistanceArg::Centre {
+                "centre"
+            } else {
+                "surface"
+            }
+            .into(),
+        ]);
+        flag(&mut a, self.realistic_sonar, "--realistic-sonar");
+        for (f, v) in [
+            ("--sonar-range", self.sonar_range),
+            ("--sonar-noise", self.sonar_noise),
+            ("--sonar-pd", self.sonar_pd),
+        ] {
+            if let Some(v) = v {
+                // `{:?}` prints the shortest string that parses back to the same f64.
+                a.extend([f.into(), format!("{v:?}")]);
+            }
+        }
+        flag(&mut a, self.no_cpm_reward, "--no-cpm-reward");
+        flag(&mut a, self.action_conditioned, "--action-conditioned");
+        a
+    }
+}
+
+/// Which bus, and how to reach it.
+#[derive(Args, Clone, Debug)]
+pub struct BusArgs {
+    /// Transport: in-process, zenoh or iceoryx2.
+    #[arg(long, default_value = "in-process")]
+    pub bus: BusKind,
+    /// Simulation name, the `<sim>` of every key (letters, digits, - and _).
+    #[arg(long, default_value = "auv")]
+    pub sim: String,
+    /// Zenoh: endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447.
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Zenoh: endpoint to listen on (repeatable). Default tcp/127.0.0.1:0 (peers) or a free
+    /// loopback port (master).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Zenoh: JSON5 config file (router/client mode, TLS...); see bridge/zenoh.json5.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// Zenoh: no gossip scouting, only the explicit endpoints.
+    #[arg(long)]
+    pub no_gossip: bool,
+}
+
+impl BusArgs {
+    pub fn zenoh(&self) -> ZenohOptions {
+        ZenohOptions {
+            config_file: self.zenoh_config.clone(),
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            no_gossip: self.no_gossip,
+        }
+    }
+
+    pub fn open(&self) -> Result<Arc<dyn Transport>> {
+        Ok(match self.bus {
+            BusKind::InProcess => bail!("the in-process bus cannot be shared with another process"),
+            BusKind::Zenoh => Arc::new(ZenohTransport::open(&self.zenoh())?),
+            BusKind::Iceoryx2 => Arc::new(Iceoryx2Transport::open()?),
+        })
+    }
+}
+
+/// `plugin <name>`: host one plugin as a peer until killed or until the master is gone.
+#[derive(Args, Clone, Debug)]
+pub struct PluginArgs {
+    /// vehicle, obstacles, sonar, cpm, reward or observation.
+    pub name: PluginKind,
+    #[command(flatten)]
+    pub bus: BusArgs,
+    #[command(flatten)]
+    pub world: PeerWorld,
+    /// Peers to see before declaring ready (default: all six plugins and the master).
+    #[arg(long)]
+    pub wait_for: Vec<String>,
+    /// Seconds to wait for the others at start-up.
+    #[arg(long, default_value_t = 30.0)]
+    pub ready_timeout: f64,
+    /// Keep running after the master's token goes (default: exit, so no orphans are left).
+    #[arg(long)]
+    pub stay: bool,
+}
+
+pub fn plugin(a: PluginArgs) -> Result<()> {
+    let config = a.world.config()?;
+    let bus = Bus::new(a.bus.open()?, &a.bus.sim)?;
+    let mut opts = PeerOptions {
+        ready_timeout: Duration::from_secs_f64(a.ready_timeout),
+        exit_without_master: !a.stay,
+        ..PeerOptions::default()
+    };
+    if !a.wait_for.is_empty() {
+        opts.wait_for = a.wait_for.clone();
+    }
+    let stop = AtomicBool::new(false);
+    let report = run_peer(a.name, &bus, &config, &opts, &stop)
+        .with_context(|| format!("plugin {}", a.name.name()))?;
+    eprintln!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}
+
+/// `run --bus ...`: one episode, printed exactly as the in-process `auv run`.
+#[derive(Args, Clone, Debug)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub world: PeerWorld,
+    #[command(flatten)]
+    pub bus: BusArgs,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value = "cpm-greedy")]
+    pub policy: ScriptedKind,
+    #[arg(long)]
+    pub tracks: bool,
+    #[arg(long)]
+    pub json: bool,
+    /// Join plugin peers started elsewhere instead of spawning them.
+    #[arg(long)]
+    pub join: bool,
+    /// Host the plugin peers as threads of this process instead of child processes.
+    #[arg(long)]
+    pub threads: bool,
+    /// Seconds a tick may take before it fails naming the missing peer.
+    #[arg(long, default_value_t = 5.0)]
+    pub tick_timeout: f64,
+}
+
+/// The JSON line of `auv run --json`.
+pub fn episode_json(rec: &EpisodeRecord, tracks: bool) -> Result<serde_json::Value> {
+    let mut v = serde_json::json!({"outcome": rec.outcome.as_str(), "steps": rec.steps, "return": rec.ret, "path": rec.path});
+    if tracks {
+        v["obstacles"] = serde_json::to_value(&rec.obstacles)?;
+    }
+    Ok(v)
+}
+
+/// Runs one episode over the bus given by `bus` and returns its record. Peers are spawned from
+/// `exe` (which must understand `plugin`) unless `join` or `threads`.
+pub fn record_over_bus(
+    config: &SimConfig,
+    world_args: Vec<String>,
+    bus: &BusArgs,
+    hosting: Hosting,
+    seed: u64,
+    policy: ScriptedKind,
+    tracks: bool,
+    tick_timeout: Duration,
+) -> Result<EpisodeRecord> {
+    let mut policy = ScriptedPolicy::new(policy, config, 1).map_err(anyhow::Error::msg)?;
+    if bus.bus == BusKind::InProcess && matches!(hosting, Hosting::Processes { .. }) {
+        return Ok(record_episode(config, seed, &mut policy, tracks)?);
+    }
+    let hosting = match hosting {
+        Hosting::Processes { exe, mut extra } => {
+            extra.extend(world_args);
+            Hosting::Processes { exe, extra }
+        }
+        h => h,
+    };
+    let mut o = CosimOptions::new(bus.bus, &bus.sim, 1);
+    o.hosting = hosting;
+    o.zenoh = bus.zenoh();
+    o.master.tick_timeout = tick_timeout;
+    let mut cosim = Cosim::start(config, o)?;
+    let rec = record_episode_on(&mut cosim.env, seed, &mut policy, tracks)?;
+    Ok(rec)
+}
+
+pub fn run(a: RunArgs) -> Result<()> {
+    let mut config = a.world.config()?;
+    config.cpm.action_conditioned |= a.policy == ScriptedKind::CpmGreedy;
+    let mut world_args = a.world.to_args();
+    if a.policy == ScriptedKind::CpmGreedy && !a.world.action_conditioned {
+        world_args.push("--action-conditioned".into());
+    }
+    let hosting = if a.join {
+        Hosting::Join
+    } else if a.threads {
+        Hosting::Threads
+    } else {
+        Hosting::Processes {
+            exe: std::env::current_exe()?,
+            extra: Vec::new(),
+        }
+    };
+    let rec = record_over_bus(
+        &config,
+        world_args,
+        &a.bus,
+        hosting,
+        a.seed,
+        a.policy,
+        a.tracks,
+        Duration::from_secs_f64(a.tick_timeout),
+    )?;
+    if a.json {
+        println!("{}", serde_json::to_string(&episode_json(&rec, a.tracks)?)?);
+    } else {
+        println!(
+            "{} on {} (seed {}) over {}: {} after {} steps, return {:.1}",
+            a.policy.name(),
+            config.scene.name,
+            a.seed,
+            a.bus.bus.name(),
+            rec.outcome.as_str(),
+            rec.steps,
+            rec.ret
+        );
+    }
+    Ok(())
+}
+
+/// The subcommands of `auv-peer`.
+#[derive(Subcommand)]
+pub enum PeerCommand {
+    /// Host one plugin as a peer process.
+    Plugin(PluginArgs),
+    /// Run one episode over a bus (spawning the plugin peers) and print it like `auv run`.
+    Run(RunArgs),
+}
+
+#[derive(Parser)]
+#[command(
+    name = "auv-peer",
+    version,
+    about = "Bus peers of the AUV co-simulation (the bus part of `auv`, without libtorch)"
+)]
+pub struct PeerCli {
+    #[command(subcommand)]
+    pub command: PeerCommand,
+}
+
+/// `main` of the `auv-peer` binary.
+pub fn peer_main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("AUV_LOG")
+                .unwrap_or_else(|_| "warn,zenoh=error".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = PeerCli::parse();
+    let r = match cli.command {
+        PeerCommand::Plugin(a) => plugin(a),
+        PeerCommand::Run(a) => run(a),
+    };
+    match r {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(1)
+        }
+    }
+}
