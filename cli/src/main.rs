@@ -29,6 +29,8 @@ enum Command {
     /// Measure speed; prints JSON.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
+    /// Host one plugin (vehicle, obstacles, sonar, cpm, reward, observation) as a bus peer.
+    Plugin(auv_bridge::cli::PluginArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -46,6 +48,7 @@ fn main() -> std::process::ExitCode {
         Command::Run(a) => cmd::run::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Bench(c) => cmd::bench::run(c),
+        Command::Plugin(a) => auv_bridge::cli::plugin(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

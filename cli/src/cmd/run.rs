@@ -23,13 +23,25 @@ pub struct RunArgs {
     pub tracks: bool,
     #[arg(long)]
     pub json: bool,
+    /// The bus carrying the plugins (default in-process); zenoh and iceoryx2 spawn `auv plugin` peers.
+    #[command(flatten)]
+    pub bus: auv_bridge::cli::BusArgs,
+    /// Join plugin peers started elsewhere instead of spawning them.
+    #[arg(long)]
+    pub join: bool,
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
     let mut config = a.world.config()?;
     config.cpm.action_conditioned |= a.policy == ScriptedKind::CpmGreedy;
     let mut policy = ScriptedPolicy::new(a.policy, &config, 1).map_err(anyhow::Error::msg)?;
-    let rec = record_episode(&config, a.seed, &mut policy, a.tracks)?;
+    let rec = if a.bus.bus == auv_bridge::bus::BusKind::InProcess {
+        record_episode(&config, a.seed, &mut policy, a.tracks)?
+    } else {
+        let hosting = if a.join { auv_bridge::cosim::Hosting::Join } else { auv_bridge::cosim::Hosting::Processes { exe: std::env::current_exe()?, extra: Vec::new() } };
+        let world = super::bus::world_args(&a.world, config.cpm.action_conditioned);
+        auv_bridge::cli::record_over_bus(&config, world, &a.bus, hosting, a.seed, a.policy, a.tracks, std::time::Duration::from_secs(5))?
+    };
     if a.json {
         let mut v = json!({"outcome": rec.outcome.as_str(), "steps": rec.steps, "return": rec.ret, "path": rec.path});
         if a.tracks {
