@@ -58,6 +58,49 @@ pub struct Cosim {
     pub children: Vec<(PluginKind, Child)>,
     /// Zenoh endpoint the peers connect to, if any.
     pub endpoint: Option<String>,
+    /// Spawns (and re-spawns) peer processes, with [`Hosting::Processes`].
+    pub spawner: Option<PeerSpawner>,
+}
+
+/// Starts `plugin` peer processes that join this co-simulation. Zenoh peers connect to the
+/// master and to every peer spawned before them, and listen on a port of their own.
+#[derive(Debug, Clone)]
+pub struct PeerSpawner {
+    pub exe: PathBuf,
+    pub kind: BusKind,
+    pub sim: String,
+    /// Endpoints a new Zenoh peer connects to.
+    pub mesh: Vec<String>,
+    pub wait_for: Vec<String>,
+    pub extra: Vec<String>,
+    /// The listen endpoint of each spawned peer (dropped from `mesh` when it is re-spawned).
+    pub own: Vec<(PluginKind, String)>,
+}
+
+impl PeerSpawner {
+    pub fn spawn(&mut self, k: PluginKind) -> Result<Child, CosimError> {
+        let mut cmd = Command::new(&self.exe);
+        cmd.arg("plugin").arg(k.name()).arg("--bus").arg(self.kind.name()).arg("--sim").arg(&self.sim);
+        if self.kind == BusKind::Zenoh {
+            let port = free_port().map_err(|e| BusError::Open { transport: "zenoh", detail: e.to_string() })?;
+            let own = format!("tcp/127.0.0.1:{port}");
+            if let Some(i) = self.own.iter().position(|(p, _)| *p == k) {
+                let (_, old) = self.own.remove(i);
+                self.mesh.retain(|e| *e != old);
+            }
+            self.own.push((k, own.clone()));
+            for e in &self.mesh {
+                cmd.arg("--connect").arg(e);
+            }
+            cmd.arg("--listen").arg(&own).arg("--no-gossip");
+            self.mesh.push(own);
+        }
+        for w in &self.wait_for {
+            cmd.arg("--wait-for").arg(w);
+        }
+        cmd.args(&self.extra).stdin(Stdio::null());
+        cmd.spawn().map_err(|source| CosimError::Spawn { peer: k.name(), exe: self.exe.display().to_string(), source })
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -126,6 +169,7 @@ impl Cosim {
             .chain([crate::peer::MASTER.to_string()])
             .collect();
         let mut threads = Vec::new();
+        let mut spawner: Option<PeerSpawner> = None;
         let mut children = Vec::new();
         match &o.hosting {
             Hosting::Threads => {
@@ -153,34 +197,19 @@ impl Cosim {
                 }
             }
             Hosting::Processes { exe, extra } => {
+                let sp = PeerSpawner {
+                    exe: exe.clone(),
+                    kind: o.kind,
+                    sim: o.sim.clone(),
+                    mesh: mesh.clone(),
+                    wait_for: if o.plugins.len() != PluginKind::ALL.len() { peer_opts.wait_for.clone() } else { Vec::new() },
+                    extra: extra.clone(),
+                    own: Vec::new(),
+                };
+                spawner = Some(sp);
                 for &k in &o.plugins {
-                    let mut cmd = Command::new(exe);
-                    cmd.arg("plugin")
-                        .arg(k.name())
-                        .arg("--bus")
-                        .arg(o.kind.name())
-                        .arg("--sim")
-                        .arg(&o.sim);
-                    if o.kind == BusKind::Zenoh {
-                        let own = format!("tcp/127.0.0.1:{}", port()?);
-                        for e in &mesh {
-                            cmd.arg("--connect").arg(e);
-                        }
-                        cmd.arg("--listen").arg(&own).arg("--no-gossip");
-                        mesh.push(own);
-                    }
-                    if o.plugins.len() != PluginKind::ALL.len() {
-                        for w in &peer_opts.wait_for {
-                            cmd.arg("--wait-for").arg(w);
-                        }
-                    }
-                    cmd.args(extra).stdin(Stdio::null());
-                    let child = cmd.spawn().map_err(|source| CosimError::Spawn {
-                        peer: k.name(),
-                        exe: exe.display().to_string(),
-                        source,
-                    })?;
-                    children.push((k, child));
+                    let sp = spawner.as_mut().expect("set above");
+                    children.push((k, sp.spawn(k)?));
                 }
             }
             Hosting::Join => {}
@@ -202,6 +231,7 @@ impl Cosim {
             threads,
             children,
             endpoint,
+            spawner,
         })
     }
 
