@@ -76,6 +76,17 @@ pub fn point_box_distance(p: &V3, box_center: &V3, half_extents: &V3) -> f64 {
     cuboid.distance_to_local_point(pvec(&(p - box_center)), true) as f64
 }
 
+/// Squared distance from a point to a solid axis-aligned box, in closed form (hot paths: sonar
+/// range gating, detection ordering). Tests check it against parry3d.
+pub fn point_box_distance_sq(p: &V3, box_center: &V3, half_extents: &V3) -> f64 {
+    let mut d2 = 0.0;
+    for i in 0..3 {
+        let e = ((p[i] - box_center[i]).abs() - half_extents[i]).max(0.0);
+        d2 += e * e;
+    }
+    d2
+}
+
 /// The collision test of SPEC §3: the AUV sphere intersects the box.
 pub fn sphere_hits_box(sphere: &V3, radius: f64, box_center: &V3, half_extents: &V3) -> bool {
     sphere_box_distance(sphere, radius, box_center, half_extents) < 0.0
@@ -119,6 +130,25 @@ mod tests {
         assert!(sphere_hits_box(&V3::new(1.4, 0.0, 0.0), 0.5, &c, &half));
         assert!(!sphere_hits_box(&V3::new(1.6, 0.0, 0.0), 0.5, &c, &half));
         assert!(sphere_hits_box(&V3::zeros(), 0.5, &c, &half));
+    }
+
+    #[test]
+    fn closed_form_point_box_distance_matches_parry3d() {
+        let half = V3::new(1.0, 0.5, 2.0);
+        let c = V3::new(0.3, -1.0, 2.0);
+        for i in 0..200 {
+            let f = i as f64;
+            let p = V3::new(
+                (f * 0.7).sin() * 5.0,
+                (f * 1.3).cos() * 5.0,
+                (f * 0.11).sin() * 6.0,
+            );
+            let exact = point_box_distance_sq(&p, &c, &half).sqrt();
+            assert!(
+                (exact - point_box_distance(&p, &c, &half)).abs() < 1e-5,
+                "{p:?}"
+            );
+        }
     }
 
     #[test]

@@ -20,7 +20,7 @@
 //!
 //! This layout is part of the checkpoint format: change it only with a new observation version.
 
-use crate::geometry::{point_box_distance, v3, V3};
+use crate::geometry::{point_box_distance_sq, v3, V3};
 use crate::scene::Scene;
 use auv_schemas::{
     Action, CpmRatings, ObsMode, ObservationMsg, Pose, Rating, SonarFrame, NUM_ACTIONS,
@@ -183,7 +183,7 @@ impl Observer {
             self.order.clear();
             for (i, d) in frame.detections.iter().enumerate() {
                 self.order.push((
-                    point_box_distance(&p, &v3(d.center), &v3(d.half_extents)),
+                    point_box_distance_sq(&p, &v3(d.center), &v3(d.half_extents)),
                     i,
                 ));
             }

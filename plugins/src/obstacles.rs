@@ -107,7 +107,11 @@ impl Obstacles {
                     speed,
                     s,
                 } => {
-                    *s = (*s + *speed) % (2.0 * *length);
+                    let period = 2.0 * *length;
+                    *s += *speed;
+                    if *s >= period {
+                        *s %= period;
+                    }
                     b.center = Law::shuttle_point(from, dir, *length, *s);
                 }
                 Law::Bounce {

@@ -2,7 +2,7 @@
 //! is reported with its true centre and size. Noise, detection probability, field of view and
 //! occlusion are opt-in and all draw from the episode's sonar stream.
 
-use crate::geometry::{arr, point_box_distance, segment_hits_box, v3, V3};
+use crate::geometry::{arr, point_box_distance_sq, segment_hits_box, v3, V3};
 use crate::seed::{self, Stream};
 use auv_schemas::{Detection, ObstacleTruth, Pose, SonarFrame};
 use rand::Rng;
@@ -97,6 +97,7 @@ impl Sonar {
         let c = &self.config;
         let noise = Normal::new(0.0, c.noise_std.max(0.0)).expect("std validated >= 0");
         let cos_fov = c.fov_half_angle_deg.map(|a| a.to_radians().cos());
+        let range2 = c.range * c.range;
         let mut detections = Vec::with_capacity(truth.obstacles.len());
         for o in &truth.obstacles {
             let center = v3(o.center);
@@ -117,7 +118,7 @@ impl Sonar {
             } else {
                 V3::zeros()
             };
-            if point_box_distance(&origin, &center, &half) > c.range {
+            if point_box_distance_sq(&origin, &center, &half) > range2 {
                 continue;
             }
             if let Some(cos_fov) = cos_fov {
