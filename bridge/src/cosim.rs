@@ -60,6 +60,8 @@ pub struct Cosim {
     pub endpoint: Option<String>,
     /// Spawns (and re-spawns) peer processes, with [`Hosting::Processes`].
     pub spawner: Option<PeerSpawner>,
+    /// Zenoh: every listen endpoint of the mesh (master first), for extra sessions to join.
+    pub mesh: Vec<String>,
 }
 
 /// Starts `plugin` peer processes that join this co-simulation. Zenoh peers connect to the
@@ -226,12 +228,14 @@ impl Cosim {
                 return Err(e.into());
             }
         };
+        let mesh = spawner.as_ref().map(|s| s.mesh.clone()).unwrap_or(mesh);
         Ok(Cosim {
             env,
             threads,
             children,
             endpoint,
             spawner,
+            mesh,
         })
     }
 

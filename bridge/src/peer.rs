@@ -313,6 +313,10 @@ pub fn run_peer(
                 control.sub.note_duplicate();
                 continue;
             }
+            if let Err(why) = check_control(&states, &c) {
+                control.sub.note_wrong_stamp(&why);
+                continue;
+            }
             if current.is_some() {
                 tracing::debug!(
                     plugin = kind.name(),
@@ -464,6 +468,26 @@ impl Outputs {
     }
 }
 
+/// A control batch fits the plugin's state: steps follow the last tick of the same episode,
+/// resets start a later episode at tick 0. Checked on arrival, so a stray control never
+/// displaces the master's.
+fn check_control(states: &HashMap<u32, (State, Stamp)>, c: &Batch<Control>) -> Result<(), String> {
+    for item in &c.items {
+        let s = item.stamp;
+        let last = states.get(&s.env).map(|(_, l)| *l);
+        match (item.kind, last) {
+            (ControlKind::Reset, _) if s.tick != 0 => return Err(format!("reset of env {} at tick {}", s.env, s.tick)),
+            (ControlKind::Reset, Some(l)) if s.episode <= l.episode => return Err(format!("reset of env {} to episode {} after {}", s.env, s.episode, l.episode)),
+            (ControlKind::Reset, _) => {}
+            (ControlKind::Step, Some(l)) if l.episode == s.episode && l.tick + 1 == s.tick => {}
+            (ControlKind::Step, Some(l)) => return Err(format!("env {} step to {:?} after {:?}", s.env, s, l)),
+            (ControlKind::Step, None) => return Err(format!("env {} stepped before its reset", s.env)),
+            (ControlKind::Close, _) => {}
+        }
+    }
+    Ok(())
+}
+
 /// Steps the plugin for every item of control batch `c`, mirroring [`crate::sim::Sim`].
 #[allow(clippy::too_many_arguments)]
 fn step_plugin(
@@ -478,25 +502,7 @@ fn step_plugin(
     rates: Option<&Batch<CpmRatings>>,
     out: &mut Outputs,
 ) -> Result<(), String> {
-    // Validate the whole batch first so that a bad one leaves no state half-stepped.
-    for item in &c.items {
-        let s = item.stamp;
-        match item.kind {
-            ControlKind::Reset => {
-                if s.tick != 0 {
-                    return Err(format!("reset of env {} at tick {}", s.env, s.tick));
-                }
-            }
-            ControlKind::Step => match states.get(&s.env) {
-                Some((_, last)) if last.episode == s.episode && last.tick + 1 == s.tick => {}
-                Some((_, last)) => {
-                    return Err(format!("env {} step to {:?} after {:?}", s.env, s, last))
-                }
-                None => return Err(format!("env {} stepped before its reset", s.env)),
-            },
-            ControlKind::Close => {}
-        }
-    }
+    check_control(states, c)?;
     let mut a_iter = acts.map(|b| b.items.iter());
     for (k, item) in c.items.iter().enumerate() {
         let s = item.stamp;
