@@ -48,6 +48,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if a.envs == 0 {
         bail!("--envs must be at least 1");
     }
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
     let mut config = a.world.config()?;
     config.cpm.action_conditioned |= a.policy == ScriptedKind::CpmGreedy;
     let min_steps = config.scene.min_steps();
