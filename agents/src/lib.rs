@@ -8,17 +8,22 @@
 //! - [`train`]: a training run's logs, checkpoints, resume and transfer; throughput bench.
 //! - [`checkpoint`]: the checkpoint format and the evaluation policy.
 //! - [`plot`]: figures from run logs and recorded episodes.
+//! - [`dqn`], [`trpo`]: the paper's feed-forward baselines; [`baseline`]: what they share
+//!   (run files, checkpoints, evaluation policy).
 //! - [`cli`]: clap argument structs and entry points for the `auv` binary.
 
+pub mod baseline;
 pub mod checkpoint;
 pub mod cli;
 pub mod config;
+pub mod dqn;
 pub mod error;
 pub mod model;
 pub mod normalize;
 pub mod plot;
 pub mod ppo;
 pub mod train;
+pub mod trpo;
 
 pub use checkpoint::{Checkpoint, CheckpointPolicy};
 pub use config::PpoConfig;

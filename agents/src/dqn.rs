@@ -1,0 +1,591 @@
+//! DQN, the paper's first baseline: a feed-forward Q-network on the paper observation with the
+//! full reward, a replay buffer, a target network, an ε-greedy schedule and the Huber loss;
+//! double DQN as an option. Read top to bottom:
+//!
+//! 1. [`td_targets`]: `r + γ (1 - terminated) Q_target(s', a*)`. Only termination cuts the
+//!    bootstrap: a time-limit truncation still bootstraps from the final observation `s'`.
+//!    `a*` is the argmax of the target net, or of the online net with double DQN; masked
+//!    actions of `s'` are never `a*`.
+//! 2. [`Replay`]: a ring buffer of transitions, sampled uniformly with a seeded RNG.
+//! 3. [`train`]: steps every env of a [`VecEnv`] once per iteration (ε-greedy over allowed
+//!    actions), stores the transitions, and makes one gradient step per `train_freq`
+//!    transitions once `learning_starts` transitions are stored.
+
+use crate::baseline::{self, masked, random_allowed, rows_tensor, Meta, UpdateLine};
+use crate::error::Result;
+use crate::ppo::argmax;
+use crate::train::{TrainOptions, TrainReport};
+use auv_bridge::env::VecEnv;
+use auv_bridge::SimConfig;
+use auv_plugins::observation::{ObsConfig, OBS_LAYOUT_VERSION};
+use auv_plugins::scene::Scene;
+use auv_plugins::seed::mix;
+use auv_schemas::{ObsMode, NUM_ACTIONS};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+use tch::nn::{self, Module, OptimizerConfig};
+use tch::{Device, Kind, Reduction, Tensor};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DqnConfig {
+    pub envs: usize,
+    pub lr: f64,
+    pub gamma: f64,
+    pub buffer_size: usize,
+    pub batch_size: usize,
+    /// Transitions stored before the first gradient step.
+    pub learning_starts: usize,
+    /// Transitions collected per gradient step.
+    pub train_freq: usize,
+    /// Gradient steps between target-network updates.
+    pub target_update: usize,
+    /// Polyak factor of the target update (1.0 = hard copy).
+    pub tau: f64,
+    pub eps_start: f64,
+    pub eps_end: f64,
+    /// Fraction of the run's steps over which ε decays linearly to `eps_end`.
+    pub eps_fraction: f64,
+    /// Threshold of the Huber loss (smooth L1).
+    pub huber_delta: f64,
+    pub max_grad_norm: f64,
+    pub double: bool,
+    /// Rewards are multiplied by this before learning: R3 = ±30000 would otherwise dwarf every
+    /// other term in the Q-values (logs keep the raw return).
+    pub reward_scale: f64,
+    pub fc_hidden: usize,
+    pub obs_mode: ObsMode,
+    pub use_cpm_reward: bool,
+    pub torch_threads: usize,
+    /// Transitions between lines of `updates.jsonl` (and the unit of `checkpoint_every`).
+    pub log_every: usize,
+    /// Log lines between periodic checkpoints (0: final only).
+    pub checkpoint_every: usize,
+}
+
+impl Default for DqnConfig {
+    fn default() -> Self {
+        Self {
+            envs: 8,
+            lr: 5e-4,
+            gamma: 0.99,
+            buffer_size: 100_000,
+            batch_size: 64,
+            learning_starts: 2_000,
+            train_freq: 4,
+            target_update: 250,
+            tau: 1.0,
+            eps_start: 1.0,
+            eps_end: 0.05,
+            eps_fraction: 0.3,
+            huber_delta: 1.0,
+            max_grad_norm: 10.0,
+            double: false,
+            reward_scale: 1e-3,
+            fc_hidden: 64,
+            obs_mode: ObsMode::Paper,
+            use_cpm_reward: true,
+            torch_threads: 1,
+            log_every: 2048,
+            checkpoint_every: 20,
+        }
+    }
+}
+
+impl DqnConfig {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(crate::config::ConfigError::Invalid(format!("dqn: {m}")).into());
+        if self.envs == 0 || self.batch_size == 0 || self.train_freq == 0 || self.log_every == 0 {
+            return bad("envs, batch_size, train_freq and log_every must be positive");
+        }
+        if self.buffer_size < self.batch_size || self.target_update == 0 || self.fc_hidden == 0 {
+            return bad("need buffer_size >= batch_size, target_update and fc_hidden > 0");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) || !(0.0..=1.0).contains(&self.gamma) {
+            return bad("lr must be positive and gamma in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.eps_start)
+            || !(0.0..=1.0).contains(&self.eps_end)
+            || !(0.0..=1.0).contains(&self.eps_fraction)
+            || !(self.tau > 0.0 && self.tau <= 1.0)
+        {
+            return bad("eps_start, eps_end, eps_fraction in [0, 1]; tau in (0, 1]");
+        }
+        if self.huber_delta <= 0.0 || self.max_grad_norm <= 0.0 || self.reward_scale <= 0.0 {
+            return bad("huber_delta, max_grad_norm and reward_scale must be positive");
+        }
+        Ok(())
+    }
+
+    pub fn obs_config(&self) -> ObsConfig {
+        ObsConfig {
+            mode: self.obs_mode,
+            ..ObsConfig::default()
+        }
+    }
+
+    pub fn sim_config(&self, scene: Scene) -> SimConfig {
+        let mut sim = SimConfig::new(scene);
+        sim.obs = self.obs_config();
+        sim.reward.use_cpm = self.use_cpm_reward;
+        sim
+    }
+
+    /// ε after `step` of `total` transitions: linear from `eps_start` to `eps_end`.
+    pub fn epsilon(&self, step: u64, total: u64) -> f64 {
+        let span = (self.eps_fraction * total as f64).max(1.0);
+        let f = (step as f64 / span).min(1.0);
+        self.eps_start + f * (self.eps_end - self.eps_start)
+    }
+}
+
+/// The Q-network: observation -> 3 tanh layers -> one value per action.
+pub fn q_net(p: &nn::Path, obs_len: usize, cfg: &DqnConfig) -> nn::Sequential {
+    baseline::mlp(
+        p / "q",
+        obs_len as i64,
+        cfg.fc_hidden as i64,
+        NUM_ACTIONS as i64,
+        1.0,
+    )
+}
+
+/// TD targets `[N]` from rewards `[N]`, terminated flags `[N]` (1.0 = no bootstrap), the target
+/// net's values of the next observations `[N, 6]`, optionally the online net's (double DQN:
+/// it picks the action, the target net rates it), and the next observations' action masks
+/// (bool `[N, 6]`). Truncated transitions are not flagged here: they bootstrap.
+pub fn td_targets(
+    reward: &Tensor,
+    terminated: &Tensor,
+    q_next_target: &Tensor,
+    q_next_online: Option<&Tensor>,
+    next_mask: &Tensor,
+    gamma: f64,
+) -> Tensor {
+    let not_allowed = next_mask.logical_not();
+    let chooser = q_next_online.unwrap_or(q_next_target);
+    let a_star = chooser
+        .masked_fill(&not_allowed, f64::NEG_INFINITY)
+        .argmax(-1, true);
+    let next_v = q_next_target.gather(-1, &a_star, false).squeeze_dim(-1);
+    reward + gamma * (terminated.ones_like() - terminated) * next_v
+}
+
+/// Uniform replay of transitions, stored flat.
+pub struct Replay {
+    pub cap: usize,
+    pub obs_len: usize,
+    len: usize,
+    next: usize,
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    action: Vec<i64>,
+    reward: Vec<f32>,
+    terminated: Vec<f32>,
+    next_mask: Vec<u8>,
+}
+
+/// A sampled minibatch as tensors.
+pub struct Sample {
+    pub obs: Tensor,
+    pub next_obs: Tensor,
+    pub action: Tensor,
+    pub reward: Tensor,
+    pub terminated: Tensor,
+    pub next_mask: Tensor,
+}
+
+impl Replay {
+    pub fn new(cap: usize, obs_len: usize) -> Self {
+        Self {
+            cap,
+            obs_len,
+            len: 0,
+            next: 0,
+            obs: vec![0.0; cap * obs_len],
+            next_obs: vec![0.0; cap * obs_len],
+            action: vec![0; cap],
+            reward: vec![0.0; cap],
+            terminated: vec![0.0; cap],
+            next_mask: vec![0; cap],
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn push(
+        &mut self,
+        obs: &[f32],
+        action: usize,
+        reward: f32,
+        next_obs: &[f32],
+        terminated: bool,
+        next_mask: u8,
+    ) {
+        let (i, l) = (self.next, self.obs_len);
+        self.obs[i * l..(i + 1) * l].copy_from_slice(obs);
+        self.next_obs[i * l..(i + 1) * l].copy_from_slice(next_obs);
+        self.action[i] = action as i64;
+        self.reward[i] = reward;
+        self.terminated[i] = terminated as u8 as f32;
+        self.next_mask[i] = next_mask;
+        self.next = (i + 1) % self.cap;
+        self.len = (self.len + 1).min(self.cap);
+    }
+
+    pub fn sample(&self, n: usize, rng: &mut impl Rng) -> Sample {
+        let l = self.obs_len;
+        let idx: Vec<usize> = (0..n).map(|_| rng.random_range(0..self.len)).collect();
+        let gather = |src: &[f32]| {
+            let mut v = Vec::with_capacity(n * l);
+            for &i in &idx {
+                v.extend_from_slice(&src[i * l..(i + 1) * l]);
+            }
+            rows_tensor(&v, l)
+        };
+        let masks: Vec<u8> = idx.iter().map(|&i| self.next_mask[i]).collect();
+        Sample {
+            obs: gather(&self.obs),
+            next_obs: gather(&self.next_obs),
+            action: Tensor::from_slice(&idx.iter().map(|&i| self.action[i]).collect::<Vec<_>>()),
+            reward: Tensor::from_slice(&idx.iter().map(|&i| self.reward[i]).collect::<Vec<_>>()),
+            terminated: Tensor::from_slice(
+                &idx.iter().map(|&i| self.terminated[i]).collect::<Vec<_>>(),
+            ),
+            next_mask: crate::model::mask_tensor(&masks),
+        }
+    }
+}
+
+/// Mean statistics over one log interval (the `update` of `updates.jsonl`).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct DqnStats {
+    /// Huber TD loss (under the name PPO uses for its value loss, so plots can share it).
+    pub value_loss: f64,
+    pub q_mean: f64,
+    pub epsilon: f64,
+    pub grad_steps: u64,
+    pub buffer: usize,
+}
+
+/// Online net, target net and optimiser.
+pub struct Dqn {
+    pub cfg: DqnConfig,
+    pub vs: nn::VarStore,
+    pub q: nn::Sequential,
+    pub target_vs: nn::VarStore,
+    pub target: nn::Sequential,
+    pub opt: nn::Optimizer,
+    pub grad_steps: u64,
+}
+
+impl Dqn {
+    pub fn new(cfg: &DqnConfig, obs_len: usize, seed: u64) -> Result<Self> {
+        tch::manual_seed(mix(seed ^ 0x6471_6e) as i64);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let q = q_net(&vs.root(), obs_len, cfg);
+        let mut target_vs = nn::VarStore::new(Device::Cpu);
+        let target = q_net(&target_vs.root(), obs_len, cfg);
+        target_vs.copy(&vs)?;
+        target_vs.freeze();
+        let opt = nn::Adam::default().build(&vs, cfg.lr)?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            vs,
+            q,
+            target_vs,
+            target,
+            opt,
+            grad_steps: 0,
+        })
+    }
+
+    /// One gradient step on a sampled minibatch; returns (loss, mean Q of the taken actions).
+    pub fn learn(&mut self, s: &Sample) -> (f64, f64) {
+        let y = tch::no_grad(|| {
+            let qt = self.target.forward(&s.next_obs);
+            let qo = self.cfg.double.then(|| self.q.forward(&s.next_obs));
+            td_targets(
+                &s.reward,
+                &s.terminated,
+                &qt,
+                qo.as_ref(),
+                &s.next_mask,
+                self.cfg.gamma,
+            )
+        });
+        let q = self
+            .q
+            .forward(&s.obs)
+            .gather(-1, &s.action.unsqueeze(-1), false)
+            .squeeze_dim(-1);
+        let loss = q.huber_loss(&y, Reduction::Mean, self.cfg.huber_delta);
+        self.opt.zero_grad();
+        loss.backward();
+        self.opt.clip_grad_norm(self.cfg.max_grad_norm);
+        self.opt.step();
+        self.grad_steps += 1;
+        if self.grad_steps % self.cfg.target_update as u64 == 0 {
+            self.sync_target();
+        }
+        let f = |t: &Tensor| f64::try_from(t.detach().mean(Kind::Float)).unwrap_or(f64::NAN);
+        (f(&loss), f(&q))
+    }
+
+    /// `target <- tau * online + (1 - tau) * target`.
+    pub fn sync_target(&mut self) {
+        let online = self.vs.variables();
+        tch::no_grad(|| {
+            for (name, t) in self.target_vs.variables() {
+                if let Some(o) = online.get(&name) {
+                    let mut t = t;
+                    let mixed = o * self.cfg.tau + &t * (1.0 - self.cfg.tau);
+                    t.copy_(&mixed);
+                }
+            }
+        });
+    }
+
+    /// ε-greedy actions over the allowed actions of every env's row.
+    pub fn act(&self, obs: &[f32], masks: &[u8], eps: f64, rng: &mut impl Rng) -> Vec<u8> {
+        let n = masks.len();
+        let q: Vec<f32> = tch::no_grad(|| {
+            let q = masked(&self.q.forward(&rows_tensor(obs, obs.len() / n)), masks);
+            Vec::<f32>::try_from(q.view([-1])).unwrap_or_default()
+        });
+        (0..n)
+            .map(|i| {
+                let greedy = q.len() == n * NUM_ACTIONS;
+                if !greedy || rng.random::<f64>() < eps {
+                    random_allowed(masks[i], rng) as u8
+                } else {
+                    argmax(&q[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]) as u8
+                }
+            })
+            .collect()
+    }
+}
+
+/// Trains DQN on `opts.scene` for `opts.total_steps` transitions; writes the same run directory
+/// as PPO (`config.json`, `episodes.jsonl`, `updates.jsonl`, `checkpoints/`, `final/`).
+pub fn train(cfg: &DqnConfig, opts: &TrainOptions) -> Result<TrainReport> {
+    cfg.validate()?;
+    tch::set_num_threads(cfg.torch_threads as i32);
+    let mut run = baseline::setup_run("dqn", cfg, |s| cfg.sim_config(s), cfg.envs, opts)?;
+    let (b, l) = (cfg.envs, run.obs_len);
+    let mut dqn = Dqn::new(cfg, l, opts.seed)?;
+    let mut replay = Replay::new(cfg.buffer_size, l);
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(opts.seed ^ 0x7265_706c_6179));
+    let start = Instant::now();
+    let (mut act_s, mut learn_s) = (0.0, 0.0);
+    let (mut global_step, mut updates, mut pending) = (0u64, 0u64, 0usize);
+    let (mut since_log, mut loss_sum, mut q_sum, mut n_learn) = (0usize, 0.0, 0.0, 0u64);
+    let mut interval = Instant::now();
+    let (mut int_act, mut int_learn) = (0.0, 0.0);
+    let meta = |dqn: &Dqn, global_step: u64, updates: u64, episodes_done: u64, secs: f64| Meta {
+        format: baseline::FORMAT.into(),
+        version: baseline::FORMAT_VERSION,
+        algo: "dqn".into(),
+        obs_layout_version: OBS_LAYOUT_VERSION,
+        obs_len: l,
+        scene: opts.scene.clone(),
+        seed: opts.seed,
+        config: serde_json::to_value(&dqn.cfg).unwrap_or_default(),
+        global_step,
+        updates,
+        episodes_done,
+        train_seconds: secs,
+    };
+    while global_step < opts.total_steps {
+        let t0 = Instant::now();
+        let eps = cfg.epsilon(global_step, opts.total_steps);
+        let obs = run.env.batch().obs.clone();
+        let actions = dqn.act(&obs, &run.env.batch().action_mask, eps, &mut rng);
+        let batch = run.env.step(&actions)?.clone();
+        global_step += b as u64;
+        for i in 0..b {
+            replay.push(
+                &obs[i * l..(i + 1) * l],
+                actions[i] as usize,
+                (batch.reward[i] * cfg.reward_scale) as f32,
+                batch.obs_row(i),
+                batch.terminated[i],
+                batch.action_mask[i],
+            );
+        }
+        let files = &mut run.files;
+        run.episodes
+            .finish_step(&mut run.env, &batch, global_step, &mut |e| files.episode(e))?;
+        let t1 = Instant::now();
+        pending += b;
+        if replay.len() >= cfg.learning_starts.max(cfg.batch_size) {
+            while pending >= cfg.train_freq {
+                pending -= cfg.train_freq;
+                let s = replay.sample(cfg.batch_size, &mut rng);
+                let (loss, q) = dqn.learn(&s);
+                loss_sum += loss;
+                q_sum += q;
+                n_learn += 1;
+            }
+        } else {
+            pending = 0;
+        }
+        let t2 = Instant::now();
+        let (a, u) = ((t1 - t0).as_secs_f64(), (t2 - t1).as_secs_f64());
+        act_s += a;
+        learn_s += u;
+        int_act += a;
+        int_learn += u;
+        since_log += b;
+        if since_log >= cfg.log_every || global_step >= opts.total_steps {
+            updates += 1;
+            let (sr, mr, ml) = run.files.recent();
+            let n = n_learn.max(1) as f64;
+            run.files.update(&UpdateLine {
+                update: updates,
+                global_step,
+                episodes: run.episodes.done,
+                lr: cfg.lr,
+                stats: DqnStats {
+                    value_loss: if n_learn > 0 { loss_sum / n } else { f64::NAN },
+                    q_mean: if n_learn > 0 { q_sum / n } else { f64::NAN },
+                    epsilon: eps,
+                    grad_steps: dqn.grad_steps,
+                    buffer: replay.len(),
+                },
+                env_steps_per_s: since_log as f64 / interval.elapsed().as_secs_f64().max(1e-9),
+                rollout_s: int_act,
+                update_s: int_learn,
+                recent_success_rate: sr,
+                recent_mean_return: mr,
+                recent_mean_length: ml,
+            })?;
+            (since_log, loss_sum, q_sum, n_learn) = (0, 0.0, 0.0, 0);
+            (int_act, int_learn) = (0.0, 0.0);
+            interval = Instant::now();
+            if cfg.checkpoint_every > 0 && updates % cfg.checkpoint_every as u64 == 0 {
+                let dir = opts
+                    .out
+                    .join("checkpoints")
+                    .join(format!("update-{updates:06}"));
+                let m = meta(
+                    &dqn,
+                    global_step,
+                    updates,
+                    run.episodes.done,
+                    start.elapsed().as_secs_f64(),
+                );
+                baseline::save(&dir, &[&dqn.vs], &m)?;
+            }
+        }
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let m = meta(&dqn, global_step, updates, run.episodes.done, wall);
+    baseline::save(&opts.out.join("final"), &[&dqn.vs], &m)?;
+    Ok(baseline::report(
+        opts,
+        "dqn",
+        &run.files,
+        global_step,
+        updates,
+        run.episodes.done,
+        wall,
+        act_s,
+        learn_s,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t2(v: &[f32], cols: i64) -> Tensor {
+        Tensor::from_slice(v).view([-1, cols])
+    }
+
+    fn vec(t: &Tensor) -> Vec<f32> {
+        Vec::<f32>::try_from(t.view([-1])).unwrap()
+    }
+
+    #[test]
+    fn td_target_bootstraps_truncation_but_not_termination() {
+        // Three transitions: ordinary, terminated, truncated (a truncation is not flagged as
+        // terminated, so it bootstraps from the final observation's value).
+        let r = Tensor::from_slice(&[1.0f32, 2.0, 3.0]);
+        let term = Tensor::from_slice(&[0.0f32, 1.0, 0.0]);
+        let qt = t2(
+            &[
+                0.0, 5.0, 1.0, 0.0, 0.0, 0.0, // max 5
+                9.0, 9.0, 9.0, 9.0, 9.0, 9.0, // ignored: terminated
+                1.0, 2.0, 7.0, 3.0, 0.0, 0.0, // max 7
+            ],
+            6,
+        );
+        let all = crate::model::mask_tensor(&[0b11_1111; 3]);
+        let y = vec(&td_targets(&r, &term, &qt, None, &all, 0.9));
+        let want = [1.0 + 0.9 * 5.0, 2.0, 3.0 + 0.9 * 7.0];
+        for (a, b) in y.iter().zip(want) {
+            assert!((a - b).abs() < 1e-5, "{y:?}");
+        }
+        // A masked action of s' is never the bootstrap action: mask action 1 of row 0 and
+        // action 2 of row 2.
+        let m = crate::model::mask_tensor(&[0b11_1101, 0b11_1111, 0b11_1011]);
+        let y = vec(&td_targets(&r, &term, &qt, None, &m, 0.9));
+        let want = [1.0 + 0.9 * 1.0, 2.0, 3.0 + 0.9 * 3.0];
+        for (a, b) in y.iter().zip(want) {
+            assert!((a - b).abs() < 1e-5, "{y:?}");
+        }
+    }
+
+    #[test]
+    fn double_dqn_lets_the_online_net_choose_and_the_target_net_rate() {
+        let r = Tensor::from_slice(&[0.0f32]);
+        let term = Tensor::from_slice(&[0.0f32]);
+        let qt = t2(&[10.0, 1.0, 0.0, 0.0, 0.0, 0.0], 6);
+        let qo = t2(&[0.0, 4.0, 0.0, 0.0, 0.0, 0.0], 6);
+        let all = crate::model::mask_tensor(&[0b11_1111]);
+        // Vanilla: max of target = 10. Double: online picks action 1, target rates it 1.
+        assert!((vec(&td_targets(&r, &term, &qt, None, &all, 0.5))[0] - 5.0).abs() < 1e-6);
+        assert!((vec(&td_targets(&r, &term, &qt, Some(&qo), &all, 0.5))[0] - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn epsilon_schedule_and_replay_ring() {
+        let cfg = DqnConfig {
+            eps_start: 1.0,
+            eps_end: 0.1,
+            eps_fraction: 0.5,
+            ..DqnConfig::default()
+        };
+        assert!((cfg.epsilon(0, 1000) - 1.0).abs() < 1e-12);
+        assert!((cfg.epsilon(250, 1000) - 0.55).abs() < 1e-12);
+        assert!((cfg.epsilon(900, 1000) - 0.1).abs() < 1e-12);
+        let mut rb = Replay::new(3, 2);
+        for k in 0..5 {
+            let x = k as f32;
+            rb.push(&[x, x], k % 6, x, &[x + 1.0, x + 1.0], k == 4, 0b11_1111);
+        }
+        assert_eq!(rb.len(), 3);
+        // Only transitions 2, 3, 4 remain: rewards are in {2, 3, 4}, next obs = obs + 1.
+        let s = rb.sample(50, &mut ChaCha8Rng::seed_from_u64(1));
+        let rewards = vec(&s.reward);
+        let obs = vec(&s.obs);
+        let next = vec(&s.next_obs);
+        let term = vec(&s.terminated);
+        for k in 0..50 {
+            assert!([2.0, 3.0, 4.0].contains(&rewards[k]));
+            assert_eq!(obs[2 * k], rewards[k]);
+            assert_eq!(next[2 * k], rewards[k] + 1.0);
+            assert_eq!(term[k], (rewards[k] == 4.0) as u8 as f32);
+        }
+    }
+}
