@@ -1,0 +1,76 @@
+//! Property-based fuzzing of every decoder: arbitrary bytes, and valid encodings truncated or
+//! with flipped bytes. `decode` must never panic, and whatever it accepts must validate.
+//! The case count is printed (run with `--nocapture`); `AUV_FUZZ_CASES` overrides it.
+
+use auv_schemas::*;
+use proptest::prelude::*;
+use proptest::test_runner::{Config, TestRunner};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+fn cases() -> u32 {
+    std::env::var("AUV_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(20_000)
+}
+
+fn samples() -> Vec<Vec<u8>> {
+    let s = Stamp::new(1, 2, 3);
+    vec![
+        encode(&Batch::new(vec![Control { stamp: s, kind: ControlKind::Step, seed: 9 }])),
+        encode(&Batch::new(vec![ActionMsg { stamp: s, action: 4 }])),
+        encode(&Batch::new(vec![Pose { stamp: s, lattice: [1, 2, 3], position: [0.2, 0.4, 0.6], last_action: Some(2) }])),
+        encode(&Batch::new(vec![ObstacleTruth { stamp: s, obstacles: vec![ObstacleState { id: 1, center: [1.0, 2.0, 3.0], half_extents: [0.5; 3], velocity: [0.1, 0.0, 0.0] }] }])),
+        encode(&Batch::new(vec![SonarFrame { stamp: s, origin: [0.0, 1.0, 6.0], detections: vec![Detection { track: 3, center: [1.0, 5.0, 6.0], half_extents: [0.5; 3] }] }])),
+        encode(&Batch::new(vec![CpmRatings { stamp: s, ratings: vec![TrackRating { track: 3, g: 20.0, rating: Rating::B, velocity: [0.0; 3] }], action_g: Some([31.4; 6]) }])),
+        encode(&Batch::new(vec![RewardMsg { stamp: s, r1: 3.0, r2: 0.2, r3: 0.0, total: 3.2, outcome: Outcome::Running, dist_end: 40.0 }])),
+        encode(&Batch::new(vec![ObservationMsg { stamp: s, mode: ObsMode::Paper, values: vec![0.1; 6], action_mask: 0x3f }])),
+    ]
+}
+
+/// Decodes `b` as every message type; an accepted batch must pass validation.
+fn all_decoders(b: &[u8]) -> u32 {
+    fn one<T: Message>(b: &[u8]) -> u32 {
+        match decode::<T>(b) {
+            Ok(batch) => {
+                assert!(batch.items.iter().all(|m| m.validate().is_ok()));
+                1
+            }
+            Err(_) => 0,
+        }
+    }
+    one::<Control>(b) + one::<ActionMsg>(b) + one::<Pose>(b) + one::<ObstacleTruth>(b) + one::<SonarFrame>(b) + one::<CpmRatings>(b) + one::<RewardMsg>(b) + one::<ObservationMsg>(b)
+}
+
+#[test]
+fn decoders_never_panic() {
+    let n = cases();
+    let ran = AtomicU64::new(0);
+    let accepted = AtomicU64::new(0);
+    let samples = samples();
+    let mut runner = TestRunner::new(Config { cases: n, failure_persistence: None, ..Config::default() });
+    runner
+        .run(&proptest::collection::vec(any::<u8>(), 0..256), |bytes| {
+            ran.fetch_add(1, Ordering::Relaxed);
+            accepted.fetch_add(all_decoders(&bytes) as u64, Ordering::Relaxed);
+            Ok(())
+        })
+        .unwrap();
+    let mutations = (0..samples.len(), any::<usize>(), proptest::collection::vec((any::<usize>(), any::<u8>()), 0..6), any::<bool>());
+    let mut runner = TestRunner::new(Config { cases: n, failure_persistence: None, ..Config::default() });
+    runner
+        .run(&mutations, |(which, cut, flips, truncate)| {
+            ran.fetch_add(1, Ordering::Relaxed);
+            let mut b = samples[which].clone();
+            for (at, v) in flips {
+                let i = at % b.len();
+                b[i] ^= v;
+            }
+            if truncate {
+                b.truncate(cut % (b.len() + 1));
+            }
+            accepted.fetch_add(all_decoders(&b) as u64, Ordering::Relaxed);
+            Ok(())
+        })
+        .unwrap();
+    let ran = ran.load(Ordering::Relaxed);
+    eprintln!("fuzzed {ran} inputs x 8 decoders = {} decode calls, none panicked; {} accepted and valid", ran * 8, accepted.load(Ordering::Relaxed));
+    assert_eq!(ran, 2 * n as u64);
+}
