@@ -196,8 +196,9 @@ impl BusArgs {
 /// `plugin <name>`: host one plugin as a peer until killed or until the master is gone.
 #[derive(Args, Clone, Debug)]
 pub struct PluginArgs {
-    /// vehicle, obstacles, sonar, cpm, reward or observation.
-    pub name: PluginKind,
+    /// vehicle, obstacles, sonar, cpm, reward or observation (or `echo`, the raw round-trip
+    /// peer of `bench bus`).
+    pub name: PeerRole,
     #[command(flatten)]
     pub bus: BusArgs,
     #[command(flatten)]
@@ -213,9 +214,31 @@ pub struct PluginArgs {
     pub stay: bool,
 }
 
+/// What a `plugin` process hosts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PeerRole {
+    Plugin(PluginKind),
+    Echo,
+}
+
+impl std::str::FromStr for PeerRole {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "echo" {
+            Ok(PeerRole::Echo)
+        } else {
+            s.parse().map(PeerRole::Plugin)
+        }
+    }
+}
+
 pub fn plugin(a: PluginArgs) -> Result<()> {
     let config = a.world.config()?;
     let bus = Bus::new(a.bus.open()?, &a.bus.sim)?;
+    let kind = match a.name {
+        PeerRole::Echo => return crate::bench::echo(&bus, &AtomicBool::new(false)),
+        PeerRole::Plugin(k) => k,
+    };
     let mut opts = PeerOptions {
         ready_timeout: Duration::from_secs_f64(a.ready_timeout),
         exit_without_master: !a.stay,
@@ -225,8 +248,8 @@ pub fn plugin(a: PluginArgs) -> Result<()> {
         opts.wait_for = a.wait_for.clone();
     }
     let stop = AtomicBool::new(false);
-    let report = run_peer(a.name, &bus, &config, &opts, &stop)
-        .with_context(|| format!("plugin {}", a.name.name()))?;
+    let report = run_peer(kind, &bus, &config, &opts, &stop)
+        .with_context(|| format!("plugin {}", kind.name()))?;
     eprintln!("{}", serde_json::to_string(&report)?);
     Ok(())
 }
@@ -349,6 +372,15 @@ pub enum PeerCommand {
     Plugin(PluginArgs),
     /// Run one episode over a bus (spawning the plugin peers) and print it like `auv run`.
     Run(RunArgs),
+    /// Tick latency and throughput over each bus, beside its raw round trip.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// Lockstep ticks over in-process, iceoryx2 and Zenoh with peer processes; JSON out.
+    Bus(crate::bench::BenchBusArgs),
 }
 
 #[derive(Parser)]
@@ -375,6 +407,7 @@ pub fn peer_main() -> std::process::ExitCode {
     let r = match cli.command {
         PeerCommand::Plugin(a) => plugin(a),
         PeerCommand::Run(a) => run(a),
+        PeerCommand::Bench(BenchCommand::Bus(a)) => crate::bench::run(a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

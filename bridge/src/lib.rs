@@ -11,6 +11,7 @@
 //! - [`eval`]: running episodes with a [`eval::Policy`], outcome counts, Wilson intervals.
 //! - [`episode`]: one recorded episode (paths and obstacle tracks) for `auv run` and plots.
 
+pub mod bench;
 pub mod bus;
 pub mod cli;
 pub mod cosim;

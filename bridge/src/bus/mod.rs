@@ -401,6 +401,11 @@ impl Bus {
         self.signal.epoch()
     }
 
+    /// The wake-up signal of this handle, for raw subscribers.
+    pub fn signal(&self) -> Arc<Signal> {
+        self.signal.clone()
+    }
+
     /// Waits until every name in `names` has a token (alive or ready), or fails after `timeout`.
     pub fn wait_for(&self, names: &[&str], ready: bool, timeout: Duration) -> Result<(), BusError> {
         let mut watch = self.presence(ready)?;

@@ -13,6 +13,9 @@ use std::time::{Duration, Instant};
 pub enum BenchCommand {
     /// Env-steps per second of the in-process environment (one thread), random actions.
     Env(EnvBenchArgs),
+    /// Lockstep tick latency and throughput over in-process, iceoryx2 and Zenoh with plugin
+    /// peer processes, beside each transport's raw round trip.
+    Bus(auv_bridge::bench::BenchBusArgs),
 }
 
 #[derive(Args)]
@@ -32,6 +35,7 @@ pub struct EnvBenchArgs {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(a) => env(a),
+        BenchCommand::Bus(a) => auv_bridge::bench::run(a),
     }
 }
 

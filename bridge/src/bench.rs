@@ -1,0 +1,237 @@
+//! `bench bus`: lockstep tick latency and throughput over each transport, beside the raw round
+//! trip of the same transport measured in the same run, so the overhead is a ratio.
+
+use crate::bus::{Backoff, Bus, BusKind, RawPublisher, RawSubscriber};
+use crate::cli::PeerWorld;
+use crate::cosim::{Cosim, CosimOptions, Hosting};
+use crate::env::VecEnv;
+use crate::sim::SimConfig;
+use anyhow::{Context, Result};
+use auv_plugins::seed::episode_seed;
+use clap::Args;
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+#[derive(Args, Clone, Debug)]
+pub struct BenchBusArgs {
+    #[command(flatten)]
+    pub world: PeerWorld,
+    /// Transports to measure.
+    #[arg(long, value_delimiter = ',', default_value = "in-process,iceoryx2,zenoh")]
+    pub buses: Vec<BusKind>,
+    /// Batch sizes (environments per tick).
+    #[arg(long, value_delimiter = ',', default_value = "1,64")]
+    pub batches: Vec<usize>,
+    /// Measured ticks per (transport, batch), after 50 warm-up ticks.
+    #[arg(long, default_value_t = 1000)]
+    pub ticks: usize,
+    /// Raw round trips per transport.
+    #[arg(long, default_value_t = 5000)]
+    pub round_trips: usize,
+    /// Executable hosting the peers (`plugin` subcommand); default: this one.
+    #[arg(long)]
+    pub peer_exe: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn pct(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[i]
+}
+
+fn summary_us(mut xs: Vec<f64>) -> serde_json::Value {
+    xs.sort_by(|a, b| a.total_cmp(b));
+    json!({"p50_us": pct(&xs, 0.5), "p99_us": pct(&xs, 0.99), "n": xs.len()})
+}
+
+/// Echoes every payload of `auv/<sim>/bench/ping` onto `auv/<sim>/bench/pong`.
+pub fn echo(bus: &Bus, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
+    let t = bus.transport();
+    let mut sub = t.subscriber(&bus.key("bench/ping"), crate::bus::Qos::Lockstep, bus.signal())?;
+    let mut publ = t.publisher(&bus.key("bench/pong"), crate::bus::Qos::Lockstep)?;
+    let _token = bus.alive_token("echo")?;
+    let mut idle = Backoff::default();
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        let epoch = bus.epoch();
+        match sub.try_recv()? {
+            Some(crate::bus::Payload::Bytes(b)) => {
+                idle.reset();
+                publ.put_bytes(&b)?
+            }
+            Some(crate::bus::Payload::Value(v)) => publ.put_value(v)?,
+            None => bus.wait(epoch, Duration::from_millis(50), &mut idle),
+        }
+    }
+    Ok(())
+}
+
+/// Raw ping-pong of 64 B over `t` against an echo peer; round trips in microseconds.
+fn round_trips(master: &Bus, n: usize) -> Result<Vec<f64>> {
+    let t = master.transport();
+    let mut sub: Box<dyn RawSubscriber> = t.subscriber(&master.key("bench/pong"), crate::bus::Qos::Lockstep, master.signal())?;
+    let mut publ: Box<dyn RawPublisher> = t.publisher(&master.key("bench/ping"), crate::bus::Qos::Lockstep)?;
+    let payload = [7u8; 64];
+    let mut out = Vec::with_capacity(n);
+    for i in 0..n + 100 {
+        let t0 = Instant::now();
+        if t.carries_values() {
+            publ.put_value(std::sync::Arc::new(payload))?;
+        } else {
+            publ.put_bytes(&payload)?;
+        }
+        let mut idle = Backoff::default();
+        loop {
+            let epoch = master.epoch();
+            if sub.try_recv()?.is_some() {
+                break;
+            }
+            if t0.elapsed() > Duration::from_secs(5) {
+                anyhow::bail!("echo peer did not answer within 5 s");
+            }
+            master.wait(epoch, Duration::from_millis(50), &mut idle);
+        }
+        if i >= 100 {
+            out.push(t0.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    Ok(out)
+}
+
+/// Lockstep ticks: per-tick wall time (µs) and env-steps/s. Actions shuttle +x/-x near the
+/// start so episodes run the whole measurement.
+fn ticks(cosim: &mut Cosim, n: usize, batch: usize) -> Result<(Vec<f64>, f64)> {
+    let seeds: Vec<u64> = (0..batch as u64).map(|i| episode_seed(1, i)).collect();
+    cosim.env.reset(&seeds)?;
+    let mut lat = Vec::with_capacity(n);
+    let mut steps = 0u64;
+    let mut busy = 0.0;
+    for t in 0..n + 50 {
+        let a = vec![(t % 2) as u8; batch];
+        let live = (0..batch).filter(|&i| !cosim.env.batch().done(i)).count();
+        let t0 = Instant::now();
+        cosim.env.step(&a)?;
+        let dt = t0.elapsed().as_secs_f64();
+        if t >= 50 {
+            lat.push(dt * 1e6);
+            steps += live as u64;
+            busy += dt;
+        }
+    }
+    Ok((lat, steps as f64 / busy))
+}
+
+pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
+    let mut world = a.world.clone();
+    world.action_conditioned = true;
+    let config: SimConfig = world.config()?;
+    let exe = match &a.peer_exe {
+        Some(e) => e.clone(),
+        None => std::env::current_exe()?,
+    };
+    let mut results = Vec::new();
+    for &kind in &a.buses {
+        let sim = format!("bench-{}-{}", std::process::id(), kind.name());
+        // Raw round trip first, on the master's own transport, against an echo peer.
+        let mut o = CosimOptions::new(kind, &sim, 1);
+        o.hosting = if kind == BusKind::InProcess { Hosting::Threads } else { Hosting::Processes { exe: exe.clone(), extra: world.to_args() } };
+        let mut rows = Vec::new();
+        let (rtt, hosting) = {
+            let mut cosim = Cosim::start(&config, o.clone()).with_context(|| format!("starting peers over {}", kind.name()))?;
+            let master = cosim.env.bus().clone();
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            let mut echo_child = None;
+            let echo_thread = if kind == BusKind::InProcess {
+                let b = master.fork();
+                let s = stop.clone();
+                Some(std::thread::spawn(move || echo(&b, &s)))
+            } else {
+                let mut cmd = std::process::Command::new(&exe);
+                cmd.args(["plugin", "echo", "--bus", kind.name(), "--sim", &sim]);
+                for e in &cosim.mesh {
+                    cmd.arg("--connect").arg(e);
+                }
+                if kind == BusKind::Zenoh {
+                    cmd.arg("--no-gossip");
+                }
+                echo_child = Some(cmd.args(world.to_args()).spawn()?);
+                None
+            };
+            master.wait_for(&["echo"], false, Duration::from_secs(20))?;
+            // The echo peer subscribes before it announces; give the pong path one warm-up.
+            let rtt = round_trips(&master, a.round_trips)?;
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            if let Some(h) = echo_thread {
+                let _ = h.join();
+            }
+            if let Some(mut c) = echo_child {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+            for &b in &a.batches {
+                drop(cosim);
+                let mut ob = o.clone();
+                ob.num_envs = b;
+                ob.sim = format!("{sim}-b{b}");
+                cosim = Cosim::start(&config, ob)?;
+                let (lat, sps) = ticks(&mut cosim, a.ticks, b)?;
+                let mut sorted = lat.clone();
+                sorted.sort_by(|x, y| x.total_cmp(y));
+                rows.push((b, summary_us(lat), sps, pct(&sorted, 0.5)));
+            }
+            (rtt, if kind == BusKind::InProcess { "threads" } else { "processes" })
+        };
+        let mut rs = rtt.clone();
+        rs.sort_by(|x, y| x.total_cmp(y));
+        let rtt50 = pct(&rs, 0.5);
+        results.push(json!({
+            "bus": kind.name(),
+            "peers": hosting,
+            "plugin_peers": 6,
+            "raw_round_trip_64B": summary_us(rtt),
+            "ticks": rows.iter().map(|(b, s, sps, p50)| json!({
+                "batch": b,
+                "tick": s,
+                "env_steps_per_s": sps,
+                "tick_p50_over_raw_rtt_p50": p50 / rtt50,
+            })).collect::<Vec<_>>(),
+        }));
+    }
+    // The speed reference: the plugins called directly, no bus, one thread.
+    let mut reference = Vec::new();
+    for &b in &a.batches {
+        let mut env = crate::InProcessEnv::new(config.clone(), b);
+        let seeds: Vec<u64> = (0..b as u64).map(|i| episode_seed(1, i)).collect();
+        env.reset(&seeds)?;
+        let mut lat = Vec::new();
+        let (mut steps, mut busy) = (0u64, 0.0);
+        for t in 0..a.ticks + 50 {
+            let live = (0..b).filter(|&i| !env.batch().done(i)).count();
+            let t0 = Instant::now();
+            env.step(&vec![(t % 2) as u8; b])?;
+            let dt = t0.elapsed().as_secs_f64();
+            if t >= 50 {
+                lat.push(dt * 1e6);
+                steps += live as u64;
+                busy += dt;
+            }
+        }
+        reference.push(json!({"batch": b, "tick": summary_us(lat), "env_steps_per_s": steps as f64 / busy}));
+    }
+    Ok(json!({"scene": config.scene.name, "ticks_per_point": a.ticks, "direct_calls": reference, "results": results}))
+}
+
+pub fn run(a: BenchBusArgs) -> Result<()> {
+    let v = bench_bus(&a)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&v)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    }
+    Ok(())
+}
+
