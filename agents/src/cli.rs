@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 /// Hyper-parameter overrides shared by `train` and `bench train`.
 #[derive(Debug, Clone, Args)]
 pub struct ConfigArgs {
-    /// Algorithm preset: cpm-lstm-ppo, lstm-ppo or cpm-lstm-ppo+.
+    /// Algorithm preset: cpm-lstm-ppo, lstm-ppo or cpm-lstm-ppo+; or a baseline, dqn or trpo.
     #[arg(long, default_value = "cpm-lstm-ppo+")]
     pub algo: String,
     /// TOML file of hyper-parameter overrides (keys as in the run's config.json).
@@ -83,7 +83,6 @@ pub struct TrainArgs {
 }
 
 pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
-    let cfg = args.cfg.resolve()?;
     let out = args
         .resume
         .clone()
@@ -98,7 +97,12 @@ pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
         init: args.init.clone(),
         progress: !args.quiet,
     };
-    let report = train::train(cfg, &opts)?;
+    let report = if crate::baseline::is_baseline_algo(&args.cfg.algo) {
+        let c = &args.cfg;
+        crate::baseline::train(&c.algo, c.config.as_deref(), &c.set, c.envs, &opts)?
+    } else {
+        train::train(args.cfg.resolve()?, &opts)?
+    };
     if args.json {
         println!(
             "{}",
@@ -178,6 +182,18 @@ pub fn eval_checkpoint(
     stochastic: bool,
     fixed_phase: bool,
 ) -> Result<(EvalSummary, Vec<EpisodeResult>)> {
+    if crate::baseline::is_checkpoint(checkpoint) {
+        let (s, r, _, _) = crate::baseline::eval_checkpoint(
+            checkpoint,
+            scene,
+            episodes,
+            seed,
+            envs,
+            stochastic,
+            fixed_phase,
+        )?;
+        return Ok((s, r));
+    }
     let (mut sim, mut policy) = checkpoint_eval_setup(checkpoint, scene, envs, stochastic)?;
     sim.scene.fixed_phase |= fixed_phase;
     let min_steps = sim.scene.min_steps();
@@ -189,8 +205,11 @@ pub fn eval_checkpoint(
 /// Arguments of an evaluation of a checkpoint (for `auv eval --checkpoint`).
 #[derive(Debug, Clone, Args)]
 pub struct EvalCheckpointArgs {
-    #[arg(long)]
-    pub checkpoint: PathBuf,
+    #[arg(long, required_unless_present = "policy")]
+    pub checkpoint: Option<PathBuf>,
+    /// A scripted policy instead (greedy, cpm-greedy, random); needs --scene.
+    #[arg(long, conflicts_with = "checkpoint")]
+    pub policy: Option<String>,
     /// Scene (default: the one the checkpoint was trained on).
     #[arg(long)]
     pub scene: Option<String>,
@@ -213,7 +232,7 @@ pub struct EvalCheckpointArgs {
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
     pub policy: String,
-    pub checkpoint: PathBuf,
+    pub checkpoint: Option<PathBuf>,
     pub scene: String,
     pub seed: u64,
     pub stochastic: bool,
@@ -225,20 +244,66 @@ pub struct EvalReport {
 
 pub fn eval(args: &EvalCheckpointArgs) -> Result<EvalReport> {
     let t = std::time::Instant::now();
-    let ck_meta = crate::checkpoint::read_meta(&crate::checkpoint::resolve(&args.checkpoint)?)?;
-    let (summary, _) = eval_checkpoint(
-        &args.checkpoint,
-        args.scene.as_deref(),
-        args.episodes,
-        args.seed,
-        args.envs,
-        args.stochastic,
-        args.fixed_phase,
-    )?;
+    let baseline_ck = args
+        .checkpoint
+        .as_ref()
+        .filter(|c| crate::baseline::is_checkpoint(c));
+    let (summary, policy, scene) = if let Some(ck) = baseline_ck {
+        let (s, _, algo, scene) = crate::baseline::eval_checkpoint(
+            ck,
+            args.scene.as_deref(),
+            args.episodes,
+            args.seed,
+            args.envs,
+            args.stochastic,
+            args.fixed_phase,
+        )?;
+        (s, algo, scene)
+    } else if let Some(ck) = &args.checkpoint {
+        let meta = crate::checkpoint::read_meta(&crate::checkpoint::resolve(ck)?)?;
+        let (summary, _) = eval_checkpoint(
+            ck,
+            args.scene.as_deref(),
+            args.episodes,
+            args.seed,
+            args.envs,
+            args.stochastic,
+            args.fixed_phase,
+        )?;
+        (
+            summary,
+            meta.config.algo.clone(),
+            args.scene.clone().unwrap_or(meta.scene),
+        )
+    } else {
+        let name = args.policy.clone().unwrap_or_default();
+        let scene_name = args
+            .scene
+            .clone()
+            .ok_or_else(|| AgentError::Other("--policy needs --scene".into()))?;
+        let mut sim = SimConfig::new(load_scene(&scene_name)?);
+        sim.cpm.action_conditioned = true;
+        sim.scene.fixed_phase |= args.fixed_phase;
+        let min_steps = sim.scene.min_steps();
+        let mut pol: Box<dyn Policy> = if name == "shield-greedy" {
+            sim.obs.shield = true;
+            Box::new(crate::bc::ShieldGreedy::new(&sim))
+        } else {
+            let kind: ScriptedKind = name.parse().map_err(AgentError::Other)?;
+            Box::new(ScriptedPolicy::new(kind, &sim, args.envs.max(1)).map_err(AgentError::Other)?)
+        };
+        let mut env = InProcessEnv::new(sim, args.envs.max(1));
+        let results = run_episodes(&mut env, pol.as_mut(), args.episodes, args.seed, |_| {})?;
+        (
+            EvalSummary::from_results(&results, min_steps),
+            name,
+            scene_name,
+        )
+    };
     let report = EvalReport {
-        policy: ck_meta.config.algo.clone(),
+        policy,
         checkpoint: args.checkpoint.clone(),
-        scene: args.scene.clone().unwrap_or(ck_meta.scene),
+        scene,
         seed: args.seed,
         stochastic: args.stochastic,
         fixed_phase: args.fixed_phase,
@@ -342,25 +407,32 @@ fn plot_path(a: &PlotPathArgs) -> Result<Vec<PathBuf>> {
             .map_err(|e| AgentError::Other(format!("{}: {e}", path.display())))?;
         (rec, scene.world, path.display().to_string())
     } else {
-        let (sim, mut policy, label): (SimConfig, Box<dyn Policy>, String) =
-            if let Some(ck) = &a.checkpoint {
-                let (sim, pol) = checkpoint_eval_setup(ck, a.scene.as_deref(), 1, a.stochastic)?;
-                (sim, Box::new(pol), ck.display().to_string())
-            } else {
-                let name = a.policy.as_deref().ok_or_else(|| {
-                    AgentError::Other("give --checkpoint, --policy or --record".into())
-                })?;
-                let kind: ScriptedKind = name.parse().map_err(AgentError::Other)?;
-                let scene = load_scene(
-                    a.scene
-                        .as_deref()
-                        .ok_or_else(|| AgentError::Other("--policy needs --scene".into()))?,
-                )?;
-                let mut sim = SimConfig::new(scene);
-                sim.cpm.action_conditioned = true;
-                let pol = ScriptedPolicy::new(kind, &sim, 1).map_err(AgentError::Other)?;
-                (sim, Box::new(pol), name.to_string())
-            };
+        let (sim, mut policy, label): (SimConfig, Box<dyn Policy>, String) = if let Some(ck) = a
+            .checkpoint
+            .as_ref()
+            .filter(|c| crate::baseline::is_checkpoint(c))
+        {
+            let (sim, pol, _, _) =
+                crate::baseline::eval_setup(ck, a.scene.as_deref(), a.stochastic)?;
+            (sim, Box::new(pol), ck.display().to_string())
+        } else if let Some(ck) = &a.checkpoint {
+            let (sim, pol) = checkpoint_eval_setup(ck, a.scene.as_deref(), 1, a.stochastic)?;
+            (sim, Box::new(pol), ck.display().to_string())
+        } else {
+            let name = a.policy.as_deref().ok_or_else(|| {
+                AgentError::Other("give --checkpoint, --policy or --record".into())
+            })?;
+            let kind: ScriptedKind = name.parse().map_err(AgentError::Other)?;
+            let scene = load_scene(
+                a.scene
+                    .as_deref()
+                    .ok_or_else(|| AgentError::Other("--policy needs --scene".into()))?,
+            )?;
+            let mut sim = SimConfig::new(scene);
+            sim.cpm.action_conditioned = true;
+            let pol = ScriptedPolicy::new(kind, &sim, 1).map_err(AgentError::Other)?;
+            (sim, Box::new(pol), name.to_string())
+        };
         let r = record_episode(&sim, seed, policy.as_mut(), true)?;
         let rec: RecordFile = serde_json::from_value(
             serde_json::to_value(&r).map_err(|e| AgentError::Other(e.to_string()))?,

@@ -52,6 +52,12 @@ pub struct PpoConfig {
     pub use_cpm_reward: bool,
     pub torch_threads: usize,
     pub checkpoint_every: usize,
+    /// Behaviour-cloning warm start: `cpm-greedy` episodes to imitate before PPO (0 = off).
+    pub bc_episodes: usize,
+    pub bc_epochs: usize,
+    pub bc_lr: f64,
+    /// `cpm-greedy` or `shield-greedy` (greedy among the moves the shield allows).
+    pub bc_teacher: String,
 }
 
 impl Default for PpoConfig {
@@ -87,6 +93,10 @@ impl Default for PpoConfig {
             use_cpm_reward: true,
             torch_threads: 1,
             checkpoint_every: 20,
+            bc_episodes: 0,
+            bc_epochs: 20,
+            bc_lr: 1e-3,
+            bc_teacher: "cpm-greedy".into(),
         }
     }
 }
@@ -121,7 +131,21 @@ impl PpoConfig {
                 obs_mode: ObsMode::Rich,
                 shield: true,
                 norm_obs: true,
-                norm_reward: true,
+                // A fixed scale keeps the paper's reward proportions (a running-std scaler with
+                // clipping squashes the success bonus below the CPM penalties).
+                reward_scale: 1e-3,
+                gamma: 0.995,
+                envs: 16,
+                rollout_steps: 4096,
+                minibatch: 512,
+                epochs: 4,
+                seq_len: 32,
+                // Warm start by cloning cpm-greedy, then gentle PPO fine-tuning so that the
+                // cloned successes are not unlearned before the paths shorten.
+                bc_episodes: 64,
+                bc_epochs: 100,
+                lr: 1e-4,
+                target_kl: Some(0.01),
                 ..base
             }),
             other => Err(ConfigError::UnknownAlgo(other.to_string())),

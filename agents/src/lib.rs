@@ -13,6 +13,7 @@
 //! - [`cli`]: clap argument structs and entry points for the `auv` binary.
 
 pub mod baseline;
+pub mod bc;
 pub mod checkpoint;
 pub mod cli;
 pub mod config;

@@ -746,3 +746,55 @@ mod tests {
         );
     }
 }
+
+#[cfg(test)]
+mod env_tests {
+    use super::*;
+    use auv_plugins::scene::Scene;
+
+    const OPEN: &str = r#"
+name = "open"
+description = "no obstacle"
+[world]
+min = [-6, -1, 0]
+max = [6, 13, 10]
+start = [0, 0, 5]
+target = [0, 10, 5]
+auv_radius = 0.5
+step_limit = 200
+"#;
+
+    #[test]
+    fn rollout_rows_pair_each_action_with_its_reward() {
+        let scene = Scene::parse(OPEN, "open.toml").unwrap();
+        let cfg = PpoConfig {
+            envs: 2,
+            rollout_steps: 200,
+            reward_scale: 1.0,
+            ..PpoConfig::preset("cpm-lstm-ppo").unwrap()
+        };
+        let sim = cfg.sim_config(scene);
+        let agent = Agent::new(&cfg, sim.obs.len(), 3);
+        let mut l = Learner::new(cfg, agent, InProcessEnv::new(sim, 2), 3).unwrap();
+        l.reset_envs().unwrap();
+        let ro = l.collect(&mut |_| {}).unwrap();
+        let mut checked = 0;
+        for row in 0..ro.steps * ro.envs {
+            if ro.terminated[row] || ro.truncated[row] {
+                continue;
+            }
+            // In the open box, +y (action 2) always gets closer from the start line y = 0.
+            let (a, r) = (ro.actions[row], ro.rewards[row]);
+            let y_obs = ro.obs[row * ro.obs_len + 1];
+            if a == 2 && y_obs < 0.0 {
+                assert_eq!(r, 3.0, "row {row}");
+                checked += 1;
+            }
+            if a == 3 && y_obs < 0.0 {
+                assert_eq!(r, -4.0, "row {row}");
+                checked += 1;
+            }
+        }
+        assert!(checked > 20, "{checked}");
+    }
+}

@@ -174,9 +174,20 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     } else if let Some(init) = &opts.init {
         checkpoint::init_from(&mut agent, init)?;
     }
-    let env = InProcessEnv::new(sim, cfg.envs);
+    let env = InProcessEnv::new(sim.clone(), cfg.envs);
     let mut learner = Learner::new(cfg.clone(), agent, env, seed)?;
     let mut prior_seconds = 0.0;
+    let start = Instant::now();
+    if meta.is_none() && opts.init.is_none() && cfg.bc_episodes > 0 {
+        let demos = crate::bc::demos(&sim, &cfg.bc_teacher, cfg.bc_episodes, seed, cfg.envs)?;
+        let report = crate::bc::pretrain(&mut learner, &demos, cfg.bc_epochs, cfg.bc_lr, seed)?;
+        let p = out.join("bc.json");
+        std::fs::write(
+            &p,
+            serde_json::to_string_pretty(&report).unwrap_or_default(),
+        )
+        .map_err(|e| AgentError::io(&p, e))?;
+    }
     if let Some(m) = &meta {
         learner.global_step = m.global_step;
         learner.updates = m.updates;
@@ -217,7 +228,6 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         indicatif::ProgressBar::hidden()
     };
 
-    let start = Instant::now();
     let mut recent = Recent {
         window: VecDeque::new(),
     };

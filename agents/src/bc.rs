@@ -1,0 +1,296 @@
+//! Behaviour-cloning warm start from the scripted `cpm-greedy` planner (ours, beyond the paper).
+//!
+//! Under the paper's reward a fresh policy never reaches a target 50 m away by chance, and the
+//! CPM term makes hovering far from obstacles a strong local optimum; PPO then never sees a
+//! success. Cloning the planner first gives PPO successful episodes from the start; PPO then
+//! shortens the paths (R1 and discounting reward earlier arrival).
+
+use crate::error::{AgentError, Result};
+use crate::model;
+use crate::ppo::Learner;
+use auv_bridge::env::{InProcessEnv, VecEnv};
+use auv_bridge::eval::{Policy, ScriptedPolicy};
+use auv_bridge::SimConfig;
+use auv_plugins::policy::ScriptedKind;
+use auv_plugins::seed::{episode_seed, mix};
+use auv_schemas::Outcome;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use tch::{Kind, Tensor};
+
+/// One demonstrated episode (raw observations).
+pub struct Demo {
+    pub obs: Vec<f32>,
+    pub mask: Vec<u8>,
+    pub actions: Vec<i64>,
+    pub rewards: Vec<f64>,
+    pub outcome: Outcome,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BcReport {
+    pub demos: usize,
+    pub demo_successes: usize,
+    pub demo_avg_steps: f64,
+    pub epochs: usize,
+    pub final_loss: f64,
+    pub final_accuracy: f64,
+    pub seconds: f64,
+}
+
+/// Runs the planner for `episodes` episodes on `sim` (seeds disjoint from training and
+/// evaluation seeds) and records them.
+pub fn demos(
+    sim: &SimConfig,
+    teacher: &str,
+    episodes: usize,
+    seed: u64,
+    envs: usize,
+) -> Result<Vec<Demo>> {
+    let envs = envs.clamp(1, episodes.max(1));
+    let mut policy: Box<dyn Policy> = match teacher {
+        "shield-greedy" => Box::new(ShieldGreedy::new(sim)),
+        "cpm-greedy" => Box::new(
+            ScriptedPolicy::new(ScriptedKind::CpmGreedy, sim, envs).map_err(AgentError::Other)?,
+        ),
+        other => {
+            return Err(AgentError::Other(format!(
+                "unknown bc_teacher `{other}` (cpm-greedy, shield-greedy)"
+            )))
+        }
+    };
+    let mut env = InProcessEnv::new(sim.clone(), envs);
+    let l = env.obs_len();
+    let base = mix(seed ^ 0x6263_5f64_656d_6f73);
+    let mut next = 0u64;
+    let mut cur: Vec<Option<Demo>> = Vec::new();
+    for i in 0..envs {
+        let s = episode_seed(base, next);
+        next += 1;
+        env.reset_one(i, s)?;
+        policy.begin(i, s);
+        cur.push(Some(Demo {
+            obs: vec![],
+            mask: vec![],
+            actions: vec![],
+            rewards: vec![],
+            outcome: Outcome::Running,
+        }));
+    }
+    let mut out = Vec::new();
+    let mut actions = vec![0u8; envs];
+    while out.len() < episodes {
+        policy.act(env.batch(), &mut actions);
+        for (i, slot) in cur.iter_mut().enumerate() {
+            if let Some(d) = slot {
+                d.obs.extend_from_slice(env.batch().obs_row(i));
+                d.mask.push(env.batch().action_mask[i]);
+                d.actions.push(actions[i] as i64);
+            }
+        }
+        let batch = env.step(&actions)?;
+        let mut finished = Vec::new();
+        for (i, slot) in cur.iter_mut().enumerate() {
+            if let Some(d) = slot {
+                d.rewards.push(batch.reward[i]);
+                if batch.done(i) {
+                    let mut d = slot.take().expect("some");
+                    d.outcome = batch.info[i].outcome;
+                    debug_assert_eq!(d.obs.len(), d.actions.len() * l);
+                    out.push(d);
+                    finished.push(i);
+                }
+            }
+        }
+        for i in finished {
+            let s = episode_seed(base, next);
+            next += 1;
+            env.reset_one(i, s)?;
+            policy.begin(i, s);
+            cur[i] = Some(Demo {
+                obs: vec![],
+                mask: vec![],
+                actions: vec![],
+                rewards: vec![],
+                outcome: Outcome::Running,
+            });
+        }
+    }
+    out.truncate(episodes);
+    Ok(out)
+}
+
+/// Fits the actor to the planner's actions (masked cross-entropy) and the critic to the
+/// demonstrations' discounted returns, whole episodes through the LSTM from a zero state.
+pub fn pretrain(
+    learner: &mut Learner,
+    demos: &[Demo],
+    epochs: usize,
+    lr: f64,
+    seed: u64,
+) -> Result<BcReport> {
+    let t0 = std::time::Instant::now();
+    let cfg = learner.cfg.clone();
+    let l = learner.agent.obs_len;
+    let used: Vec<&Demo> = demos
+        .iter()
+        .filter(|d| d.outcome == Outcome::Success)
+        .collect();
+    if used.is_empty() {
+        return Err(AgentError::Other(
+            "behaviour cloning: the planner succeeded in no demonstration".into(),
+        ));
+    }
+    if let Some(norm) = &mut learner.agent.obs_norm {
+        for d in &used {
+            norm.update(&d.obs);
+        }
+    }
+    let prepared: Vec<(Vec<f32>, Vec<f32>)> = used
+        .iter()
+        .map(|d| {
+            let mut obs = d.obs.clone();
+            if let Some(norm) = &learner.agent.obs_norm {
+                obs.chunks_exact_mut(l)
+                    .for_each(|r| norm.apply(r, cfg.obs_clip));
+            }
+            let mut ret = vec![0f32; d.rewards.len()];
+            let mut g = 0.0;
+            for t in (0..d.rewards.len()).rev() {
+                g = d.rewards[t] * cfg.reward_scale + cfg.gamma * g;
+                ret[t] = g as f32;
+            }
+            (obs, ret)
+        })
+        .collect();
+    learner.opt.set_lr(lr);
+    let mut rng = ChaCha8Rng::seed_from_u64(mix(seed ^ 0xbc));
+    let mut order: Vec<usize> = (0..used.len()).collect();
+    let per_batch = 8usize;
+    let (mut last_loss, mut last_acc) = (f64::NAN, f64::NAN);
+    for _ in 0..epochs {
+        order.shuffle(&mut rng);
+        let (mut sl, mut sa, mut nb) = (0.0, 0.0, 0.0);
+        for group in order.chunks(per_batch) {
+            let n = group.len() as i64;
+            let t_max = group
+                .iter()
+                .map(|&i| used[i].actions.len())
+                .max()
+                .unwrap_or(1) as i64;
+            let mut x = vec![0f32; (n * t_max) as usize * l];
+            let mut acts = vec![0i64; (n * t_max) as usize];
+            let mut masks = vec![0b11_1111u8; (n * t_max) as usize];
+            let mut valid = vec![0f32; (n * t_max) as usize];
+            let mut rets = vec![0f32; (n * t_max) as usize];
+            for (k, &i) in group.iter().enumerate() {
+                let d = used[i];
+                let (obs, ret) = &prepared[i];
+                let base = k * t_max as usize;
+                x[base * l..base * l + obs.len()].copy_from_slice(obs);
+                for t in 0..d.actions.len() {
+                    acts[base + t] = d.actions[t];
+                    masks[base + t] = d.mask[t];
+                    rets[base + t] = ret[t];
+                    // A planner move the shield forbids cannot be imitated.
+                    valid[base + t] = (d.mask[t] >> d.actions[t] & 1) as f32;
+                }
+            }
+            let xt = Tensor::from_slice(&x).view([n, t_max, l as i64]);
+            let (logits, value, _) = learner
+                .agent
+                .net
+                .forward_seq(&xt, &learner.agent.net.zero_state(n));
+            let m = model::mask_tensor(&masks).view([n, t_max, 6]);
+            let logp = model::masked_log_softmax(&logits, &m);
+            let a = Tensor::from_slice(&acts).view([n, t_max, 1]);
+            let lp = logp.gather(-1, &a, false).squeeze_dim(-1);
+            let v = Tensor::from_slice(&valid).view([n, t_max]);
+            let cnt = v.sum(Kind::Float).clamp_min(1.0);
+            let ce = -(&lp * &v).sum(Kind::Float) / &cnt;
+            let r = Tensor::from_slice(&rets).view([n, t_max]);
+            let vl = ((&value - r).square() * &v).sum(Kind::Float) / &cnt;
+            let loss = &ce + cfg.vf_coef * vl;
+            learner.opt.zero_grad();
+            loss.backward();
+            learner.opt.clip_grad_norm(cfg.max_grad_norm);
+            learner.opt.step();
+            let acc = tch::no_grad(|| {
+                (logp
+                    .argmax(-1, false)
+                    .eq_tensor(&a.squeeze_dim(-1))
+                    .to_kind(Kind::Float)
+                    * &v)
+                    .sum(Kind::Float)
+                    / &cnt
+            });
+            sl += f64::try_from(&ce).unwrap_or(f64::NAN);
+            sa += f64::try_from(&acc).unwrap_or(f64::NAN);
+            nb += 1.0;
+        }
+        last_loss = sl / nb;
+        last_acc = sa / nb;
+    }
+    learner.opt.set_lr(cfg.lr);
+    let steps: usize = used.iter().map(|d| d.actions.len()).sum();
+    Ok(BcReport {
+        demos: demos.len(),
+        demo_successes: used.len(),
+        demo_avg_steps: steps as f64 / used.len() as f64,
+        epochs,
+        final_loss: last_loss,
+        final_accuracy: last_acc,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// A teacher that reads only what the learner's environment gives: the greedy move toward the
+/// target (largest lattice gain, then the axis with most distance left) among the moves the
+/// shield allows (`action_mask`). Used for behaviour cloning with `bc_teacher = "shield-greedy"`.
+pub struct ShieldGreedy {
+    target: [i32; 3],
+}
+
+impl ShieldGreedy {
+    pub fn new(sim: &SimConfig) -> Self {
+        Self {
+            target: sim.scene.target,
+        }
+    }
+
+    pub fn choose(&self, lattice: [i32; 3], mask: u8) -> u8 {
+        let mut best: Option<(i64, u8)> = None;
+        for a in auv_schemas::Action::ALL {
+            if mask >> a.index() & 1 == 0 {
+                continue;
+            }
+            let d = a.lattice_delta();
+            let gain: i32 = (0..3)
+                .map(|i| {
+                    (self.target[i] - lattice[i]).abs() - (self.target[i] - lattice[i] - d[i]).abs()
+                })
+                .sum();
+            let remaining: i32 = (0..3)
+                .filter(|&i| d[i] != 0)
+                .map(|i| (self.target[i] - lattice[i]).abs())
+                .sum();
+            let score = gain as i64 * 1_000_000 + remaining as i64;
+            if best.is_none_or(|(s, _)| score > s) {
+                best = Some((score, a.index()));
+            }
+        }
+        best.map(|b| b.1).unwrap_or(2)
+    }
+}
+
+impl Policy for ShieldGreedy {
+    fn begin(&mut self, _env: usize, _seed: u64) {}
+
+    fn act(&mut self, batch: &auv_bridge::env::StepBatch, actions: &mut [u8]) {
+        for (i, a) in actions.iter_mut().enumerate() {
+            *a = self.choose(batch.info[i].pose.lattice, batch.action_mask[i]);
+        }
+    }
+}

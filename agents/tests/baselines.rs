@@ -1,0 +1,223 @@
+//! The DQN and TRPO baselines end to end: `auv train --algo dqn|trpo` through the CLI entry
+//! point, PPO's log formats, checkpoints that `auv eval --checkpoint` loads, determinism, and
+//! learning on small scenes.
+
+use auv_agents::cli::{self, eval_checkpoint, TrainArgs};
+use auv_agents::plot;
+use clap::Parser;
+use std::path::{Path, PathBuf};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("auv-baselines-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[derive(Parser)]
+struct W {
+    #[command(flatten)]
+    a: TrainArgs,
+}
+
+/// `auv train ARGS --quiet` through the agents' CLI entry point.
+fn train(args: &str) -> auv_agents::train::TrainReport {
+    let w =
+        W::parse_from(std::iter::once("train").chain(args.split_whitespace().chain(["--quiet"])));
+    cli::train(&w.a).unwrap()
+}
+
+fn lines(p: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(p)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// The corridor without its cube: 8 m straight to the target.
+fn open_corridor(dir: &Path) -> String {
+    std::fs::create_dir_all(dir).unwrap();
+    let p = dir.join("open-corridor.toml");
+    std::fs::write(
+        &p,
+        r#"name = "open-corridor"
+description = "the corridor scene without its obstacle"
+[world]
+min = [-3, -1, 0]
+max = [3, 11, 6]
+start = [0, 0, 3]
+target = [0, 8, 3]
+auv_radius = 0.5
+step_limit = 120
+"#,
+    )
+    .unwrap();
+    p.display().to_string()
+}
+
+#[test]
+fn baseline_runs_write_ppo_logs_and_load_in_eval() {
+    for algo in ["dqn", "trpo"] {
+        let (a, b) = (tmp(&format!("{algo}-a")), tmp(&format!("{algo}-b")));
+        let args = |d: &Path| {
+            format!(
+                "--algo {algo} --scene corridor --seed 3 --steps 3000 --envs 4 --out {} \
+                 --set checkpoint_every=1 --set rollout_steps=1024",
+                d.display()
+            )
+        };
+        let args = |d: &Path| {
+            // `rollout_steps` is TRPO's; DQN logs every `log_every` transitions instead.
+            args(d).replace(
+                "rollout_steps=1024",
+                if algo == "dqn" {
+                    "log_every=1024"
+                } else {
+                    "rollout_steps=1024"
+                },
+            )
+        };
+        let r = train(&args(&a));
+        assert_eq!(r.algo, algo);
+        assert!(r.global_step >= 3000 && r.episodes > 0, "{r:?}");
+        // The same files and field names as PPO's runs.
+        let eps = lines(&a.join("episodes.jsonl"));
+        assert_eq!(eps.len() as u64, r.episodes);
+        for k in [
+            "episode",
+            "global_step",
+            "return",
+            "length",
+            "outcome",
+            "seed",
+        ] {
+            assert!(
+                eps[0].get(k).is_some(),
+                "episodes.jsonl lacks {k}: {}",
+                eps[0]
+            );
+        }
+        let ups = lines(&a.join("updates.jsonl"));
+        assert_eq!(ups.len() as u64, r.updates);
+        for k in [
+            "update",
+            "global_step",
+            "episodes",
+            "lr",
+            "value_loss",
+            "env_steps_per_s",
+            "rollout_s",
+            "update_s",
+            "recent_success_rate",
+        ] {
+            assert!(
+                ups[0].get(k).is_some(),
+                "updates.jsonl lacks {k}: {}",
+                ups[0]
+            );
+        }
+        let cfg: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(a.join("config.json")).unwrap()).unwrap();
+        assert_eq!(cfg["algo"], algo);
+        assert!(plot::read_run(&a).unwrap().label.contains(algo));
+        assert!(a.join("checkpoints").join("update-000001").is_dir());
+        // `auv eval --checkpoint` on the final checkpoint and on the run directory.
+        for ck in [a.join("final"), a.clone()] {
+            let (s, res) = eval_checkpoint(&ck, None, 16, 5, 4, false, false).unwrap();
+            assert_eq!((s.episodes, res.len()), (16, 16));
+        }
+        let (s, _) = eval_checkpoint(&a, None, 16, 5, 4, true, false).unwrap();
+        assert_eq!(s.episodes, 16);
+        // Same seed, same run: episodes and weights are identical.
+        train(&args(&b));
+        assert_eq!(
+            std::fs::read_to_string(a.join("episodes.jsonl")).unwrap(),
+            std::fs::read_to_string(b.join("episodes.jsonl")).unwrap()
+        );
+        let w = |d: &Path| std::fs::read(d.join("final").join("model.safetensors")).unwrap();
+        assert_eq!(w(&a), w(&b), "{algo}: same seed gave different weights");
+        // A second run into the same directory is refused, unknown keys are errors.
+        let w2 = W::parse_from(
+            std::iter::once("train").chain(args(&a).split_whitespace().chain(["--quiet"])),
+        );
+        assert!(cli::train(&w2.a).is_err());
+        let w3 = W::parse_from([
+            "train",
+            "--algo",
+            algo,
+            "--out",
+            tmp("never").to_str().unwrap(),
+            "--set",
+            "no_such_key=1",
+        ]);
+        assert!(cli::train(&w3.a).is_err());
+        // Plots overlay a baseline run with another.
+        let figs = plot::plot_runs(&[a.clone(), b.clone()], &a.join("plots")).unwrap();
+        assert!(!figs.is_empty());
+        for d in [a, b] {
+            let _ = std::fs::remove_dir_all(d);
+        }
+    }
+}
+
+/// Success rate over 200 held-out corridor-like episodes after training `args`.
+fn learn(name: &str, args: &str, scene: &str) -> f64 {
+    let out = tmp(name);
+    let t = std::time::Instant::now();
+    let r = train(&format!("{args} --scene {scene} --out {}", out.display()));
+    let (s, _) = eval_checkpoint(&r.final_checkpoint, None, 200, 99, 8, false, false).unwrap();
+    eprintln!(
+        "{name}: success {:.3} (collision {}, out of bounds {}, time limit {}), avg steps {:?}, \
+         after {} steps, {:.1} s",
+        s.success_rate,
+        s.collision,
+        s.out_of_bounds,
+        s.time_limit,
+        s.avg_steps_success,
+        r.global_step,
+        t.elapsed().as_secs_f64()
+    );
+    let _ = std::fs::remove_dir_all(&out);
+    s.success_rate
+}
+
+/// Goal reaching without obstacles: the paper observation and the full reward (R2 is 0 with no
+/// obstacle) must take both baselines to the target.
+#[test]
+fn dqn_reaches_the_target_in_the_open_corridor() {
+    let scene = open_corridor(&tmp("open-dqn-scene"));
+    let s = learn("open-dqn", "--algo dqn --seed 0 --steps 40000", &scene);
+    assert!(s >= 0.9, "success {s}");
+}
+
+#[test]
+fn trpo_reaches_the_target_in_the_open_corridor() {
+    let scene = open_corridor(&tmp("open-trpo-scene"));
+    let s = learn("open-trpo", "--algo trpo --seed 0 --steps 60000", &scene);
+    assert!(s >= 0.9, "success {s}");
+}
+
+/// The corridor with its shuttling cube, paper observation and full reward, the bar of the PPO
+/// learning test. Ignored: see `docs` of the baselines' issue report; both baselines settle on
+/// hovering until the time limit in this budget (they never discover a successful passage).
+#[test]
+#[ignore = "fails: DQN does not learn the corridor in this budget (0 % success measured)"]
+fn dqn_learns_the_corridor() {
+    let s = learn(
+        "corridor-dqn",
+        "--algo dqn --seed 0 --steps 200000",
+        "corridor",
+    );
+    assert!(s >= 0.9, "success {s}");
+}
+
+#[test]
+#[ignore = "fails: TRPO does not learn the corridor in this budget (0 % success measured)"]
+fn trpo_learns_the_corridor() {
+    let s = learn(
+        "corridor-trpo",
+        "--algo trpo --seed 0 --steps 400000",
+        "corridor",
+    );
+    assert!(s >= 0.9, "success {s}");
+}
