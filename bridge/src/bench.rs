@@ -18,7 +18,11 @@ pub struct BenchBusArgs {
     #[command(flatten)]
     pub world: PeerWorld,
     /// Transports to measure.
-    #[arg(long, value_delimiter = ',', default_value = "in-process,iceoryx2,zenoh")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "in-process,iceoryx2,zenoh"
+    )]
     pub buses: Vec<BusKind>,
     /// Batch sizes (environments per tick).
     #[arg(long, value_delimiter = ',', default_value = "1,64")]
@@ -52,7 +56,11 @@ fn summary_us(mut xs: Vec<f64>) -> serde_json::Value {
 /// Echoes every payload of `auv/<sim>/bench/ping` onto `auv/<sim>/bench/pong`.
 pub fn echo(bus: &Bus, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
     let t = bus.transport();
-    let mut sub = t.subscriber(&bus.key("bench/ping"), crate::bus::Qos::Lockstep, bus.signal())?;
+    let mut sub = t.subscriber(
+        &bus.key("bench/ping"),
+        crate::bus::Qos::Lockstep,
+        bus.signal(),
+    )?;
     let mut publ = t.publisher(&bus.key("bench/pong"), crate::bus::Qos::Lockstep)?;
     let _token = bus.alive_token("echo")?;
     let mut idle = Backoff::default();
@@ -73,8 +81,13 @@ pub fn echo(bus: &Bus, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
 /// Raw ping-pong of 64 B over `t` against an echo peer; round trips in microseconds.
 fn round_trips(master: &Bus, n: usize) -> Result<Vec<f64>> {
     let t = master.transport();
-    let mut sub: Box<dyn RawSubscriber> = t.subscriber(&master.key("bench/pong"), crate::bus::Qos::Lockstep, master.signal())?;
-    let mut publ: Box<dyn RawPublisher> = t.publisher(&master.key("bench/ping"), crate::bus::Qos::Lockstep)?;
+    let mut sub: Box<dyn RawSubscriber> = t.subscriber(
+        &master.key("bench/pong"),
+        crate::bus::Qos::Lockstep,
+        master.signal(),
+    )?;
+    let mut publ: Box<dyn RawPublisher> =
+        t.publisher(&master.key("bench/ping"), crate::bus::Qos::Lockstep)?;
     let payload = [7u8; 64];
     let mut out = Vec::with_capacity(n);
     for i in 0..n + 100 {
@@ -138,10 +151,18 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
         let sim = format!("bench-{}-{}", std::process::id(), kind.name());
         // Raw round trip first, on the master's own transport, against an echo peer.
         let mut o = CosimOptions::new(kind, &sim, 1);
-        o.hosting = if kind == BusKind::InProcess { Hosting::Threads } else { Hosting::Processes { exe: exe.clone(), extra: world.to_args() } };
+        o.hosting = if kind == BusKind::InProcess {
+            Hosting::Threads
+        } else {
+            Hosting::Processes {
+                exe: exe.clone(),
+                extra: world.to_args(),
+            }
+        };
         let mut rows = Vec::new();
         let (rtt, hosting) = {
-            let mut cosim = Cosim::start(&config, o.clone()).with_context(|| format!("starting peers over {}", kind.name()))?;
+            let mut cosim = Cosim::start(&config, o.clone())
+                .with_context(|| format!("starting peers over {}", kind.name()))?;
             let master = cosim.env.bus().clone();
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             let mut echo_child = None;
@@ -183,7 +204,14 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
                 sorted.sort_by(|x, y| x.total_cmp(y));
                 rows.push((b, summary_us(lat), sps, pct(&sorted, 0.5)));
             }
-            (rtt, if kind == BusKind::InProcess { "threads" } else { "processes" })
+            (
+                rtt,
+                if kind == BusKind::InProcess {
+                    "threads"
+                } else {
+                    "processes"
+                },
+            )
         };
         let mut rs = rtt.clone();
         rs.sort_by(|x, y| x.total_cmp(y));
@@ -220,9 +248,13 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
                 busy += dt;
             }
         }
-        reference.push(json!({"batch": b, "tick": summary_us(lat), "env_steps_per_s": steps as f64 / busy}));
+        reference.push(
+            json!({"batch": b, "tick": summary_us(lat), "env_steps_per_s": steps as f64 / busy}),
+        );
     }
-    Ok(json!({"scene": config.scene.name, "ticks_per_point": a.ticks, "direct_calls": reference, "results": results}))
+    Ok(
+        json!({"scene": config.scene.name, "ticks_per_point": a.ticks, "direct_calls": reference, "results": results}),
+    )
 }
 
 pub fn run(a: BenchBusArgs) -> Result<()> {
@@ -234,4 +266,3 @@ pub fn run(a: BenchBusArgs) -> Result<()> {
     }
     Ok(())
 }
-

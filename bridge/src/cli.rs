@@ -212,6 +212,15 @@ pub struct PluginArgs {
     /// Keep running after the master's token goes (default: exit, so no orphans are left).
     #[arg(long)]
     pub stay: bool,
+    /// `external`: the sonar is outside (HIL); lockstep frames come from the master's relay.
+    #[arg(long, default_value = "emulated")]
+    pub sonar: SonarSource,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum SonarSource {
+    Emulated,
+    External,
 }
 
 /// What a `plugin` process hosts.
@@ -246,6 +255,9 @@ pub fn plugin(a: PluginArgs) -> Result<()> {
     };
     if !a.wait_for.is_empty() {
         opts.wait_for = a.wait_for.clone();
+    }
+    if a.sonar == SonarSource::External {
+        opts.sonar_channel = crate::bus::SONAR_LOCKSTEP.into();
     }
     let stop = AtomicBool::new(false);
     let report = run_peer(kind, &bus, &config, &opts, &stop)

@@ -35,6 +35,8 @@ pub struct CosimOptions {
     pub master: MasterOptions,
     /// Plugins to host (default: all; five with an external sonar).
     pub plugins: Vec<PluginKind>,
+    /// HIL: no sonar emulator; a relay takes external frames with this staleness bound.
+    pub external_sonar: Option<std::time::Duration>,
 }
 
 impl CosimOptions {
@@ -47,6 +49,7 @@ impl CosimOptions {
             zenoh: ZenohOptions::default(),
             master: MasterOptions::default(),
             plugins: PluginKind::ALL.to_vec(),
+            external_sonar: None,
         }
     }
 }
@@ -56,6 +59,8 @@ pub struct Cosim {
     pub env: BusEnv,
     threads: Vec<PeerThread>,
     pub children: Vec<(PluginKind, Child)>,
+    /// The external-sonar relay, with `--sonar external`.
+    pub relay: Option<crate::hil::RelayThread>,
     /// Zenoh endpoint the peers connect to, if any.
     pub endpoint: Option<String>,
     /// Spawns (and re-spawns) peer processes, with [`Hosting::Processes`].
@@ -82,9 +87,17 @@ pub struct PeerSpawner {
 impl PeerSpawner {
     pub fn spawn(&mut self, k: PluginKind) -> Result<Child, CosimError> {
         let mut cmd = Command::new(&self.exe);
-        cmd.arg("plugin").arg(k.name()).arg("--bus").arg(self.kind.name()).arg("--sim").arg(&self.sim);
+        cmd.arg("plugin")
+            .arg(k.name())
+            .arg("--bus")
+            .arg(self.kind.name())
+            .arg("--sim")
+            .arg(&self.sim);
         if self.kind == BusKind::Zenoh {
-            let port = free_port().map_err(|e| BusError::Open { transport: "zenoh", detail: e.to_string() })?;
+            let port = free_port().map_err(|e| BusError::Open {
+                transport: "zenoh",
+                detail: e.to_string(),
+            })?;
             let own = format!("tcp/127.0.0.1:{port}");
             if let Some(i) = self.own.iter().position(|(p, _)| *p == k) {
                 let (_, old) = self.own.remove(i);
@@ -101,7 +114,11 @@ impl PeerSpawner {
             cmd.arg("--wait-for").arg(w);
         }
         cmd.args(&self.extra).stdin(Stdio::null());
-        cmd.spawn().map_err(|source| CosimError::Spawn { peer: k.name(), exe: self.exe.display().to_string(), source })
+        cmd.spawn().map_err(|source| CosimError::Spawn {
+            peer: k.name(),
+            exe: self.exe.display().to_string(),
+            source,
+        })
     }
 }
 
@@ -173,7 +190,25 @@ impl Cosim {
         let mut threads = Vec::new();
         let mut spawner: Option<PeerSpawner> = None;
         let mut children = Vec::new();
-        match &o.hosting {
+        let mut relay = None;
+        let mut mo = o.master.clone();
+        mo.plugins = o.plugins.clone();
+        let mut hosting = o.hosting.clone();
+        if let Some(staleness) = o.external_sonar {
+            peer_opts.sonar_channel = crate::bus::SONAR_LOCKSTEP.into();
+            mo.sonar_channel = crate::bus::SONAR_LOCKSTEP.into();
+            // The relay answers for `sonar` and runs in this process.
+            o.plugins.retain(|k| *k != PluginKind::Sonar);
+            relay = Some(crate::hil::RelayThread::spawn(
+                master_bus.fork(),
+                peer_opts.clone(),
+                staleness,
+            ));
+            if let Hosting::Processes { extra, .. } = &mut hosting {
+                extra.extend(["--sonar".to_string(), "external".to_string()]);
+            }
+        }
+        match &hosting {
             Hosting::Threads => {
                 for &k in &o.plugins {
                     let z = if o.kind == BusKind::Zenoh {
@@ -204,7 +239,11 @@ impl Cosim {
                     kind: o.kind,
                     sim: o.sim.clone(),
                     mesh: mesh.clone(),
-                    wait_for: if o.plugins.len() != PluginKind::ALL.len() { peer_opts.wait_for.clone() } else { Vec::new() },
+                    wait_for: if mo.plugins.len() != PluginKind::ALL.len() {
+                        peer_opts.wait_for.clone()
+                    } else {
+                        Vec::new()
+                    },
                     extra: extra.clone(),
                     own: Vec::new(),
                 };
@@ -216,8 +255,6 @@ impl Cosim {
             }
             Hosting::Join => {}
         }
-        let mut mo = o.master.clone();
-        mo.plugins = o.plugins.clone();
         let env = match BusEnv::connect(master_bus, config, o.num_envs, mo) {
             Ok(e) => e,
             Err(e) => {
@@ -233,10 +270,16 @@ impl Cosim {
             env,
             threads,
             children,
+            relay,
             endpoint,
             spawner,
             mesh,
         })
+    }
+
+    /// Stops the external-sonar relay and returns its report.
+    pub fn stop_relay(&mut self) -> Option<Result<crate::hil::RelayReport, BusError>> {
+        self.relay.take().map(|r| r.stop())
     }
 
     /// Stops thread peers and returns their reports.

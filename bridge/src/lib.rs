@@ -18,6 +18,7 @@ pub mod cosim;
 pub mod env;
 pub mod episode;
 pub mod eval;
+pub mod hil;
 pub mod master;
 pub mod peer;
 pub mod sim;

@@ -51,6 +51,8 @@ pub struct MasterOptions {
     pub plugins: Vec<PluginKind>,
     /// How often presence is re-read while waiting (bounds the peer-loss detection delay).
     pub presence_period: Duration,
+    /// Channel of the lockstep sonar frames ([`crate::bus::SONAR_LOCKSTEP`] with an external sonar).
+    pub sonar_channel: String,
 }
 
 impl Default for MasterOptions {
@@ -60,6 +62,7 @@ impl Default for MasterOptions {
             ready_timeout: Duration::from_secs(30),
             plugins: PluginKind::ALL.to_vec(),
             presence_period: Duration::from_millis(50),
+            sonar_channel: keys::SONAR.to_string(),
         }
     }
 }
@@ -155,7 +158,7 @@ impl BusEnv {
     ) -> Result<Self, MasterError> {
         let pose = bus.subscriber()?;
         let truth = bus.subscriber()?;
-        let frame = bus.subscriber()?;
+        let frame = bus.subscriber_on(&opts.sonar_channel, crate::bus::Qos::Reliable)?;
         let ratings = bus.subscriber()?;
         let reward = bus.subscriber()?;
         let obs = bus.subscriber()?;

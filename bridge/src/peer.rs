@@ -105,9 +105,9 @@ impl<T: Message> Inbox<T> {
         })
     }
 
-    fn with_qos(bus: &Bus, qos: Qos) -> Result<Self, BusError> {
+    fn with_qos_on(bus: &Bus, channel: &str) -> Result<Self, BusError> {
         Ok(Self {
-            sub: bus.subscriber_with::<T>(qos)?,
+            sub: bus.subscriber_on::<T>(channel, Qos::for_channel(channel))?,
             pending: VecDeque::new(),
         })
     }
@@ -208,6 +208,8 @@ pub struct PeerOptions {
     pub ready_timeout: Duration,
     /// Exit when the master's `@alive` token goes (peer processes: no orphans).
     pub exit_without_master: bool,
+    /// Channel of the lockstep sonar frames ([`crate::bus::SONAR_LOCKSTEP`] with an external sonar).
+    pub sonar_channel: String,
 }
 
 impl Default for PeerOptions {
@@ -221,6 +223,7 @@ impl Default for PeerOptions {
             wait_for,
             ready_timeout: Duration::from_secs(30),
             exit_without_master: false,
+            sonar_channel: auv_schemas::keys::SONAR.to_string(),
         }
     }
 }
@@ -247,12 +250,12 @@ pub fn run_peer(
         .then(|| Inbox::<ObstacleTruth>::new(bus))
         .transpose()?;
     let mut frame = matches!(kind, PluginKind::Cpm | PluginKind::Observation)
-        .then(|| Inbox::<SonarFrame>::new(bus))
+        .then(|| Inbox::<SonarFrame>::with_qos_on(bus, &opts.sonar_channel))
         .transpose()?;
     let mut ratings = matches!(kind, PluginKind::Reward | PluginKind::Observation)
         .then(|| Inbox::<CpmRatings>::new(bus))
         .transpose()?;
-    let mut out = Outputs::new(kind, bus)?;
+    let mut out = Outputs::new(kind, bus, &opts.sonar_channel)?;
 
     let mut master_watch = opts
         .exit_without_master
@@ -434,11 +437,13 @@ enum Outputs {
 }
 
 impl Outputs {
-    fn new(kind: PluginKind, bus: &Bus) -> Result<Self, BusError> {
+    fn new(kind: PluginKind, bus: &Bus, sonar_channel: &str) -> Result<Self, BusError> {
         Ok(match kind {
             PluginKind::Vehicle => Outputs::Pose(bus.publisher()?, Vec::new()),
             PluginKind::Obstacles => Outputs::Truth(bus.publisher()?, Vec::new()),
-            PluginKind::Sonar => Outputs::Frame(bus.publisher()?, Vec::new()),
+            PluginKind::Sonar => {
+                Outputs::Frame(bus.publisher_on(sonar_channel, Qos::Reliable)?, Vec::new())
+            }
             PluginKind::Cpm => Outputs::Ratings(bus.publisher()?, Vec::new()),
             PluginKind::Reward => Outputs::Reward(bus.publisher()?, Vec::new()),
             PluginKind::Observation => Outputs::Obs(bus.publisher()?, Vec::new()),
@@ -476,12 +481,23 @@ fn check_control(states: &HashMap<u32, (State, Stamp)>, c: &Batch<Control>) -> R
         let s = item.stamp;
         let last = states.get(&s.env).map(|(_, l)| *l);
         match (item.kind, last) {
-            (ControlKind::Reset, _) if s.tick != 0 => return Err(format!("reset of env {} at tick {}", s.env, s.tick)),
-            (ControlKind::Reset, Some(l)) if s.episode <= l.episode => return Err(format!("reset of env {} to episode {} after {}", s.env, s.episode, l.episode)),
+            (ControlKind::Reset, _) if s.tick != 0 => {
+                return Err(format!("reset of env {} at tick {}", s.env, s.tick))
+            }
+            (ControlKind::Reset, Some(l)) if s.episode <= l.episode => {
+                return Err(format!(
+                    "reset of env {} to episode {} after {}",
+                    s.env, s.episode, l.episode
+                ))
+            }
             (ControlKind::Reset, _) => {}
             (ControlKind::Step, Some(l)) if l.episode == s.episode && l.tick + 1 == s.tick => {}
-            (ControlKind::Step, Some(l)) => return Err(format!("env {} step to {:?} after {:?}", s.env, s, l)),
-            (ControlKind::Step, None) => return Err(format!("env {} stepped before its reset", s.env)),
+            (ControlKind::Step, Some(l)) => {
+                return Err(format!("env {} step to {:?} after {:?}", s.env, s, l))
+            }
+            (ControlKind::Step, None) => {
+                return Err(format!("env {} stepped before its reset", s.env))
+            }
             (ControlKind::Close, _) => {}
         }
     }
@@ -615,9 +631,4 @@ impl Drop for PeerThread {
             let _ = h.join();
         }
     }
-}
-
-#[allow(dead_code)]
-fn _qos_is_used(bus: &Bus) -> Result<Inbox<SonarFrame>, BusError> {
-    Inbox::with_qos(bus, Qos::Newest)
 }

@@ -350,6 +350,39 @@ impl Bus {
             .publisher(&self.key(channel), Qos::for_channel(channel))
     }
 
+    /// A publisher of `T` on another channel than `T::CHANNEL`.
+    pub fn publisher_on<T: Message>(
+        &self,
+        channel: &str,
+        qos: Qos,
+    ) -> Result<Publisher<T>, BusError> {
+        let key = self.key(channel);
+        let raw = self.transport.publisher(&key, qos)?;
+        Ok(Publisher {
+            raw,
+            key,
+            values: self.transport.carries_values(),
+            buf: Vec::new(),
+            _t: PhantomData,
+        })
+    }
+
+    /// A subscriber of `T` on another channel than `T::CHANNEL`.
+    pub fn subscriber_on<T: Message>(
+        &self,
+        channel: &str,
+        qos: Qos,
+    ) -> Result<Subscriber<T>, BusError> {
+        let key = self.key(channel);
+        let raw = self.transport.subscriber(&key, qos, self.signal.clone())?;
+        Ok(Subscriber {
+            raw,
+            key,
+            log: DropLog::default(),
+            _t: PhantomData,
+        })
+    }
+
     pub fn subscriber<T: Message>(&self) -> Result<Subscriber<T>, BusError> {
         self.subscriber_with::<T>(Qos::for_channel(T::CHANNEL))
     }
@@ -443,6 +476,10 @@ impl Bus {
         }
     }
 }
+
+/// In HIL mode (`--sonar external`) the frames of the lockstep travel here, re-stamped by the
+/// sonar relay; `auv/<sim>/sonar/frame` is then the input from the external source.
+pub const SONAR_LOCKSTEP: &str = "sonar/frame/lockstep";
 
 pub fn ready_key(sim: &str, name: &str) -> String {
     format!("auv/{sim}/@ready/{name}")
