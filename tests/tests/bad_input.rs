@@ -20,9 +20,17 @@ fn versioned<T: Message>(item: T, v: u16) -> Vec<u8> {
 }
 
 /// Every kind of bad payload for one channel, built from a real message of the last tick.
-fn bad_payloads<T: Message>(last: T, mut nan: impl FnMut(&mut T), mut restamp: impl FnMut(&mut T, Stamp)) -> Vec<Vec<u8>> {
+fn bad_payloads<T: Message>(
+    last: T,
+    mut nan: impl FnMut(&mut T),
+    mut restamp: impl FnMut(&mut T, Stamp),
+) -> Vec<Vec<u8>> {
     let good = versioned(last.clone(), auv_schemas::SCHEMA_VERSION);
-    let mut out = vec![good[..good.len() / 2].to_vec(), vec![0xde, 0xad, 0xbe, 0xef, 0xff], versioned(last.clone(), 42)];
+    let mut out = vec![
+        good[..good.len() / 2].to_vec(),
+        vec![0xde, 0xad, 0xbe, 0xef, 0xff],
+        versioned(last.clone(), 42),
+    ];
     let mut n = last.clone();
     nan(&mut n);
     out.push(versioned(n, auv_schemas::SCHEMA_VERSION));
@@ -37,17 +45,41 @@ fn inject(pubs: &mut [(&'static str, Box<dyn RawPublisher>)], tick: &Tick, prev_
     for (ch, p) in pubs.iter_mut() {
         let payloads = match *ch {
             keys::POSE => bad_payloads(tick.pose, |m| m.position[1] = f64::NAN, |m, s| m.stamp = s),
-            keys::TRUTH => bad_payloads(tick.truth.clone(), |m| m.obstacles[0].center[0] = f64::NAN, |m, s| m.stamp = s),
-            keys::SONAR => bad_payloads(tick.frame.clone(), |m| m.origin[2] = f64::INFINITY, |m, s| m.stamp = s),
-            keys::CPM => bad_payloads(tick.ratings.clone(), |m| m.action_g = Some([f64::NAN; 6]), |m, s| m.stamp = s),
+            keys::TRUTH => bad_payloads(
+                tick.truth.clone(),
+                |m| m.obstacles[0].center[0] = f64::NAN,
+                |m, s| m.stamp = s,
+            ),
+            keys::SONAR => bad_payloads(
+                tick.frame.clone(),
+                |m| m.origin[2] = f64::INFINITY,
+                |m, s| m.stamp = s,
+            ),
+            keys::CPM => bad_payloads(
+                tick.ratings.clone(),
+                |m| m.action_g = Some([f64::NAN; 6]),
+                |m, s| m.stamp = s,
+            ),
             keys::REWARD => match tick.reward {
                 Some(r) => bad_payloads(r, |m| m.total = f64::NAN, |m, s| m.stamp = s),
                 None => continue,
             },
-            keys::OBS => bad_payloads(tick.obs.clone(), |m| m.values[0] = f32::NAN, |m, s| m.stamp = s),
+            keys::OBS => bad_payloads(
+                tick.obs.clone(),
+                |m| m.values[0] = f32::NAN,
+                |m, s| m.stamp = s,
+            ),
             keys::ACTION => bad_payloads(prev_action, |m| m.action = 17, |m, s| m.stamp = s),
             keys::CONTROL => bad_payloads(
-                Control { stamp: tick.pose.stamp, kind: if tick.pose.stamp.tick == 0 { ControlKind::Reset } else { ControlKind::Step }, seed: 0 },
+                Control {
+                    stamp: tick.pose.stamp,
+                    kind: if tick.pose.stamp.tick == 0 {
+                        ControlKind::Reset
+                    } else {
+                        ControlKind::Step
+                    },
+                    seed: 0,
+                },
                 |m| m.stamp.tick = u32::MAX, // a step far ahead: out of sequence
                 |m, s| m.stamp = s,
             ),
@@ -65,12 +97,22 @@ fn every_key(kind: BusKind) {
     let sim = unique_sim("bad");
     let mut cosim = Cosim::start(&cfg, CosimOptions::new(kind, &sim, 1)).unwrap();
     let injector: Arc<dyn Transport> = match kind {
-        BusKind::Zenoh => Arc::new(ZenohTransport::open(&ZenohOptions { connect: cosim.mesh.clone(), no_gossip: true, ..Default::default() }).unwrap()),
+        BusKind::Zenoh => Arc::new(
+            ZenohTransport::open(&ZenohOptions {
+                connect: cosim.mesh.clone(),
+                no_gossip: true,
+                ..Default::default()
+            })
+            .unwrap(),
+        ),
         // The in-process hub is private to the co-simulation: reuse the master's transport.
         _ => cosim.env.bus().transport().clone(),
     };
     let ibus = Bus::new(injector, &sim).unwrap();
-    let mut pubs: Vec<(&'static str, Box<dyn RawPublisher>)> = keys::CHANNELS.iter().map(|c| (*c, ibus.raw_publisher(c).unwrap())).collect();
+    let mut pubs: Vec<(&'static str, Box<dyn RawPublisher>)> = keys::CHANNELS
+        .iter()
+        .map(|c| (*c, ibus.raw_publisher(c).unwrap()))
+        .collect();
     let mut reference = InProcessEnv::new(cfg.clone(), 1);
     let mut pa = ScriptedPolicy::new(ScriptedKind::CpmGreedy, &cfg, 1).unwrap();
     let mut pb = ScriptedPolicy::new(ScriptedKind::CpmGreedy, &cfg, 1).unwrap();
@@ -79,7 +121,10 @@ fn every_key(kind: BusKind) {
     pa.begin(0, 21);
     pb.begin(0, 21);
     let (mut a, mut b) = ([0u8], [0u8]);
-    let mut prev = ActionMsg { stamp: Stamp::new(0, 0, 0), action: 0 };
+    let mut prev = ActionMsg {
+        stamp: Stamp::new(0, 0, 0),
+        action: 0,
+    };
     for t in 0..150 {
         inject(&mut pubs, cosim.env.last_tick(0).unwrap(), prev);
         pa.act(reference.batch(), &mut a);
@@ -87,7 +132,10 @@ fn every_key(kind: BusKind) {
         reference.step(&a).unwrap();
         cosim.env.step(&b).unwrap();
         assert_eq!(reference.last_tick(0), cosim.env.last_tick(0), "tick {t}");
-        prev = ActionMsg { stamp: cosim.env.last_tick(0).unwrap().pose.stamp, action: b[0] };
+        prev = ActionMsg {
+            stamp: cosim.env.last_tick(0).unwrap().pose.stamp,
+            action: b[0],
+        };
         if reference.batch().done(0) {
             break;
         }
@@ -96,10 +144,24 @@ fn every_key(kind: BusKind) {
     eprintln!("{} master dropped {:?}", kind.name(), total);
     for (k, r) in cosim.stop_threads() {
         let r = r.expect("peer ran to the end without error or panic");
-        eprintln!("{} peer {} dropped {:?}, rejected {} controls", kind.name(), k.name(), r.drops, r.bad_control);
+        eprintln!(
+            "{} peer {} dropped {:?}, rejected {} controls",
+            kind.name(),
+            k.name(),
+            r.drops,
+            r.bad_control
+        );
         total.add(&r.drops);
     }
-    let DropCounts { truncated, malformed, wrong_version, non_finite, out_of_range, wrong_stamp, duplicate } = total;
+    let DropCounts {
+        truncated,
+        malformed,
+        wrong_version,
+        non_finite,
+        out_of_range,
+        wrong_stamp,
+        duplicate,
+    } = total;
     for (what, n) in [
         ("truncated or garbage", truncated + malformed),
         ("wrong version", wrong_version),

@@ -21,7 +21,11 @@ fn processes(kind: BusKind, num_envs: usize) -> Cosim {
     let mut o = CosimOptions::new(kind, &unique_sim("kill"), num_envs);
     o.hosting = Hosting::Processes {
         exe: env!("CARGO_BIN_EXE_auv-test-peer").into(),
-        extra: vec!["--scene".into(), "multi-dynamic".into(), "--action-conditioned".into()],
+        extra: vec![
+            "--scene".into(),
+            "multi-dynamic".into(),
+            "--action-conditioned".into(),
+        ],
     };
     Cosim::start(&config(), o).unwrap()
 }
@@ -43,7 +47,11 @@ impl Policy for KillingPolicy {
     fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
         self.acts += 1;
         if self.acts == self.after {
-            let i = self.cosim_children.iter().position(|(k, _)| *k == PluginKind::Sonar).unwrap();
+            let i = self
+                .cosim_children
+                .iter()
+                .position(|(k, _)| *k == PluginKind::Sonar)
+                .unwrap();
             let (_, mut c) = self.cosim_children.remove(i);
             c.kill().unwrap(); // SIGKILL
             c.wait().unwrap();
@@ -63,14 +71,21 @@ fn kill_a_peer(kind: BusKind) {
     for _ in 0..20 {
         cosim.env.step(&[2, 2]).unwrap();
     }
-    let i = cosim.children.iter().position(|(k, _)| *k == PluginKind::Sonar).unwrap();
+    let i = cosim
+        .children
+        .iter()
+        .position(|(k, _)| *k == PluginKind::Sonar)
+        .unwrap();
     let (_, mut sonar) = cosim.children.remove(i);
     sonar.kill().unwrap();
     let t0 = Instant::now();
     let err = loop {
         match cosim.env.step(&[2, 2]) {
             Err(e) => break e,
-            Ok(_) => assert!(t0.elapsed() < Duration::from_secs(1), "kill not noticed within 1 s"),
+            Ok(_) => assert!(
+                t0.elapsed() < Duration::from_secs(1),
+                "kill not noticed within 1 s"
+            ),
         }
     };
     let noticed = t0.elapsed();
@@ -78,11 +93,19 @@ fn kill_a_peer(kind: BusKind) {
     assert!(noticed < Duration::from_secs(1), "{noticed:?}");
     assert!(err.to_string().contains("sonar"), "{err}");
     assert_eq!(cosim.env.aborted(), Some("sonar"));
-    assert!(cosim.env.step(&[2, 2]).is_err(), "aborted episodes must be reset before stepping again");
-    eprintln!("{}: SIGKILL of sonar noticed after {noticed:?}: {err}", kind.name());
+    assert!(
+        cosim.env.step(&[2, 2]).is_err(),
+        "aborted episodes must be reset before stepping again"
+    );
+    eprintln!(
+        "{}: SIGKILL of sonar noticed after {noticed:?}: {err}",
+        kind.name()
+    );
     // Resumption: a new sonar, and the run goes on.
     let mut sp = cosim.spawner.clone().unwrap();
-    cosim.children.push((PluginKind::Sonar, sp.spawn(PluginKind::Sonar).unwrap()));
+    cosim
+        .children
+        .push((PluginKind::Sonar, sp.spawn(PluginKind::Sonar).unwrap()));
     cosim.spawner = Some(sp);
     cosim.env.wait_ready(Duration::from_secs(20)).unwrap();
     cosim.env.reset(&[5, 6]).unwrap();
@@ -101,14 +124,32 @@ fn kill_a_peer(kind: BusKind) {
         spawner: cosim.spawner.clone().unwrap(),
         killed: 0,
     };
-    let run = run_episodes_resilient(&mut cosim.env, &mut killing, 4, 99, Duration::from_secs(20), |_| {}).unwrap();
+    let run = run_episodes_resilient(
+        &mut cosim.env,
+        &mut killing,
+        4,
+        99,
+        Duration::from_secs(20),
+        |_| {},
+    )
+    .unwrap();
     cosim.children = std::mem::take(&mut killing.cosim_children);
     assert_eq!(killing.killed, 1);
     assert_eq!(run.peer_losses, vec!["sonar".to_string()]);
     assert!(!run.aborted.is_empty(), "the running episodes were aborted");
-    let key = |r: &auv_bridge::eval::EpisodeResult| (r.index, r.seed, r.outcome, r.steps, r.ret.to_bits());
-    assert_eq!(run.results.iter().map(key).collect::<Vec<_>>(), want.iter().map(key).collect::<Vec<_>>());
-    eprintln!("{}: aborted episodes {:?}, then all {} episodes matched the undisturbed run", kind.name(), run.aborted, run.results.len());
+    let key = |r: &auv_bridge::eval::EpisodeResult| {
+        (r.index, r.seed, r.outcome, r.steps, r.ret.to_bits())
+    };
+    assert_eq!(
+        run.results.iter().map(key).collect::<Vec<_>>(),
+        want.iter().map(key).collect::<Vec<_>>()
+    );
+    eprintln!(
+        "{}: aborted episodes {:?}, then all {} episodes matched the undisturbed run",
+        kind.name(),
+        run.aborted,
+        run.results.len()
+    );
 }
 
 #[test]
@@ -127,9 +168,18 @@ fn tick_timeout_names_the_missing_peer() {
     let cfg = config();
     let mut o = CosimOptions::new(BusKind::InProcess, &unique_sim("mute"), 1);
     o.master.tick_timeout = Duration::from_millis(300);
-    o.plugins = vec![PluginKind::Vehicle, PluginKind::Obstacles, PluginKind::Cpm, PluginKind::Reward, PluginKind::Observation];
+    o.plugins = vec![
+        PluginKind::Vehicle,
+        PluginKind::Obstacles,
+        PluginKind::Cpm,
+        PluginKind::Reward,
+        PluginKind::Observation,
+    ];
     let mut cosim = Cosim::start(&cfg, o).unwrap();
     let err = cosim.env.reset(&[1]).unwrap_err().to_string();
-    assert!(err.contains("`sonar`") && err.contains("sonar/frame"), "{err}");
+    assert!(
+        err.contains("`sonar`") && err.contains("sonar/frame"),
+        "{err}"
+    );
     let _: Option<Token> = None;
 }

@@ -8,20 +8,73 @@ use proptest::test_runner::{Config, TestRunner};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 fn cases() -> u32 {
-    std::env::var("AUV_FUZZ_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(20_000)
+    std::env::var("AUV_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20_000)
 }
 
 fn samples() -> Vec<Vec<u8>> {
     let s = Stamp::new(1, 2, 3);
     vec![
-        encode(&Batch::new(vec![Control { stamp: s, kind: ControlKind::Step, seed: 9 }])),
-        encode(&Batch::new(vec![ActionMsg { stamp: s, action: 4 }])),
-        encode(&Batch::new(vec![Pose { stamp: s, lattice: [1, 2, 3], position: [0.2, 0.4, 0.6], last_action: Some(2) }])),
-        encode(&Batch::new(vec![ObstacleTruth { stamp: s, obstacles: vec![ObstacleState { id: 1, center: [1.0, 2.0, 3.0], half_extents: [0.5; 3], velocity: [0.1, 0.0, 0.0] }] }])),
-        encode(&Batch::new(vec![SonarFrame { stamp: s, origin: [0.0, 1.0, 6.0], detections: vec![Detection { track: 3, center: [1.0, 5.0, 6.0], half_extents: [0.5; 3] }] }])),
-        encode(&Batch::new(vec![CpmRatings { stamp: s, ratings: vec![TrackRating { track: 3, g: 20.0, rating: Rating::B, velocity: [0.0; 3] }], action_g: Some([31.4; 6]) }])),
-        encode(&Batch::new(vec![RewardMsg { stamp: s, r1: 3.0, r2: 0.2, r3: 0.0, total: 3.2, outcome: Outcome::Running, dist_end: 40.0 }])),
-        encode(&Batch::new(vec![ObservationMsg { stamp: s, mode: ObsMode::Paper, values: vec![0.1; 6], action_mask: 0x3f }])),
+        encode(&Batch::new(vec![Control {
+            stamp: s,
+            kind: ControlKind::Step,
+            seed: 9,
+        }])),
+        encode(&Batch::new(vec![ActionMsg {
+            stamp: s,
+            action: 4,
+        }])),
+        encode(&Batch::new(vec![Pose {
+            stamp: s,
+            lattice: [1, 2, 3],
+            position: [0.2, 0.4, 0.6],
+            last_action: Some(2),
+        }])),
+        encode(&Batch::new(vec![ObstacleTruth {
+            stamp: s,
+            obstacles: vec![ObstacleState {
+                id: 1,
+                center: [1.0, 2.0, 3.0],
+                half_extents: [0.5; 3],
+                velocity: [0.1, 0.0, 0.0],
+            }],
+        }])),
+        encode(&Batch::new(vec![SonarFrame {
+            stamp: s,
+            origin: [0.0, 1.0, 6.0],
+            detections: vec![Detection {
+                track: 3,
+                center: [1.0, 5.0, 6.0],
+                half_extents: [0.5; 3],
+            }],
+        }])),
+        encode(&Batch::new(vec![CpmRatings {
+            stamp: s,
+            ratings: vec![TrackRating {
+                track: 3,
+                g: 20.0,
+                rating: Rating::B,
+                velocity: [0.0; 3],
+            }],
+            action_g: Some([31.4; 6]),
+        }])),
+        encode(&Batch::new(vec![RewardMsg {
+            stamp: s,
+            r1: 3.0,
+            r2: 0.2,
+            r3: 0.0,
+            total: 3.2,
+            outcome: Outcome::Running,
+            dist_end: 40.0,
+        }])),
+        encode(&Batch::new(vec![ObservationMsg {
+            stamp: s,
+            mode: ObsMode::Paper,
+            values: vec![0.1; 6],
+            action_mask: 0x3f,
+        }])),
     ]
 }
 
@@ -36,7 +89,14 @@ fn all_decoders(b: &[u8]) -> u32 {
             Err(_) => 0,
         }
     }
-    one::<Control>(b) + one::<ActionMsg>(b) + one::<Pose>(b) + one::<ObstacleTruth>(b) + one::<SonarFrame>(b) + one::<CpmRatings>(b) + one::<RewardMsg>(b) + one::<ObservationMsg>(b)
+    one::<Control>(b)
+        + one::<ActionMsg>(b)
+        + one::<Pose>(b)
+        + one::<ObstacleTruth>(b)
+        + one::<SonarFrame>(b)
+        + one::<CpmRatings>(b)
+        + one::<RewardMsg>(b)
+        + one::<ObservationMsg>(b)
 }
 
 #[test]
@@ -45,7 +105,11 @@ fn decoders_never_panic() {
     let ran = AtomicU64::new(0);
     let accepted = AtomicU64::new(0);
     let samples = samples();
-    let mut runner = TestRunner::new(Config { cases: n, failure_persistence: None, ..Config::default() });
+    let mut runner = TestRunner::new(Config {
+        cases: n,
+        failure_persistence: None,
+        ..Config::default()
+    });
     runner
         .run(&proptest::collection::vec(any::<u8>(), 0..256), |bytes| {
             ran.fetch_add(1, Ordering::Relaxed);
@@ -53,8 +117,17 @@ fn decoders_never_panic() {
             Ok(())
         })
         .unwrap();
-    let mutations = (0..samples.len(), any::<usize>(), proptest::collection::vec((any::<usize>(), any::<u8>()), 0..6), any::<bool>());
-    let mut runner = TestRunner::new(Config { cases: n, failure_persistence: None, ..Config::default() });
+    let mutations = (
+        0..samples.len(),
+        any::<usize>(),
+        proptest::collection::vec((any::<usize>(), any::<u8>()), 0..6),
+        any::<bool>(),
+    );
+    let mut runner = TestRunner::new(Config {
+        cases: n,
+        failure_persistence: None,
+        ..Config::default()
+    });
     runner
         .run(&mutations, |(which, cut, flips, truncate)| {
             ran.fetch_add(1, Ordering::Relaxed);
@@ -71,6 +144,10 @@ fn decoders_never_panic() {
         })
         .unwrap();
     let ran = ran.load(Ordering::Relaxed);
-    eprintln!("fuzzed {ran} inputs x 8 decoders = {} decode calls, none panicked; {} accepted and valid", ran * 8, accepted.load(Ordering::Relaxed));
+    eprintln!(
+        "fuzzed {ran} inputs x 8 decoders = {} decode calls, none panicked; {} accepted and valid",
+        ran * 8,
+        accepted.load(Ordering::Relaxed)
+    );
     assert_eq!(ran, 2 * n as u64);
 }
