@@ -51,6 +51,43 @@ impl Policy for ScriptedPolicy {
     }
 }
 
+/// The ground-truth planner of [`auv_plugins::oracle`] as a policy: plans each episode from its
+/// seed at `begin`, then replays the plan. It reads the future, so it is a bound, not a rival.
+pub struct OraclePolicy {
+    scene: auv_plugins::scene::Scene,
+    plans: Vec<std::collections::VecDeque<u8>>,
+    /// Episodes for which no plan was found (they fall back to +y and usually fail).
+    pub unplanned: u64,
+}
+
+impl OraclePolicy {
+    pub fn new(config: &SimConfig, num_envs: usize) -> Self {
+        Self {
+            scene: config.scene.clone(),
+            plans: vec![Default::default(); num_envs],
+            unplanned: 0,
+        }
+    }
+}
+
+impl Policy for OraclePolicy {
+    fn begin(&mut self, env: usize, seed: u64) {
+        self.plans[env] = match auv_plugins::oracle::shortest_path(&self.scene, seed, 5_000_000) {
+            Ok(plan) => plan.iter().map(|a| a.index()).collect(),
+            Err(_) => {
+                self.unplanned += 1;
+                Default::default()
+            }
+        };
+    }
+
+    fn act(&mut self, _: &StepBatch, actions: &mut [u8]) {
+        for (a, plan) in actions.iter_mut().zip(&mut self.plans) {
+            *a = plan.pop_front().unwrap_or(2);
+        }
+    }
+}
+
 /// One finished episode.
 #[derive(Debug, Clone, Serialize)]
 pub struct EpisodeResult {

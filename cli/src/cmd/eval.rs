@@ -2,8 +2,8 @@
 
 use super::common::{print_json, WorldArgs};
 use anyhow::{bail, Result};
-use auv_bridge::eval::{run_episodes, EvalSummary, ScriptedPolicy};
-use auv_bridge::InProcessEnv;
+use auv_bridge::eval::{run_episodes, EvalSummary, OraclePolicy, Policy, ScriptedPolicy};
+use auv_bridge::{InProcessEnv, VecEnv};
 use auv_plugins::policy::ScriptedKind;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -12,9 +12,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 pub struct EvalArgs {
     #[command(flatten)]
     pub world: WorldArgs,
-    /// Scripted policy: greedy, cpm-greedy or random.
+    /// Scripted policy: greedy, cpm-greedy, random, or oracle (ground-truth A*, a bound).
     #[arg(long, default_value = "cpm-greedy")]
-    pub policy: ScriptedKind,
+    pub policy: PolicyArg,
     /// Number of episodes; episode i uses a seed derived from --seed and i.
     #[arg(long, default_value_t = 1000)]
     pub episodes: u64,
@@ -29,6 +29,34 @@ pub struct EvalArgs {
     pub episodes_out: Option<std::path::PathBuf>,
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PolicyArg {
+    Scripted(ScriptedKind),
+    Oracle,
+}
+
+impl std::str::FromStr for PolicyArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "oracle" => Ok(Self::Oracle),
+            other => other
+                .parse()
+                .map(Self::Scripted)
+                .map_err(|e| format!("{e}, or oracle")),
+        }
+    }
+}
+
+impl PolicyArg {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Scripted(k) => k.name(),
+            Self::Oracle => "oracle",
+        }
+    }
 }
 
 pub fn progress(total: u64, what: &str) -> ProgressBar {
@@ -52,15 +80,19 @@ pub fn run(a: EvalArgs) -> Result<()> {
         bail!("--episodes must be at least 1");
     }
     let mut config = a.world.config()?;
-    config.cpm.action_conditioned |= a.policy == ScriptedKind::CpmGreedy;
+    config.cpm.action_conditioned |= a.policy == PolicyArg::Scripted(ScriptedKind::CpmGreedy);
     let min_steps = config.scene.min_steps();
-    let mut env = InProcessEnv::new(config.clone(), a.envs.min(a.episodes.max(1) as usize));
-    let mut policy =
-        ScriptedPolicy::new(a.policy, &config, env_len(&env)).map_err(anyhow::Error::msg)?;
+    let mut env = InProcessEnv::new(config.clone(), a.envs.min(a.episodes as usize));
+    let mut policy: Box<dyn Policy> = match a.policy {
+        PolicyArg::Scripted(kind) => Box::new(
+            ScriptedPolicy::new(kind, &config, env.num_envs()).map_err(anyhow::Error::msg)?,
+        ),
+        PolicyArg::Oracle => Box::new(OraclePolicy::new(&config, env.num_envs())),
+    };
     let pb = progress(a.episodes, a.policy.name());
     let mut successes = 0u64;
     let mut done = 0u64;
-    let results = run_episodes(&mut env, &mut policy, a.episodes, a.seed, |r| {
+    let results = run_episodes(&mut env, policy.as_mut(), a.episodes, a.seed, |r| {
         done += 1;
         successes += (r.outcome == auv_schemas::Outcome::Success) as u64;
         pb.inc(1);
@@ -84,11 +116,6 @@ pub fn run(a: EvalArgs) -> Result<()> {
         a.json,
         &format!("{} on {}", a.policy.name(), config.scene.name),
     )
-}
-
-fn env_len(env: &InProcessEnv) -> usize {
-    use auv_bridge::VecEnv;
-    env.num_envs()
 }
 
 /// Prints a summary as JSON or as a short table.
