@@ -21,6 +21,7 @@ pub mod eval;
 pub mod hil;
 pub mod master;
 pub mod peer;
+pub mod record;
 pub mod sim;
 
 pub use env::{InProcessEnv, StepBatch, StepInfo, VecEnv};

@@ -35,6 +35,8 @@ pub enum MasterError {
     PeerLost { peer: String },
     #[error(transparent)]
     Bus(#[from] BusError),
+    #[error("recording: {0}")]
+    Record(String),
 }
 
 impl From<MasterError> for EnvError {
@@ -93,6 +95,7 @@ pub struct BusEnv {
     aborted: Option<String>,
     /// Ticks completed, for benchmarks.
     pub rounds: u64,
+    recorder: Option<crate::record::Recorder>,
 }
 
 fn blank_batch(config: &SimConfig, n: usize) -> StepBatch {
@@ -191,12 +194,29 @@ impl BusEnv {
             last_done: Vec::new(),
             aborted: None,
             rounds: 0,
+            recorder: None,
             opts,
         })
     }
 
     pub fn bus(&self) -> &Bus {
         &self.bus
+    }
+
+    /// Records every batch of every later tick (see [`crate::record`]).
+    pub fn set_recorder(&mut self, r: crate::record::Recorder) {
+        self.recorder = Some(r);
+    }
+
+    pub fn take_recorder(&mut self) -> Option<crate::record::Recorder> {
+        self.recorder.take()
+    }
+
+    fn record<T: Message>(&mut self, channel: &str, b: &Batch<T>) -> Result<(), MasterError> {
+        if let Some(r) = self.recorder.as_mut() {
+            r.record(channel, &auv_schemas::encode(b)).map_err(|e| MasterError::Record(e.to_string()))?;
+        }
+        Ok(())
     }
 
     /// All messages of environment `i`'s last tick.
@@ -314,8 +334,11 @@ impl BusEnv {
         if self.last_presence.elapsed() >= self.opts.presence_period {
             self.check_presence()?;
         }
-        self.act.publish(Batch::new(actions))?;
-        self.ctl.publish(Batch::new(items))?;
+        let (actions, items) = (Batch::new(actions), Batch::new(items));
+        self.record(keys::ACTION, &actions)?;
+        self.record(keys::CONTROL, &items)?;
+        self.act.publish(actions)?;
+        self.ctl.publish(items)?;
         let deadline = Instant::now() + self.opts.tick_timeout;
         let period = self.opts.presence_period;
         let done = std::mem::take(&mut self.last_done);
@@ -360,6 +383,14 @@ impl BusEnv {
         let ratings = get!(ratings, &all);
         let reward = get!(reward, &steps);
         let obs = get!(obs, &all);
+        if self.recorder.is_some() {
+            self.record(keys::POSE, &pose)?;
+            self.record(keys::TRUTH, &truth)?;
+            self.record(keys::SONAR, &frame)?;
+            self.record(keys::CPM, &ratings)?;
+            self.record(keys::REWARD, &reward)?;
+            self.record(keys::OBS, &obs)?;
+        }
         self.last_done = all;
         self.aborted = None;
         self.rounds += 1;
