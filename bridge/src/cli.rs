@@ -172,6 +172,9 @@ pub struct BusArgs {
     /// Zenoh: no gossip scouting, only the explicit endpoints.
     #[arg(long)]
     pub no_gossip: bool,
+    /// Record every batch of the run to this MCAP file (runs the bus even in-process).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
 }
 
 impl BusArgs {
@@ -314,10 +317,11 @@ pub fn record_over_bus(
     tick_timeout: Duration,
 ) -> Result<EpisodeRecord> {
     let mut policy = ScriptedPolicy::new(policy, config, 1).map_err(anyhow::Error::msg)?;
-    if bus.bus == BusKind::InProcess && matches!(hosting, Hosting::Processes { .. }) {
+    if bus.bus == BusKind::InProcess && bus.record.is_none() {
         return Ok(record_episode(config, seed, &mut policy, tracks)?);
     }
     let hosting = match hosting {
+        _ if bus.bus == BusKind::InProcess => Hosting::Threads,
         Hosting::Processes { exe, mut extra } => {
             extra.extend(world_args);
             Hosting::Processes { exe, extra }
@@ -329,7 +333,16 @@ pub fn record_over_bus(
     o.zenoh = bus.zenoh();
     o.master.tick_timeout = tick_timeout;
     let mut cosim = Cosim::start(config, o)?;
+    if let Some(path) = &bus.record {
+        cosim
+            .env
+            .set_recorder(crate::record::Recorder::create(path, &bus.sim)?);
+    }
     let rec = record_episode_on(&mut cosim.env, seed, &mut policy, tracks)?;
+    if let Some(r) = cosim.env.take_recorder() {
+        let n = r.finish()?;
+        tracing::info!(batches = n, "recorded");
+    }
     Ok(rec)
 }
 
@@ -377,6 +390,32 @@ pub fn run(a: RunArgs) -> Result<()> {
     Ok(())
 }
 
+/// `replay FILE`: republish a recording, whole or only its sonar frames.
+#[derive(Args, Clone, Debug)]
+pub struct ReplayArgs {
+    /// An MCAP file written by `run --record`.
+    pub file: PathBuf,
+    /// Only the sonar frames, one per pose seen on the bus (stands in for a vehicle's sonar
+    /// with `--sonar external`); runs until killed.
+    #[arg(long)]
+    pub sonar_only: bool,
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+pub fn replay(a: ReplayArgs) -> Result<()> {
+    let rec = crate::record::read(&a.file)?;
+    let bus = Bus::new(a.bus.open()?, &a.bus.sim)?;
+    if a.sonar_only {
+        let n = crate::record::replay_sonar(&bus, &rec, &AtomicBool::new(false))?;
+        eprintln!("replayed {n} sonar frames");
+    } else {
+        let n = crate::record::replay_all(&bus, &rec)?;
+        eprintln!("replayed {n} batches");
+    }
+    Ok(())
+}
+
 /// The subcommands of `auv-peer`.
 #[derive(Subcommand)]
 pub enum PeerCommand {
@@ -384,6 +423,8 @@ pub enum PeerCommand {
     Plugin(PluginArgs),
     /// Run one episode over a bus (spawning the plugin peers) and print it like `auv run`.
     Run(RunArgs),
+    /// Republish a recording (whole, or only its sonar frames).
+    Replay(ReplayArgs),
     /// Tick latency and throughput over each bus, beside its raw round trip.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -419,6 +460,7 @@ pub fn peer_main() -> std::process::ExitCode {
     let r = match cli.command {
         PeerCommand::Plugin(a) => plugin(a),
         PeerCommand::Run(a) => run(a),
+        PeerCommand::Replay(a) => replay(a),
         PeerCommand::Bench(BenchCommand::Bus(a)) => crate::bench::run(a),
     };
     match r {

@@ -214,7 +214,8 @@ impl BusEnv {
 
     fn record<T: Message>(&mut self, channel: &str, b: &Batch<T>) -> Result<(), MasterError> {
         if let Some(r) = self.recorder.as_mut() {
-            r.record(channel, &auv_schemas::encode(b)).map_err(|e| MasterError::Record(e.to_string()))?;
+            r.record(channel, &auv_schemas::encode(b))
+                .map_err(|e| MasterError::Record(e.to_string()))?;
         }
         Ok(())
     }

@@ -19,7 +19,10 @@ const CDDL: &str = include_str!("../../schemas/schema.cddl");
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
     #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("{path}: MCAP: {detail}")]
     Mcap { path: String, detail: String },
     #[error(transparent)]
@@ -40,13 +43,31 @@ impl Recorder {
     /// Topics are written as `auv/<label>/<channel>` whatever the live simulation's name.
     pub fn create(path: &Path, label: &str) -> Result<Self, RecordError> {
         let p = path.display().to_string();
-        let file = std::fs::File::create(path).map_err(|source| RecordError::Io { path: p.clone(), source })?;
+        let file = std::fs::File::create(path).map_err(|source| RecordError::Io {
+            path: p.clone(),
+            source,
+        })?;
         let mut writer = mcap::WriteOptions::new()
             .library("auv-bridge")
             .create(BufWriter::new(file))
-            .map_err(|e| RecordError::Mcap { path: p.clone(), detail: e.to_string() })?;
-        let schema = writer.add_schema("auv.Batch", "cddl", CDDL.as_bytes()).map_err(|e| RecordError::Mcap { path: p.clone(), detail: e.to_string() })?;
-        Ok(Self { writer, path: p, label: label.into(), schema, channels: HashMap::new(), seq: 0 })
+            .map_err(|e| RecordError::Mcap {
+                path: p.clone(),
+                detail: e.to_string(),
+            })?;
+        let schema = writer
+            .add_schema("auv.Batch", "cddl", CDDL.as_bytes())
+            .map_err(|e| RecordError::Mcap {
+                path: p.clone(),
+                detail: e.to_string(),
+            })?;
+        Ok(Self {
+            writer,
+            path: p,
+            label: label.into(),
+            schema,
+            channels: HashMap::new(),
+            seq: 0,
+        })
     }
 
     pub fn record(&mut self, channel: &str, cbor: &[u8]) -> Result<(), RecordError> {
@@ -57,21 +78,38 @@ impl Recorder {
                 let id = self
                     .writer
                     .add_channel(self.schema, &topic, "cbor", &BTreeMap::new())
-                    .map_err(|e| RecordError::Mcap { path: self.path.clone(), detail: e.to_string() })?;
+                    .map_err(|e| RecordError::Mcap {
+                        path: self.path.clone(),
+                        detail: e.to_string(),
+                    })?;
                 self.channels.insert(topic, id);
                 id
             }
         };
         let t = self.seq as u64;
         self.writer
-            .write_to_known_channel(&mcap::records::MessageHeader { channel_id: id, sequence: self.seq, log_time: t, publish_time: t }, cbor)
-            .map_err(|e| RecordError::Mcap { path: self.path.clone(), detail: e.to_string() })?;
+            .write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id: id,
+                    sequence: self.seq,
+                    log_time: t,
+                    publish_time: t,
+                },
+                cbor,
+            )
+            .map_err(|e| RecordError::Mcap {
+                path: self.path.clone(),
+                detail: e.to_string(),
+            })?;
         self.seq += 1;
         Ok(())
     }
 
     pub fn finish(mut self) -> Result<u32, RecordError> {
-        self.writer.finish().map_err(|e| RecordError::Mcap { path: self.path.clone(), detail: e.to_string() })?;
+        self.writer.finish().map_err(|e| RecordError::Mcap {
+            path: self.path.clone(),
+            detail: e.to_string(),
+        })?;
         Ok(self.seq)
     }
 }
@@ -86,13 +124,31 @@ pub struct Recorded {
 /// Reads a recording in order.
 pub fn read(path: &Path) -> Result<Vec<Recorded>, RecordError> {
     let p = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| RecordError::Io { path: p.clone(), source })?;
+    let bytes = std::fs::read(path).map_err(|source| RecordError::Io {
+        path: p.clone(),
+        source,
+    })?;
     let mut out = Vec::new();
-    for m in mcap::MessageStream::new(&bytes).map_err(|e| RecordError::Mcap { path: p.clone(), detail: e.to_string() })? {
-        let m = m.map_err(|e| RecordError::Mcap { path: p.clone(), detail: e.to_string() })?;
+    for m in mcap::MessageStream::new(&bytes).map_err(|e| RecordError::Mcap {
+        path: p.clone(),
+        detail: e.to_string(),
+    })? {
+        let m = m.map_err(|e| RecordError::Mcap {
+            path: p.clone(),
+            detail: e.to_string(),
+        })?;
         // auv/<label>/<channel>
-        let channel = m.channel.topic.splitn(3, '/').nth(2).unwrap_or_default().to_string();
-        out.push(Recorded { channel, cbor: m.data.into_owned() });
+        let channel = m
+            .channel
+            .topic
+            .splitn(3, '/')
+            .nth(2)
+            .unwrap_or_default()
+            .to_string();
+        out.push(Recorded {
+            channel,
+            cbor: m.data.into_owned(),
+        });
     }
     Ok(out)
 }
@@ -104,7 +160,9 @@ pub fn replay_all(bus: &Bus, rec: &[Recorded]) -> Result<u64, RecordError> {
         if !pubs.contains_key(r.channel.as_str()) {
             pubs.insert(&r.channel, bus.raw_publisher(&r.channel)?);
         }
-        pubs.get_mut(r.channel.as_str()).expect("inserted above").put_bytes(&r.cbor)?;
+        pubs.get_mut(r.channel.as_str())
+            .expect("inserted above")
+            .put_bytes(&r.cbor)?;
     }
     Ok(rec.len() as u64)
 }

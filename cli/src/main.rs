@@ -31,6 +31,8 @@ enum Command {
     Bench(cmd::bench::BenchCommand),
     /// Host one plugin (vehicle, obstacles, sonar, cpm, reward, observation) as a bus peer.
     Plugin(auv_bridge::cli::PluginArgs),
+    /// Republish an MCAP recording on a bus, whole or only its sonar frames.
+    Replay(auv_bridge::cli::ReplayArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -49,6 +51,7 @@ fn main() -> std::process::ExitCode {
         Command::Eval(a) => cmd::eval::run(a),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Plugin(a) => auv_bridge::cli::plugin(a),
+        Command::Replay(a) => auv_bridge::cli::replay(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

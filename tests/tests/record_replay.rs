@@ -44,10 +44,16 @@ fn record(kind: BusKind, path: &PathBuf, seed: u64, external: bool) -> (u32, Opt
         let stop = Arc::new(AtomicBool::new(false));
         let s = stop.clone();
         let h = std::thread::spawn(move || replay_sonar(&bus, &rec, &s).unwrap());
-        cosim.env.bus().wait_for(&["replay"], false, Duration::from_secs(10)).unwrap();
+        cosim
+            .env
+            .bus()
+            .wait_for(&["replay"], false, Duration::from_secs(10))
+            .unwrap();
         replayer = Some((stop, h));
     }
-    cosim.env.set_recorder(Recorder::create(path, "rec").unwrap());
+    cosim
+        .env
+        .set_recorder(Recorder::create(path, "rec").unwrap());
     let mut policy = ScriptedPolicy::new(ScriptedKind::CpmGreedy, &cfg, 1).unwrap();
     let ep = record_episode_on(&mut cosim.env, seed, &mut policy, false).unwrap();
     let n = cosim.env.take_recorder().unwrap().finish().unwrap();
@@ -55,7 +61,13 @@ fn record(kind: BusKind, path: &PathBuf, seed: u64, external: bool) -> (u32, Opt
         stop.store(true, Ordering::Relaxed);
         h.join().unwrap()
     });
-    eprintln!("{}: recorded {n} batches of a {} episode of {} steps to {}", kind.name(), ep.outcome.as_str(), ep.steps, path.display());
+    eprintln!(
+        "{}: recorded {n} batches of a {} episode of {} steps to {}",
+        kind.name(),
+        ep.outcome.as_str(),
+        ep.steps,
+        path.display()
+    );
     (ep.steps, sent)
 }
 
@@ -68,7 +80,12 @@ fn tmp_source() -> PathBuf {
 }
 
 fn actions(path: &PathBuf) -> Vec<Vec<u8>> {
-    read(path).unwrap().into_iter().filter(|r| r.channel == keys::ACTION).map(|r| r.cbor).collect()
+    read(path)
+        .unwrap()
+        .into_iter()
+        .filter(|r| r.channel == keys::ACTION)
+        .map(|r| r.cbor)
+        .collect()
 }
 
 fn contracts(kind: BusKind) {
@@ -76,7 +93,12 @@ fn contracts(kind: BusKind) {
     let (steps, _) = record(kind, &a, 8, false);
     record(kind, &b, 8, false);
     let (ba, bb) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
-    assert!(ba == bb, "two recordings of the same seeded run differ ({} vs {} bytes)", ba.len(), bb.len());
+    assert!(
+        ba == bb,
+        "two recordings of the same seeded run differ ({} vs {} bytes)",
+        ba.len(),
+        bb.len()
+    );
     let msgs = read(&a).unwrap();
     assert_eq!(msgs.len() as u32, 8 * (steps + 1), "8 batches per tick");
 
