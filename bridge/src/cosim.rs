@@ -114,6 +114,10 @@ impl PeerSpawner {
             cmd.arg("--wait-for").arg(w);
         }
         cmd.args(&self.extra).stdin(Stdio::null());
+        if std::env::var_os("AUV_LOG").is_none() {
+            // zenoh warns about every gossip-less mesh link; keep the peers' stderr readable.
+            cmd.env("AUV_LOG", "warn,zenoh=error");
+        }
         cmd.spawn().map_err(|source| CosimError::Spawn {
             peer: k.name(),
             exe: self.exe.display().to_string(),

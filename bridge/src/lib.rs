@@ -10,6 +10,9 @@
 //! - [`env`]: the batched interface and [`env::InProcessEnv`], the in-process implementation.
 //! - [`eval`]: running episodes with a [`eval::Policy`], outcome counts, Wilson intervals.
 //! - [`episode`]: one recorded episode (paths and obstacle tracks) for `auv run` and plots.
+//! - [`bus`]: the co-simulation bus over Zenoh, iceoryx2 or in-process queues; start with its
+//!   user guide. [`master`] (lockstep [`master::BusEnv`]), [`peer`] (plugins as peers),
+//!   [`cosim`] (start-up), [`hil`] (external sonar), [`record`] (MCAP), [`bench`], [`cli`].
 
 pub mod bench;
 pub mod bus;

@@ -224,3 +224,40 @@ macro_rules! conformance {
 conformance!(in_process, BusKind::InProcess);
 conformance!(zenoh, BusKind::Zenoh);
 conformance!(iceoryx2, BusKind::Iceoryx2);
+
+/// The reference config file parses and opens a loopback peer that works like the default.
+#[test]
+fn zenoh_reference_config_file_opens() {
+    use auv_bridge::bus::zenoh_bus::{free_port, ZenohOptions, ZenohTransport};
+    let file = concat!(env!("CARGO_MANIFEST_DIR"), "/../bridge/zenoh.json5");
+    let port = free_port().unwrap();
+    let a = ZenohOptions {
+        config_file: Some(file.into()),
+        listen: vec![format!("tcp/127.0.0.1:{port}")],
+        ..Default::default()
+    };
+    let b = ZenohOptions {
+        config_file: Some(file.into()),
+        connect: vec![format!("tcp/127.0.0.1:{port}")],
+        ..Default::default()
+    };
+    let sim = unique_sim("cfg");
+    let ta: std::sync::Arc<dyn auv_bridge::bus::Transport> =
+        std::sync::Arc::new(ZenohTransport::open(&a).unwrap());
+    let tb: std::sync::Arc<dyn auv_bridge::bus::Transport> =
+        std::sync::Arc::new(ZenohTransport::open(&b).unwrap());
+    let (a, b) = (Bus::new(ta, &sim).unwrap(), Bus::new(tb, &sim).unwrap());
+    let mut s = b.subscriber::<ActionMsg>().unwrap();
+    let _t = b.alive_token("sub").unwrap();
+    a.wait_for(&["sub"], false, WAIT).unwrap();
+    a.publisher::<ActionMsg>()
+        .unwrap()
+        .publish(Batch::new(vec![action(3, 1)]))
+        .unwrap();
+    assert_eq!(
+        s.recv_timeout(&b, WAIT).unwrap().unwrap().items[0]
+            .stamp
+            .tick,
+        3
+    );
+}

@@ -1,4 +1,39 @@
-//! The transport interface of the co-simulation bus.
+//! # The co-simulation bus: a user guide
+//!
+//! The plugins of one environment (vehicle, obstacles, sonar, CPM, reward, observation) can run
+//! as separate **peers** exchanging the `auv-schemas` messages on a bus, with the master
+//! ([`crate::master::BusEnv`], a [`crate::VecEnv`]) driving them in lockstep. The plugins are
+//! the same pure structs as in-process; only their hosting changes ([`crate::peer`]).
+//!
+//! ```text
+//! auv run --bus zenoh --scene random --seed 7 --json      # spawns six `auv plugin` processes
+//! auv run --bus iceoryx2 --seed 7 --json                  # same JSON as plain `auv run`
+//! auv plugin sonar --bus zenoh --sim s1 --connect tcp/127.0.0.1:7447   # one peer by hand
+//! auv run --bus zenoh --sim s1 --listen tcp/127.0.0.1:7447 --join      # ... and its master
+//! auv run --seed 7 --record run.mcap                      # MCAP recording of every batch
+//! auv replay run.mcap --sonar-only --bus zenoh ...        # recorded frames as the "sonar"
+//! auv bench bus --json                                    # tick latency vs raw round trip
+//! ```
+//! (`auv-peer` offers `plugin`, `run`, `replay` and `bench bus` without libtorch.)
+//!
+//! **Lockstep.** Per tick the master publishes `action` and `control` batches (one item per
+//! environment, stamped `(env, episode, tick)`), and collects one output batch per plugin
+//! with exactly those stamps. A missing output fails the tick after `tick_timeout` with an
+//! error naming the peer and key; a peer whose liveliness token goes aborts the tick at once
+//! ([`crate::master::MasterError::PeerLost`]). [`crate::master::run_episodes_resilient`]
+//! drops the aborted episodes (never counted, never returned) and re-runs them once the peer
+//! is back. The same seeds give bit-identical trajectories on every transport.
+//!
+//! **Bad input** on any key (truncated or garbage CBOR, wrong schema version, NaN or
+//! out-of-range fields, stamps of another tick or episode, duplicates) is dropped, counted in
+//! [`DropCounts`] and logged once per kind and key. Nothing panics.
+//!
+//! **HIL** (`CosimOptions::external_sonar`, `auv plugin ... --sonar external`): the sonar
+//! emulator is replaced by frames any process publishes on `auv/<sim>/sonar/frame` following
+//! `schemas/schema.cddl` (see `examples/hil_sonar.py`); [`crate::hil`] relays the newest one
+//! into the lockstep with a staleness bound.
+//!
+//! ## Transports
 //!
 //! A [`Bus`] carries batched, stamped schema messages ([`auv_schemas::Batch`]) on channels named
 //! by [`auv_schemas::keys`]. Three transports implement [`Transport`]:
