@@ -19,6 +19,7 @@ use auv_schemas::{
     keys, Action, ActionMsg, Batch, Control, ControlKind, CpmRatings, Message, ObservationMsg,
     ObstacleTruth, Outcome, Pose, RewardMsg, SonarFrame, Stamp,
 };
+use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
 /// Why a tick failed.
@@ -96,6 +97,8 @@ pub struct BusEnv {
     /// Ticks completed, for benchmarks.
     pub rounds: u64,
     recorder: Option<crate::record::Recorder>,
+    /// The incarnations of the plugins this master works with; losing one aborts.
+    serving: Vec<(String, BTreeSet<String>)>,
 }
 
 fn blank_batch(config: &SimConfig, n: usize) -> StepBatch {
@@ -171,7 +174,8 @@ impl BusEnv {
         let alive = bus.alive_token(MASTER)?;
         let names: Vec<&str> = opts.plugins.iter().map(|k| k.name()).collect();
         bus.wait_for(&names, true, opts.ready_timeout)?;
-        Ok(Self {
+        let ready_timeout = opts.ready_timeout;
+        let mut env = Self {
             bus,
             n: num_envs,
             ctl,
@@ -195,8 +199,11 @@ impl BusEnv {
             aborted: None,
             rounds: 0,
             recorder: None,
+            serving: Vec::new(),
             opts,
-        })
+        };
+        env.snapshot(ready_timeout)?;
+        Ok(env)
     }
 
     pub fn bus(&self) -> &Bus {
@@ -250,15 +257,53 @@ impl BusEnv {
     pub fn wait_ready(&mut self, timeout: Duration) -> Result<(), MasterError> {
         let names: Vec<&str> = self.opts.plugins.iter().map(|k| k.name()).collect();
         self.bus.wait_for(&names, true, timeout)?;
+        self.snapshot(timeout)?;
         self.aborted = None;
         Ok(())
     }
 
+    /// Remembers which incarnation of each plugin this master now works with.
+    fn snapshot(&mut self, timeout: Duration) -> Result<(), MasterError> {
+        let start = Instant::now();
+        loop {
+            let now = self.presence.incarnations()?;
+            let serving: Vec<(String, BTreeSet<String>)> = self
+                .opts
+                .plugins
+                .iter()
+                .map(|k| {
+                    (
+                        k.name().to_string(),
+                        now.iter()
+                            .filter(|i| i.split('/').next() == Some(k.name()))
+                            .cloned()
+                            .collect(),
+                    )
+                })
+                .collect();
+            if serving
+                .iter()
+                .all(|(_, i): &(String, BTreeSet<String>)| !i.is_empty())
+            {
+                self.serving = serving;
+                return Ok(());
+            }
+            if start.elapsed() > timeout {
+                return Err(BusError::Timeout {
+                    what: "@alive tokens of the ready plugins".into(),
+                    waited: start.elapsed(),
+                }
+                .into());
+            }
+            let epoch = self.bus.epoch();
+            self.bus
+                .wait(epoch, Duration::from_millis(20), &mut Backoff::default());
+        }
+    }
+
     fn check_presence(&mut self) -> Result<(), MasterError> {
         self.last_presence = Instant::now();
-        let alive = self.presence.names()?;
-        if let Some(k) = self.opts.plugins.iter().find(|k| !alive.contains(k.name())) {
-            let peer = k.name().to_string();
+        if let Some(peer) = lost_peer(&mut self.presence, &self.serving)? {
             self.aborted = Some(peer.clone());
             for s in self.started.iter_mut() {
                 *s = false;
@@ -347,7 +392,7 @@ impl BusEnv {
             ($sub:ident, $want:expr) => {{
                 let (bus, sub, log) = (&self.bus, &mut self.$sub, &mut self.log);
                 let presence = &mut self.presence;
-                let plugins = &self.opts.plugins;
+                let serving = &self.serving;
                 let mut lost: Option<String> = None;
                 let r = Self::collect(
                     bus,
@@ -358,12 +403,9 @@ impl BusEnv {
                     deadline,
                     tick,
                     || {
-                        let alive = presence.names()?;
-                        if let Some(k) = plugins.iter().find(|k| !alive.contains(k.name())) {
-                            lost = Some(k.name().to_string());
-                            return Err(MasterError::PeerLost {
-                                peer: k.name().to_string(),
-                            });
+                        if let Some(peer) = lost_peer(presence, serving)? {
+                            lost = Some(peer.clone());
+                            return Err(MasterError::PeerLost { peer });
                         }
                         Ok(())
                     },
@@ -522,6 +564,18 @@ impl BusEnv {
             seed,
         }
     }
+}
+
+/// The first plugin none of whose remembered incarnations is alive any more.
+fn lost_peer(
+    presence: &mut PresenceWatch,
+    serving: &[(String, BTreeSet<String>)],
+) -> Result<Option<String>, MasterError> {
+    let now = presence.incarnations()?;
+    Ok(serving
+        .iter()
+        .find(|(_, incs)| incs.is_disjoint(&now))
+        .map(|(n, _)| n.clone()))
 }
 
 /// Environments whose last tick can be read in full (for recording episodes).

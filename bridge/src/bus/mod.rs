@@ -433,15 +433,21 @@ impl Bus {
         })
     }
 
-    /// Declares `auv/<sim>/@alive/<name>`.
+    /// Declares `auv/<sim>/@alive/<name>/<incarnation>`: a restarted peer is a new incarnation,
+    /// so its predecessor's loss is seen even if the restart is quick. Tokens without the
+    /// incarnation part (e.g. from a Python driver) count too.
     pub fn alive_token(&self, name: &str) -> Result<Token, BusError> {
-        self.transport
-            .declare_token(&auv_schemas::keys::alive(&self.sim, name))
+        self.transport.declare_token(&format!(
+            "{}/{}",
+            auv_schemas::keys::alive(&self.sim, name),
+            incarnation()
+        ))
     }
 
-    /// Declares `auv/<sim>/@ready/<name>`.
+    /// Declares `auv/<sim>/@ready/<name>/<incarnation>`.
     pub fn ready_token(&self, name: &str) -> Result<Token, BusError> {
-        self.transport.declare_token(&ready_key(&self.sim, name))
+        self.transport
+            .declare_token(&format!("{}/{}", ready_key(&self.sim, name), incarnation()))
     }
 
     /// Watches `@alive` (`ready == false`) or `@ready` tokens; yields bare names.
@@ -527,7 +533,17 @@ pub struct PresenceWatch {
 }
 
 impl PresenceWatch {
+    /// Names with at least one live token.
     pub fn names(&mut self) -> Result<BTreeSet<String>, BusError> {
+        Ok(self
+            .incarnations()?
+            .into_iter()
+            .map(|k| k.split('/').next().unwrap_or_default().to_owned())
+            .collect())
+    }
+
+    /// Live tokens as `<name>/<incarnation>` (or `<name>`).
+    pub fn incarnations(&mut self) -> Result<BTreeSet<String>, BusError> {
         Ok(self
             .inner
             .alive()?
@@ -535,6 +551,22 @@ impl PresenceWatch {
             .filter_map(|k| k.strip_prefix(&self.prefix).map(str::to_owned))
             .collect())
     }
+}
+
+/// A token suffix unique to this process and call.
+fn incarnation() -> String {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
+    format!(
+        "{:x}-{:x}-{}",
+        std::process::id(),
+        nanos,
+        N.fetch_add(1, Ordering::Relaxed)
+    )
 }
 
 /// Polling pause for transports without notifications: yield first, then short sleeps.

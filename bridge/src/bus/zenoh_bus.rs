@@ -262,7 +262,7 @@ impl Transport for ZenohTransport {
     fn presence(&self, prefix: &str, signal: Arc<Signal>) -> Result<Box<dyn Presence>, BusError> {
         let alive: Arc<Mutex<BTreeSet<String>>> = Arc::default();
         let a = alive.clone();
-        let pattern = format!("{prefix}*");
+        let pattern = format!("{prefix}**");
         let sub = self
             .session
             .liveliness()
