@@ -52,8 +52,10 @@ pub struct DqnConfig {
     pub huber_delta: f64,
     pub max_grad_norm: f64,
     pub double: bool,
-    /// Rewards are multiplied by this before learning: R3 = ±30000 would otherwise dwarf every
-    /// other term in the Q-values (logs keep the raw return).
+    /// Rewards are multiplied by this before learning (logs keep the raw return). Q-values are
+    /// not normalised like TRPO's advantages: at 1e-3 the R1 term (±0.003) drowned in the
+    /// network's initial output noise and DQN did not even learn the open corridor; at 1e-2 it
+    /// did (and at 1e-1).
     pub reward_scale: f64,
     pub fc_hidden: usize,
     pub obs_mode: ObsMode,
@@ -83,7 +85,7 @@ impl Default for DqnConfig {
             huber_delta: 1.0,
             max_grad_norm: 10.0,
             double: false,
-            reward_scale: 1e-3,
+            reward_scale: 1e-2,
             fc_hidden: 64,
             obs_mode: ObsMode::Paper,
             use_cpm_reward: true,
@@ -587,79 +589,5 @@ mod tests {
             assert_eq!(next[2 * k], rewards[k] + 1.0);
             assert_eq!(term[k], (rewards[k] == 4.0) as u8 as f32);
         }
-    }
-}
-#[cfg(test)]
-mod probe {
-    use super::*;
-    use auv_bridge::env::InProcessEnv;
-    #[test]
-    #[ignore]
-    fn probe_rewards() {
-        let cfg = DqnConfig::default();
-        let sim = cfg.sim_config(crate::train::load_scene("corridor").unwrap());
-        for plan in ["straight", "up"] {
-            for seed in 0..3u64 {
-                let mut env = InProcessEnv::new(sim.clone(), 1);
-                env.reset(&[seed]).unwrap();
-                let mut tot = (0.0, 0.0, 0.0);
-                let mut line = String::new();
-                for t in 0..120 {
-                    let a = match plan {
-                        "straight" => 2,
-                        _ => {
-                            if t < 8 {
-                                4
-                            } else if t < 48 {
-                                2
-                            } else {
-                                5
-                            }
-                        }
-                    };
-                    let b = env.step(&[a]).unwrap();
-                    let i = b.info[0];
-                    tot.0 += i.r1;
-                    tot.1 += i.r2;
-                    tot.2 += i.r3;
-                    line.push_str(&format!("{:.0},", i.r2));
-                    if b.done(0) {
-                        line.push_str(&format!(" {:?} t={}", i.outcome, i.tick));
-                        break;
-                    }
-                }
-                eprintln!(
-                    "{plan} seed {seed}: r1 {} r2 {} r3 {} | {line}",
-                    tot.0, tot.1, tot.2
-                );
-            }
-        }
-    }
-}
-#[cfg(test)]
-mod probe2 {
-    use auv_bridge::env::{InProcessEnv, VecEnv};
-    use auv_bridge::eval::Policy;
-    #[test]
-    #[ignore]
-    fn probe_policy() {
-        let p = std::env::var("CK").unwrap();
-        let (sim, mut pol, _, _) =
-            crate::baseline::eval_setup(std::path::Path::new(&p), None, false).unwrap();
-        let mut env = InProcessEnv::new(sim, 1);
-        env.reset(&[7]).unwrap();
-        pol.begin(0, 7);
-        let mut a = [0u8];
-        let mut s = String::new();
-        for _ in 0..120 {
-            pol.act(env.batch(), &mut a);
-            let b = env.step(&a).unwrap();
-            s.push_str(&format!("{}", a[0]));
-            if b.done(0) {
-                eprintln!("{:?} {:?}", b.info[0].outcome, b.info[0].pose.lattice);
-                break;
-            }
-        }
-        eprintln!("{s}");
     }
 }

@@ -13,6 +13,14 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
+/// Network initialisation draws from libtorch's process-wide RNG (`tch::manual_seed`), so
+/// tests that train run one at a time to stay reproducible.
+static TORCH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    TORCH.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 #[derive(Parser)]
 struct W {
     #[command(flatten)]
@@ -57,24 +65,20 @@ step_limit = 120
 
 #[test]
 fn baseline_runs_write_ppo_logs_and_load_in_eval() {
+    let _g = serial();
     for algo in ["dqn", "trpo"] {
         let (a, b) = (tmp(&format!("{algo}-a")), tmp(&format!("{algo}-b")));
+        // DQN logs every `log_every` transitions, TRPO once per rollout.
+        let every = if algo == "dqn" {
+            "log_every"
+        } else {
+            "rollout_steps"
+        };
         let args = |d: &Path| {
             format!(
                 "--algo {algo} --scene corridor --seed 3 --steps 3000 --envs 4 --out {} \
-                 --set checkpoint_every=1 --set rollout_steps=1024",
+                 --set checkpoint_every=1 --set {every}=1024",
                 d.display()
-            )
-        };
-        let args = |d: &Path| {
-            // `rollout_steps` is TRPO's; DQN logs every `log_every` transitions instead.
-            args(d).replace(
-                "rollout_steps=1024",
-                if algo == "dqn" {
-                    "log_every=1024"
-                } else {
-                    "rollout_steps=1024"
-                },
             )
         };
         let r = train(&args(&a));
@@ -162,6 +166,7 @@ fn baseline_runs_write_ppo_logs_and_load_in_eval() {
 
 /// Success rate over 200 held-out corridor-like episodes after training `args`.
 fn learn(name: &str, args: &str, scene: &str) -> f64 {
+    let _g = serial();
     let out = tmp(name);
     let t = std::time::Instant::now();
     let r = train(&format!("{args} --scene {scene} --out {}", out.display()));
@@ -181,8 +186,9 @@ fn learn(name: &str, args: &str, scene: &str) -> f64 {
     s.success_rate
 }
 
-/// Goal reaching without obstacles: the paper observation and the full reward (R2 is 0 with no
-/// obstacle) must take both baselines to the target.
+/// Goal reaching without obstacles: with the paper observation and the full reward (R2 is 0
+/// with no obstacle) both baselines must reach the target, from a fixed seed. Measured: 100 %
+/// success at 40 steps (the minimum) for both, in about 5-11 s each.
 #[test]
 fn dqn_reaches_the_target_in_the_open_corridor() {
     let scene = open_corridor(&tmp("open-dqn-scene"));
@@ -197,11 +203,17 @@ fn trpo_reaches_the_target_in_the_open_corridor() {
     assert!(s >= 0.9, "success {s}");
 }
 
-/// The corridor with its shuttling cube, paper observation and full reward, the bar of the PPO
-/// learning test. Ignored: see `docs` of the baselines' issue report; both baselines settle on
-/// hovering until the time limit in this budget (they never discover a successful passage).
+/// The corridor with its shuttling cube, paper observation and full reward, at the bar of the
+/// PPO learning test (>= 90 % over 200 held-out episodes).
+///
+/// Ignored because it fails, and is kept as the honest bar rather than weakened. Measured on
+/// the 16 x 12 m corridor (2026-12-13, 2 shared cores): DQN 200k steps in 43 s and TRPO 400k
+/// steps in 51 s both end at 0 % success, 200/200 time limits. Both settle on hovering before
+/// the cube: the paper observation does not show the obstacle, R2 punishes every move towards
+/// it far more than R1 rewards progress, and undirected exploration never reaches the target
+/// 12 m away, so the +30000 of R3 is never seen (TRPO with R1+R3 only, 200k steps: also 0 %).
 #[test]
-#[ignore = "fails: DQN does not learn the corridor in this budget (0 % success measured)"]
+#[ignore = "fails: 0 % success for DQN (200k steps) on the corridor; see the comment"]
 fn dqn_learns_the_corridor() {
     let s = learn(
         "corridor-dqn",
@@ -212,7 +224,7 @@ fn dqn_learns_the_corridor() {
 }
 
 #[test]
-#[ignore = "fails: TRPO does not learn the corridor in this budget (0 % success measured)"]
+#[ignore = "fails: 0 % success for TRPO (400k steps) on the corridor; see the comment"]
 fn trpo_learns_the_corridor() {
     let s = learn(
         "corridor-trpo",
