@@ -176,6 +176,8 @@ impl Checkpoint {
     pub fn load(path: &Path) -> Result<Self> {
         let dir = resolve(path)?;
         let meta = read_meta(&dir)?;
+        // Tiny per-step ops: more intra-op threads only add contention.
+        tch::set_num_threads(meta.config.torch_threads.max(1) as i32);
         let mut agent = Agent::new(&meta.config, meta.obs_len, 0);
         load_weights(&dir, &mut agent)?;
         agent.obs_norm = meta.obs_norm.clone();
