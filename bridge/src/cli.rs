@@ -175,9 +175,20 @@ pub struct BusArgs {
     /// Record every batch of the run to this MCAP file (runs the bus even in-process).
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// `external` (HIL): no sonar emulator; frames come from outside on `auv/<sim>/sonar/frame`
+    /// and the master relays the newest one into the lockstep.
+    #[arg(long, default_value = "emulated")]
+    pub sonar: SonarSource,
+    /// With `--sonar external`: the longest wait for a frame of the current tick, ms.
+    #[arg(long, default_value_t = 200)]
+    pub staleness_ms: u64,
 }
 
 impl BusArgs {
+    pub fn sonar_key(&self) -> String {
+        auv_schemas::keys::key(&self.sim, auv_schemas::keys::SONAR)
+    }
+
     pub fn zenoh(&self) -> ZenohOptions {
         ZenohOptions {
             config_file: self.zenoh_config.clone(),
@@ -215,9 +226,6 @@ pub struct PluginArgs {
     /// Keep running after the master's token goes (default: exit, so no orphans are left).
     #[arg(long)]
     pub stay: bool,
-    /// `external`: the sonar is outside (HIL); lockstep frames come from the master's relay.
-    #[arg(long, default_value = "emulated")]
-    pub sonar: SonarSource,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
@@ -259,7 +267,7 @@ pub fn plugin(a: PluginArgs) -> Result<()> {
     if !a.wait_for.is_empty() {
         opts.wait_for = a.wait_for.clone();
     }
-    if a.sonar == SonarSource::External {
+    if a.bus.sonar == SonarSource::External {
         opts.sonar_channel = crate::bus::SONAR_LOCKSTEP.into();
     }
     let stop = AtomicBool::new(false);
@@ -317,7 +325,7 @@ pub fn record_over_bus(
     tick_timeout: Duration,
 ) -> Result<EpisodeRecord> {
     let mut policy = ScriptedPolicy::new(policy, config, 1).map_err(anyhow::Error::msg)?;
-    if bus.bus == BusKind::InProcess && bus.record.is_none() {
+    if bus.bus == BusKind::InProcess && bus.record.is_none() && bus.sonar == SonarSource::Emulated {
         return Ok(record_episode(config, seed, &mut policy, tracks)?);
     }
     let hosting = match hosting {
@@ -332,7 +340,17 @@ pub fn record_over_bus(
     o.hosting = hosting;
     o.zenoh = bus.zenoh();
     o.master.tick_timeout = tick_timeout;
+    if bus.sonar == SonarSource::External {
+        o.external_sonar = Some(Duration::from_millis(bus.staleness_ms));
+    }
     let mut cosim = Cosim::start(config, o)?;
+    if bus.sonar == SonarSource::External {
+        eprintln!(
+            "waiting for external sonar frames on {} (zenoh endpoints: {})",
+            bus.sonar_key(),
+            cosim.mesh.join(" ")
+        );
+    }
     if let Some(path) = &bus.record {
         cosim
             .env

@@ -35,7 +35,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let mut config = a.world.config()?;
     config.cpm.action_conditioned |= a.policy == ScriptedKind::CpmGreedy;
     let mut policy = ScriptedPolicy::new(a.policy, &config, 1).map_err(anyhow::Error::msg)?;
-    let rec = if a.bus.bus == auv_bridge::bus::BusKind::InProcess && a.bus.record.is_none() {
+    let rec = if a.bus.bus == auv_bridge::bus::BusKind::InProcess && a.bus.record.is_none() && a.bus.sonar == auv_bridge::cli::SonarSource::Emulated {
         record_episode(&config, a.seed, &mut policy, a.tracks)?
     } else {
         let hosting = if a.join { auv_bridge::cosim::Hosting::Join } else { auv_bridge::cosim::Hosting::Processes { exe: std::env::current_exe()?, extra: Vec::new() } };
