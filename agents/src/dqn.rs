@@ -105,13 +105,15 @@ impl DqnConfig {
         if self.buffer_size < self.batch_size || self.target_update == 0 || self.fc_hidden == 0 {
             return bad("need buffer_size >= batch_size, target_update and fc_hidden > 0");
         }
-        if !(self.lr > 0.0 && self.lr.is_finite()) || !(0.0..=1.0).contains(&self.gamma) {
+        if self.lr <= 0.0 || !self.lr.is_finite() || !(0.0..=1.0).contains(&self.gamma) {
             return bad("lr must be positive and gamma in [0, 1]");
         }
         if !(0.0..=1.0).contains(&self.eps_start)
             || !(0.0..=1.0).contains(&self.eps_end)
             || !(0.0..=1.0).contains(&self.eps_fraction)
-            || !(self.tau > 0.0 && self.tau <= 1.0)
+            || self.tau.is_nan()
+            || self.tau <= 0.0
+            || self.tau > 1.0
         {
             return bad("eps_start, eps_end, eps_fraction in [0, 1]; tau in (0, 1]");
         }
@@ -292,7 +294,7 @@ pub struct Dqn {
 
 impl Dqn {
     pub fn new(cfg: &DqnConfig, obs_len: usize, seed: u64) -> Result<Self> {
-        tch::manual_seed(mix(seed ^ 0x6471_6e) as i64);
+        tch::manual_seed(mix(seed ^ 0x0064_716e) as i64);
         let vs = nn::VarStore::new(Device::Cpu);
         let q = q_net(&vs.root(), obs_len, cfg);
         let mut target_vs = nn::VarStore::new(Device::Cpu);
@@ -336,7 +338,10 @@ impl Dqn {
         self.opt.clip_grad_norm(self.cfg.max_grad_norm);
         self.opt.step();
         self.grad_steps += 1;
-        if self.grad_steps % self.cfg.target_update as u64 == 0 {
+        if self
+            .grad_steps
+            .is_multiple_of(self.cfg.target_update as u64)
+        {
             self.sync_target();
         }
         let f = |t: &Tensor| f64::try_from(t.detach().mean(Kind::Float)).unwrap_or(f64::NAN);

@@ -101,7 +101,11 @@ impl TrpoConfig {
         if self.cg_damping < 0.0 || !(0.0..1.0).contains(&self.backtrack_coef) {
             return bad("cg_damping >= 0 and backtrack_coef in [0, 1)");
         }
-        if !(self.vf_lr > 0.0) || self.vf_minibatch == 0 || self.reward_scale <= 0.0 {
+        if self.vf_lr.is_nan()
+            || self.vf_lr <= 0.0
+            || self.vf_minibatch == 0
+            || self.reward_scale <= 0.0
+        {
             return bad("vf_lr, vf_minibatch and reward_scale must be positive");
         }
         if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
@@ -180,7 +184,7 @@ pub fn conjugate_gradient(
         }
         let ap = avp(&p)?;
         let pap = dot(&p, &ap);
-        if !(pap > 0.0) {
+        if pap.is_nan() || pap <= 0.0 {
             // Not positive definite along p (or NaN): keep what we have.
             break;
         }
