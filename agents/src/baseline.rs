@@ -526,6 +526,8 @@ pub fn load(path: &Path, stochastic: bool) -> Result<Loaded> {
         "dqn" => {
             let cfg: DqnConfig = serde_json::from_value(meta.config.clone()).map_err(bad)?;
             cfg.validate()?;
+            // Tiny per-step ops: more intra-op threads only add contention (as for PPO).
+            tch::set_num_threads(cfg.torch_threads.max(1) as i32);
             let expect = cfg.obs_config().len();
             let net = dqn::q_net(&vs.root(), expect, &cfg);
             let pick = if stochastic {
@@ -538,6 +540,7 @@ pub fn load(path: &Path, stochastic: bool) -> Result<Loaded> {
         _ => {
             let cfg: TrpoConfig = serde_json::from_value(meta.config.clone()).map_err(bad)?;
             cfg.validate()?;
+            tch::set_num_threads(cfg.torch_threads.max(1) as i32);
             let expect = cfg.obs_config().len();
             let net = trpo::policy_net(&vs.root(), expect, &cfg);
             let pick = if stochastic {
