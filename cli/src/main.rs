@@ -24,8 +24,12 @@ enum Command {
     Cpm(cmd::cpm::CpmArgs),
     /// Run one episode and print its outcome and path.
     Run(cmd::run::RunArgs),
+    /// Train a recurrent PPO agent (cpm-lstm-ppo, lstm-ppo, cpm-lstm-ppo+).
+    Train(auv_agents::cli::TrainArgs),
     /// Evaluate a policy over many seeded episodes.
     Eval(cmd::eval::EvalArgs),
+    /// Figures from training runs (`plot RUN_DIR...`) or a 3D path diagram (`plot path`).
+    Plot(auv_agents::cli::PlotArgs),
     /// Measure speed; prints JSON.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
@@ -48,7 +52,9 @@ fn main() -> std::process::ExitCode {
         Command::Scene(c) => cmd::scene::run(c),
         Command::Cpm(a) => cmd::cpm::run(a),
         Command::Run(a) => cmd::run::run(a),
+        Command::Train(a) => auv_agents::cli::train(&a).map(|_| ()).map_err(Into::into),
         Command::Eval(a) => cmd::eval::run(a),
+        Command::Plot(a) => auv_agents::cli::plot(&a).map(|_| ()).map_err(Into::into),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Plugin(a) => auv_bridge::cli::plugin(a),
         Command::Replay(a) => auv_bridge::cli::replay(a),

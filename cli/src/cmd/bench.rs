@@ -16,6 +16,8 @@ pub enum BenchCommand {
     /// Lockstep tick latency and throughput over in-process, iceoryx2 and Zenoh with plugin
     /// peer processes, beside each transport's raw round trip.
     Bus(auv_bridge::bench::BenchBusArgs),
+    /// End-to-end training env-steps/s (rollout + update) and its split.
+    Train(auv_agents::cli::BenchTrainArgs),
 }
 
 #[derive(Args)]
@@ -36,6 +38,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(a) => env(a),
         BenchCommand::Bus(a) => auv_bridge::bench::run(a),
+        BenchCommand::Train(a) => auv_agents::cli::bench_train(&a).map(|_| ()).map_err(Into::into),
     }
 }
 
