@@ -6,6 +6,13 @@ use auv_agents::train::{train, TrainOptions};
 use auv_agents::PpoConfig;
 use std::path::PathBuf;
 
+/// libtorch's RNG (`tch::manual_seed`) is process-global: tests that train take turns.
+static TORCH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    TORCH.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("auv-agents-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -30,6 +37,7 @@ fn opts(out: &PathBuf, steps: u64, seed: u64) -> TrainOptions {
 #[test]
 #[ignore = "fails when run alone: 0/200 successes (docs/RESULTS.md, learning test)"]
 fn cpm_lstm_ppo_plus_learns_the_corridor() {
+    let _g = serial();
     let out = tmp("learn");
     let t = std::time::Instant::now();
     let cfg = PpoConfig::preset("cpm-lstm-ppo+").unwrap();
@@ -58,6 +66,7 @@ fn small() -> PpoConfig {
 
 #[test]
 fn same_seed_same_run_and_resume_continues() {
+    let _g = serial();
     let (a, b) = (tmp("det-a"), tmp("det-b"));
     train(small(), &opts(&a, 1024, 3)).unwrap();
     train(small(), &opts(&b, 1024, 3)).unwrap();
@@ -86,6 +95,7 @@ fn same_seed_same_run_and_resume_continues() {
 
 #[test]
 fn bad_checkpoints_are_errors() {
+    let _g = serial();
     let a = tmp("bad");
     train(small(), &opts(&a, 512, 1)).unwrap();
     let ck = a.join("final");
