@@ -38,7 +38,9 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(a) => env(a),
         BenchCommand::Bus(a) => auv_bridge::bench::run(a),
-        BenchCommand::Train(a) => auv_agents::cli::bench_train(&a).map(|_| ()).map_err(Into::into),
+        BenchCommand::Train(a) => auv_agents::cli::bench_train(&a)
+            .map(|_| ())
+            .map_err(Into::into),
     }
 }
 

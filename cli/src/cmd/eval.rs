@@ -24,6 +24,13 @@ pub struct EvalArgs {
     /// Environments stepped together.
     #[arg(long, default_value_t = 16)]
     pub envs: usize,
+    /// Evaluate a trained checkpoint (a run directory or a checkpoint folder) instead of a
+    /// scripted policy; its observation, shield and reward settings come with it.
+    #[arg(long, conflicts_with = "policy")]
+    pub checkpoint: Option<std::path::PathBuf>,
+    /// With --checkpoint: sample actions instead of taking the argmax.
+    #[arg(long, requires = "checkpoint")]
+    pub stochastic: bool,
     /// Write one JSON line per episode to this file.
     #[arg(long)]
     pub episodes_out: Option<std::path::PathBuf>,
@@ -79,6 +86,23 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    if let Some(ck) = &a.checkpoint {
+        let (summary, results) = auv_agents::cli::eval_checkpoint(
+            ck,
+            Some(&a.world.scene),
+            a.episodes,
+            a.seed,
+            a.envs,
+            a.stochastic,
+            a.world.fixed_phase,
+        )?;
+        write_episodes(a.episodes_out.as_deref(), &results)?;
+        return report(
+            &summary,
+            a.json,
+            &format!("{} on {}", ck.display(), a.world.scene),
+        );
+    }
     let mut config = a.world.config()?;
     config.cpm.action_conditioned |= a.policy == PolicyArg::Scripted(ScriptedKind::CpmGreedy);
     let min_steps = config.scene.min_steps();
@@ -102,20 +126,25 @@ pub fn run(a: EvalArgs) -> Result<()> {
         ));
     })?;
     pb.finish_and_clear();
-    if let Some(path) = &a.episodes_out {
-        let mut out = String::new();
-        for r in &results {
-            out.push_str(&serde_json::to_string(r)?);
-            out.push('\n');
-        }
-        std::fs::write(path, out)
-            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
-    }
+    write_episodes(a.episodes_out.as_deref(), &results)?;
     report(
         &EvalSummary::from_results(&results, min_steps),
         a.json,
         &format!("{} on {}", a.policy.name(), config.scene.name),
     )
+}
+
+fn write_episodes(
+    path: Option<&std::path::Path>,
+    results: &[auv_bridge::eval::EpisodeResult],
+) -> Result<()> {
+    let Some(path) = path else { return Ok(()) };
+    let mut out = String::new();
+    for r in results {
+        out.push_str(&serde_json::to_string(r)?);
+        out.push('\n');
+    }
+    std::fs::write(path, out).map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
 }
 
 /// Prints a summary as JSON or as a short table.

@@ -1,7 +1,6 @@
 //! One module per subcommand. Shared options live in [`common`].
 
 pub mod bench;
-pub mod bus;
 pub mod common;
 pub mod cpm;
 pub mod eval;

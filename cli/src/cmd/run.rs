@@ -35,12 +35,33 @@ pub fn run(a: RunArgs) -> Result<()> {
     let mut config = a.world.config()?;
     config.cpm.action_conditioned |= a.policy == ScriptedKind::CpmGreedy;
     let mut policy = ScriptedPolicy::new(a.policy, &config, 1).map_err(anyhow::Error::msg)?;
-    let rec = if a.bus.bus == auv_bridge::bus::BusKind::InProcess && a.bus.record.is_none() && a.bus.sonar == auv_bridge::cli::SonarSource::Emulated {
+    let rec = if a.bus.bus == auv_bridge::bus::BusKind::InProcess
+        && a.bus.record.is_none()
+        && a.bus.sonar == auv_bridge::cli::SonarSource::Emulated
+    {
         record_episode(&config, a.seed, &mut policy, a.tracks)?
     } else {
-        let hosting = if a.join { auv_bridge::cosim::Hosting::Join } else { auv_bridge::cosim::Hosting::Processes { exe: std::env::current_exe()?, extra: Vec::new() } };
-        let world = super::bus::world_args(&a.world, config.cpm.action_conditioned);
-        auv_bridge::cli::record_over_bus(&config, world, &a.bus, hosting, a.seed, a.policy, a.tracks, std::time::Duration::from_secs(5))?
+        let hosting = if a.join {
+            auv_bridge::cosim::Hosting::Join
+        } else {
+            auv_bridge::cosim::Hosting::Processes {
+                exe: std::env::current_exe()?,
+                extra: Vec::new(),
+            }
+        };
+        let mut peers = a.world.clone();
+        peers.action_conditioned |= config.cpm.action_conditioned;
+        let world = peers.to_args();
+        auv_bridge::cli::record_over_bus(
+            &config,
+            world,
+            &a.bus,
+            hosting,
+            a.seed,
+            a.policy,
+            a.tracks,
+            std::time::Duration::from_secs(5),
+        )?
     };
     if a.json {
         let mut v = json!({"outcome": rec.outcome.as_str(), "steps": rec.steps, "return": rec.ret, "path": rec.path});
