@@ -1,9 +1,25 @@
 #!/usr/bin/env bash
-# The main job on a fresh machine: install, build, then evaluate the cpm-greedy yardstick on
-# multi-dynamic over 1000 held-out episodes.
+# The main job on a fresh machine: install, build, train cpm-lstm-ppo+ on multi-dynamic, then
+# evaluate it on 1000 held-out episodes beside the cpm-greedy yardstick and the oracle bound.
+# OUT=dir to choose the run folder (an existing complete run is re-evaluated, not retrained).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 scripts/setup-libtorch.sh
 cargo build --release -p auv-cli
 AUV=target/release/auv
-$AUV eval --scene multi-dynamic --policy cpm-greedy --episodes 1000 --seed 1000000 --json
+OUT="${OUT:-runs/main}"
+STEPS="${STEPS:-2000000}"
+
+if [[ ! -f "$OUT/final/meta.json" ]]; then
+    if [[ -d "$OUT" ]]; then
+        $AUV train --resume "$OUT"
+    else
+        $AUV train --algo cpm-lstm-ppo+ --scene multi-dynamic --seed 1 --steps "$STEPS" --out "$OUT"
+    fi
+fi
+echo "== cpm-lstm-ppo+ ($OUT)"
+$AUV eval --checkpoint "$OUT" --scene multi-dynamic --episodes 1000 --seed 1000003 --json
+echo "== cpm-greedy (yardstick)"
+$AUV eval --policy cpm-greedy --scene multi-dynamic --episodes 1000 --seed 1000003 --json
+echo "== oracle (ground-truth A*, a lower bound on path length)"
+$AUV eval --policy oracle --scene multi-dynamic --episodes 200 --seed 1000003 --json
