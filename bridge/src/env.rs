@@ -49,6 +49,60 @@ pub struct StepBatch {
 }
 
 impl StepBatch {
+    /// A batch of `n` environments that have not been reset yet.
+    pub(crate) fn blank(config: &SimConfig, n: usize) -> Self {
+        let obs_len = config.obs.len();
+        let blank = StepInfo {
+            outcome: Outcome::Running,
+            tick: 0,
+            pose: Pose {
+                stamp: Default::default(),
+                lattice: config.scene.start,
+                position: [0.0; 3],
+                last_action: None,
+            },
+            r1: 0.0,
+            r2: 0.0,
+            r3: 0.0,
+            dist_end: 0.0,
+            action_g: None,
+        };
+        StepBatch {
+            obs_len,
+            obs: vec![0.0; n * obs_len],
+            action_mask: vec![0; n],
+            reward: vec![0.0; n],
+            terminated: vec![false; n],
+            truncated: vec![false; n],
+            info: vec![blank; n],
+        }
+    }
+
+    /// Writes environment `i`'s row from the messages of its last tick.
+    pub(crate) fn write_row(&mut self, i: usize, tick: &Tick) {
+        let l = self.obs_len;
+        self.obs[i * l..(i + 1) * l].copy_from_slice(&tick.obs.values);
+        self.action_mask[i] = tick.obs.action_mask;
+        let outcome = tick.outcome();
+        let (r1, r2, r3, total, dist_end) = match tick.reward {
+            Some(r) => (r.r1, r.r2, r.r3, r.total, r.dist_end),
+            None => (0.0, 0.0, 0.0, 0.0, 0.0),
+        };
+        self.reward[i] = total;
+        self.terminated[i] = outcome.is_terminal();
+        self.truncated[i] = outcome.is_truncated();
+        self.info[i] = StepInfo {
+            outcome,
+            tick: tick.pose.stamp.tick,
+            pose: tick.pose,
+            r1,
+            r2,
+            r3,
+            dist_end,
+            action_g: tick.ratings.action_g,
+        };
+    }
+
     pub fn obs_row(&self, i: usize) -> &[f32] {
         &self.obs[i * self.obs_len..(i + 1) * self.obs_len]
     }
@@ -84,32 +138,8 @@ pub struct InProcessEnv {
 
 impl InProcessEnv {
     pub fn new(config: SimConfig, num_envs: usize) -> Self {
-        let obs_len = config.obs.len();
         let sims = (0..num_envs).map(|i| Sim::new(&config, i as u32)).collect();
-        let blank = StepInfo {
-            outcome: Outcome::Running,
-            tick: 0,
-            pose: Pose {
-                stamp: Default::default(),
-                lattice: config.scene.start,
-                position: [0.0; 3],
-                last_action: None,
-            },
-            r1: 0.0,
-            r2: 0.0,
-            r3: 0.0,
-            dist_end: 0.0,
-            action_g: None,
-        };
-        let batch = StepBatch {
-            obs_len,
-            obs: vec![0.0; num_envs * obs_len],
-            action_mask: vec![0; num_envs],
-            reward: vec![0.0; num_envs],
-            terminated: vec![false; num_envs],
-            truncated: vec![false; num_envs],
-            info: vec![blank; num_envs],
-        };
+        let batch = StepBatch::blank(&config, num_envs);
         Self {
             config,
             sims,
@@ -126,30 +156,6 @@ impl InProcessEnv {
     /// All messages of environment `i`'s last tick.
     pub fn last_tick(&self, i: usize) -> Option<&Tick> {
         self.sims.get(i).and_then(|s| s.last())
-    }
-
-    fn write_row(batch: &mut StepBatch, i: usize, tick: &Tick) {
-        let l = batch.obs_len;
-        batch.obs[i * l..(i + 1) * l].copy_from_slice(&tick.obs.values);
-        batch.action_mask[i] = tick.obs.action_mask;
-        let outcome = tick.outcome();
-        let (r1, r2, r3, total, dist_end) = match tick.reward {
-            Some(r) => (r.r1, r.r2, r.r3, r.total, r.dist_end),
-            None => (0.0, 0.0, 0.0, 0.0, 0.0),
-        };
-        batch.reward[i] = total;
-        batch.terminated[i] = outcome.is_terminal();
-        batch.truncated[i] = outcome.is_truncated();
-        batch.info[i] = StepInfo {
-            outcome,
-            tick: tick.pose.stamp.tick,
-            pose: tick.pose,
-            r1,
-            r2,
-            r3,
-            dist_end,
-            action_g: tick.ratings.action_g,
-        };
     }
 }
 
@@ -180,7 +186,7 @@ impl VecEnv for InProcessEnv {
         let episode = self.episodes[i];
         self.episodes[i] += 1;
         let tick = sim.reset(episode, seed);
-        Self::write_row(&mut self.batch, i, tick);
+        self.batch.write_row(i, tick);
         // A fresh episode's first row has a zero reward and no done flags.
         self.batch.reward[i] = 0.0;
         self.started[i] = true;
@@ -207,7 +213,7 @@ impl VecEnv for InProcessEnv {
                 continue;
             }
             let tick = self.sims[i].step(Action::from_index(a).expect("checked above"));
-            Self::write_row(&mut self.batch, i, tick);
+            self.batch.write_row(i, tick);
         }
         Ok(&self.batch)
     }

@@ -10,7 +10,7 @@ use crate::bus::{
     stamps, Backoff, Bus, BusError, DropCounts, DropLog, PresenceWatch, Publisher, Subscriber,
     Token,
 };
-use crate::env::{EnvError, StepBatch, StepInfo, VecEnv};
+use crate::env::{EnvError, StepBatch, VecEnv};
 use crate::eval::{EpisodeResult, Policy};
 use crate::peer::{PluginKind, MASTER};
 use crate::sim::{SimConfig, Tick};
@@ -101,59 +101,6 @@ pub struct BusEnv {
     serving: Vec<(String, BTreeSet<String>)>,
 }
 
-fn blank_batch(config: &SimConfig, n: usize) -> StepBatch {
-    let obs_len = config.obs.len();
-    let blank = StepInfo {
-        outcome: Outcome::Running,
-        tick: 0,
-        pose: Pose {
-            stamp: Default::default(),
-            lattice: config.scene.start,
-            position: [0.0; 3],
-            last_action: None,
-        },
-        r1: 0.0,
-        r2: 0.0,
-        r3: 0.0,
-        dist_end: 0.0,
-        action_g: None,
-    };
-    StepBatch {
-        obs_len,
-        obs: vec![0.0; n * obs_len],
-        action_mask: vec![0; n],
-        reward: vec![0.0; n],
-        terminated: vec![false; n],
-        truncated: vec![false; n],
-        info: vec![blank; n],
-    }
-}
-
-/// Same as `InProcessEnv::write_row`.
-fn write_row(batch: &mut StepBatch, i: usize, tick: &Tick) {
-    let l = batch.obs_len;
-    batch.obs[i * l..(i + 1) * l].copy_from_slice(&tick.obs.values);
-    batch.action_mask[i] = tick.obs.action_mask;
-    let outcome = tick.outcome();
-    let (r1, r2, r3, total, dist_end) = match tick.reward {
-        Some(r) => (r.r1, r.r2, r.r3, r.total, r.dist_end),
-        None => (0.0, 0.0, 0.0, 0.0, 0.0),
-    };
-    batch.reward[i] = total;
-    batch.terminated[i] = outcome.is_terminal();
-    batch.truncated[i] = outcome.is_truncated();
-    batch.info[i] = StepInfo {
-        outcome,
-        tick: tick.pose.stamp.tick,
-        pose: tick.pose,
-        r1,
-        r2,
-        r3,
-        dist_end,
-        action_g: tick.ratings.action_g,
-    };
-}
-
 impl BusEnv {
     /// Subscribes, announces `@alive/master` and waits until every plugin peer is ready.
     pub fn connect(
@@ -194,7 +141,7 @@ impl BusEnv {
             stamps: vec![Stamp::default(); num_envs],
             episodes: vec![0; num_envs],
             started: vec![false; num_envs],
-            batch: blank_batch(config, num_envs),
+            batch: StepBatch::blank(config, num_envs),
             last_done: Vec::new(),
             aborted: None,
             rounds: 0,
@@ -460,7 +407,7 @@ impl BusEnv {
                 reward,
                 obs,
             };
-            write_row(&mut self.batch, i, &t);
+            self.batch.write_row(i, &t);
             if t.reward.is_none() {
                 self.batch.reward[i] = 0.0;
             }
