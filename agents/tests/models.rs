@@ -4,13 +4,21 @@ use std::path::Path;
 
 #[test]
 fn shipped_multi_dynamic_model_loads_and_clears_held_out_episodes() {
-    let ck = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/cpm-lstm-ppo-plus_multi-dynamic");
+    let ck =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/cpm-lstm-ppo-plus_multi-dynamic");
     // Seeds disjoint from the published 1000-episode evaluation (base 1000003) and from training.
-    let (summary, results) =
-        auv_agents::cli::eval_checkpoint(&ck, Some("multi-dynamic"), 100, 7_000_001, 8, false, false)
-            .expect("the shipped checkpoint loads");
+    let (summary, results) = auv_agents::cli::eval_checkpoint(
+        &ck,
+        Some("multi-dynamic"),
+        100,
+        7_000_001,
+        8,
+        false,
+        false,
+    )
+    .expect("the shipped checkpoint loads");
     assert_eq!(results.len(), 100);
-    // Published: 1000/1000 at efficiency 1.84; allow a little for other seeds.
+    // Published: 1000/1000 at efficiency 1.69; allow a little for other seeds.
     assert!(summary.success >= 97, "{summary:?}");
     let eff = summary.path_efficiency.expect("successes");
     assert!(eff < 2.0, "path efficiency {eff}");
