@@ -25,6 +25,17 @@ pub struct Track {
     pub centers: Vec<[f64; 3]>,
 }
 
+/// Environments whose last tick can be read in full (for recording episodes).
+pub trait LastTick: VecEnv {
+    fn last_tick(&self, i: usize) -> Option<&crate::Tick>;
+}
+
+impl LastTick for InProcessEnv {
+    fn last_tick(&self, i: usize) -> Option<&crate::Tick> {
+        InProcessEnv::last_tick(self, i)
+    }
+}
+
 /// Runs one episode in-process and records it.
 pub fn record_episode(
     config: &SimConfig,
@@ -32,7 +43,21 @@ pub fn record_episode(
     policy: &mut dyn Policy,
     with_tracks: bool,
 ) -> Result<EpisodeRecord, EnvError> {
-    let mut env = InProcessEnv::new(config.clone(), 1);
+    record_episode_on(
+        &mut InProcessEnv::new(config.clone(), 1),
+        seed,
+        policy,
+        with_tracks,
+    )
+}
+
+/// Runs one episode in environment 0 of `env` (in-process or on a bus) and records it.
+pub fn record_episode_on(
+    env: &mut dyn LastTick,
+    seed: u64,
+    policy: &mut dyn Policy,
+    with_tracks: bool,
+) -> Result<EpisodeRecord, EnvError> {
     env.reset_one(0, seed)?;
     policy.begin(0, seed);
     let mut record = EpisodeRecord {
@@ -42,7 +67,7 @@ pub fn record_episode(
         path: Vec::new(),
         obstacles: Vec::new(),
     };
-    let push = |env: &InProcessEnv, record: &mut EpisodeRecord| {
+    let push = |env: &dyn LastTick, record: &mut EpisodeRecord| {
         let tick = env.last_tick(0).expect("env was reset");
         record.path.push(tick.pose.position);
         if with_tracks {
@@ -62,14 +87,14 @@ pub fn record_episode(
             }
         }
     };
-    push(&env, &mut record);
+    push(env, &mut record);
     let mut action = [0u8];
     loop {
         policy.act(env.batch(), &mut action);
         let batch = env.step(&action)?;
         record.ret += batch.reward[0];
         let (done, info) = (batch.done(0), batch.info[0]);
-        push(&env, &mut record);
+        push(env, &mut record);
         if done {
             record.outcome = info.outcome;
             record.steps = info.tick;

@@ -11,13 +11,14 @@ use crate::bus::{
     Token,
 };
 use crate::env::{EnvError, StepBatch, VecEnv};
+pub use crate::episode::{record_episode_on, LastTick};
 use crate::eval::{EpisodeResult, Policy};
 use crate::peer::{PluginKind, MASTER};
 use crate::sim::{SimConfig, Tick};
 use auv_plugins::seed::episode_seed;
 use auv_schemas::{
     keys, Action, ActionMsg, Batch, Control, ControlKind, CpmRatings, Message, ObservationMsg,
-    ObstacleTruth, Outcome, Pose, RewardMsg, SonarFrame, Stamp,
+    ObstacleTruth, Pose, RewardMsg, SonarFrame, Stamp,
 };
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
@@ -525,73 +526,9 @@ fn lost_peer(
         .map(|(n, _)| n.clone()))
 }
 
-/// Environments whose last tick can be read in full (for recording episodes).
-pub trait LastTick: VecEnv {
-    fn last_tick(&self, i: usize) -> Option<&Tick>;
-}
-
 impl LastTick for BusEnv {
     fn last_tick(&self, i: usize) -> Option<&Tick> {
         BusEnv::last_tick(self, i)
-    }
-}
-
-impl LastTick for crate::InProcessEnv {
-    fn last_tick(&self, i: usize) -> Option<&Tick> {
-        crate::InProcessEnv::last_tick(self, i)
-    }
-}
-
-/// [`crate::episode::record_episode`] on any environment with readable ticks (env 0 only).
-pub fn record_episode_on(
-    env: &mut dyn LastTick,
-    seed: u64,
-    policy: &mut dyn Policy,
-    with_tracks: bool,
-) -> Result<crate::episode::EpisodeRecord, EnvError> {
-    use crate::episode::{EpisodeRecord, Track};
-    env.reset_one(0, seed)?;
-    policy.begin(0, seed);
-    let mut record = EpisodeRecord {
-        outcome: Outcome::Running,
-        steps: 0,
-        ret: 0.0,
-        path: Vec::new(),
-        obstacles: Vec::new(),
-    };
-    let push = |env: &dyn LastTick, record: &mut EpisodeRecord| {
-        let tick = env.last_tick(0).expect("env was reset");
-        record.path.push(tick.pose.position);
-        if with_tracks {
-            if record.obstacles.is_empty() {
-                record.obstacles = tick
-                    .truth
-                    .obstacles
-                    .iter()
-                    .map(|o| Track {
-                        half_extents: o.half_extents,
-                        centers: Vec::new(),
-                    })
-                    .collect();
-            }
-            for (t, o) in record.obstacles.iter_mut().zip(&tick.truth.obstacles) {
-                t.centers.push(o.center);
-            }
-        }
-    };
-    push(env, &mut record);
-    let mut action = [0u8];
-    loop {
-        policy.act(env.batch(), &mut action);
-        let batch = env.step(&action)?;
-        record.ret += batch.reward[0];
-        let (done, info) = (batch.done(0), batch.info[0]);
-        push(env, &mut record);
-        if done {
-            record.outcome = info.outcome;
-            record.steps = info.tick;
-            return Ok(record);
-        }
     }
 }
 
