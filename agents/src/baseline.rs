@@ -38,24 +38,9 @@ pub fn is_baseline_algo(algo: &str) -> bool {
     ALGOS.contains(&algo)
 }
 
-/// `input -> 3 x tanh(width) -> out`, orthogonal init as in [`crate::model`], so the baselines
-/// have the paper's three fully connected tanh layers without the LSTM.
-pub fn mlp(p: nn::Path, input: i64, width: i64, out: i64, out_gain: f64) -> nn::Sequential {
-    let cfg = |gain: f64| nn::LinearConfig {
-        ws_init: nn::Init::Orthogonal { gain },
-        bs_init: Some(nn::Init::Const(0.0)),
-        bias: true,
-    };
-    let g = 2f64.sqrt();
-    nn::seq()
-        .add(nn::linear(&p / "l0", input, width, cfg(g)))
-        .add_fn(|x| x.tanh())
-        .add(nn::linear(&p / "l1", width, width, cfg(g)))
-        .add_fn(|x| x.tanh())
-        .add(nn::linear(&p / "l2", width, width, cfg(g)))
-        .add_fn(|x| x.tanh())
-        .add(nn::linear(&p / "out", width, out, cfg(out_gain)))
-}
+/// `input -> 3 x tanh(width) -> out`: the paper's three fully connected tanh layers without
+/// the LSTM, the same stack as the PPO heads.
+pub use crate::model::mlp;
 
 /// Applies a TOML file and `key=value` overrides (TOML value syntax, bare words as strings) on
 /// top of `base`; unknown keys are errors through the config's `deny_unknown_fields`.

@@ -22,7 +22,8 @@ pub struct Net {
 /// (h, c), each `[layers, batch, hidden]`.
 pub type State = nn::LSTMState;
 
-fn mlp(p: nn::Path, input: i64, width: i64, out: i64, out_gain: f64) -> nn::Sequential {
+/// `input -> 3 x tanh(width) -> out`, orthogonal init (gain sqrt 2, `out_gain` on the last layer).
+pub fn mlp(p: nn::Path, input: i64, width: i64, out: i64, out_gain: f64) -> nn::Sequential {
     let cfg = |gain: f64| nn::LinearConfig {
         ws_init: nn::Init::Orthogonal { gain },
         bs_init: Some(nn::Init::Const(0.0)),
