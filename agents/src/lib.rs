@@ -19,6 +19,7 @@ pub mod cli;
 pub mod config;
 pub mod dqn;
 pub mod error;
+pub mod experiment;
 pub mod model;
 pub mod normalize;
 pub mod plot;

@@ -30,6 +30,8 @@ enum Command {
     Eval(cmd::eval::EvalArgs),
     /// Figures from training runs (`plot RUN_DIR...`) or a 3D path diagram (`plot path`).
     Plot(auv_agents::cli::PlotArgs),
+    /// Run an experiment file (experiments/NAME.toml): training, evaluations, figures, table.
+    Experiment(cmd::experiment::ExperimentArgs),
     /// Measure speed; prints JSON.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
@@ -37,6 +39,8 @@ enum Command {
     Plugin(auv_bridge::cli::PluginArgs),
     /// Republish an MCAP recording on a bus, whole or only its sonar frames.
     Replay(auv_bridge::cli::ReplayArgs),
+    /// Host a policy (scripted or a checkpoint) as the agent peer of `auv run --agent external`.
+    Agent(cmd::agent::AgentCmd),
 }
 
 fn main() -> std::process::ExitCode {
@@ -55,9 +59,11 @@ fn main() -> std::process::ExitCode {
         Command::Train(a) => auv_agents::cli::train(&a).map(|_| ()).map_err(Into::into),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Plot(a) => auv_agents::cli::plot(&a).map(|_| ()).map_err(Into::into),
+        Command::Experiment(a) => cmd::experiment::run(a),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Plugin(a) => auv_bridge::cli::plugin(a),
         Command::Replay(a) => auv_bridge::cli::replay(a),
+        Command::Agent(a) => cmd::agent::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,8 +1,10 @@
 //! One module per subcommand. Shared options live in [`common`].
 
+pub mod agent;
 pub mod bench;
 pub mod common;
 pub mod cpm;
 pub mod eval;
+pub mod experiment;
 pub mod run;
 pub mod scene;

@@ -1,0 +1,345 @@
+//! The shipped experiment files, end to end at their smoke budget (real training, tiny
+//! budget): every step runs, a second invocation skips everything, a changed config reruns
+//! exactly what depends on it, an interrupted PPO run resumes, and bad files are clear errors.
+
+use auv_agents::experiment::{self, Experiment, ExperimentError, Options, StepStatus};
+use std::path::{Path, PathBuf};
+
+fn shipped_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments")
+}
+
+fn shipped() -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(shipped_dir())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    v.sort();
+    v
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("auv-exp-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn opts(out: &Path) -> Options {
+    Options {
+        out: out.to_path_buf(),
+        smoke: true,
+        dry_run: false,
+        progress: false,
+    }
+}
+
+fn statuses(s: &experiment::RunSummary, st: StepStatus) -> Vec<String> {
+    s.steps
+        .iter()
+        .filter(|o| o.status == st)
+        .map(|o| o.id.clone())
+        .collect()
+}
+
+#[test]
+fn shipped_experiments_run_skip_rerun_and_resume() {
+    let files = shipped();
+    let names: Vec<String> = files
+        .iter()
+        .map(|f| f.file_stem().unwrap().to_string_lossy().into_owned())
+        .collect();
+    for want in [
+        "exp1-basic",
+        "exp2-multi-dynamic",
+        "exp3-random",
+        "hard-dense-sonar",
+    ] {
+        assert!(names.iter().any(|n| n == want), "missing {want}.toml");
+    }
+    // Copies, so that a file can be edited without touching the shipped ones; relative paths
+    // (the shipped model) still resolve against the repository.
+    let exp_dir = tmp("files").join("experiments");
+    std::fs::create_dir_all(&exp_dir).unwrap();
+    for f in &files {
+        std::fs::copy(f, exp_dir.join(f.file_name().unwrap())).unwrap();
+    }
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let load = |name: &str| {
+        let p = exp_dir.join(format!("{name}.toml"));
+        Experiment::parse(&std::fs::read_to_string(&p).unwrap(), &p, &repo).unwrap()
+    };
+    let out = tmp("out");
+    let t = std::time::Instant::now();
+
+    // 1. Every experiment runs end to end. exp3 reuses the exp2 runs it transfers from.
+    for name in &names {
+        let exp = load(name);
+        let s = experiment::run(&exp, &opts(&out)).unwrap();
+        let skipped = statuses(&s, StepStatus::Skipped);
+        for id in &skipped {
+            assert!(
+                name == "exp3-random" && id.starts_with("exp2-multi-dynamic/train/"),
+                "{id} skipped on a first run"
+            );
+        }
+        assert!(s.steps.len() > skipped.len());
+        let dir = out.join(name);
+        let doc: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("experiment.json")).unwrap())
+                .unwrap();
+        // One table row per evaluation, each with the smoke episode count per model.
+        let rows = doc["table"].as_array().unwrap();
+        assert_eq!(rows.len(), exp.spec.evals.len(), "{name}");
+        for r in rows {
+            assert_eq!(r["episodes_per_model"], 16, "{name}: {r}");
+            let counts = ["success", "collision", "out_of_bounds", "time_limit"]
+                .iter()
+                .map(|k| r[k].as_u64().unwrap())
+                .sum::<u64>();
+            assert_eq!(counts, r["episodes"].as_u64().unwrap());
+        }
+        let md = std::fs::read_to_string(dir.join("table.md")).unwrap();
+        assert!(md.contains("| policy | models × episodes | success | fail |"));
+        for e in &exp.spec.evals {
+            let label = e
+                .name
+                .clone()
+                .or(e.run.clone())
+                .or(e.policy.clone())
+                .unwrap();
+            assert!(
+                md.contains(&format!("| {label} |")),
+                "{name}: no row {label}"
+            );
+        }
+        // Every training run finished its budget and left a final checkpoint.
+        for st in doc["steps"].as_array().unwrap() {
+            assert_eq!(st["status"], "done", "{st}");
+        }
+        for r in &exp.spec.runs {
+            let d = dir.join("train").join(format!("{}-seed0", r.name));
+            assert!(d.join("final/meta.json").is_file(), "{}", d.display());
+            assert!(
+                std::fs::read_to_string(d.join("episodes.jsonl"))
+                    .unwrap()
+                    .lines()
+                    .count()
+                    > 0
+            );
+        }
+        // Figures exist.
+        for p in doc["plots"].as_array().unwrap() {
+            for f in p.as_array().unwrap() {
+                assert!(Path::new(f.as_str().unwrap()).is_file(), "{f}");
+            }
+        }
+    }
+    // The realistic sonar is a separate table in the harder tier.
+    let md = std::fs::read_to_string(out.join("hard-dense-sonar/table.md")).unwrap();
+    assert!(md.contains("## Evaluation: dense, ideal sonar"));
+    assert!(md.contains("## Evaluation: dense, realistic sonar"));
+    // The transfer run started from exp2's checkpoint of the same seed.
+    let cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            out.join("exp3-random/train/cpm-lstm-ppo-transfer-seed0/config.json"),
+        )
+        .unwrap(),
+    )
+    .unwrap();
+    assert!(cfg["init"]
+        .as_str()
+        .unwrap()
+        .ends_with("exp2-multi-dynamic/train/cpm-lstm-ppo-seed0/final"));
+    eprintln!("first pass: {:.1} s", t.elapsed().as_secs_f64());
+
+    // 2. A second invocation skips every step.
+    for name in &names {
+        let s = experiment::run(&load(name), &opts(&out)).unwrap();
+        assert_eq!(
+            statuses(&s, StepStatus::Skipped).len(),
+            s.steps.len(),
+            "{name}: {:?}",
+            s.steps
+        );
+    }
+
+    // 3. A changed config reruns that run and what reads it, nothing else.
+    let p = exp_dir.join("exp1-basic.toml");
+    let text = std::fs::read_to_string(&p).unwrap();
+    let changed = text.replace(
+        "set.\"lstm-ppo\" = [\"envs=4\"",
+        "set.\"lstm-ppo\" = [\"lr=1e-4\", \"envs=4\"",
+    );
+    assert_ne!(changed, text);
+    std::fs::write(&p, changed).unwrap();
+    let s = experiment::run(&load("exp1-basic"), &opts(&out)).unwrap();
+    let mut ran = statuses(&s, StepStatus::Ran);
+    ran.sort();
+    assert_eq!(
+        ran,
+        [
+            "exp1-basic/eval/01-lstm-ppo-seed0",
+            "exp1-basic/plots/fig10-reward-ablation",
+            "exp1-basic/train/lstm-ppo-seed0",
+        ]
+    );
+    let cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("exp1-basic/train/lstm-ppo-seed0/config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(cfg["config"]["lr"], 1e-4);
+    // A change in an upstream experiment reruns the transfer run that starts from it.
+    let p2 = exp_dir.join("exp2-multi-dynamic.toml");
+    let text = std::fs::read_to_string(&p2).unwrap();
+    std::fs::write(
+        &p2,
+        text.replace(
+            "set.\"cpm-lstm-ppo\" = [\"envs=4\"",
+            "set.\"cpm-lstm-ppo\" = [\"lr=1e-4\", \"envs=4\"",
+        ),
+    )
+    .unwrap();
+    let s = experiment::run(&load("exp3-random"), &opts(&out)).unwrap();
+    let ran = statuses(&s, StepStatus::Ran);
+    assert!(ran.contains(&"exp2-multi-dynamic/train/cpm-lstm-ppo-seed0".to_string()));
+    assert!(ran.contains(&"exp3-random/train/cpm-lstm-ppo-transfer-seed0".to_string()));
+    // The from-scratch runs and their evaluations do not read exp2.
+    assert!(
+        !ran.iter()
+            .any(|r| r.contains("scratch") && !r.contains("/plots/")),
+        "{ran:?}"
+    );
+    assert!(ran.contains(&"exp3-random/plots/fig15-16-transfer-vs-scratch".to_string()));
+
+    // 4. An interrupted PPO run (marker still `running`, no final checkpoint) resumes from
+    //    its newest periodic checkpoint and reaches its budget.
+    let run = out.join("exp1-basic/train/cpm-lstm-ppo-seed0");
+    let marker = run.join("step.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&marker).unwrap()).unwrap();
+    m["status"] = "running".into();
+    std::fs::write(&marker, m.to_string()).unwrap();
+    std::fs::remove_dir_all(run.join("final")).unwrap();
+    let ckpts = run.join("checkpoints");
+    let mut all: Vec<PathBuf> = std::fs::read_dir(&ckpts)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    all.sort();
+    assert!(all.len() >= 2, "{all:?}");
+    std::fs::remove_dir_all(all.pop().unwrap()).unwrap(); // as if killed before the last one
+    let s = experiment::run(&load("exp1-basic"), &opts(&out)).unwrap();
+    assert_eq!(
+        statuses(&s, StepStatus::Resumed),
+        ["exp1-basic/train/cpm-lstm-ppo-seed0"]
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&marker).unwrap()).unwrap();
+    assert_eq!(report["status"], "done");
+    assert_eq!(report["result"]["global_step"], 8192);
+    assert!(run.join("final/meta.json").is_file());
+    // The resumed run's final weights are new, so what reads them is redone.
+    let mut ran = statuses(&s, StepStatus::Ran);
+    ran.sort();
+    assert_eq!(
+        ran,
+        [
+            "exp1-basic/eval/00-cpm-lstm-ppo-seed0",
+            "exp1-basic/plots/fig10-reward-ablation",
+            "exp1-basic/plots/fig7-8-cpm-lstm-ppo",
+            "exp1-basic/plots/fig9-path-cpm-lstm-ppo",
+        ]
+    );
+
+    eprintln!("total: {:.1} s", t.elapsed().as_secs_f64());
+    let _ = std::fs::remove_dir_all(&out);
+    let _ = std::fs::remove_dir_all(exp_dir.parent().unwrap());
+}
+
+fn parse_err(text: &str) -> String {
+    let p = PathBuf::from("experiments/broken.toml");
+    match Experiment::parse(text, &p, Path::new(".")) {
+        Ok(_) => panic!("accepted:\n{text}"),
+        Err(e) => {
+            assert!(matches!(e, ExperimentError::File { .. }), "{e:?}");
+            e.to_string()
+        }
+    }
+}
+
+#[test]
+fn bad_experiment_files_name_the_file_and_the_field() {
+    let base = "[defaults]\nscene = \"basic\"\nsteps = 100\n";
+    let cases: &[(&str, &[&str])] = &[
+        // A misspelt key.
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"cpm-lstm-ppo\"\nstpes = 5\n",
+            &["stpes"],
+        ),
+        ("[[run]]\nname = \"a\"\nalgo = \"ppo9\"\n", &["run[0]", ".algo", "ppo9"]),
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"cpm-lstm-ppo\"\nset = [\"nonsense=1\"]\n",
+            &["run[0]", ".set", "nonsense"],
+        ),
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"dqn\"\nset = [\"lr=abc\"]\n",
+            &["run[0]", ".set"],
+        ),
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"cpm-lstm-ppo\"\nscene = \"atlantis\"\n",
+            &["run[0]", ".scene"],
+        ),
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"cpm-lstm-ppo\"\n[[eval]]\nrun = \"b\"\n",
+            &["eval[0]", ".run", "`b`"],
+        ),
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"cpm-lstm-ppo\"\nseeds = [1000003]\n[[eval]]\nrun = \"a\"\n",
+            &["eval[0]", ".seed", "training seed"],
+        ),
+        (
+            "[[eval]]\npolicy = \"cpm-greedy\"\ncheckpoint = \"x\"\n",
+            &["eval[0]", "exactly one"],
+        ),
+        ("[[eval]]\npolicy = \"telepathy\"\n", &["eval[0]", ".policy"]),
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"cpm-lstm-ppo\"\n[[plot]]\nname = \"p\"\nruns = [\"a\", \"z\"]\n",
+            &["plot[0]", ".runs", "`z`"],
+        ),
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"cpm-lstm-ppo\"\ninit = { run = \"a\" }\n",
+            &["run[0]", ".init"],
+        ),
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"dqn\"\ninit = { checkpoint = \"m\" }\n",
+            &["run[0]", ".init"],
+        ),
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"cpm-lstm-ppo\"\n[smoke]\nset.trpo = [\"envs=1\"]\n",
+            &["smoke.set.trpo"],
+        ),
+        (
+            "[[run]]\nname = \"a\"\nalgo = \"cpm-lstm-ppo\"\nsteps = \"many\"\n",
+            &["steps"],
+        ),
+    ];
+    for (body, needles) in cases {
+        let msg = parse_err(&format!("{base}{body}"));
+        assert!(msg.starts_with("experiments/broken.toml: "), "{msg}");
+        for n in *needles {
+            assert!(msg.contains(n), "`{n}` not in: {msg}");
+        }
+    }
+    // A run without any step budget.
+    let msg = parse_err("[[run]]\nname = \"a\"\nalgo = \"lstm-ppo\"\nscene = \"basic\"\n");
+    assert!(msg.contains("run[0] (`a`).steps"), "{msg}");
+    // A missing file, by name.
+    let e = experiment::find("no-such-experiment", &shipped_dir()).unwrap_err();
+    assert!(e.to_string().contains("no-such-experiment"), "{e}");
+    // Every shipped file parses (the cheap check, for a fast failure).
+    for f in shipped() {
+        Experiment::load(&f).unwrap();
+    }
+}
