@@ -39,8 +39,6 @@ enum Command {
     Plugin(auv_bridge::cli::PluginArgs),
     /// Republish an MCAP recording on a bus, whole or only its sonar frames.
     Replay(auv_bridge::cli::ReplayArgs),
-    /// Host a policy (scripted or a checkpoint) as the agent peer of `auv run --agent external`.
-    Agent(cmd::agent::AgentCmd),
 }
 
 fn main() -> std::process::ExitCode {
@@ -63,7 +61,6 @@ fn main() -> std::process::ExitCode {
         Command::Bench(c) => cmd::bench::run(c),
         Command::Plugin(a) => auv_bridge::cli::plugin(a),
         Command::Replay(a) => auv_bridge::cli::replay(a),
-        Command::Agent(a) => cmd::agent::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
