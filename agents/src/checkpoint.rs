@@ -1,10 +1,12 @@
-//! Checkpoints: a directory with `model.safetensors` (weights) and `meta.json` (configuration,
-//! normaliser state, counters), and the evaluation policy built from one.
+//! Checkpoints: a directory with `model.safetensors` (weights), `meta.json` (configuration,
+//! normaliser state, counters) and, from training, `optimizer.safetensors` (Adam's state); and
+//! the evaluation policy built from one.
 
 use crate::config::PpoConfig;
 use crate::error::{AgentError, Result};
 use crate::model;
 use crate::normalize::{RewardScaler, RunningMeanStd};
+use crate::optim::{FlatAdam, OPTIMIZER_FILE};
 use crate::ppo::{argmax, sample, Agent};
 use auv_bridge::env::StepBatch;
 use auv_bridge::eval::Policy;
@@ -76,11 +78,16 @@ pub fn latest(run: &Path) -> Result<Option<PathBuf>> {
     Ok(found.pop())
 }
 
-pub fn save(dir: &Path, agent: &Agent, meta: &Meta) -> Result<()> {
+/// Writes weights, meta and (when training) the optimiser state, so `--resume` continues with
+/// Adam's moments instead of restarting them.
+pub fn save(dir: &Path, agent: &Agent, opt: Option<&FlatAdam>, meta: &Meta) -> Result<()> {
     let tmp = dir.with_extension("tmp");
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| AgentError::io(&tmp, e))?;
     agent.vs.save(tmp.join(WEIGHTS))?;
+    if let Some(opt) = opt {
+        opt.save(&tmp.join(OPTIMIZER_FILE))?;
+    }
     let json = serde_json::to_string_pretty(meta).map_err(|e| AgentError::Other(e.to_string()))?;
     std::fs::write(tmp.join(META), json).map_err(|e| AgentError::io(tmp.join(META), e))?;
     // Replace atomically-ish so an interrupted save never leaves a half checkpoint under `dir`.

@@ -1,11 +1,16 @@
 //! Training configuration: the named algorithm presets (SPEC §8) and every hyper-parameter,
 //! serialisable so that the effective configuration is written next to each run.
 
+use crate::model::Heads;
 use auv_bridge::SimConfig;
 use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
 use auv_schemas::ObsMode;
 use serde::{Deserialize, Serialize};
+
+fn legacy_heads() -> Heads {
+    Heads::Separate
+}
 
 pub const ALGOS: [&str; 3] = ["cpm-lstm-ppo", "lstm-ppo", "cpm-lstm-ppo+"];
 
@@ -43,8 +48,12 @@ pub struct PpoConfig {
     pub obs_clip: f64,
     pub lstm_hidden: usize,
     pub lstm_layers: usize,
-    /// Width of each of the three tanh layers (actor and critic heads each have three).
+    /// Width of each of the three tanh layers.
     pub fc_hidden: usize,
+    /// One tanh stack for both heads (`shared`) or one each (`separate`). Checkpoints written
+    /// before this option existed are `separate`.
+    #[serde(default = "legacy_heads")]
+    pub heads: Heads,
     pub obs_mode: ObsMode,
     pub obs_k: usize,
     pub shield: bool,
@@ -87,6 +96,7 @@ impl Default for PpoConfig {
             lstm_hidden: 64,
             lstm_layers: 1,
             fc_hidden: 64,
+            heads: Heads::Shared,
             obs_mode: ObsMode::Paper,
             obs_k: 7,
             shield: false,
@@ -131,6 +141,7 @@ impl PpoConfig {
                 obs_mode: ObsMode::Rich,
                 shield: true,
                 norm_obs: true,
+                heads: Heads::Separate,
                 // A fixed scale keeps the paper's reward proportions (a running-std scaler with
                 // clipping squashes the success bonus below the CPM penalties).
                 reward_scale: 1e-3,

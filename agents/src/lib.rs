@@ -4,6 +4,7 @@
 //!   hyper-parameter.
 //! - [`model`]: the LSTM actor-critic and masked categorical distribution.
 //! - [`ppo`]: GAE, the clipped loss, rollout collection and the update, in one file.
+//! - [`optim`]: Adam over one flat parameter buffer (few kernels per step; state checkpointed).
 //! - [`normalize`]: observation and reward normalisers (saved with checkpoints).
 //! - [`train`]: a training run's logs, checkpoints, resume and transfer; throughput bench.
 //! - [`checkpoint`]: the checkpoint format and the evaluation policy.
@@ -22,6 +23,7 @@ pub mod error;
 pub mod experiment;
 pub mod model;
 pub mod normalize;
+pub mod optim;
 pub mod plot;
 pub mod ppo;
 pub mod train;

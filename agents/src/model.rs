@@ -1,8 +1,11 @@
-//! The recurrent actor-critic: one LSTM shared by both heads, then three tanh layers each for the
-//! actor (logits over the six actions) and the critic (a scalar value).
+//! The recurrent actor-critic: one LSTM, then three tanh layers, then the six action logits and
+//! the value. Two layouts ([`Heads`]):
 //!
-//! Sharing the LSTM keeps one recurrent call per sequence for both heads; separate tanh stacks
-//! keep the value loss from dominating the policy features.
+//! - `shared` (the paper presets): the paper's network as drawn, LSTM, three tanh layers, one
+//!   output layer of six logits plus the value. Half the kernels of `separate`, which matters
+//!   because per-op overhead, not arithmetic, bounds the update at this size.
+//! - `separate` (`cpm-lstm-ppo+`): three tanh layers each for the actor and the critic, so the
+//!   value loss cannot pull on the policy features.
 
 use tch::nn::{self, Module, RNN};
 use tch::{Kind, Tensor};
@@ -11,10 +14,24 @@ use tch::{Kind, Tensor};
 /// `0 * logit` in the entropy stays finite.
 pub const MASKED_LOGIT: f64 = -1e8;
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Heads {
+    Shared,
+    Separate,
+}
+
+enum HeadNets {
+    Shared(nn::Sequential),
+    Separate {
+        actor: nn::Sequential,
+        critic: nn::Sequential,
+    },
+}
+
 pub struct Net {
     lstm: nn::LSTM,
-    actor: nn::Sequential,
-    critic: nn::Sequential,
+    heads: HeadNets,
     pub layers: i64,
     pub hidden: i64,
 }
@@ -47,6 +64,7 @@ impl Net {
         lstm_hidden: i64,
         lstm_layers: i64,
         fc_hidden: i64,
+        heads: Heads,
     ) -> Self {
         let rnn_cfg = nn::RNNConfig {
             num_layers: lstm_layers,
@@ -54,19 +72,28 @@ impl Net {
             ..Default::default()
         };
         let lstm = nn::lstm(p / "lstm", obs_len, lstm_hidden, rnn_cfg);
-        // Small initial logits: a near-uniform policy to start (CleanRL's 0.01 gain).
-        let actor = mlp(
-            p / "actor",
-            lstm_hidden,
-            fc_hidden,
-            auv_schemas::NUM_ACTIONS as i64,
-            0.01,
-        );
-        let critic = mlp(p / "critic", lstm_hidden, fc_hidden, 1, 1.0);
+        let n_act = auv_schemas::NUM_ACTIONS as i64;
+        let heads = match heads {
+            Heads::Separate => HeadNets::Separate {
+                // Small initial logits: a near-uniform policy to start (CleanRL's 0.01 gain).
+                actor: mlp(p / "actor", lstm_hidden, fc_hidden, n_act, 0.01),
+                critic: mlp(p / "critic", lstm_hidden, fc_hidden, 1, 1.0),
+            },
+            Heads::Shared => {
+                let net = mlp(p / "trunk", lstm_hidden, fc_hidden, n_act + 1, 1.0);
+                // The same start as `separate`: logit rows at gain 0.01, the value row at 1.
+                let out = p.sub("trunk").sub("out");
+                tch::no_grad(|| {
+                    if let Some(w) = out.get("weight") {
+                        let _ = w.narrow(0, 0, n_act).g_mul_scalar_(0.01);
+                    }
+                });
+                HeadNets::Shared(net)
+            }
+        };
         Self {
             lstm,
-            actor,
-            critic,
+            heads,
             layers: lstm_layers,
             hidden: lstm_hidden,
         }
@@ -79,9 +106,26 @@ impl Net {
     /// A whole batch of sequences in one LSTM call. `x: [N, T, obs]`; returns logits `[N, T, 6]`,
     /// values `[N, T]` and the state after the last step.
     pub fn forward_seq(&self, x: &Tensor, state: &State) -> (Tensor, Tensor, State) {
+        let (n, t) = (x.size()[0], x.size()[1]);
+        let (logits, value, state) = self.forward_flat(x, state);
+        (logits.view([n, t, -1]), value.view([n, t]), state)
+    }
+
+    /// As [`Net::forward_seq`] with the steps flattened: logits `[N * T, 6]`, values `[N * T]`.
+    /// The heads run on a 2-D input so each linear layer is one `addmm` in the autograd graph.
+    pub fn forward_flat(&self, x: &Tensor, state: &State) -> (Tensor, Tensor, State) {
         let (out, state) = self.lstm.seq_init(x, state);
-        let logits = self.actor.forward(&out);
-        let value = self.critic.forward(&out).squeeze_dim(-1);
+        let out = out.reshape([-1, self.hidden]);
+        let (logits, value) = match &self.heads {
+            HeadNets::Shared(net) => {
+                let y = net.forward(&out);
+                let n_act = auv_schemas::NUM_ACTIONS as i64;
+                (y.narrow(1, 0, n_act), y.select(1, n_act))
+            }
+            HeadNets::Separate { actor, critic } => {
+                (actor.forward(&out), critic.forward(&out).squeeze_dim(1))
+            }
+        };
         (logits, value, state)
     }
 }
@@ -144,7 +188,7 @@ mod tests {
     #[test]
     fn state_reset_zeroes_only_started_rows() {
         let vs = nn::VarStore::new(Device::Cpu);
-        let net = Net::new(&vs.root(), 3, 4, 1, 8);
+        let net = Net::new(&vs.root(), 3, 4, 1, 8, Heads::Separate);
         let s = nn::LSTMState((
             Tensor::ones([1, 3, 4], (Kind::Float, Device::Cpu)),
             Tensor::full([1, 3, 4], 2.0, (Kind::Float, Device::Cpu)),

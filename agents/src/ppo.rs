@@ -15,13 +15,14 @@ use crate::config::PpoConfig;
 use crate::error::Result;
 use crate::model::{self, Net, State};
 use crate::normalize::{RewardScaler, RunningMeanStd};
+use crate::optim::FlatAdam;
 use auv_bridge::env::{InProcessEnv, StepBatch, VecEnv};
 use auv_plugins::seed::{episode_seed, mix};
 use auv_schemas::{Outcome, NUM_ACTIONS};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 /// GAE(λ) over one environment's trajectory of `T` steps.
@@ -77,58 +78,101 @@ pub struct LossParts {
     pub clip_frac: f64,
 }
 
-fn masked_mean(x: &Tensor, valid: &Tensor, n: &Tensor) -> Tensor {
-    (x * valid).sum(Kind::Float) / n
+/// Normalises the advantages of the valid steps to zero mean and unit variance (padding is
+/// left untouched). Done on the host: a minibatch is only a few hundred numbers.
+pub fn normalize_advantages(adv: &mut [f32], valid: &[f32]) {
+    let n: f64 = valid.iter().map(|&v| v as f64).sum::<f64>().max(1.0);
+    let mean = adv
+        .iter()
+        .zip(valid)
+        .map(|(&a, &v)| (a * v) as f64)
+        .sum::<f64>()
+        / n;
+    let var = adv
+        .iter()
+        .zip(valid)
+        .map(|(&a, &v)| v as f64 * (a as f64 - mean).powi(2))
+        .sum::<f64>()
+        / n;
+    let scale = 1.0 / (var.sqrt() + 1e-8);
+    for (a, &v) in adv.iter_mut().zip(valid) {
+        if v > 0.0 {
+            *a = ((*a as f64 - mean) * scale) as f32;
+        }
+    }
 }
 
-/// The PPO loss (eq 4) on `[N, T]` tensors; `valid` is 1.0 on real steps, 0.0 on padding.
-#[allow(clippy::too_many_arguments)]
+/// Host-side inputs of one minibatch's loss, one entry per (padded) step.
+pub struct LossInputs<'a> {
+    pub old_logp: &'a [f32],
+    /// Advantages, already normalised if wanted ([`normalize_advantages`]).
+    pub adv: &'a [f32],
+    pub returns: &'a [f32],
+    /// Entropy of the policy at each step (logged; the bonus uses `entropy_t`).
+    pub entropy: &'a [f32],
+    /// 1.0 on real steps, 0.0 on padding.
+    pub valid: &'a [f32],
+}
+
+/// The PPO loss (eq 4). `new_logp` and `new_value` (`[M]`, on the graph) are the only tensors;
+/// everything that needs no gradient is computed on the host from one copy of each.
+///
+/// The clipped surrogate `max(-A r, -A clip(r, 1-e, 1+e))` has gradient `-A dr` where the
+/// unclipped term is the larger and 0 where the clipped one is (it is constant there), so the
+/// graph holds `dot(r, w)` with `w = -A [not clipped] valid / n`: three nodes instead of seven.
+/// `entropy_t` is the entropy on the graph when the bonus is non-zero.
 pub fn ppo_loss(
     new_logp: &Tensor,
-    old_logp: &Tensor,
-    adv: &Tensor,
     new_value: &Tensor,
-    returns: &Tensor,
-    entropy: &Tensor,
-    valid: &Tensor,
+    entropy_t: Option<&Tensor>,
+    x: &LossInputs,
     cfg: &PpoConfig,
 ) -> LossParts {
-    let n = valid.sum(Kind::Float).clamp_min(1.0);
-    let adv = if cfg.norm_adv {
-        let mean = masked_mean(adv, valid, &n);
-        let var = masked_mean(&(adv - &mean).square(), valid, &n);
-        (adv - mean) / (var.sqrt() + 1e-8)
-    } else {
-        adv.shallow_clone()
-    };
-    let log_ratio = new_logp - old_logp;
-    let ratio = log_ratio.exp();
-    let pg1 = -&adv * &ratio;
-    let pg2 = -&adv * ratio.clamp(1.0 - cfg.clip, 1.0 + cfg.clip);
-    let pg = masked_mean(&pg1.maximum(&pg2), valid, &n);
-    let vf = masked_mean(&(new_value - returns).square(), valid, &n);
-    let ent = masked_mean(entropy, valid, &n);
-    let loss = &pg + cfg.vf_coef * &vf - cfg.ent_coef * &ent;
-    let (approx_kl, clip_frac) = tch::no_grad(|| {
-        let kl = masked_mean(&((&ratio - 1.0) - &log_ratio), valid, &n);
-        let cf = masked_mean(
-            &(&ratio - 1.0).abs().gt(cfg.clip).to_kind(Kind::Float),
-            valid,
-            &n,
-        );
-        (
-            f64::try_from(kl).unwrap_or(f64::NAN),
-            f64::try_from(cf).unwrap_or(f64::NAN),
-        )
-    });
-    let scalar = |t: &Tensor| f64::try_from(t.detach()).unwrap_or(f64::NAN);
+    let n = x.valid.iter().sum::<f32>().max(1.0) as f64;
+    let new_lp = Vec::<f32>::try_from(new_logp.detach()).unwrap_or_default();
+    let value = Vec::<f32>::try_from(new_value.detach()).unwrap_or_default();
+    let m = x.valid.len();
+    let (mut pg, mut vf, mut ent, mut kl, mut clipped) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    let mut w_pg = vec![0.0f32; m];
+    let mut w_vf = vec![0.0f32; m];
+    for i in 0..m.min(new_lp.len()).min(value.len()) {
+        if x.valid[i] == 0.0 {
+            continue;
+        }
+        let (a, log_r) = (x.adv[i] as f64, (new_lp[i] - x.old_logp[i]) as f64);
+        let r = log_r.exp();
+        let rc = r.clamp(1.0 - cfg.clip, 1.0 + cfg.clip);
+        let (unclipped, clip_term) = (-a * r, -a * rc);
+        pg += unclipped.max(clip_term);
+        if unclipped >= clip_term {
+            w_pg[i] = (-a / n) as f32;
+        }
+        vf += (value[i] as f64 - x.returns[i] as f64).powi(2);
+        w_vf[i] = (cfg.vf_coef / n) as f32;
+        ent += x.entropy[i] as f64;
+        kl += (r - 1.0) - log_r;
+        clipped += ((r - 1.0).abs() > cfg.clip) as u8 as f64;
+    }
+    let old = Tensor::from_slice(x.old_logp);
+    let ratio = (new_logp - old).exp();
+    let err = new_value - Tensor::from_slice(x.returns);
+    let mut loss =
+        ratio.dot(&Tensor::from_slice(&w_pg)) + err.square().dot(&Tensor::from_slice(&w_vf));
+    if let (Some(e), true) = (entropy_t, cfg.ent_coef != 0.0) {
+        let w: Vec<f32> = x
+            .valid
+            .iter()
+            .map(|&v| (v as f64 * cfg.ent_coef / n) as f32)
+            .collect();
+        loss -= e.dot(&Tensor::from_slice(&w));
+    }
     LossParts {
-        policy: scalar(&pg),
-        value: scalar(&vf),
-        entropy: scalar(&ent),
-        approx_kl,
-        clip_frac,
         loss,
+        policy: pg / n,
+        value: vf / n,
+        entropy: ent / n,
+        approx_kl: kl / n,
+        clip_frac: clipped / n,
     }
 }
 
@@ -227,6 +271,7 @@ impl Agent {
             cfg.lstm_hidden as i64,
             cfg.lstm_layers as i64,
             cfg.fc_hidden as i64,
+            cfg.heads,
         );
         let obs_norm = cfg.norm_obs.then(|| RunningMeanStd::new(obs_len));
         Self {
@@ -272,7 +317,7 @@ impl Agent {
 pub struct Learner {
     pub cfg: PpoConfig,
     pub agent: Agent,
-    pub opt: nn::Optimizer,
+    pub opt: FlatAdam,
     pub env: InProcessEnv,
     pub seed: u64,
     state: State,
@@ -289,7 +334,7 @@ pub struct Learner {
 
 impl Learner {
     pub fn new(cfg: PpoConfig, agent: Agent, env: InProcessEnv, seed: u64) -> Result<Self> {
-        let opt = nn::Adam::default().eps(1e-5).build(&agent.vs, cfg.lr)?;
+        let opt = FlatAdam::new(&agent.vs, cfg.lr, 1e-5);
         let b = env.num_envs();
         let state = agent.net.zero_state(b as i64);
         let reward_scaler = cfg.norm_reward.then(|| RewardScaler::new(b, cfg.gamma));
@@ -480,38 +525,13 @@ impl Learner {
 
         let seq = cfg.seq_len;
         let chunks = sequences(&ro.starts, t_len, b, seq);
-
-        // Flat tensors with one padding row at index n_rows.
-        let pad = n_rows;
-        let mut obs = ro.obs.clone();
-        obs.extend(std::iter::repeat_n(0.0, l));
-        let obs_t = Tensor::from_slice(&obs).view([n_rows as i64 + 1, l as i64]);
-        let mut mask = ro.mask.clone();
-        mask.push(0b11_1111);
-        let mask_t = model::mask_tensor(&mask);
-        let cat = |v: &[f32]| {
-            let mut v = v.to_vec();
-            v.push(0.0);
-            Tensor::from_slice(&v)
-        };
-        let mut act = ro.actions.clone();
-        act.push(0);
-        let act_t = Tensor::from_slice(&act);
-        let (old_logp_t, adv_t, ret_t) = (cat(&ro.logp), cat(&adv), cat(&ret));
-        let mut valid = vec![1.0f32; n_rows];
-        valid.push(0.0);
-        let valid_t = Tensor::from_slice(&valid);
-        // [T, layers, B, H] -> [T * B, layers, H], row t * B + b.
-        let h_all = Tensor::stack(&ro.h, 0).permute([0, 2, 1, 3]).reshape([
-            n_rows as i64,
-            self.agent.net.layers,
-            self.agent.net.hidden,
-        ]);
-        let c_all = Tensor::stack(&ro.c, 0).permute([0, 2, 1, 3]).reshape([
-            n_rows as i64,
-            self.agent.net.layers,
-            self.agent.net.hidden,
-        ]);
+        let (layers, hidden) = (
+            self.agent.net.layers as usize,
+            self.agent.net.hidden as usize,
+        );
+        // Host copies of the recorded LSTM states, row-major [T, layers, B, H].
+        let host = |v: &[Tensor]| Vec::<f32>::try_from(Tensor::stack(v, 0).reshape([-1]));
+        let (h_all, c_all) = (host(&ro.h)?, host(&ro.c)?);
 
         let n_mb = (n_rows / cfg.minibatch).max(1);
         let per_mb = chunks.len().div_ceil(n_mb);
@@ -520,45 +540,94 @@ impl Learner {
         let mut stats = UpdateStats::default();
         let mut sums = [0.0f64; 5];
         let mut count = 0usize;
+        let mut mb_data = Minibatch {
+            h0: vec![Vec::new(); layers],
+            c0: vec![Vec::new(); layers],
+            ..Minibatch::default()
+        };
         'epochs: for epoch in 0..cfg.epochs {
             order.shuffle(&mut rng);
             stats.epochs_run = epoch + 1;
             for mb in order.chunks(per_mb) {
-                let n = mb.len() as i64;
-                let mut idx = Vec::with_capacity(mb.len() * seq);
-                let mut first = Vec::with_capacity(mb.len());
+                // Gather on the host: one tensor per input instead of an index_select each.
+                let d = &mut mb_data;
+                d.clear();
                 for &ci in mb {
                     let ch = &chunks[ci];
-                    first.push(ch[0] as i64);
-                    idx.extend(ch.iter().map(|&r| r as i64));
-                    idx.extend(std::iter::repeat_n(pad as i64, seq - ch.len()));
+                    let (t0, e) = (ch[0] / b, ch[0] % b);
+                    for k in 0..layers {
+                        let at = ((t0 * layers + k) * b + e) * hidden;
+                        d.h0[k].extend_from_slice(&h_all[at..at + hidden]);
+                        d.c0[k].extend_from_slice(&c_all[at..at + hidden]);
+                    }
+                    for j in 0..seq {
+                        match ch.get(j) {
+                            Some(&r) => {
+                                d.obs.extend_from_slice(&ro.obs[r * l..(r + 1) * l]);
+                                d.blocked.extend((0..6).map(|a| ro.mask[r] & (1 << a) == 0));
+                                d.act.push(ro.actions[r]);
+                                d.old_logp.push(ro.logp[r]);
+                                d.adv.push(adv[r]);
+                                d.ret.push(ret[r]);
+                                d.valid.push(1.0);
+                            }
+                            None => {
+                                d.obs.extend(std::iter::repeat_n(0.0, l));
+                                d.blocked.extend([false; 6]);
+                                d.act.push(0);
+                                d.old_logp.push(0.0);
+                                d.adv.push(0.0);
+                                d.ret.push(0.0);
+                                d.valid.push(0.0);
+                            }
+                        }
+                    }
                 }
-                let idx = Tensor::from_slice(&idx);
-                let first = Tensor::from_slice(&first);
-                let h0 = h_all
-                    .index_select(0, &first)
-                    .permute([1, 0, 2])
-                    .contiguous();
-                let c0 = c_all
-                    .index_select(0, &first)
-                    .permute([1, 0, 2])
-                    .contiguous();
-                let x = obs_t.index_select(0, &idx).view([n, seq as i64, l as i64]);
-                let (logits, value, _) = self.agent.net.forward_seq(&x, &nn::LSTMState((h0, c0)));
-                let m = mask_t.index_select(0, &idx).view([n, seq as i64, 6]);
-                let logp_all = model::masked_log_softmax(&logits, &m);
-                let a = act_t.index_select(0, &idx).view([n, seq as i64, 1]);
-                let new_logp = logp_all.gather(-1, &a, false).squeeze_dim(-1);
-                let ent = model::entropy(&logp_all);
-                let shape = [n, seq as i64];
+                if cfg.norm_adv {
+                    normalize_advantages(&mut d.adv, &d.valid);
+                }
+                let n = mb.len() as i64;
+                let state = |v: &[Vec<f32>]| {
+                    let flat: Vec<f32> = v.concat();
+                    Tensor::from_slice(&flat).view([layers as i64, n, hidden as i64])
+                };
+                let x = Tensor::from_slice(&d.obs).view([n, seq as i64, l as i64]);
+                let (logits, value, _) = self
+                    .agent
+                    .net
+                    .forward_flat(&x, &nn::LSTMState((state(&d.h0), state(&d.c0))));
+                // Skip the mask kernel when nothing is masked (always, without the shield).
+                let logits = if d.blocked.iter().any(|&b| b) {
+                    logits.masked_fill(
+                        &Tensor::from_slice(&d.blocked).view([-1, 6]),
+                        model::MASKED_LOGIT,
+                    )
+                } else {
+                    logits
+                };
+                let logp_all = logits.log_softmax(-1, Kind::Float);
+                let a = Tensor::from_slice(&d.act).view([-1, 1]);
+                let new_logp = logp_all.gather(1, &a, false).squeeze_dim(1);
+                // With no entropy bonus (Table 1) the entropy is only logged: computed on the host.
+                let ent_t = (cfg.ent_coef != 0.0).then(|| model::entropy(&logp_all));
+                let logp_host = Vec::<f32>::try_from(logp_all.detach().view([-1]))?;
+                d.entropy.clear();
+                d.entropy.extend(
+                    logp_host
+                        .chunks_exact(6)
+                        .map(|lp| -lp.iter().map(|&x| x.exp() * x).sum::<f32>()),
+                );
                 let parts = ppo_loss(
                     &new_logp,
-                    &old_logp_t.index_select(0, &idx).view(shape),
-                    &adv_t.index_select(0, &idx).view(shape),
                     &value,
-                    &ret_t.index_select(0, &idx).view(shape),
-                    &ent,
-                    &valid_t.index_select(0, &idx).view(shape),
+                    ent_t.as_ref(),
+                    &LossInputs {
+                        old_logp: &d.old_logp,
+                        adv: &d.adv,
+                        returns: &d.ret,
+                        entropy: &d.entropy,
+                        valid: &d.valid,
+                    },
                     &cfg,
                 );
                 self.opt.zero_grad();
@@ -590,6 +659,38 @@ impl Learner {
         stats.explained_variance = explained_variance(&ro.values, &ret);
         self.updates += 1;
         Ok(stats)
+    }
+}
+
+/// Host buffers of one minibatch, `[N, seq]` row-major, reused across minibatches.
+#[derive(Default)]
+struct Minibatch {
+    obs: Vec<f32>,
+    /// True where the action is masked out.
+    blocked: Vec<bool>,
+    act: Vec<i64>,
+    old_logp: Vec<f32>,
+    adv: Vec<f32>,
+    ret: Vec<f32>,
+    valid: Vec<f32>,
+    entropy: Vec<f32>,
+    /// Initial LSTM state per layer, `[N, H]` each.
+    h0: Vec<Vec<f32>>,
+    c0: Vec<Vec<f32>>,
+}
+
+impl Minibatch {
+    fn clear(&mut self) {
+        self.obs.clear();
+        self.blocked.clear();
+        self.act.clear();
+        self.old_logp.clear();
+        self.adv.clear();
+        self.ret.clear();
+        self.valid.clear();
+        for v in self.h0.iter_mut().chain(self.c0.iter_mut()) {
+            v.clear();
+        }
     }
 }
 
@@ -681,35 +782,104 @@ mod tests {
         assert!((a[1] - b1).abs() < 1e-5);
     }
 
-    #[test]
-    fn clipped_loss_matches_hand_computation() {
-        let cfg = PpoConfig {
+    fn cfg_loss() -> PpoConfig {
+        PpoConfig {
             norm_adv: false,
             vf_coef: 0.5,
             ent_coef: 0.01,
             clip: 0.2,
             ..PpoConfig::default()
-        };
-        let t = |v: &[f32]| Tensor::from_slice(v).view([1, v.len() as i64]);
+        }
+    }
+
+    #[test]
+    fn clipped_loss_matches_hand_computation() {
+        let cfg = cfg_loss();
         // ratios 1.5 (clipped for A>0), 0.5 (clipped for A<0 -> max picks the clipped), 1.1, padding.
-        let old = t(&[0.0, 0.0, 0.0, 0.0]);
-        let new = t(&[1.5f32.ln(), 0.5f32.ln(), 1.1f32.ln(), 3.0]);
-        let adv = t(&[2.0, -1.0, 1.0, 100.0]);
-        let value = t(&[1.0, 0.0, 2.0, 50.0]);
-        let ret = t(&[0.0, 1.0, 2.0, 0.0]);
-        let ent = t(&[1.0, 1.0, 1.0, 9.0]);
-        let valid = t(&[1.0, 1.0, 1.0, 0.0]);
-        let p = ppo_loss(&new, &old, &adv, &value, &ret, &ent, &valid, &cfg);
+        let new = Tensor::from_slice(&[1.5f32.ln(), 0.5f32.ln(), 1.1f32.ln(), 3.0]);
+        let value = Tensor::from_slice(&[1.0f32, 0.0, 2.0, 50.0]);
+        let x = LossInputs {
+            old_logp: &[0.0, 0.0, 0.0, 0.0],
+            adv: &[2.0, -1.0, 1.0, 100.0],
+            returns: &[0.0, 1.0, 2.0, 0.0],
+            entropy: &[1.0, 1.0, 1.0, 9.0],
+            valid: &[1.0, 1.0, 1.0, 0.0],
+        };
+        let p = ppo_loss(&new, &value, None, &x, &cfg);
         // pg per step: max(-A r, -A clip(r)) = max(-3, -2.4) = -2.4; max(0.5, 0.8) = 0.8; -1.1.
         let pg = (-2.4 + 0.8 - 1.1) / 3.0;
         assert!((p.policy - pg).abs() < 1e-5, "{}", p.policy);
         assert!((p.value - 2.0 / 3.0).abs() < 1e-6);
         assert!((p.entropy - 1.0).abs() < 1e-6);
         assert!((p.clip_frac - 2.0 / 3.0).abs() < 1e-6);
-        let loss = f64::try_from(&p.loss).unwrap();
-        assert!((loss - (pg + 0.5 * 2.0 / 3.0 - 0.01)).abs() < 1e-5);
         let kl = ((0.5 - 1.5f64.ln()) + (-0.5 - 0.5f64.ln()) + (0.1 - 1.1f64.ln())) / 3.0;
         assert!((p.approx_kl - kl).abs() < 1e-5);
+    }
+
+    /// The reduced graph must give exactly the gradients of the textbook clipped loss.
+    #[test]
+    fn clipped_loss_gradient_equals_the_textbook_formulation() {
+        let cfg = cfg_loss();
+        tch::manual_seed(5);
+        let m = 64;
+        let opts = (Kind::Float, tch::Device::Cpu);
+        let new0 = Tensor::randn([m], opts) * 0.3;
+        let val0 = Tensor::randn([m], opts);
+        let ent0 = Tensor::rand([m], opts);
+        let old = Tensor::randn([m], opts) * 0.3;
+        let adv = Tensor::randn([m], opts);
+        let ret = Tensor::randn([m], opts);
+        let valid = Tensor::rand([m], opts).gt(0.2).to_kind(Kind::Float);
+        let host = |t: &Tensor| Vec::<f32>::try_from(t).unwrap();
+        let leaf = |t: &Tensor| t.copy().set_requires_grad(true);
+
+        // Ours.
+        let (new_a, val_a, ent_a) = (leaf(&new0), leaf(&val0), leaf(&ent0));
+        let (old_h, adv_h, ret_h, ent_h, valid_h) = (
+            host(&old),
+            host(&adv),
+            host(&ret),
+            host(&ent0),
+            host(&valid),
+        );
+        let x = LossInputs {
+            old_logp: &old_h,
+            adv: &adv_h,
+            returns: &ret_h,
+            entropy: &ent_h,
+            valid: &valid_h,
+        };
+        let ours = ppo_loss(&new_a, &val_a, Some(&ent_a), &x, &cfg);
+        ours.loss.backward();
+
+        // Textbook: masked means of max(-A r, -A clip(r)), (v - R)^2 and the entropy.
+        let (new_b, val_b, ent_b) = (leaf(&new0), leaf(&val0), leaf(&ent0));
+        let n = valid.sum(Kind::Float);
+        let mean = |t: &Tensor| (t * &valid).sum(Kind::Float) / &n;
+        let r = (&new_b - &old).exp();
+        let pg = mean(&(-&adv * &r).maximum(&(-&adv * r.clamp(0.8, 1.2))));
+        let vf = mean(&(&val_b - &ret).square());
+        let loss: Tensor = &pg + vf * 0.5 - mean(&ent_b) * 0.01;
+        loss.backward();
+
+        let close = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap();
+        assert!(close(&new_a.grad(), &new_b.grad()) < 1e-6);
+        assert!(close(&val_a.grad(), &val_b.grad()) < 1e-6);
+        assert!(close(&ent_a.grad(), &ent_b.grad()) < 1e-6);
+        assert!((ours.policy - f64::try_from(&pg).unwrap()).abs() < 1e-5);
+        assert!(ours.clip_frac > 0.0, "the case should exercise clipping");
+        assert!(f64::try_from(new_a.grad().abs().sum(Kind::Float)).unwrap() > 0.0);
+    }
+
+    #[test]
+    fn advantages_normalise_over_valid_steps_only() {
+        let mut adv = [1.0f32, 3.0, 100.0, 5.0];
+        normalize_advantages(&mut adv, &[1.0, 1.0, 0.0, 1.0]);
+        // Valid values 1, 3, 5: mean 3, population std sqrt(8/3).
+        let s = (8.0f32 / 3.0).sqrt();
+        for (got, want) in adv.iter().zip([-2.0 / s, 0.0, 100.0, 2.0 / s]) {
+            assert!((got - want).abs() < 1e-5, "{adv:?}");
+        }
     }
 
     #[test]

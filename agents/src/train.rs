@@ -195,6 +195,14 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         learner.episodes_done = m.episodes_done;
         learner.reward_scaler = m.reward_scaler.clone();
         prior_seconds = m.train_seconds;
+        // Checkpoints from before the optimiser state was saved resume with fresh moments.
+        if let Some(p) = resume_from
+            .as_ref()
+            .map(|d| d.join(crate::optim::OPTIMIZER_FILE))
+            .filter(|p| p.is_file())
+        {
+            learner.opt.load(&p)?;
+        }
     }
     learner.reset_envs()?;
 
@@ -306,6 +314,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
             checkpoint::save(
                 &dir,
                 &learner.agent,
+                Some(&learner.opt),
                 &meta_of(&learner, prior_seconds + start.elapsed().as_secs_f64()),
             )?;
         }
@@ -316,6 +325,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     checkpoint::save(
         &final_dir,
         &learner.agent,
+        Some(&learner.opt),
         &meta_of(&learner, prior_seconds + wall),
     )?;
     let (sr, mr, _) = recent.stats();

@@ -2,6 +2,7 @@
 
 use auv_agents::checkpoint::{self, Checkpoint};
 use auv_agents::cli::eval_checkpoint;
+use auv_agents::optim::OPTIMIZER_FILE;
 use auv_agents::train::{train, TrainOptions};
 use auv_agents::PpoConfig;
 use std::path::PathBuf;
@@ -76,6 +77,13 @@ fn same_seed_same_run_and_resume_continues() {
     assert_eq!(w(&a), w(&b), "same seed gave different weights");
     // A second run in the same directory is refused; --resume continues from the checkpoint.
     assert!(train(small(), &opts(&a, 2048, 3)).is_err());
+    let adam_steps = |d: &PathBuf| {
+        let t = tch::Tensor::read_safetensors(d.join("final").join(OPTIMIZER_FILE)).unwrap();
+        let step = t.into_iter().find(|(k, _)| k == "step").unwrap().1;
+        i64::try_from(step).unwrap()
+    };
+    let before = adam_steps(&a);
+    assert!(before > 0);
     let mut o = opts(&a, 2048, 3);
     o.resume = true;
     let r = train(small(), &o).unwrap();
@@ -83,6 +91,17 @@ fn same_seed_same_run_and_resume_continues() {
     assert_eq!(r.updates, 4);
     let ups = read(&a, "updates.jsonl");
     assert_eq!(ups.lines().count(), 4, "{ups}");
+    // Adam's state was restored, not restarted: its step count carries on from the checkpoint.
+    let resumed_minibatches: i64 = ups
+        .lines()
+        .skip(2)
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["minibatches"]
+                .as_i64()
+                .unwrap()
+        })
+        .sum();
+    assert_eq!(adam_steps(&a), before + resumed_minibatches);
     // Transfer: --init from a checkpoint.
     let c = tmp("det-c");
     let mut o = opts(&c, 512, 4);
