@@ -2,11 +2,12 @@
 //! `run --bus ...` (one episode over a bus). The `auv` binary mounts them; `auv-peer` is the
 //! same without libtorch.
 
+use crate::agent::{run_agent, AgentOptions, ExternalAgent};
 use crate::bus::zenoh_bus::{ZenohOptions, ZenohTransport};
 use crate::bus::{iox::Iceoryx2Transport, Bus, BusKind, Transport};
 use crate::cosim::{Cosim, CosimOptions, Hosting};
 use crate::episode::{record_episode, EpisodeRecord};
-use crate::eval::ScriptedPolicy;
+use crate::eval::{OraclePolicy, Policy, ScriptedPolicy};
 use crate::master::record_episode_on;
 use crate::peer::{run_peer, PeerOptions, PluginKind};
 use crate::sim::SimConfig;
@@ -301,6 +302,31 @@ pub struct RunArgs {
     /// Seconds a tick may take before it fails naming the missing peer.
     #[arg(long, default_value_t = 5.0)]
     pub tick_timeout: f64,
+    #[command(flatten)]
+    pub agent: AgentSideArgs,
+}
+
+/// Where the policy of `run` runs.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq, Default)]
+pub enum AgentSide {
+    /// In the master process (`--policy`).
+    #[default]
+    InProcess,
+    /// In an `agent` peer process started separately; `--policy` is then ignored.
+    External,
+}
+
+/// `--agent` of `run`.
+#[derive(Args, Clone, Debug)]
+pub struct AgentSideArgs {
+    /// `external`: wait for an `agent` peer (`auv agent --bus ...`) and take its actions. With
+    /// Zenoh, start the agent listening (`--listen E`) and give the master `--connect E`: the
+    /// spawned plugin peers then connect to it too.
+    #[arg(long, value_enum, default_value = "in-process")]
+    pub agent: AgentSide,
+    /// Seconds to wait for the agent peer (and the plugin peers) to be ready.
+    #[arg(long, default_value_t = 30.0)]
+    pub agent_timeout: f64,
 }
 
 /// The JSON line of `auv run --json`.
@@ -314,6 +340,7 @@ pub fn episode_json(rec: &EpisodeRecord, tracks: bool) -> Result<serde_json::Val
 
 /// Runs one episode over the bus given by `bus` and returns its record. Peers are spawned from
 /// `exe` (which must understand `plugin`) unless `join` or `threads`.
+#[allow(clippy::too_many_arguments)]
 pub fn record_over_bus(
     config: &SimConfig,
     world_args: Vec<String>,
@@ -325,8 +352,44 @@ pub fn record_over_bus(
     tick_timeout: Duration,
 ) -> Result<EpisodeRecord> {
     let mut policy = ScriptedPolicy::new(policy, config, 1).map_err(anyhow::Error::msg)?;
+    record_over_bus_with(
+        config,
+        world_args,
+        bus,
+        hosting,
+        seed,
+        Some(&mut policy),
+        tracks,
+        tick_timeout,
+        Duration::from_secs(30),
+    )
+}
+
+/// [`record_over_bus`] with any policy; `None` waits up to `agent_timeout` for an external
+/// agent peer ([`crate::agent`]) and takes its actions.
+#[allow(clippy::too_many_arguments)]
+pub fn record_over_bus_with(
+    config: &SimConfig,
+    world_args: Vec<String>,
+    bus: &BusArgs,
+    hosting: Hosting,
+    seed: u64,
+    policy: Option<&mut dyn Policy>,
+    tracks: bool,
+    tick_timeout: Duration,
+    agent_timeout: Duration,
+) -> Result<EpisodeRecord> {
+    let external = policy.is_none();
+    let mut placeholder = ExternalAgent;
+    let policy: &mut dyn Policy = match policy {
+        Some(p) => p,
+        None => &mut placeholder,
+    };
+    if external && bus.bus == BusKind::InProcess {
+        bail!("--agent external needs a bus another process can join (--bus zenoh or iceoryx2)");
+    }
     if bus.bus == BusKind::InProcess && bus.record.is_none() && bus.sonar == SonarSource::Emulated {
-        return Ok(record_episode(config, seed, &mut policy, tracks)?);
+        return Ok(record_episode(config, seed, policy, tracks)?);
     }
     let hosting = match hosting {
         _ if bus.bus == BusKind::InProcess => Hosting::Threads,
@@ -340,6 +403,10 @@ pub fn record_over_bus(
     o.hosting = hosting;
     o.zenoh = bus.zenoh();
     o.master.tick_timeout = tick_timeout;
+    if external {
+        o.master.external_agent = true;
+        o.master.ready_timeout = agent_timeout;
+    }
     if bus.sonar == SonarSource::External {
         o.external_sonar = Some(Duration::from_millis(bus.staleness_ms));
     }
@@ -356,7 +423,7 @@ pub fn record_over_bus(
             .env
             .set_recorder(crate::record::Recorder::create(path, &bus.sim)?);
     }
-    let rec = record_episode_on(&mut cosim.env, seed, &mut policy, tracks)?;
+    let rec = record_episode_on(&mut cosim.env, seed, policy, tracks)?;
     if let Some(r) = cosim.env.take_recorder() {
         let n = r.finish()?;
         tracing::info!(batches = n, "recorded");
@@ -365,10 +432,14 @@ pub fn record_over_bus(
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
+    let external = a.agent.agent == AgentSide::External;
+    // With an external agent the world is exactly what the flags say (`--action-conditioned`
+    // for a cpm-greedy agent).
+    let cpm_greedy = !external && a.policy == ScriptedKind::CpmGreedy;
     let mut config = a.world.config()?;
-    config.cpm.action_conditioned |= a.policy == ScriptedKind::CpmGreedy;
+    config.cpm.action_conditioned |= cpm_greedy;
     let mut world_args = a.world.to_args();
-    if a.policy == ScriptedKind::CpmGreedy && !a.world.action_conditioned {
+    if cpm_greedy && !a.world.action_conditioned {
         world_args.push("--action-conditioned".into());
     }
     let hosting = if a.join {
@@ -381,22 +452,32 @@ pub fn run(a: RunArgs) -> Result<()> {
             extra: Vec::new(),
         }
     };
-    let rec = record_over_bus(
+    let mut policy = if external {
+        None
+    } else {
+        Some(ScriptedPolicy::new(a.policy, &config, 1).map_err(anyhow::Error::msg)?)
+    };
+    let rec = record_over_bus_with(
         &config,
         world_args,
         &a.bus,
         hosting,
         a.seed,
-        a.policy,
+        policy.as_mut().map(|p| p as &mut dyn Policy),
         a.tracks,
         Duration::from_secs_f64(a.tick_timeout),
+        Duration::from_secs_f64(a.agent.agent_timeout),
     )?;
     if a.json {
         println!("{}", serde_json::to_string(&episode_json(&rec, a.tracks)?)?);
     } else {
         println!(
             "{} on {} (seed {}) over {}: {} after {} steps, return {:.1}",
-            a.policy.name(),
+            if external {
+                "external agent"
+            } else {
+                a.policy.name()
+            },
             config.scene.name,
             a.seed,
             a.bus.bus.name(),
@@ -406,6 +487,113 @@ pub fn run(a: RunArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// `agent`: a policy as its own bus peer (see [`crate::agent`]).
+#[derive(Args, Clone, Debug)]
+pub struct AgentArgs {
+    /// Scripted policy: greedy, cpm-greedy, random, or oracle.
+    #[arg(long)]
+    pub policy: Option<AgentPolicy>,
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// The world of the master (the policy is built for it; its scene and CPM settings).
+    #[command(flatten)]
+    pub world: PeerWorld,
+    /// Environments of the master's batch (`auv run`: 1).
+    #[arg(long, default_value_t = 1)]
+    pub envs: usize,
+    /// Seconds to wait for the master and the vehicle peer.
+    #[arg(long, default_value_t = 30.0)]
+    pub ready_timeout: f64,
+    /// Keep running after the master's token goes (default: exit).
+    #[arg(long)]
+    pub stay: bool,
+}
+
+/// A policy `agent` can host without libtorch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AgentPolicy {
+    Scripted(ScriptedKind),
+    Oracle,
+}
+
+impl std::str::FromStr for AgentPolicy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "oracle" => Ok(Self::Oracle),
+            other => other
+                .parse()
+                .map(Self::Scripted)
+                .map_err(|e| format!("{e}, or oracle")),
+        }
+    }
+}
+
+impl AgentArgs {
+    /// The agent's options for a policy that does (or does not) read the action-conditioned CPM.
+    pub fn options(&self, needs_action_g: bool) -> AgentOptions {
+        AgentOptions {
+            num_envs: self.envs.max(1),
+            ready_timeout: Duration::from_secs_f64(self.ready_timeout),
+            exit_without_master: !self.stay,
+            needs_action_g,
+            ..AgentOptions::default()
+        }
+    }
+
+    /// The world and the scripted policy of `--policy`.
+    pub fn scripted(&self) -> Result<(SimConfig, Box<dyn Policy + Send>, bool)> {
+        let Some(p) = self.policy else {
+            bail!(
+                "give --policy (greedy, cpm-greedy, random, oracle) or, with `auv`, --checkpoint"
+            );
+        };
+        let mut config = self.world.config()?;
+        let n = self.envs.max(1);
+        Ok(match p {
+            AgentPolicy::Scripted(kind) => {
+                let needs = kind == ScriptedKind::CpmGreedy;
+                config.cpm.action_conditioned |= needs;
+                let policy = ScriptedPolicy::new(kind, &config, n).map_err(anyhow::Error::msg)?;
+                (config, Box::new(policy), needs)
+            }
+            AgentPolicy::Oracle => {
+                let policy = OraclePolicy::new(&config, n);
+                (config, Box::new(policy), false)
+            }
+        })
+    }
+}
+
+/// Runs `policy` as the agent peer described by `a` until the master goes.
+pub fn agent_with(
+    a: &AgentArgs,
+    config: &SimConfig,
+    policy: &mut dyn Policy,
+    needs_action_g: bool,
+) -> Result<()> {
+    if a.bus.bus == BusKind::InProcess {
+        bail!("an agent peer needs a bus another process can join (--bus zenoh or iceoryx2)");
+    }
+    let bus = Bus::new(a.bus.open()?, &a.bus.sim)?;
+    let report = run_agent(
+        &bus,
+        config,
+        policy,
+        &a.options(needs_action_g),
+        &AtomicBool::new(false),
+    )
+    .context("agent")?;
+    eprintln!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}
+
+/// `agent --policy P`: a scripted policy as the agent peer.
+pub fn agent(a: AgentArgs) -> Result<()> {
+    let (config, mut policy, needs) = a.scripted()?;
+    agent_with(&a, &config, policy.as_mut(), needs)
 }
 
 /// `replay FILE`: republish a recording, whole or only its sonar frames.
@@ -443,6 +631,8 @@ pub enum PeerCommand {
     Run(RunArgs),
     /// Republish a recording (whole, or only its sonar frames).
     Replay(ReplayArgs),
+    /// Host a scripted policy as the agent peer (subscribes to observations, publishes actions).
+    Agent(AgentArgs),
     /// Tick latency and throughput over each bus, beside its raw round trip.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -479,6 +669,7 @@ pub fn peer_main() -> std::process::ExitCode {
         PeerCommand::Plugin(a) => plugin(a),
         PeerCommand::Run(a) => run(a),
         PeerCommand::Replay(a) => replay(a),
+        PeerCommand::Agent(a) => agent(a),
         PeerCommand::Bench(BenchCommand::Bus(a)) => crate::bench::run(a),
     };
     match r {

@@ -179,6 +179,8 @@ impl Cosim {
                 }
                 endpoint = o.zenoh.listen.first().cloned();
                 mesh.extend(endpoint.clone());
+                // Endpoints the master connects to (e.g. an agent peer's) join the mesh too.
+                mesh.extend(o.zenoh.connect.iter().cloned());
                 Arc::new(ZenohTransport::open(&o.zenoh)?)
             }
             BusKind::Iceoryx2 => Arc::new(Iceoryx2Transport::open()?),
@@ -191,6 +193,10 @@ impl Cosim {
             .map(|k| k.name().to_string())
             .chain([crate::peer::MASTER.to_string()])
             .collect();
+        if o.master.external_agent {
+            // The plugins publishing what the agent reads must know its subscribers.
+            peer_opts.wait_for.push(crate::agent::AGENT.to_string());
+        }
         let mut threads = Vec::new();
         let mut spawner: Option<PeerSpawner> = None;
         let mut children = Vec::new();
@@ -243,7 +249,7 @@ impl Cosim {
                     kind: o.kind,
                     sim: o.sim.clone(),
                     mesh: mesh.clone(),
-                    wait_for: if mo.plugins.len() != PluginKind::ALL.len() {
+                    wait_for: if mo.plugins.len() != PluginKind::ALL.len() || mo.external_agent {
                         peer_opts.wait_for.clone()
                     } else {
                         Vec::new()

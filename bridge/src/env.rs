@@ -2,7 +2,7 @@
 //! terminated/truncated semantics, and its in-process implementation.
 
 use crate::sim::{Sim, SimConfig, Tick};
-use auv_schemas::{Action, Outcome, Pose, NUM_ACTIONS};
+use auv_schemas::{Action, ObservationMsg, Outcome, Pose, RewardMsg, NUM_ACTIONS};
 
 #[derive(Debug, thiserror::Error)]
 pub enum EnvError {
@@ -80,11 +80,31 @@ impl StepBatch {
 
     /// Writes environment `i`'s row from the messages of its last tick.
     pub(crate) fn write_row(&mut self, i: usize, tick: &Tick) {
+        self.write_parts(
+            i,
+            &tick.pose,
+            tick.ratings.action_g,
+            tick.reward.as_ref(),
+            &tick.obs,
+        );
+    }
+
+    /// Writes environment `i`'s row from the messages that shape it (the agent peer has only
+    /// these); `reward` is `None` right after a reset.
+    pub(crate) fn write_parts(
+        &mut self,
+        i: usize,
+        pose: &Pose,
+        action_g: Option<[f64; NUM_ACTIONS]>,
+        reward: Option<&RewardMsg>,
+        obs: &ObservationMsg,
+    ) {
         let l = self.obs_len;
-        self.obs[i * l..(i + 1) * l].copy_from_slice(&tick.obs.values);
-        self.action_mask[i] = tick.obs.action_mask;
-        let outcome = tick.outcome();
-        let (r1, r2, r3, total, dist_end) = match tick.reward {
+        self.obs[i * l..(i + 1) * l].copy_from_slice(&obs.values);
+        self.action_mask[i] = obs.action_mask;
+        // As `Tick::outcome`.
+        let outcome = reward.map(|r| r.outcome).unwrap_or(Outcome::Running);
+        let (r1, r2, r3, total, dist_end) = match reward {
             Some(r) => (r.r1, r.r2, r.r3, r.total, r.dist_end),
             None => (0.0, 0.0, 0.0, 0.0, 0.0),
         };
@@ -93,13 +113,13 @@ impl StepBatch {
         self.truncated[i] = outcome.is_truncated();
         self.info[i] = StepInfo {
             outcome,
-            tick: tick.pose.stamp.tick,
-            pose: tick.pose,
+            tick: pose.stamp.tick,
+            pose: *pose,
             r1,
             r2,
             r3,
             dist_end,
-            action_g: tick.ratings.action_g,
+            action_g,
         };
     }
 

@@ -12,8 +12,10 @@
 //! - [`episode`]: one recorded episode (paths and obstacle tracks) for `auv run` and plots.
 //! - [`bus`]: the co-simulation bus over Zenoh, iceoryx2 or in-process queues; start with its
 //!   user guide. [`master`] (lockstep [`master::BusEnv`]), [`peer`] (plugins as peers),
-//!   [`cosim`] (start-up), [`hil`] (external sonar), [`record`] (MCAP), [`bench`], [`cli`].
+//!   [`cosim`] (start-up), [`hil`] (external sonar), [`record`] (MCAP), [`bench`], [`cli`],
+//!   [`agent`] (the policy as its own peer).
 
+pub mod agent;
 pub mod bench;
 pub mod bus;
 pub mod cli;

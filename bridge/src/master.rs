@@ -39,6 +39,8 @@ pub enum MasterError {
     Bus(#[from] BusError),
     #[error("recording: {0}")]
     Record(String),
+    #[error("the agent peer sent action {action} for env {env} (actions are 0..=5)")]
+    BadAgentAction { env: u32, action: u8 },
 }
 
 impl From<MasterError> for EnvError {
@@ -57,6 +59,22 @@ pub struct MasterOptions {
     pub presence_period: Duration,
     /// Channel of the lockstep sonar frames ([`crate::bus::SONAR_LOCKSTEP`] with an external sonar).
     pub sonar_channel: String,
+    /// The actions come from an agent peer ([`crate::agent`]): the master waits for its
+    /// `@ready/agent` token, does not publish `action` itself (the actions given to
+    /// [`VecEnv::step`] are ignored), collects the agent's batch after each `control`, and
+    /// aborts when the agent's token goes.
+    pub external_agent: bool,
+}
+
+impl MasterOptions {
+    /// Every peer this master needs: the plugins, and the agent when it is external.
+    pub fn peers(&self) -> Vec<&str> {
+        let mut v: Vec<&str> = self.plugins.iter().map(|k| k.name()).collect();
+        if self.external_agent {
+            v.push(crate::agent::AGENT);
+        }
+        v
+    }
 }
 
 impl Default for MasterOptions {
@@ -67,6 +85,7 @@ impl Default for MasterOptions {
             plugins: PluginKind::ALL.to_vec(),
             presence_period: Duration::from_millis(50),
             sonar_channel: keys::SONAR.to_string(),
+            external_agent: false,
         }
     }
 }
@@ -77,7 +96,10 @@ pub struct BusEnv {
     opts: MasterOptions,
     n: usize,
     ctl: Publisher<Control>,
-    act: Publisher<ActionMsg>,
+    /// `None` with an external agent, which publishes the actions itself.
+    act: Option<Publisher<ActionMsg>>,
+    /// The external agent's actions, as the vehicle receives them.
+    agent_act: Option<Subscriber<ActionMsg>>,
     pose: Subscriber<Pose>,
     truth: Subscriber<ObstacleTruth>,
     frame: Subscriber<SonarFrame>,
@@ -117,17 +139,21 @@ impl BusEnv {
         let reward = bus.subscriber()?;
         let obs = bus.subscriber()?;
         let ctl = bus.publisher()?;
-        let act = bus.publisher()?;
+        let (act, agent_act) = if opts.external_agent {
+            (None, Some(bus.subscriber()?))
+        } else {
+            (Some(bus.publisher()?), None)
+        };
         let presence = bus.presence(false)?;
         let alive = bus.alive_token(MASTER)?;
-        let names: Vec<&str> = opts.plugins.iter().map(|k| k.name()).collect();
-        bus.wait_for(&names, true, opts.ready_timeout)?;
+        bus.wait_for(&opts.peers(), true, opts.ready_timeout)?;
         let ready_timeout = opts.ready_timeout;
         let mut env = Self {
             bus,
             n: num_envs,
             ctl,
             act,
+            agent_act,
             pose,
             truth,
             frame,
@@ -198,13 +224,15 @@ impl BusEnv {
         ] {
             d.add(&s);
         }
+        if let Some(a) = &self.agent_act {
+            d.add(&a.drops());
+        }
         d
     }
 
     /// Waits until every plugin is ready again (after [`MasterError::PeerLost`]).
     pub fn wait_ready(&mut self, timeout: Duration) -> Result<(), MasterError> {
-        let names: Vec<&str> = self.opts.plugins.iter().map(|k| k.name()).collect();
-        self.bus.wait_for(&names, true, timeout)?;
+        self.bus.wait_for(&self.opts.peers(), true, timeout)?;
         self.snapshot(timeout)?;
         self.aborted = None;
         Ok(())
@@ -217,13 +245,13 @@ impl BusEnv {
             let now = self.presence.incarnations()?;
             let serving: Vec<(String, BTreeSet<String>)> = self
                 .opts
-                .plugins
-                .iter()
-                .map(|k| {
+                .peers()
+                .into_iter()
+                .map(|name| {
                     (
-                        k.name().to_string(),
+                        name.to_string(),
                         now.iter()
-                            .filter(|i| i.split('/').next() == Some(k.name()))
+                            .filter(|i| i.split('/').next() == Some(name))
                             .cloned()
                             .collect(),
                     )
@@ -238,7 +266,7 @@ impl BusEnv {
             }
             if start.elapsed() > timeout {
                 return Err(BusError::Timeout {
-                    what: "@alive tokens of the ready plugins".into(),
+                    what: "@alive tokens of the ready peers".into(),
                     waited: start.elapsed(),
                 }
                 .into());
@@ -302,9 +330,13 @@ impl BusEnv {
                     .rsplit_once(&format!("auv/{}/", bus.sim()))
                     .map(|(_, c)| c.to_string())
                     .unwrap_or_default();
-                let peer = PluginKind::of_channel(&channel)
-                    .map(|k| k.name().to_string())
-                    .unwrap_or(channel);
+                let peer = if channel == keys::ACTION {
+                    crate::agent::AGENT.to_string()
+                } else {
+                    PluginKind::of_channel(&channel)
+                        .map(|k| k.name().to_string())
+                        .unwrap_or(channel)
+                };
                 return Err(MasterError::Timeout {
                     peer,
                     key: sub.key().into(),
@@ -329,16 +361,12 @@ impl BusEnv {
             self.check_presence()?;
         }
         let (actions, items) = (Batch::new(actions), Batch::new(items));
-        self.record(keys::ACTION, &actions)?;
-        self.record(keys::CONTROL, &items)?;
-        self.act.publish(actions)?;
-        self.ctl.publish(items)?;
         let deadline = Instant::now() + self.opts.tick_timeout;
         let period = self.opts.presence_period;
         let done = std::mem::take(&mut self.last_done);
         macro_rules! get {
-            ($sub:ident, $want:expr) => {{
-                let (bus, sub, log) = (&self.bus, &mut self.$sub, &mut self.log);
+            ($sub:expr, $want:expr) => {{
+                let (bus, sub, log) = (&self.bus, $sub, &mut self.log);
                 let presence = &mut self.presence;
                 let serving = &self.serving;
                 let mut lost: Option<String> = None;
@@ -368,12 +396,42 @@ impl BusEnv {
                 r?
             }};
         }
-        let pose = get!(pose, &all);
-        let truth = get!(truth, &all);
-        let frame = get!(frame, &all);
-        let ratings = get!(ratings, &all);
-        let reward = get!(reward, &steps);
-        let obs = get!(obs, &all);
+        if self.act.is_some() {
+            self.record(keys::ACTION, &actions)?;
+            self.record(keys::CONTROL, &items)?;
+            self.act.as_mut().expect("checked").publish(actions)?;
+            self.ctl.publish(items)?;
+        } else {
+            // The agent answers the control; record in the same order as above.
+            let record = self.recorder.is_some().then(|| items.clone());
+            self.ctl.publish(items)?;
+            // The agent answers every control, with an empty batch when nothing steps.
+            let _ = actions;
+            let actions = get!(
+                self.agent_act.as_mut().expect("set with external_agent"),
+                &steps
+            );
+            if let Some(a) = actions
+                .items
+                .iter()
+                .find(|a| auv_schemas::Action::from_index(a.action).is_none())
+            {
+                return Err(MasterError::BadAgentAction {
+                    env: a.stamp.env,
+                    action: a.action,
+                });
+            }
+            self.record(keys::ACTION, &actions)?;
+            if let Some(items) = record {
+                self.record(keys::CONTROL, &items)?;
+            }
+        }
+        let pose = get!(&mut self.pose, &all);
+        let truth = get!(&mut self.truth, &all);
+        let frame = get!(&mut self.frame, &all);
+        let ratings = get!(&mut self.ratings, &all);
+        let reward = get!(&mut self.reward, &steps);
+        let obs = get!(&mut self.obs, &all);
         if self.recorder.is_some() {
             self.record(keys::POSE, &pose)?;
             self.record(keys::TRUTH, &truth)?;

@@ -42,6 +42,8 @@ enum Command {
     Plugin(auv_bridge::cli::PluginArgs),
     /// Republish an MCAP recording on a bus, whole or only its sonar frames.
     Replay(auv_bridge::cli::ReplayArgs),
+    /// Host a policy (scripted or a checkpoint) as the agent peer of `auv run --agent external`.
+    Agent(cmd::agent::AgentCmd),
 }
 
 fn main() -> std::process::ExitCode {
@@ -64,6 +66,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(c) => cmd::bench::run(c),
         Command::Plugin(a) => auv_bridge::cli::plugin(a),
         Command::Replay(a) => auv_bridge::cli::replay(a),
+        Command::Agent(a) => cmd::agent::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

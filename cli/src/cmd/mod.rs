@@ -1,5 +1,6 @@
 //! One module per subcommand. Shared options live in [`common`].
 
+pub mod agent;
 pub mod bench;
 pub mod common;
 pub mod cpm;

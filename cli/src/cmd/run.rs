@@ -1,12 +1,16 @@
 //! `auv run`: one co-simulated episode.
 
 use super::common::{print_json, WorldArgs};
-use anyhow::Result;
-use auv_bridge::episode::record_episode;
-use auv_bridge::eval::ScriptedPolicy;
+use anyhow::{bail, Result};
+use auv_bridge::cli::{AgentSide, AgentSideArgs, ObsArg};
+use auv_bridge::eval::{Policy, ScriptedPolicy};
+use auv_bridge::SimConfig;
 use auv_plugins::policy::ScriptedKind;
+use auv_plugins::scene::Scene;
+use auv_schemas::ObsMode;
 use clap::Args;
 use serde_json::json;
+use std::time::Duration;
 
 #[derive(Args)]
 pub struct RunArgs {
@@ -18,6 +22,13 @@ pub struct RunArgs {
     /// Scripted policy: greedy, cpm-greedy or random.
     #[arg(long, default_value = "cpm-greedy")]
     pub policy: ScriptedKind,
+    /// A trained checkpoint instead of --policy; the world's observation, shield and reward
+    /// settings come from it.
+    #[arg(long)]
+    pub checkpoint: Option<std::path::PathBuf>,
+    /// With --checkpoint: sample actions (seeded per episode) instead of the argmax.
+    #[arg(long, requires = "checkpoint")]
+    pub stochastic: bool,
     /// Also print every obstacle's track.
     #[arg(long)]
     pub tracks: bool,
@@ -29,40 +40,80 @@ pub struct RunArgs {
     /// Join plugin peers started elsewhere instead of spawning them.
     #[arg(long)]
     pub join: bool,
+    #[command(flatten)]
+    pub agent: AgentSideArgs,
+}
+
+/// The checkpoint's world on the scene of `world`, and the flags that give it to the peers.
+fn checkpoint_world(
+    ck: &auv_agents::Checkpoint,
+    world: &WorldArgs,
+) -> Result<(SimConfig, WorldArgs)> {
+    let mut scene = Scene::load(&world.scene)?;
+    scene.fixed_phase |= world.fixed_phase;
+    let config = ck.sim_config(scene);
+    let mut peers = world.clone();
+    peers.obs = match config.obs.mode {
+        ObsMode::Paper => ObsArg::Paper,
+        ObsMode::Rich => ObsArg::Rich,
+    };
+    peers.shield = config.obs.shield;
+    peers.no_cpm_reward = !config.reward.use_cpm;
+    // The peers build their world from the flags: it must come out the same.
+    let rebuilt = peers.config()?;
+    if rebuilt.obs != config.obs || rebuilt.reward.use_cpm != config.reward.use_cpm {
+        bail!("the checkpoint's observation settings cannot be given to plugin peers as flags");
+    }
+    Ok((config, peers))
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
-    let mut config = a.world.config()?;
-    config.cpm.action_conditioned |= a.policy == ScriptedKind::CpmGreedy;
-    let mut policy = ScriptedPolicy::new(a.policy, &config, 1).map_err(anyhow::Error::msg)?;
-    let rec = if a.bus.bus == auv_bridge::bus::BusKind::InProcess
-        && a.bus.record.is_none()
-        && a.bus.sonar == auv_bridge::cli::SonarSource::Emulated
-    {
-        record_episode(&config, a.seed, &mut policy, a.tracks)?
-    } else {
-        let hosting = if a.join {
-            auv_bridge::cosim::Hosting::Join
-        } else {
-            auv_bridge::cosim::Hosting::Processes {
-                exe: std::env::current_exe()?,
-                extra: Vec::new(),
-            }
-        };
-        let mut peers = a.world.clone();
-        peers.action_conditioned |= config.cpm.action_conditioned;
-        let world = peers.to_args();
-        auv_bridge::cli::record_over_bus(
-            &config,
-            world,
-            &a.bus,
-            hosting,
-            a.seed,
-            a.policy,
-            a.tracks,
-            std::time::Duration::from_secs(5),
-        )?
+    let external = a.agent.agent == AgentSide::External;
+    let ck = a
+        .checkpoint
+        .as_deref()
+        .map(auv_agents::Checkpoint::load)
+        .transpose()?;
+    // With an external agent the world is exactly what the flags say (`--action-conditioned`
+    // for a cpm-greedy agent).
+    let cpm_greedy = !external && ck.is_none() && a.policy == ScriptedKind::CpmGreedy;
+    let (mut config, mut peers) = match &ck {
+        Some(ck) => checkpoint_world(ck, &a.world)?,
+        None => (a.world.config()?, a.world.clone()),
     };
+    config.cpm.action_conditioned |= cpm_greedy;
+    peers.action_conditioned |= config.cpm.action_conditioned;
+    let name = match (&a.checkpoint, external) {
+        (_, true) => "external agent".to_string(),
+        (Some(c), _) => c.display().to_string(),
+        (None, _) => a.policy.name().to_string(),
+    };
+    let mut policy: Option<Box<dyn Policy>> = match (ck, external) {
+        (_, true) => None,
+        (Some(ck), _) => Some(Box::new(ck.into_policy(1, a.stochastic))),
+        (None, _) => Some(Box::new(
+            ScriptedPolicy::new(a.policy, &config, 1).map_err(anyhow::Error::msg)?,
+        )),
+    };
+    let hosting = if a.join {
+        auv_bridge::cosim::Hosting::Join
+    } else {
+        auv_bridge::cosim::Hosting::Processes {
+            exe: std::env::current_exe()?,
+            extra: Vec::new(),
+        }
+    };
+    let rec = auv_bridge::cli::record_over_bus_with(
+        &config,
+        peers.to_args(),
+        &a.bus,
+        hosting,
+        a.seed,
+        policy.as_deref_mut().map(|p| p as &mut dyn Policy),
+        a.tracks,
+        Duration::from_secs(5),
+        Duration::from_secs_f64(a.agent.agent_timeout),
+    )?;
     if a.json {
         let mut v = json!({"outcome": rec.outcome.as_str(), "steps": rec.steps, "return": rec.ret, "path": rec.path});
         if a.tracks {
@@ -72,7 +123,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     } else {
         println!(
             "{} on {} (seed {}): {} after {} steps, return {:.1}",
-            a.policy.name(),
+            name,
             config.scene.name,
             a.seed,
             rec.outcome.as_str(),

@@ -1,0 +1,98 @@
+//! The shipped cpm-lstm-ppo+ checkpoint as an agent peer process (`auv agent --checkpoint`)
+//! gives exactly the JSON of the in-process `auv run --checkpoint`.
+
+use std::process::{Command, Output, Stdio};
+use std::time::Duration;
+
+const AUV: &str = env!("CARGO_BIN_EXE_auv");
+const MODEL: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../models/cpm-lstm-ppo-plus_multi-dynamic"
+);
+
+fn run(args: &[&str]) -> Output {
+    let out = Command::new(AUV)
+        .args(args)
+        .stdin(Stdio::null())
+        .env("AUV_LOG", "warn,zenoh=error")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn sim(tag: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .subsec_nanos();
+    format!("{tag}-{}-{nanos}", std::process::id())
+}
+
+fn checkpoint_over(bus: &str, seed: &str) {
+    let want = run(&[
+        "run",
+        "--checkpoint",
+        MODEL,
+        "--seed",
+        seed,
+        "--json",
+        "--tracks",
+    ]);
+    let sim = sim("ckagent");
+    let mut agent = Command::new(AUV);
+    agent
+        .args(["agent", "--checkpoint", MODEL, "--bus", bus, "--sim", &sim])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .env("AUV_LOG", "warn,zenoh=error");
+    // The checkpoint's world: rich observation with the shield.
+    let mut master = vec![
+        "run", "--bus", bus, "--sim", &sim, "--agent", "external", "--obs", "rich", "--shield",
+        "--seed", seed, "--json", "--tracks",
+    ];
+    let endpoint;
+    if bus == "zenoh" {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        endpoint = format!("tcp/127.0.0.1:{port}");
+        agent.args(["--listen", &endpoint, "--no-gossip"]);
+        master.extend(["--connect", &endpoint]);
+    }
+    let mut agent = agent.spawn().unwrap();
+    let got = run(&master);
+    assert_eq!(
+        String::from_utf8_lossy(&want.stdout),
+        String::from_utf8_lossy(&got.stdout),
+        "{bus} seed {seed}"
+    );
+    // The agent leaves by itself once the master is gone.
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(agent.wait());
+    });
+    let status = rx.recv_timeout(Duration::from_secs(10)).unwrap().unwrap();
+    assert!(status.success());
+    let v: serde_json::Value = serde_json::from_slice(&got.stdout).unwrap();
+    eprintln!(
+        "checkpoint over {bus}, seed {seed}: {} after {} steps, same JSON",
+        v["outcome"], v["steps"]
+    );
+}
+
+#[test]
+fn checkpoint_agent_peer_zenoh() {
+    checkpoint_over("zenoh", "3");
+}
+
+#[test]
+fn checkpoint_agent_peer_iceoryx2() {
+    checkpoint_over("iceoryx2", "8");
+}
