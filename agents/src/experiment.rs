@@ -757,14 +757,14 @@ impl Planner<'_> {
                 ..
             }) => {
                 let p = exp.resolve_path(c);
-                // The checkpoint's meta pins which model it is.
-                let meta = checkpoint::resolve(&p)
-                    .ok()
-                    .and_then(|d| std::fs::read_to_string(d.join(checkpoint::META)).ok())
-                    .unwrap_or_default();
+                // The checkpoint's meta pins which model it is; a missing one fails now, not
+                // after hours of other steps.
+                let d = checkpoint::resolve(&p)
+                    .map_err(|e| exp.err(format!("run `{run}`.init.checkpoint: {e}")))?;
+                let meta = std::fs::read_to_string(d.join(checkpoint::META)).unwrap_or_default();
                 (
                     Some(p.clone()),
-                    serde_json::json!({"checkpoint": p, "meta": config_hash(&serde_json::Value::String(meta))}),
+                    serde_json::json!({"checkpoint": c, "meta": config_hash(&serde_json::Value::String(meta))}),
                 )
             }
             Some(InitSpec {
@@ -882,14 +882,13 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
             ));
         } else if let Some(c) = &e.checkpoint {
             let path = exp.resolve_path(c);
-            let meta = checkpoint::resolve(&path)
-                .ok()
-                .and_then(|d| std::fs::read_to_string(d.join(checkpoint::META)).ok())
-                .unwrap_or_default();
+            let d = checkpoint::resolve(&path)
+                .map_err(|e| exp.err(format!("eval[{row}] (`{label}`).checkpoint: {e}")))?;
+            let meta = std::fs::read_to_string(d.join(checkpoint::META)).unwrap_or_default();
             sources.push((
                 None,
                 EvalSource::Checkpoint(path.clone()),
-                serde_json::json!({"checkpoint": path, "meta": config_hash(&serde_json::Value::String(meta))}),
+                serde_json::json!({"checkpoint": c, "meta": config_hash(&serde_json::Value::String(meta))}),
             ));
         }
         for (train_seed, source, src_id) in sources {

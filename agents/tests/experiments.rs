@@ -343,3 +343,41 @@ fn bad_experiment_files_name_the_file_and_the_field() {
         Experiment::load(&f).unwrap();
     }
 }
+
+#[test]
+fn a_missing_checkpoint_fails_before_anything_runs() {
+    let p = PathBuf::from("experiments/broken.toml");
+    let e = Experiment::parse(
+        "[[eval]]\nscene = \"basic\"\ncheckpoint = \"models/no-such-model\"\n",
+        &p,
+        Path::new("."),
+    )
+    .unwrap();
+    let out = tmp("missing");
+    let mut o = opts(&out);
+    o.dry_run = true;
+    let msg = experiment::run(&e, &o).unwrap_err().to_string();
+    assert!(msg.starts_with("experiments/broken.toml: "), "{msg}");
+    assert!(
+        msg.contains("eval[0]") && msg.contains(".checkpoint"),
+        "{msg}"
+    );
+    assert!(std::fs::read_dir(&out).unwrap().next().is_none());
+}
+
+#[test]
+fn hashes_are_fnv1a_of_sorted_json_and_spread_is_the_sample_sd() {
+    // Key order in the source does not matter (serde_json sorts maps); the value is FNV-1a 64
+    // of `{"a":1,"b":[2,3]}`, computed independently.
+    let v: serde_json::Value = serde_json::from_str(r#"{"b":[2,3],"a":1}"#).unwrap();
+    assert_eq!(experiment::config_hash(&v), "55bed68470220de4");
+    assert_ne!(
+        experiment::config_hash(&serde_json::json!({"a": 1, "b": [3, 2]})),
+        "55bed68470220de4"
+    );
+    let (m, sd) = experiment::mean_sd(&[0.5, 0.7, 0.9]);
+    assert!((m.unwrap() - 0.7).abs() < 1e-12);
+    assert!((sd.unwrap() - 0.2).abs() < 1e-12);
+    assert_eq!(experiment::mean_sd(&[0.3]), (Some(0.3), None));
+    assert_eq!(experiment::mean_sd(&[]), (None, None));
+}
