@@ -13,8 +13,15 @@
 //! auv run --seed 7 --record run.mcap                      # MCAP recording of every batch
 //! auv replay run.mcap --sonar-only --bus zenoh ...        # recorded frames as the "sonar"
 //! auv bench bus --json                                    # tick latency vs raw round trip
+//! auv agent --policy greedy --bus zenoh --listen tcp/127.0.0.1:7450 --no-gossip   # the agent as a peer
+//! auv run --bus zenoh --agent external --connect tcp/127.0.0.1:7450 --json        # ... and its master
 //! ```
-//! (`auv-peer` offers `plugin`, `run`, `replay` and `bench bus` without libtorch.)
+//! (`auv-peer` offers `plugin`, `run`, `replay`, `agent` (scripted) and `bench bus` without
+//! libtorch.)
+//!
+//! **Agent peer** ([`crate::agent`]): with `--agent external` the master does not run the
+//! policy; an `agent` peer answers every `control` batch with the `action` batch the vehicle
+//! uses, and its loss aborts the tick like a plugin's.
 //!
 //! **Lockstep.** Per tick the master publishes `action` and `control` batches (one item per
 //! environment, stamped `(env, episode, tick)`), and collects one output batch per plugin
