@@ -82,6 +82,23 @@ pub struct ExperimentFile {
     #[serde(default)]
     pub report: ReportSpec,
     pub smoke: Option<SmokeSpec>,
+    /// Published figures shown beside ours (typed in from the paper, never computed).
+    #[serde(default, rename = "reference")]
+    pub references: Vec<ReferenceSpec>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReferenceSpec {
+    pub name: String,
+    pub scene: String,
+    #[serde(default)]
+    pub sonar: SonarCondition,
+    pub success_rate: f64,
+    pub avg_steps: Option<f64>,
+    pub episodes: Option<u64>,
+    /// Where the figure comes from, e.g. "paper, Table 2".
+    pub source: String,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -554,6 +571,14 @@ impl Experiment {
                 }
                 (Some(_), None) => {}
                 _ => return Err(self.err(format!("{at}: give exactly one of `run`, `policy`"))),
+            }
+        }
+        for (i, r) in s.references.iter().enumerate() {
+            if !(0.0..=1.0).contains(&r.success_rate) {
+                return Err(self.err(format!(
+                    "reference[{i}] (`{}`).success_rate: {} must lie in [0, 1]",
+                    r.name, r.success_rate
+                )));
             }
         }
         for t in &s.report.thresholds {
@@ -1615,8 +1640,16 @@ fn markdown(
         machine["loadavg_end"].as_str().unwrap_or("?"),
     );
     let mut groups: Vec<(String, String)> = Vec::new();
-    for r in rows {
-        let g = (r.scene.clone(), r.sonar.clone());
+    let refs = exp
+        .spec
+        .references
+        .iter()
+        .map(|r| (r.scene.clone(), r.sonar.name().to_string()));
+    for g in rows
+        .iter()
+        .map(|r| (r.scene.clone(), r.sonar.clone()))
+        .chain(refs)
+    {
         if !groups.contains(&g) {
             groups.push(g);
         }
@@ -1658,6 +1691,24 @@ fn markdown(
                 r.out_of_bounds,
                 r.time_limit,
                 fmt_pm(r.path_efficiency_mean, r.path_efficiency_sd, 3, 1.0),
+            );
+        }
+        for r in exp
+            .spec
+            .references
+            .iter()
+            .filter(|r| &r.scene == scene && r.sonar.name() == sonar)
+        {
+            let _ = writeln!(
+                s,
+                "| {} ({}) | {} | – | – | {} | {:.2} % | – | – | – | – | – |",
+                r.name,
+                r.source,
+                r.episodes
+                    .map(|n| format!("{n} episodes"))
+                    .unwrap_or_else(|| "–".into()),
+                fmt_opt(r.avg_steps, 2),
+                100.0 * r.success_rate
             );
         }
         let _ = writeln!(s);

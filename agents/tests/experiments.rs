@@ -136,6 +136,11 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
             }
         }
     }
+    // The paper's figures are shown beside ours, labelled as such.
+    let md = std::fs::read_to_string(out.join("exp2-multi-dynamic/table.md")).unwrap();
+    assert!(
+        md.contains("| CPM-LSTM-PPO (paper, Table 2) | 5000 episodes | – | – | 567.29 | 70.76 % |")
+    );
     // The realistic sonar is a separate table in the harder tier.
     let md = std::fs::read_to_string(out.join("hard-dense-sonar/table.md")).unwrap();
     assert!(md.contains("## Evaluation: dense, ideal sonar"));
