@@ -279,8 +279,16 @@ pub fn list(dir: &Path) -> Result<Vec<(String, String)>> {
     for entry in rd.flatten() {
         let p = entry.path();
         if p.extension().is_some_and(|e| e == "toml") {
-            let e = Experiment::load(&p)?;
-            out.push((e.name, e.spec.description));
+            // One broken file should not hide the others.
+            match Experiment::load(&p) {
+                Ok(e) => out.push((e.name, e.spec.description)),
+                Err(err) => out.push((
+                    p.file_stem()
+                        .map(|s| s.to_string_lossy().into_owned())
+                        .unwrap_or_default(),
+                    format!("(invalid: {err})"),
+                )),
+            }
         }
     }
     out.sort();
