@@ -1,0 +1,163 @@
+//! Criterion bench of the bus: one lockstep tick (batch 1 and 64) over in-process queues,
+//! iceoryx2 and Zenoh, with the raw 64 B round trip of each transport as the baseline in the
+//! same run, and the plugins called directly as the floor.
+//!
+//! `cargo bench -p auv-bridge --bench bus`. Plugin peers of iceoryx2 and Zenoh are `auv-peer`
+//! processes, as in `auv bench bus`; in-process peers are threads.
+
+use auv_bridge::bench::echo;
+use auv_bridge::bus::zenoh_bus::{free_port, ZenohOptions, ZenohTransport};
+use auv_bridge::bus::{
+    inproc::InProcess, iox::Iceoryx2Transport, Backoff, Bus, BusKind, Qos, Transport,
+};
+use auv_bridge::cosim::{Cosim, CosimOptions, Hosting};
+use auv_bridge::{InProcessEnv, SimConfig, VecEnv};
+use auv_plugins::scene::Scene;
+use auv_plugins::seed::episode_seed;
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+const KINDS: [BusKind; 3] = [BusKind::InProcess, BusKind::Iceoryx2, BusKind::Zenoh];
+
+fn config() -> SimConfig {
+    let mut c = SimConfig::new(Scene::load("multi-dynamic").expect("built-in scene"));
+    c.cpm.action_conditioned = true;
+    c
+}
+
+fn sim(tag: &str) -> String {
+    format!("crit-{tag}-{}", std::process::id())
+}
+
+/// Two handles that reach each other: the pinger's and the echo's.
+fn pair(kind: BusKind, sim: &str) -> (Bus, Bus) {
+    let (a, b): (Arc<dyn Transport>, Arc<dyn Transport>) = match kind {
+        BusKind::InProcess => {
+            let t: Arc<dyn Transport> = Arc::new(InProcess::new());
+            (t.clone(), t)
+        }
+        BusKind::Iceoryx2 => (
+            Arc::new(Iceoryx2Transport::open().expect("iceoryx2")),
+            Arc::new(Iceoryx2Transport::open().expect("iceoryx2")),
+        ),
+        BusKind::Zenoh => {
+            let port = free_port().expect("port");
+            (
+                Arc::new(ZenohTransport::open(&ZenohOptions::listen_on(port)).expect("zenoh")),
+                Arc::new(ZenohTransport::open(&ZenohOptions::connect_to(port)).expect("zenoh")),
+            )
+        }
+    };
+    (Bus::new(a, sim).unwrap(), Bus::new(b, sim).unwrap())
+}
+
+/// The baseline: a 64 B ping to an echo peer and back, on the raw transport.
+fn raw_round_trip(c: &mut Criterion) {
+    let mut g = c.benchmark_group("raw_round_trip_64B");
+    g.sample_size(30).measurement_time(Duration::from_secs(3));
+    for kind in KINDS {
+        let s = sim(&format!("rtt-{}", kind.name()));
+        let (master, peer) = pair(kind, &s);
+        let stop = Arc::new(AtomicBool::new(false));
+        let st = stop.clone();
+        let h = std::thread::spawn(move || echo(&peer, &st));
+        let t = master.transport().clone();
+        let mut sub = t
+            .subscriber(&master.key("bench/pong"), Qos::Lockstep, master.signal())
+            .unwrap();
+        let mut publ = t
+            .publisher(&master.key("bench/ping"), Qos::Lockstep)
+            .unwrap();
+        master
+            .wait_for(&["echo"], false, Duration::from_secs(20))
+            .unwrap();
+        let payload = [7u8; 64];
+        let mut ping = || {
+            if t.carries_values() {
+                publ.put_value(Arc::new(payload)).unwrap();
+            } else {
+                publ.put_bytes(&payload).unwrap();
+            }
+            let mut idle = Backoff::default();
+            loop {
+                let epoch = master.epoch();
+                if sub.try_recv().unwrap().is_some() {
+                    return;
+                }
+                master.wait(epoch, Duration::from_millis(50), &mut idle);
+            }
+        };
+        // The echo subscribes before it announces, but the first pongs still warm up routes.
+        for _ in 0..100 {
+            ping();
+        }
+        g.bench_function(kind.name(), |b| b.iter(&mut ping));
+        stop.store(true, Ordering::Relaxed);
+        h.join().unwrap().unwrap();
+    }
+    g.finish();
+}
+
+/// Steps the batch `iters` times; done environments are reset outside the timed part.
+fn timed_ticks(env: &mut dyn VecEnv, iters: u64, t: &mut u64) -> Duration {
+    let n = env.num_envs();
+    let mut busy = Duration::ZERO;
+    for _ in 0..iters {
+        for i in 0..n {
+            if env.batch().done(i) {
+                *t += 1;
+                env.reset_one(i, episode_seed(1, *t)).unwrap();
+            }
+        }
+        // +x/-x near the start: episodes run long and every environment steps.
+        let a = vec![(*t % 2) as u8; n];
+        *t += 1;
+        let t0 = Instant::now();
+        env.step(&a).unwrap();
+        busy += t0.elapsed();
+    }
+    busy
+}
+
+/// One lockstep tick through the bus, six plugin peers, batch 1 and 64.
+fn tick(c: &mut Criterion) {
+    let cfg = config();
+    let mut g = c.benchmark_group("tick");
+    g.sample_size(20).measurement_time(Duration::from_secs(4));
+    for batch in [1usize, 64] {
+        g.throughput(Throughput::Elements(batch as u64));
+        let mut direct = InProcessEnv::new(cfg.clone(), batch);
+        let seeds: Vec<u64> = (0..batch as u64).map(|i| episode_seed(1, i)).collect();
+        direct.reset(&seeds).unwrap();
+        let mut t = 1000;
+        g.bench_with_input(BenchmarkId::new("direct-calls", batch), &batch, |b, _| {
+            b.iter_custom(|iters| timed_ticks(&mut direct, iters, &mut t))
+        });
+        for kind in KINDS {
+            let mut o =
+                CosimOptions::new(kind, &sim(&format!("tick-{}-{batch}", kind.name())), batch);
+            if kind != BusKind::InProcess {
+                o.hosting = Hosting::Processes {
+                    exe: env!("CARGO_BIN_EXE_auv-peer").into(),
+                    extra: vec![
+                        "--scene".into(),
+                        "multi-dynamic".into(),
+                        "--action-conditioned".into(),
+                    ],
+                };
+            }
+            let mut cosim = Cosim::start(&cfg, o).expect("starting the peers");
+            cosim.env.reset(&seeds).unwrap();
+            let mut t = 1000;
+            g.bench_with_input(BenchmarkId::new(kind.name(), batch), &batch, |b, _| {
+                b.iter_custom(|iters| timed_ticks(&mut cosim.env, iters, &mut t))
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, raw_round_trip, tick);
+criterion_main!(benches);
