@@ -1,6 +1,6 @@
 //! Criterion bench of the bus: one lockstep tick (batch 1 and 64) over in-process queues,
 //! iceoryx2 and Zenoh, with the raw 64 B round trip of each transport as the baseline in the
-//! same run, and the plugins called directly as the floor.
+//! same run, the plugins called directly as the floor, and the CBOR share of a batch-64 tick.
 //!
 //! `cargo bench -p auv-bridge --bench bus`. Plugin peers of iceoryx2 and Zenoh are `auv-peer`
 //! processes, as in `auv bench bus`; in-process peers are threads.
@@ -159,5 +159,78 @@ fn tick(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, raw_round_trip, tick);
+/// CBOR cost of one tick at batch 64: every batch encoded once and decoded by each of its
+/// subscribers (the fan-out of the six plugin peers and the master), no transport.
+fn cbor_tick(c: &mut Criterion) {
+    use auv_schemas::{decode, encode_into, ActionMsg, Batch, Control, ControlKind, Message};
+    let cfg = config();
+    let n = 64;
+    let mut env = InProcessEnv::new(cfg, n);
+    let seeds: Vec<u64> = (0..n as u64).map(|i| episode_seed(1, i)).collect();
+    env.reset(&seeds).unwrap();
+    for t in 0..20u8 {
+        env.step(&vec![t % 2; n]).unwrap();
+    }
+    let ticks: Vec<_> = (0..n).map(|i| env.last_tick(i).unwrap().clone()).collect();
+    let control = Batch::new(
+        ticks
+            .iter()
+            .map(|t| Control {
+                stamp: t.pose.stamp,
+                kind: ControlKind::Step,
+                seed: 0,
+            })
+            .collect(),
+    );
+    let action = Batch::new(
+        ticks
+            .iter()
+            .map(|t| ActionMsg {
+                stamp: t.pose.stamp,
+                action: 0,
+            })
+            .collect(),
+    );
+    let pose = Batch::new(ticks.iter().map(|t| t.pose).collect());
+    let truth = Batch::new(ticks.iter().map(|t| t.truth.clone()).collect());
+    let frame = Batch::new(ticks.iter().map(|t| t.frame.clone()).collect());
+    let ratings = Batch::new(ticks.iter().map(|t| t.ratings.clone()).collect());
+    let reward = Batch::new(ticks.iter().filter_map(|t| t.reward).collect());
+    let obs = Batch::new(ticks.iter().map(|t| t.obs.clone()).collect());
+    fn round<T: Message>(b: &Batch<T>, fan_out: usize, buf: &mut Vec<u8>) -> usize {
+        encode_into(b, buf);
+        for _ in 0..fan_out {
+            std::hint::black_box(decode::<T>(buf).unwrap());
+        }
+        buf.len()
+    }
+    let mut buf = Vec::new();
+    let mut g = c.benchmark_group("cbor_tick_batch64");
+    g.sample_size(20).measurement_time(Duration::from_secs(2));
+    g.throughput(Throughput::Elements(n as u64));
+    g.bench_function("all_channels_with_fan_out", |b| {
+        b.iter(|| {
+            round(&control, 6, &mut buf)
+                + round(&action, 1, &mut buf)
+                + round(&pose, 5, &mut buf)
+                + round(&truth, 3, &mut buf)
+                + round(&frame, 3, &mut buf)
+                + round(&ratings, 3, &mut buf)
+                + round(&reward, 1, &mut buf)
+                + round(&obs, 1, &mut buf)
+        })
+    });
+    // Per channel, with its fan-out, to see where the CBOR time goes.
+    g.bench_function("control_x6", |b| b.iter(|| round(&control, 6, &mut buf)));
+    g.bench_function("action_x1", |b| b.iter(|| round(&action, 1, &mut buf)));
+    g.bench_function("pose_x5", |b| b.iter(|| round(&pose, 5, &mut buf)));
+    g.bench_function("truth_x3", |b| b.iter(|| round(&truth, 3, &mut buf)));
+    g.bench_function("frame_x3", |b| b.iter(|| round(&frame, 3, &mut buf)));
+    g.bench_function("ratings_x3", |b| b.iter(|| round(&ratings, 3, &mut buf)));
+    g.bench_function("reward_x1", |b| b.iter(|| round(&reward, 1, &mut buf)));
+    g.bench_function("obs_x1", |b| b.iter(|| round(&obs, 1, &mut buf)));
+    g.finish();
+}
+
+criterion_group!(benches, raw_round_trip, tick, cbor_tick);
 criterion_main!(benches);
