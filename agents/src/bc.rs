@@ -9,24 +9,30 @@ use crate::error::{AgentError, Result};
 use crate::model;
 use crate::ppo::Learner;
 use auv_bridge::env::{InProcessEnv, VecEnv};
-use auv_bridge::eval::{Policy, ScriptedPolicy};
+use auv_bridge::eval::{OraclePolicy, Policy, ScriptedPolicy};
 use auv_bridge::SimConfig;
+use auv_plugins::oracle::Oracle;
 use auv_plugins::policy::ScriptedKind;
 use auv_plugins::seed::{episode_seed, mix};
-use auv_schemas::Outcome;
+use auv_schemas::{Action, Outcome, NUM_ACTIONS};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
+use std::collections::VecDeque;
 use tch::{Kind, Tensor};
 
 /// One demonstrated episode (raw observations).
 pub struct Demo {
     pub obs: Vec<f32>,
     pub mask: Vec<u8>,
+    /// The teacher's action at each step; -1 where it has none (no plan from that state).
     pub actions: Vec<i64>,
     pub rewards: Vec<f64>,
     pub outcome: Outcome,
+    /// Driven by the learner and labelled by the teacher (DAgger): worth imitating even when the
+    /// episode failed.
+    pub relabelled: bool,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -55,9 +61,12 @@ pub fn demos(
         "cpm-greedy" => Box::new(
             ScriptedPolicy::new(ScriptedKind::CpmGreedy, sim, envs).map_err(AgentError::Other)?,
         ),
+        // Privileged teacher: it plans on the true future of the obstacles, which the student
+        // only sees through its observation. Near-shortest demonstrations.
+        "oracle" => Box::new(OraclePolicy::new(sim, envs)),
         other => {
             return Err(AgentError::Other(format!(
-                "unknown bc_teacher `{other}` (cpm-greedy, shield-greedy)"
+                "unknown bc_teacher `{other}` (cpm-greedy, shield-greedy, oracle)"
             )))
         }
     };
@@ -77,6 +86,7 @@ pub fn demos(
             actions: vec![],
             rewards: vec![],
             outcome: Outcome::Running,
+            relabelled: false,
         }));
     }
     let mut out = Vec::new();
@@ -115,6 +125,7 @@ pub fn demos(
                 actions: vec![],
                 rewards: vec![],
                 outcome: Outcome::Running,
+                relabelled: false,
             });
         }
     }
@@ -136,7 +147,7 @@ pub fn pretrain(
     let l = learner.agent.obs_len;
     let used: Vec<&Demo> = demos
         .iter()
-        .filter(|d| d.outcome == Outcome::Success)
+        .filter(|d| d.outcome == Outcome::Success || d.relabelled)
         .collect();
     if used.is_empty() {
         return Err(AgentError::Other(
@@ -194,8 +205,11 @@ pub fn pretrain(
                     acts[base + t] = d.actions[t];
                     masks[base + t] = d.mask[t];
                     rets[base + t] = ret[t];
-                    // A planner move the shield forbids cannot be imitated.
-                    valid[base + t] = (d.mask[t] >> d.actions[t] & 1) as f32;
+                    // No label, or a planner move the shield forbids: nothing to imitate.
+                    valid[base + t] = (d.actions[t] >= 0
+                        && d.mask[t] >> d.actions[t].max(0) & 1 == 1)
+                        as u8 as f32;
+                    acts[base + t] = d.actions[t].max(0);
                 }
             }
             let xt = Tensor::from_slice(&x).view([n, t_max, l as i64]);
@@ -244,6 +258,157 @@ pub fn pretrain(
         final_accuracy: last_acc,
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// One DAgger round's figures: how the learner drove before this round's labels were added.
+#[derive(Debug, Clone, Serialize)]
+pub struct DaggerRound {
+    pub round: usize,
+    pub episodes: usize,
+    pub learner_successes: usize,
+    pub learner_avg_steps_success: Option<f64>,
+    pub labelled_steps: usize,
+    pub replans: usize,
+    pub bc: BcReport,
+}
+
+/// DAgger with the ground-truth planner as the teacher: the learner drives (argmax), the oracle
+/// labels every visited state with its next move from there, and the learner is refitted on
+/// everything labelled so far. Cloning the oracle's own episodes alone fails: its plans are
+/// open-loop, and one wrong step puts the learner in states it never saw labelled. The oracle
+/// keeps its plan while the learner follows it and re-plans from the learner's state when it
+/// leaves it, at most `max_replans` times per episode (the episode is then cut short).
+#[allow(clippy::too_many_arguments)]
+pub fn dagger(
+    learner: &mut Learner,
+    sim: &SimConfig,
+    mut data: Vec<Demo>,
+    rounds: usize,
+    episodes: usize,
+    epochs: usize,
+    lr: f64,
+    max_replans: usize,
+    seed: u64,
+    on_round: &mut dyn FnMut(&DaggerRound),
+) -> Result<Vec<DaggerRound>> {
+    let mut report = Vec::new();
+    let envs = learner.cfg.envs.clamp(1, episodes.max(1));
+    let l = learner.agent.obs_len;
+    let clip = learner.cfg.obs_clip;
+    const BUDGET: usize = 2_000_000;
+    for round in 0..rounds {
+        let mut env = InProcessEnv::new(sim.clone(), envs);
+        let base = mix(seed ^ 0x6461_6767_6572 ^ mix(round as u64));
+        let mut next = 0u64;
+        let mut oracles: Vec<Oracle> = Vec::with_capacity(envs);
+        let mut plans: Vec<VecDeque<Action>> = vec![VecDeque::new(); envs];
+        let mut cur: Vec<Demo> = Vec::with_capacity(envs);
+        let new_demo = || Demo {
+            obs: vec![],
+            mask: vec![],
+            actions: vec![],
+            rewards: vec![],
+            outcome: Outcome::Running,
+            relabelled: true,
+        };
+        for i in 0..envs {
+            let s = episode_seed(base, next);
+            next += 1;
+            env.reset_one(i, s)?;
+            oracles.push(Oracle::new(&sim.scene, s));
+            cur.push(new_demo());
+        }
+        let mut state = learner.agent.net.zero_state(envs as i64);
+        let (mut finished, mut successes, mut steps_success, mut replans) = (0, 0usize, 0u64, 0);
+        let mut actions = vec![0u8; envs];
+        let mut replans_ep = vec![0usize; envs];
+        let mut cut = vec![false; envs];
+        while finished < episodes {
+            let obs = learner.agent.prepare_obs(env.batch(), clip);
+            let mask = env.batch().action_mask.clone();
+            let (p, _, s) = learner.agent.step(&obs, &mask, &state);
+            state = s;
+            for i in 0..envs {
+                let info = &env.batch().info[i];
+                if plans[i].is_empty() {
+                    if replans_ep[i] >= max_replans {
+                        // Each re-plan is a time-expanded A* of tens of ms far from the target;
+                        // a learner that keeps leaving the plan has taught what it can.
+                        cut[i] = true;
+                    } else {
+                        replans += 1;
+                        replans_ep[i] += 1;
+                        plans[i] = oracles[i]
+                            .plan_from(info.pose.lattice, info.tick, BUDGET)
+                            .map(VecDeque::from)
+                            .unwrap_or_default();
+                    }
+                }
+                let label = plans[i].front().map_or(-1, |a| a.index() as i64);
+                let a = crate::ppo::argmax(&p[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]) as u8;
+                actions[i] = a;
+                if label == a as i64 {
+                    plans[i].pop_front();
+                } else {
+                    plans[i].clear();
+                }
+                let d = &mut cur[i];
+                d.obs.extend_from_slice(env.batch().obs_row(i));
+                d.mask.push(mask[i]);
+                d.actions.push(label);
+            }
+            let batch = env.step(&actions)?;
+            let mut starts = vec![0f32; envs];
+            let mut resets = Vec::new();
+            for i in 0..envs {
+                cur[i].rewards.push(batch.reward[i]);
+                if batch.done(i) || cut[i] {
+                    resets.push((i, batch.info[i].outcome, batch.info[i].tick));
+                }
+            }
+            for (i, outcome, tick) in resets {
+                let mut d = std::mem::replace(&mut cur[i], new_demo());
+                d.outcome = outcome;
+                if finished < episodes {
+                    if outcome == Outcome::Success {
+                        successes += 1;
+                        steps_success += tick as u64;
+                    }
+                    debug_assert_eq!(d.obs.len(), d.actions.len() * l);
+                    data.push(d);
+                    finished += 1;
+                }
+                let s = episode_seed(base, next);
+                next += 1;
+                env.reset_one(i, s)?;
+                oracles[i] = Oracle::new(&sim.scene, s);
+                plans[i].clear();
+                replans_ep[i] = 0;
+                cut[i] = false;
+                starts[i] = 1.0;
+            }
+            state = model::reset_state(&state, &Tensor::from_slice(&starts));
+        }
+        let labelled_steps = data
+            .iter()
+            .filter(|d| d.relabelled)
+            .map(|d| d.actions.iter().filter(|&&a| a >= 0).count())
+            .sum();
+        let bc = pretrain(learner, &data, epochs, lr, mix(seed ^ round as u64))?;
+        let r = DaggerRound {
+            round,
+            episodes: finished,
+            learner_successes: successes,
+            learner_avg_steps_success: (successes > 0)
+                .then(|| steps_success as f64 / successes as f64),
+            labelled_steps,
+            replans,
+            bc,
+        };
+        on_round(&r);
+        report.push(r);
+    }
+    Ok(report)
 }
 
 /// A teacher that reads only what the learner's environment gives: the greedy move toward the

@@ -65,8 +65,16 @@ pub struct PpoConfig {
     pub bc_episodes: usize,
     pub bc_epochs: usize,
     pub bc_lr: f64,
-    /// `cpm-greedy` or `shield-greedy` (greedy among the moves the shield allows).
+    /// `cpm-greedy`, `shield-greedy` (greedy among the moves the shield allows) or `oracle`
+    /// (the ground-truth planner: a privileged teacher, its demonstrations are near-shortest).
     pub bc_teacher: String,
+    /// DAgger rounds after cloning (teacher `oracle` only): the learner drives, the oracle
+    /// labels, the learner is refitted on all labels so far.
+    pub dagger_rounds: usize,
+    pub dagger_episodes: usize,
+    pub dagger_epochs: usize,
+    /// Oracle re-plans per DAgger episode before it is cut short (each costs an A* search).
+    pub dagger_max_replans: usize,
 }
 
 impl Default for PpoConfig {
@@ -107,6 +115,10 @@ impl Default for PpoConfig {
             bc_epochs: 20,
             bc_lr: 1e-3,
             bc_teacher: "cpm-greedy".into(),
+            dagger_rounds: 0,
+            dagger_episodes: 64,
+            dagger_epochs: 20,
+            dagger_max_replans: 30,
         }
     }
 }

@@ -179,14 +179,53 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     let mut prior_seconds = 0.0;
     let start = Instant::now();
     if meta.is_none() && opts.init.is_none() && cfg.bc_episodes > 0 {
+        if opts.progress {
+            eprintln!(
+                "behaviour cloning: {} {} episodes, {} epochs",
+                cfg.bc_episodes, cfg.bc_teacher, cfg.bc_epochs
+            );
+        }
         let demos = crate::bc::demos(&sim, &cfg.bc_teacher, cfg.bc_episodes, seed, cfg.envs)?;
         let report = crate::bc::pretrain(&mut learner, &demos, cfg.bc_epochs, cfg.bc_lr, seed)?;
+        let rounds = if cfg.dagger_rounds > 0 {
+            if cfg.bc_teacher != "oracle" {
+                return Err(AgentError::Other(
+                    "dagger_rounds needs bc_teacher = \"oracle\" (it re-plans from the learner's states)"
+                        .into(),
+                ));
+            }
+            crate::bc::dagger(
+                &mut learner,
+                &sim,
+                demos,
+                cfg.dagger_rounds,
+                cfg.dagger_episodes,
+                cfg.dagger_epochs,
+                cfg.bc_lr,
+                cfg.dagger_max_replans,
+                seed,
+                &mut |r| {
+                    if opts.progress {
+                        eprintln!(
+                            "dagger round {}: learner reached the target in {}/{} episodes \
+                             (avg {:.0} steps), {} labelled steps, fit accuracy {:.3}",
+                            r.round,
+                            r.learner_successes,
+                            r.episodes,
+                            r.learner_avg_steps_success.unwrap_or(f64::NAN),
+                            r.labelled_steps,
+                            r.bc.final_accuracy
+                        );
+                    }
+                },
+            )?
+        } else {
+            Vec::new()
+        };
         let p = out.join("bc.json");
-        std::fs::write(
-            &p,
-            serde_json::to_string_pretty(&report).unwrap_or_default(),
-        )
-        .map_err(|e| AgentError::io(&p, e))?;
+        let json = serde_json::json!({ "clone": report, "dagger": rounds });
+        std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap_or_default())
+            .map_err(|e| AgentError::io(&p, e))?;
     }
     if let Some(m) = &meta {
         learner.global_step = m.global_step;
