@@ -223,6 +223,10 @@ pub struct UpdateStats {
     pub explained_variance: f64,
     pub minibatches: usize,
     pub epochs_run: usize,
+    /// Largest |log pi_new - log pi_old| over the first minibatch, before any step: the update
+    /// must reproduce the rollout's log-probabilities (same states, masks and inputs), so this
+    /// is ~1e-6 unless something is inconsistent.
+    pub first_logp_drift: f64,
 }
 
 /// Samples from probabilities `p` (sums to 1) with one uniform draw.
@@ -617,6 +621,16 @@ impl Learner {
                         .chunks_exact(6)
                         .map(|lp| -lp.iter().map(|&x| x.exp() * x).sum::<f32>()),
                 );
+                if count == 0 {
+                    let lp = Vec::<f32>::try_from(new_logp.detach())?;
+                    stats.first_logp_drift = lp
+                        .iter()
+                        .zip(&d.old_logp)
+                        .zip(&d.valid)
+                        .filter(|(_, &v)| v > 0.0)
+                        .map(|((a, b), _)| (a - b).abs() as f64)
+                        .fold(0.0, f64::max);
+                }
                 let parts = ppo_loss(
                     &new_logp,
                     &value,
@@ -933,6 +947,30 @@ target = [0, 10, 5]
 auv_radius = 0.5
 step_limit = 200
 "#;
+
+    /// The update must see exactly what the rollout saw: same LSTM states at sequence starts,
+    /// same masks and inputs, hence the same log-probabilities before its first step.
+    #[test]
+    fn update_reproduces_the_rollout_log_probabilities() {
+        let scene = Scene::load("corridor").unwrap();
+        let cfg = PpoConfig {
+            envs: 4,
+            rollout_steps: 1024,
+            ..PpoConfig::preset("cpm-lstm-ppo+").unwrap()
+        };
+        let sim = cfg.sim_config(scene);
+        let agent = Agent::new(&cfg, sim.obs.len(), 5);
+        let mut l = Learner::new(cfg, agent, InProcessEnv::new(sim, 4), 5).unwrap();
+        l.reset_envs().unwrap();
+        let ro = l.collect(&mut |_| {}).unwrap();
+        assert!(
+            ro.mask.iter().any(|&m| m != 0b11_1111),
+            "the shield should mask some moves"
+        );
+        assert!(ro.starts.iter().skip(4).any(|&s| s), "no episode ended in the rollout");
+        let stats = l.update(&ro, 1e-4).unwrap();
+        assert!(stats.first_logp_drift < 1e-5, "{}", stats.first_logp_drift);
+    }
 
     #[test]
     fn rollout_rows_pair_each_action_with_its_reward() {
