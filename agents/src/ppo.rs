@@ -967,7 +967,10 @@ step_limit = 200
             ro.mask.iter().any(|&m| m != 0b11_1111),
             "the shield should mask some moves"
         );
-        assert!(ro.starts.iter().skip(4).any(|&s| s), "no episode ended in the rollout");
+        assert!(
+            ro.starts.iter().skip(4).any(|&s| s),
+            "no episode ended in the rollout"
+        );
         let stats = l.update(&ro, 1e-4).unwrap();
         assert!(stats.first_logp_drift < 1e-5, "{}", stats.first_logp_drift);
     }
