@@ -518,6 +518,15 @@ pub enum AgentPolicy {
     Oracle,
 }
 
+impl AgentPolicy {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Scripted(k) => k.name(),
+            Self::Oracle => "oracle",
+        }
+    }
+}
+
 impl std::str::FromStr for AgentPolicy {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {

@@ -38,33 +38,8 @@ pub struct EvalArgs {
     pub json: bool,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PolicyArg {
-    Scripted(ScriptedKind),
-    Oracle,
-}
-
-impl std::str::FromStr for PolicyArg {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "oracle" => Ok(Self::Oracle),
-            other => other
-                .parse()
-                .map(Self::Scripted)
-                .map_err(|e| format!("{e}, or oracle")),
-        }
-    }
-}
-
-impl PolicyArg {
-    fn name(self) -> &'static str {
-        match self {
-            Self::Scripted(k) => k.name(),
-            Self::Oracle => "oracle",
-        }
-    }
-}
+/// The scripted policies and the oracle: the same set `auv agent --policy` hosts.
+pub use auv_bridge::cli::AgentPolicy as PolicyArg;
 
 pub fn progress(total: u64, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(total);
