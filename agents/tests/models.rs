@@ -18,8 +18,9 @@ fn shipped_multi_dynamic_model_loads_and_clears_held_out_episodes() {
     )
     .expect("the shipped checkpoint loads");
     assert_eq!(results.len(), 100);
-    // Published: 1000/1000 at efficiency 1.69; allow a little for other seeds.
+    // Published: 1000/1000 at efficiency 1.45 (these 100 seeds: 100/100 at 1.44); allow a
+    // little for other seeds.
     assert!(summary.success >= 97, "{summary:?}");
     let eff = summary.path_efficiency.expect("successes");
-    assert!(eff < 2.0, "path efficiency {eff}");
+    assert!(eff < 1.6, "path efficiency {eff}");
 }

@@ -192,6 +192,12 @@ pub fn run_episodes(
             policy.begin(i, seed);
             *slot = Some((next, seed, 0.0));
             next += 1;
+        } else {
+            // More environments than episodes: the spares are stepped with the batch, so they
+            // need a state; their episodes are never counted.
+            let seed = episode_seed(!base_seed, i as u64);
+            env.reset_one(i, seed)?;
+            policy.begin(i, seed);
         }
     }
     let mut actions = vec![0u8; b];

@@ -154,6 +154,8 @@ fn results_do_not_depend_on_the_batch_size() {
             .collect::<Vec<_>>()
     };
     assert_eq!(run(1), run(5));
+    // More environments than episodes: the spare ones idle, the results are the same.
+    assert_eq!(run(1), run(16));
 }
 
 #[test]
