@@ -23,6 +23,7 @@ use crate::env::StepBatch;
 use crate::eval::Policy;
 use crate::peer::MASTER;
 use crate::sim::SimConfig;
+use crate::stoppable::StoppableThread;
 use auv_schemas::{
     ActionMsg, Batch, Control, ControlKind, CpmRatings, ObservationMsg, Pose, RewardMsg, Stamp,
 };
@@ -310,10 +311,7 @@ impl Policy for ExternalAgent {
 }
 
 /// An agent peer on its own thread (tests, in-process set-ups).
-pub struct AgentThread {
-    stop: std::sync::Arc<AtomicBool>,
-    handle: Option<std::thread::JoinHandle<Result<AgentReport, AgentError>>>,
-}
+pub struct AgentThread(StoppableThread<Result<AgentReport, AgentError>>);
 
 impl AgentThread {
     pub fn spawn(
@@ -322,44 +320,25 @@ impl AgentThread {
         mut policy: Box<dyn Policy + Send>,
         opts: AgentOptions,
     ) -> Self {
-        let stop = std::sync::Arc::new(AtomicBool::new(false));
-        let s = stop.clone();
-        let handle = std::thread::Builder::new()
-            .name("agent".into())
-            .spawn(move || run_agent(&bus, &config, policy.as_mut(), &opts, &s))
-            .expect("spawning a thread");
-        Self {
-            stop,
-            handle: Some(handle),
-        }
+        Self(StoppableThread::spawn("agent".into(), move |stop| {
+            run_agent(&bus, &config, policy.as_mut(), &opts, stop)
+        }))
     }
 
     /// Stops the agent and returns what it did.
     pub fn stop(self) -> Result<AgentReport, AgentError> {
-        self.stop.store(true, Ordering::Relaxed);
-        self.join()
+        self.0.stop().unwrap_or_else(panicked)
     }
 
     /// Waits for the agent to end by itself (e.g. after the master went).
-    pub fn join(mut self) -> Result<AgentReport, AgentError> {
-        self.handle
-            .take()
-            .expect("joined once")
-            .join()
-            .unwrap_or_else(|_| {
-                Err(AgentError::Bus(BusError::Receive {
-                    key: AGENT.into(),
-                    detail: "agent thread panicked".into(),
-                }))
-            })
+    pub fn join(self) -> Result<AgentReport, AgentError> {
+        self.0.join().unwrap_or_else(panicked)
     }
 }
 
-impl Drop for AgentThread {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
-    }
+fn panicked() -> Result<AgentReport, AgentError> {
+    Err(AgentError::Bus(BusError::Receive {
+        key: AGENT.into(),
+        detail: "agent thread panicked".into(),
+    }))
 }

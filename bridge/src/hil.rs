@@ -10,9 +10,9 @@
 
 use crate::bus::{Backoff, Bus, BusError, Qos, SONAR_LOCKSTEP};
 use crate::peer::PeerOptions;
+use crate::stoppable::StoppableThread;
 use auv_schemas::{Batch, Control, ControlKind, SonarFrame};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// What the relay did.
@@ -119,45 +119,21 @@ pub fn run_sonar_relay(
 }
 
 /// The relay on its own thread.
-pub struct RelayThread {
-    stop: Arc<AtomicBool>,
-    handle: Option<std::thread::JoinHandle<Result<RelayReport, BusError>>>,
-}
+pub struct RelayThread(StoppableThread<Result<RelayReport, BusError>>);
 
 impl RelayThread {
     pub fn spawn(bus: Bus, opts: PeerOptions, staleness: Duration) -> Self {
-        let stop = Arc::new(AtomicBool::new(false));
-        let s = stop.clone();
-        let handle = std::thread::Builder::new()
-            .name("sonar-relay".into())
-            .spawn(move || run_sonar_relay(&bus, &opts, staleness, &s))
-            .expect("spawning a thread");
-        Self {
-            stop,
-            handle: Some(handle),
-        }
+        Self(StoppableThread::spawn("sonar-relay".into(), move |stop| {
+            run_sonar_relay(&bus, &opts, staleness, stop)
+        }))
     }
 
-    pub fn stop(mut self) -> Result<RelayReport, BusError> {
-        self.stop.store(true, Ordering::Relaxed);
-        self.handle
-            .take()
-            .expect("joined once")
-            .join()
-            .unwrap_or_else(|_| {
-                Err(BusError::Receive {
-                    key: "sonar relay".into(),
-                    detail: "thread panicked".into(),
-                })
+    pub fn stop(self) -> Result<RelayReport, BusError> {
+        self.0.stop().unwrap_or_else(|| {
+            Err(BusError::Receive {
+                key: "sonar relay".into(),
+                detail: "thread panicked".into(),
             })
-    }
-}
-
-impl Drop for RelayThread {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
+        })
     }
 }

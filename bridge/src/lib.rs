@@ -28,6 +28,7 @@ pub mod master;
 pub mod peer;
 pub mod record;
 pub mod sim;
+pub mod stoppable;
 
 pub use env::{InProcessEnv, StepBatch, StepInfo, VecEnv};
 pub use sim::{Sim, SimConfig, Tick};

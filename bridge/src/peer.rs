@@ -8,6 +8,7 @@
 
 use crate::bus::{stamps, Backoff, Bus, BusError, DropCounts, Qos, Subscriber, Token};
 use crate::sim::SimConfig;
+use crate::stoppable::StoppableThread;
 use auv_plugins::cpm::Cpm;
 use auv_plugins::observation::Observer;
 use auv_plugins::obstacles::Obstacles;
@@ -20,7 +21,6 @@ use auv_schemas::{
 };
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::Duration;
 
 /// The plugins that can run as peers, in tick order.
@@ -589,46 +589,24 @@ fn step_plugin(
 /// A peer running on its own thread (tests, `auv run` without spawned processes).
 pub struct PeerThread {
     pub kind: PluginKind,
-    stop: Arc<AtomicBool>,
-    handle: Option<std::thread::JoinHandle<Result<PeerReport, BusError>>>,
+    thread: StoppableThread<Result<PeerReport, BusError>>,
 }
 
 impl PeerThread {
     pub fn spawn(kind: PluginKind, bus: Bus, config: SimConfig, opts: PeerOptions) -> Self {
-        let stop = Arc::new(AtomicBool::new(false));
-        let s = stop.clone();
-        let handle = std::thread::Builder::new()
-            .name(format!("peer-{}", kind.name()))
-            .spawn(move || run_peer(kind, &bus, &config, &opts, &s))
-            .expect("spawning a thread");
-        Self {
-            kind,
-            stop,
-            handle: Some(handle),
-        }
+        let thread = StoppableThread::spawn(format!("peer-{}", kind.name()), move |stop| {
+            run_peer(kind, &bus, &config, &opts, stop)
+        });
+        Self { kind, thread }
     }
 
     /// Stops the peer and returns what it saw.
-    pub fn stop(mut self) -> Result<PeerReport, BusError> {
-        self.stop.store(true, Ordering::Relaxed);
-        self.handle
-            .take()
-            .expect("joined once")
-            .join()
-            .unwrap_or_else(|_| {
-                Err(BusError::Receive {
-                    key: "peer".into(),
-                    detail: "peer thread panicked".into(),
-                })
+    pub fn stop(self) -> Result<PeerReport, BusError> {
+        self.thread.stop().unwrap_or_else(|| {
+            Err(BusError::Receive {
+                key: "peer".into(),
+                detail: "peer thread panicked".into(),
             })
-    }
-}
-
-impl Drop for PeerThread {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
+        })
     }
 }
