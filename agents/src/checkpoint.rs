@@ -36,6 +36,9 @@ pub struct Meta {
     pub seed: u64,
     pub config: PpoConfig,
     pub obs_norm: Option<RunningMeanStd>,
+    /// The observation statistics are fixed (see `PpoConfig::freeze_obs_norm`).
+    #[serde(default)]
+    pub obs_norm_frozen: bool,
     pub reward_scaler: Option<RewardScaler>,
     pub global_step: u64,
     pub updates: u64,

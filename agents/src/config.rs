@@ -45,6 +45,11 @@ pub struct PpoConfig {
     pub reward_clip: f64,
     /// Running mean/std normalisation of observations.
     pub norm_obs: bool,
+    /// Stop updating the observation statistics once a policy has been fitted to them (by
+    /// behaviour cloning or `--init`). Moving statistics change what a fitted policy does even
+    /// when no weight moves: with them, a cloned policy fell from 100 % to 0 % on `corridor`
+    /// at lr = 1e-9. A run from scratch keeps updating them.
+    pub freeze_obs_norm: bool,
     pub obs_clip: f64,
     pub lstm_hidden: usize,
     pub lstm_layers: usize,
@@ -100,6 +105,7 @@ impl Default for PpoConfig {
             norm_reward: false,
             reward_clip: 10.0,
             norm_obs: false,
+            freeze_obs_norm: false,
             obs_clip: 10.0,
             lstm_hidden: 64,
             lstm_layers: 1,
@@ -153,6 +159,7 @@ impl PpoConfig {
                 obs_mode: ObsMode::Rich,
                 shield: true,
                 norm_obs: true,
+                freeze_obs_norm: true,
                 heads: Heads::Separate,
                 // A fixed scale keeps the paper's reward proportions (a running-std scaler with
                 // clipping squashes the success bonus below the CPM penalties).

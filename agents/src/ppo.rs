@@ -326,6 +326,8 @@ pub struct Learner {
     pub seed: u64,
     state: State,
     pub reward_scaler: Option<RewardScaler>,
+    /// The rollout no longer updates the observation statistics.
+    pub obs_norm_frozen: bool,
     /// Training episodes started so far (the next episode's seed index).
     pub episodes_started: u64,
     pub episodes_done: u64,
@@ -350,6 +352,7 @@ impl Learner {
             seed,
             state,
             reward_scaler,
+            obs_norm_frozen: false,
             episodes_started: 0,
             episodes_done: 0,
             global_step: 0,
@@ -404,7 +407,7 @@ impl Learner {
         };
         let mut actions = vec![0u8; b];
         for t in 0..t_len {
-            if let Some(norm) = &mut self.agent.obs_norm {
+            if let (Some(norm), false) = (&mut self.agent.obs_norm, self.obs_norm_frozen) {
                 norm.update(&self.env.batch().obs);
             }
             let obs = self.agent.prepare_obs(self.env.batch(), self.cfg.obs_clip);
@@ -973,6 +976,38 @@ step_limit = 200
         );
         let stats = l.update(&ro, 1e-4).unwrap();
         assert!(stats.first_logp_drift < 1e-5, "{}", stats.first_logp_drift);
+    }
+
+    /// A frozen normaliser keeps its statistics through a rollout; an unfrozen one takes them in.
+    #[test]
+    fn frozen_observation_statistics_do_not_move() {
+        let scene = Scene::load("corridor").unwrap();
+        let cfg = PpoConfig {
+            envs: 2,
+            rollout_steps: 64,
+            ..PpoConfig::preset("cpm-lstm-ppo+").unwrap()
+        };
+        let sim = cfg.sim_config(scene);
+        let stats_after_rollout = |frozen: bool| {
+            let agent = Agent::new(&cfg, sim.obs.len(), 5);
+            let env = InProcessEnv::new(sim.clone(), 2);
+            let mut l = Learner::new(cfg.clone(), agent, env, 5).unwrap();
+            l.obs_norm_frozen = frozen;
+            l.reset_envs().unwrap();
+            let before = l.agent.obs_norm.clone().unwrap();
+            l.collect(&mut |_| {}).unwrap();
+            (before, l.agent.obs_norm.clone().unwrap())
+        };
+        let (before, after) = stats_after_rollout(true);
+        assert_eq!(before, after);
+        let (before, after) = stats_after_rollout(false);
+        assert!(
+            after.count > before.count + 60.0,
+            "{} -> {}",
+            before.count,
+            after.count
+        );
+        assert_ne!(before.mean, after.mean);
     }
 
     #[test]

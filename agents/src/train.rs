@@ -227,6 +227,11 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap_or_default())
             .map_err(|e| AgentError::io(&p, e))?;
     }
+    // A fitted policy keeps the statistics it was fitted to (cloning fits them on the demos).
+    learner.obs_norm_frozen = match &meta {
+        Some(m) => m.obs_norm_frozen,
+        None => cfg.freeze_obs_norm && (opts.init.is_some() || cfg.bc_episodes > 0),
+    };
     if let Some(m) = &meta {
         learner.global_step = m.global_step;
         learner.updates = m.updates;
@@ -289,6 +294,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         seed,
         config: l.cfg.clone(),
         obs_norm: l.agent.obs_norm.clone(),
+        obs_norm_frozen: l.obs_norm_frozen,
         reward_scaler: l.reward_scaler.clone(),
         global_step: l.global_step,
         updates: l.updates,

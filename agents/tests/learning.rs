@@ -33,10 +33,8 @@ fn opts(out: &PathBuf, steps: u64, seed: u64) -> TrainOptions {
 }
 
 /// The acceptance test of the improved configuration: >= 90 % success over 200 held-out
-/// episodes of the corridor scene, from a fixed seed. Ignored: PPO fine-tuning drives the cloned
-/// policy from 100 % to 0 % training success on this scene (docs/RESULTS.md, learning test).
+/// episodes of the corridor scene, from a fixed seed (docs/RESULTS.md, learning test).
 #[test]
-#[ignore = "fails: 0/200 successes, PPO unlearns the cloned policy (docs/RESULTS.md, learning test)"]
 fn cpm_lstm_ppo_plus_learns_the_corridor() {
     let _g = serial();
     let out = tmp("learn");
