@@ -40,9 +40,10 @@ pub enum DistanceArg {
 /// peers it spawns and every process builds the same [`SimConfig`].
 #[derive(Args, Clone, Debug)]
 pub struct PeerWorld {
-    /// Built-in scene name (basic, multi-dynamic, random, dense, corridor) or a scene file path.
-    #[arg(long, default_value = "multi-dynamic")]
-    pub scene: String,
+    /// Built-in scene name (basic, multi-dynamic, random, dense, corridor) or a scene file path
+    /// [default: multi-dynamic; with --checkpoint, the scene it was trained on].
+    #[arg(long)]
+    pub scene: Option<String>,
     /// Start shuttles at their first end point instead of a seeded phase.
     #[arg(long)]
     pub fixed_phase: bool,
@@ -68,9 +69,17 @@ pub struct PeerWorld {
     pub action_conditioned: bool,
 }
 
+/// The scene of `--scene` when none is given (and no checkpoint names one).
+pub const DEFAULT_SCENE: &str = "multi-dynamic";
+
 impl PeerWorld {
+    /// `--scene`, or `default` when it was not given.
+    pub fn scene_or<'a>(&'a self, default: &'a str) -> &'a str {
+        self.scene.as_deref().unwrap_or(default)
+    }
+
     pub fn config(&self) -> Result<SimConfig> {
-        let mut scene = Scene::load(&self.scene)?;
+        let mut scene = Scene::load(self.scene_or(DEFAULT_SCENE))?;
         scene.fixed_phase |= self.fixed_phase;
         let mut c = SimConfig::new(scene);
         let mode = match self.obs {
@@ -108,7 +117,10 @@ impl PeerWorld {
 
     /// The flags that reproduce this world in another process.
     pub fn to_args(&self) -> Vec<String> {
-        let mut a = vec!["--scene".to_string(), self.scene.clone()];
+        let mut a = vec![
+            "--scene".to_string(),
+            self.scene_or(DEFAULT_SCENE).to_string(),
+        ];
         let flag = |a: &mut Vec<String>, on: bool, f: &str| {
             if on {
                 a.push(f.into())

@@ -27,7 +27,7 @@ pub fn run(a: AgentCmd) -> Result<()> {
         bail!("give either --policy or --checkpoint");
     }
     let ck = auv_agents::Checkpoint::load(ck)?;
-    let mut scene = Scene::load(&a.base.world.scene)?;
+    let mut scene = Scene::load(a.base.world.scene_or(&ck.meta.scene))?;
     scene.fixed_phase |= a.base.world.fixed_phase;
     let config = ck.sim_config(scene);
     let mut policy = ck.into_policy(a.base.envs.max(1), a.stochastic);

@@ -62,9 +62,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
         bail!("--episodes must be at least 1");
     }
     if let Some(ck) = &a.checkpoint {
+        reject_world_flags_for_checkpoint(&a.world)?;
         let (summary, results) = auv_agents::cli::eval_checkpoint(
             ck,
-            Some(&a.world.scene),
+            a.world.scene.as_deref(),
             a.episodes,
             a.seed,
             a.envs,
@@ -75,7 +76,11 @@ pub fn run(a: EvalArgs) -> Result<()> {
         return report(
             &summary,
             a.json,
-            &format!("{} on {}", ck.display(), a.world.scene),
+            &format!(
+                "{} on {}",
+                ck.display(),
+                a.world.scene_or("its training scene")
+            ),
         );
     }
     let mut config = a.world.config()?;
@@ -107,6 +112,30 @@ pub fn run(a: EvalArgs) -> Result<()> {
         a.json,
         &format!("{} on {}", a.policy.name(), config.scene.name),
     )
+}
+
+/// A checkpoint brings its own observation, shield, reward and sonar: say so rather than
+/// silently evaluate something other than what the flags ask for.
+fn reject_world_flags_for_checkpoint(w: &WorldArgs) -> Result<()> {
+    let given = [
+        (w.shield, "--shield"),
+        (w.no_cpm_reward, "--no-cpm-reward"),
+        (w.action_conditioned, "--action-conditioned"),
+        (w.realistic_sonar, "--realistic-sonar"),
+        (w.sonar_range.is_some(), "--sonar-range"),
+        (w.sonar_noise.is_some(), "--sonar-noise"),
+        (w.sonar_pd.is_some(), "--sonar-pd"),
+    ];
+    let flags: Vec<&str> = given.iter().filter(|g| g.0).map(|g| g.1).collect();
+    if !flags.is_empty() {
+        bail!(
+            "{} cannot be combined with --checkpoint: the checkpoint sets its own observation, \
+             shield and reward; for a sonar condition use an experiment file's \
+             `[[eval]] sonar = \"realistic\"` (see experiments/hard-dense-sonar.toml)",
+            flags.join(", ")
+        );
+    }
+    Ok(())
 }
 
 fn write_episodes(

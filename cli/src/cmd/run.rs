@@ -49,10 +49,12 @@ fn checkpoint_world(
     ck: &auv_agents::Checkpoint,
     world: &WorldArgs,
 ) -> Result<(SimConfig, WorldArgs)> {
-    let mut scene = Scene::load(&world.scene)?;
+    let scene_name = world.scene_or(&ck.meta.scene).to_string();
+    let mut scene = Scene::load(&scene_name)?;
     scene.fixed_phase |= world.fixed_phase;
     let config = ck.sim_config(scene);
     let mut peers = world.clone();
+    peers.scene = Some(scene_name);
     peers.obs = match config.obs.mode {
         ObsMode::Paper => ObsArg::Paper,
         ObsMode::Rich => ObsArg::Rich,
