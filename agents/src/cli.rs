@@ -132,6 +132,10 @@ pub struct BenchTrainArgs {
     /// PPO updates to time (each = one rollout + its epochs).
     #[arg(long, default_value_t = 3)]
     pub updates: usize,
+    /// dqn and trpo: environment steps to time (a real training run into a temporary folder,
+    /// past DQN's learning start).
+    #[arg(long, default_value_t = 40_960)]
+    pub baseline_steps: u64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[arg(long)]
@@ -139,8 +143,11 @@ pub struct BenchTrainArgs {
 }
 
 pub fn bench_train(args: &BenchTrainArgs) -> Result<train::BenchReport> {
-    let cfg = args.cfg.resolve()?;
-    let r = train::bench(cfg, &args.scene, args.seed, args.updates)?;
+    let r = if crate::baseline::is_baseline_algo(&args.cfg.algo) {
+        bench_baseline(args)?
+    } else {
+        train::bench(args.cfg.resolve()?, &args.scene, args.seed, args.updates)?
+    };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
     } else {
@@ -156,6 +163,55 @@ pub fn bench_train(args: &BenchTrainArgs) -> Result<train::BenchReport> {
         );
     }
     Ok(r)
+}
+
+/// A baseline's throughput: a short real training run, timed by the trainer itself.
+fn bench_baseline(args: &BenchTrainArgs) -> Result<train::BenchReport> {
+    let out = std::env::temp_dir().join(format!(
+        "auv-bench-{}-{}-{}",
+        args.cfg.algo,
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.subsec_nanos())
+            .unwrap_or(0)
+    ));
+    let opts = TrainOptions {
+        scene: args.scene.clone(),
+        seed: args.seed,
+        out: out.clone(),
+        total_steps: args.baseline_steps,
+        resume: false,
+        init: None,
+        progress: false,
+    };
+    let c = &args.cfg;
+    let report = crate::baseline::train(&c.algo, c.config.as_deref(), &c.set, c.envs, &opts);
+    let config = std::fs::read_to_string(out.join("config.json")).unwrap_or_default();
+    let _ = std::fs::remove_dir_all(&out);
+    let r = report?;
+    let field = |k: &str| -> Option<u64> {
+        let v: serde_json::Value = serde_json::from_str(&config).ok()?;
+        v.get("config")?.get(k)?.as_u64()
+    };
+    let (rs, us) = (r.rollout_s, r.update_s);
+    Ok(train::BenchReport {
+        algo: r.algo,
+        scene: r.scene,
+        envs: field("envs").unwrap_or(0) as usize,
+        rollout_steps: field("rollout_steps").map(|n| n as usize),
+        minibatch: None,
+        epochs: None,
+        updates: r.updates as usize,
+        env_steps: r.global_step,
+        wall_s: r.wall_s,
+        env_steps_per_s: r.env_steps_per_s,
+        rollout_s: rs,
+        update_s: us,
+        rollout_fraction: rs / (rs + us).max(1e-12),
+        rollout_env_steps_per_s: r.global_step as f64 / rs.max(1e-12),
+        torch_threads: field("torch_threads").unwrap_or(1) as usize,
+    })
 }
 
 /// The environment and policy `auv eval --checkpoint` runs: the checkpoint's own observation,

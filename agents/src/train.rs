@@ -397,9 +397,14 @@ pub struct BenchReport {
     pub algo: String,
     pub scene: String,
     pub envs: usize,
-    pub rollout_steps: usize,
-    pub minibatch: usize,
-    pub epochs: usize,
+    /// Transitions per rollout (DQN has none: it steps and learns in turn).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rollout_steps: Option<usize>,
+    /// PPO only (the baselines have no minibatch epochs).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub minibatch: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub epochs: Option<usize>,
     pub updates: usize,
     pub env_steps: u64,
     pub wall_s: f64,
@@ -437,9 +442,9 @@ pub fn bench(cfg: PpoConfig, scene_name: &str, seed: u64, updates: usize) -> Res
         algo: cfg.algo.clone(),
         scene: scene_name.to_string(),
         envs: cfg.envs,
-        rollout_steps: cfg.steps_per_env() * cfg.envs,
-        minibatch: cfg.minibatch,
-        epochs: cfg.epochs,
+        rollout_steps: Some(cfg.steps_per_env() * cfg.envs),
+        minibatch: Some(cfg.minibatch),
+        epochs: Some(cfg.epochs),
         updates: updates.max(1),
         env_steps: steps,
         wall_s: wall,
