@@ -1,12 +1,104 @@
-//! The shipped models load and still perform as published (docs/RESULTS.md) on held-out seeds.
+//! The shipped models load and reproduce what was published from them.
+//!
+//! Every `models/NAME/` that holds `published-episodes.jsonl` (the first episodes of the
+//! published evaluation, written by `auv eval --episodes-out`, with its scene and base seed in
+//! `published.json`) is re-evaluated here: the same episodes must end the same way, in the same
+//! number of steps, with the same return.
 
-use std::path::Path;
+use auv_bridge::eval::EpisodeResult;
+use std::path::{Path, PathBuf};
+
+#[derive(serde::Deserialize)]
+struct Published {
+    scene: String,
+    seed: u64,
+}
+
+#[derive(serde::Deserialize)]
+struct Episode {
+    index: u64,
+    seed: u64,
+    outcome: String,
+    steps: u32,
+    #[serde(rename = "return")]
+    ret: f64,
+}
+
+fn models_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models")
+}
+
+fn outcome_name(r: &EpisodeResult) -> String {
+    serde_json::to_value(r.outcome)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .unwrap_or_default()
+}
 
 #[test]
-fn shipped_multi_dynamic_model_loads_and_clears_held_out_episodes() {
-    let ck =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/cpm-lstm-ppo-plus_multi-dynamic");
-    // Seeds disjoint from the published 1000-episode evaluation (base 1000003) and from training.
+fn shipped_models_reproduce_their_published_episodes() {
+    let mut checked = Vec::new();
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(models_dir())
+        .expect("models/ exists")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("published-episodes.jsonl").is_file())
+        .collect();
+    dirs.sort();
+    for dir in &dirs {
+        let name = dir.file_name().unwrap().to_string_lossy().to_string();
+        let p: Published = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("published.json"))
+                .unwrap_or_else(|e| panic!("{name}: published.json: {e}")),
+        )
+        .unwrap_or_else(|e| panic!("{name}: published.json: {e}"));
+        let want: Vec<Episode> = std::fs::read_to_string(dir.join("published-episodes.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        let (_, got) = auv_agents::cli::eval_checkpoint(
+            dir,
+            Some(&p.scene),
+            want.len() as u64,
+            p.seed,
+            8,
+            false,
+            false,
+        )
+        .unwrap_or_else(|e| panic!("{name} does not load: {e}"));
+        assert_eq!(got.len(), want.len(), "{name}");
+        for (g, w) in got.iter().zip(&want) {
+            let same = g.index == w.index
+                && g.seed == w.seed
+                && outcome_name(g) == w.outcome
+                && g.steps == w.steps
+                && (g.ret - w.ret).abs() <= 1e-6 * w.ret.abs().max(1.0);
+            assert!(
+                same,
+                "{name}, episode {}: got {} in {} steps (return {}), published {} in {} steps \
+                 (return {})",
+                w.index,
+                outcome_name(g),
+                g.steps,
+                g.ret,
+                w.outcome,
+                w.steps,
+                w.ret
+            );
+        }
+        checked.push(name);
+    }
+    assert!(
+        checked.iter().any(|n| n == "cpm-lstm-ppo-plus_multi-dynamic"),
+        "the headline model was not checked: {checked:?}"
+    );
+    eprintln!("re-evaluated {} models: {checked:?}", checked.len());
+}
+
+#[test]
+fn shipped_multi_dynamic_model_clears_other_held_out_episodes() {
+    let ck = models_dir().join("cpm-lstm-ppo-plus_multi-dynamic");
+    // Seeds disjoint from the published evaluation (base 1000003) and from training.
     let (summary, results) = auv_agents::cli::eval_checkpoint(
         &ck,
         Some("multi-dynamic"),
