@@ -64,6 +64,11 @@ pub struct PpoConfig {
     pub shield: bool,
     /// The CPM reward term R2 (off for `lstm-ppo`).
     pub use_cpm_reward: bool,
+    /// Train (and, by default, evaluate) with `SonarConfig::realistic()`: position noise
+    /// σ = 0.1 m, detection probability 0.95, occlusion. Off: the exact sonar. Written only
+    /// when on, so configurations from before it keep their experiment hashes.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub realistic_sonar: bool,
     pub torch_threads: usize,
     pub checkpoint_every: usize,
     /// Behaviour-cloning warm start: `cpm-greedy` episodes to imitate before PPO (0 = off).
@@ -115,6 +120,7 @@ impl Default for PpoConfig {
             obs_k: 7,
             shield: false,
             use_cpm_reward: true,
+            realistic_sonar: false,
             torch_threads: 1,
             checkpoint_every: 20,
             bc_episodes: 0,
@@ -260,6 +266,9 @@ impl PpoConfig {
         let mut sim = SimConfig::new(scene);
         sim.obs = self.obs_config();
         sim.reward.use_cpm = self.use_cpm_reward;
+        if self.realistic_sonar {
+            sim.sonar = auv_plugins::sonar::SonarConfig::realistic();
+        }
         sim
     }
 }
@@ -267,6 +276,18 @@ impl PpoConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn realistic_sonar_reaches_the_training_world() {
+        let scene = Scene::load("corridor").unwrap();
+        let p = PpoConfig::preset("cpm-lstm-ppo+").unwrap();
+        assert_eq!(
+            p.sim_config(scene.clone()).sonar,
+            auv_plugins::sonar::SonarConfig::default()
+        );
+        let r = p.set("realistic_sonar=true").unwrap().sim_config(scene);
+        assert_eq!(r.sonar, auv_plugins::sonar::SonarConfig::realistic());
+    }
 
     #[test]
     fn presets_and_overrides() {

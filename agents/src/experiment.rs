@@ -156,10 +156,13 @@ impl SonarCondition {
             Self::Realistic => "realistic",
         }
     }
+    /// Explicit both ways: a checkpoint trained with the realistic sonar still meets the ideal
+    /// one when the condition says so.
     fn apply(self, sim: &mut SimConfig) {
-        if self == Self::Realistic {
-            sim.sonar = SonarConfig::realistic();
-        }
+        sim.sonar = match self {
+            Self::Ideal => SonarConfig::default(),
+            Self::Realistic => SonarConfig::realistic(),
+        };
     }
 }
 
@@ -1821,4 +1824,18 @@ fn markdown(
         let _ = writeln!(s, "## Figures\n\n{}\n", files.join("\n"));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sonar_conditions_set_the_sonar_both_ways() {
+        let mut sim = SimConfig::new(auv_plugins::scene::Scene::load("corridor").unwrap());
+        SonarCondition::Realistic.apply(&mut sim);
+        assert_eq!(sim.sonar, SonarConfig::realistic());
+        SonarCondition::Ideal.apply(&mut sim);
+        assert_eq!(sim.sonar, SonarConfig::default());
+    }
 }
