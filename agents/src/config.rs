@@ -12,6 +12,9 @@ fn legacy_heads() -> Heads {
     Heads::Separate
 }
 
+/// Keys that a serialised configuration leaves out when they are unset or off.
+const OMITTED_WHEN_UNSET: [&str; 3] = ["target_kl", "realistic_sonar", "r2_ratings"];
+
 pub const ALGOS: [&str; 3] = ["cpm-lstm-ppo", "lstm-ppo", "cpm-lstm-ppo+"];
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -69,6 +72,10 @@ pub struct PpoConfig {
     /// when on, so configurations from before it keep their experiment hashes.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub realistic_sonar: bool,
+    /// R2 per rating A, B, C, D instead of the paper's `[0.2, 0.1, -10, -30]` (written only
+    /// when set).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub r2_ratings: Option<[f64; 4]>,
     pub torch_threads: usize,
     pub checkpoint_every: usize,
     /// Behaviour-cloning warm start: `cpm-greedy` episodes to imitate before PPO (0 = off).
@@ -121,6 +128,7 @@ impl Default for PpoConfig {
             shield: false,
             use_cpm_reward: true,
             realistic_sonar: false,
+            r2_ratings: None,
             torch_threads: 1,
             checkpoint_every: 20,
             bc_episodes: 0,
@@ -197,7 +205,7 @@ impl PpoConfig {
         let overrides: toml::Table = toml::from_str(text).map_err(|e| err(e.to_string()))?;
         let mut me = toml::Table::try_from(self).map_err(|e| err(e.to_string()))?;
         for (k, v) in overrides {
-            if !me.contains_key(&k) && k != "target_kl" {
+            if !me.contains_key(&k) && !OMITTED_WHEN_UNSET.contains(&k.as_str()) {
                 return Err(err(format!("unknown key `{k}`")));
             }
             me.insert(k, v);
@@ -269,6 +277,9 @@ impl PpoConfig {
         if self.realistic_sonar {
             sim.sonar = auv_plugins::sonar::SonarConfig::realistic();
         }
+        if let Some(r) = self.r2_ratings {
+            sim.reward.rating = r;
+        }
         sim
     }
 }
@@ -285,8 +296,16 @@ mod tests {
             p.sim_config(scene.clone()).sonar,
             auv_plugins::sonar::SonarConfig::default()
         );
-        let r = p.set("realistic_sonar=true").unwrap().sim_config(scene);
+        let r = p
+            .set("realistic_sonar=true")
+            .unwrap()
+            .sim_config(scene.clone());
         assert_eq!(r.sonar, auv_plugins::sonar::SonarConfig::realistic());
+        let q = p.set("r2_ratings=[0.0, 0.0, -10.0, -30.0]").unwrap();
+        assert_eq!(q.sim_config(scene).reward.rating, [0.0, 0.0, -10.0, -30.0]);
+        // Unset options stay out of the written config (experiment hashes do not move).
+        let text = serde_json::to_string(&p).unwrap();
+        assert!(!text.contains("r2_ratings") && !text.contains("realistic_sonar"));
     }
 
     #[test]
