@@ -120,6 +120,7 @@ pub fn run_agent(
     let mut act = bus.publisher::<ActionMsg>()?;
     let mut presence = bus.presence(false)?;
     let _alive: Token = bus.alive_token(AGENT)?;
+    let _acks = bus.acknowledge(AGENT)?;
     let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
     let _ready: Token = bus.ready_token(AGENT)?;

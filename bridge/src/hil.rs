@@ -39,6 +39,7 @@ pub fn run_sonar_relay(
     let mut external = bus.subscriber_with::<SonarFrame>(Qos::Newest)?;
     let mut out = bus.publisher_on::<SonarFrame>(SONAR_LOCKSTEP, Qos::Reliable)?;
     let _alive = bus.alive_token("sonar")?;
+    let _acks = bus.acknowledge("sonar")?;
     let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
     let _ready = bus.ready_token("sonar")?;

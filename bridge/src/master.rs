@@ -147,6 +147,7 @@ impl BusEnv {
         let presence = bus.presence(false)?;
         let alive = bus.alive_token(MASTER)?;
         bus.wait_for(&opts.peers(), true, opts.ready_timeout)?;
+        bus.wait_seen(MASTER, &opts.peers(), opts.ready_timeout)?;
         let ready_timeout = opts.ready_timeout;
         let mut env = Self {
             bus,
@@ -230,9 +231,16 @@ impl BusEnv {
         d
     }
 
-    /// Waits until every plugin is ready again (after [`MasterError::PeerLost`]).
+    /// Waits until every plugin is ready again (after [`MasterError::PeerLost`]), and on
+    /// Zenoh until every peer routes to the new one's subscriptions ([`Bus::wait_seen`]).
     pub fn wait_ready(&mut self, timeout: Duration) -> Result<(), MasterError> {
+        let start = Instant::now();
         self.bus.wait_for(&self.opts.peers(), true, timeout)?;
+        self.bus.wait_seen(
+            MASTER,
+            &self.opts.peers(),
+            timeout.saturating_sub(start.elapsed()),
+        )?;
         self.snapshot(timeout)?;
         self.aborted = None;
         Ok(())

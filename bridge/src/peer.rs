@@ -262,6 +262,7 @@ pub fn run_peer(
         .then(|| bus.presence(false))
         .transpose()?;
     let _alive: Token = bus.alive_token(kind.name())?;
+    let _acks = bus.acknowledge(kind.name())?;
     let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
     let _ready: Token = bus.ready_token(kind.name())?;

@@ -108,21 +108,10 @@ fn kill_a_peer(kind: BusKind) {
         .push((PluginKind::Sonar, sp.spawn(PluginKind::Sonar).unwrap()));
     cosim.spawner = Some(sp);
     cosim.env.wait_ready(Duration::from_secs(20)).unwrap();
-    // The new peer's liveliness token can reach the master before the other peers have taken
-    // in its subscriptions (Zenoh declarations travel per link); under load its first tick
-    // then times out. Known race (docs/STATUS.md): the resumption gets three attempts.
-    let mut attempts = 0;
-    loop {
-        attempts += 1;
-        cosim.env.reset(&[5, 6]).unwrap();
-        match cosim.env.step(&[2, 2]) {
-            Ok(_) => break,
-            Err(e) if attempts < 3 && e.to_string().contains("no output") => {
-                eprintln!("resumption attempt {attempts} timed out: {e}");
-            }
-            Err(e) => panic!("no resumption after {attempts} attempts: {e}"),
-        }
-    }
+    // Ready means routed: every peer has acknowledged the new sonar's token, so the first tick
+    // after resumption goes through (no retries).
+    cosim.env.reset(&[5, 6]).unwrap();
+    cosim.env.step(&[2, 2]).unwrap();
 
     // Part 2: a kill in the middle of an evaluation aborts the running episodes, which are not
     // counted, and re-runs them when the peer is back: the results equal an undisturbed run.

@@ -57,7 +57,12 @@
 //!
 //! Readiness is never a sleep: a peer declares `auv/<sim>/@alive/<name>` once its subscribers
 //! exist, waits until it sees the tokens of everyone it talks to, then declares
-//! `auv/<sim>/@ready/<name>` (see [`Presence`]).
+//! `auv/<sim>/@ready/<name>` (see [`Presence`]). On Zenoh, declarations travel per link, so a
+//! token seen by the master says nothing about what the other peers have taken in; every peer
+//! therefore acknowledges each `@alive` token it sees with `auv/<sim>/@seen/<name>/<token>`
+//! ([`Bus::acknowledge`]), and the master starts (or resumes after a re-spawn) only once every
+//! peer has acknowledged every other ([`Bus::wait_seen`]): the subscriptions declared before a
+//! token are then routed by everyone.
 
 pub mod inproc;
 pub mod iox;
@@ -214,6 +219,13 @@ pub trait Transport: Send + Sync {
     }
     /// True when arrivals do not notify and waiting means polling.
     fn polled(&self) -> bool {
+        false
+    }
+    /// True when declarations travel per link, so that a token can be seen by one peer
+    /// before another peer knows the subscriptions declared ahead of it (Zenoh). Peers then
+    /// acknowledge every token they see ([`Bus::acknowledge`]) and the master waits for those
+    /// acknowledgements ([`Bus::wait_seen`]).
+    fn declarations_per_link(&self) -> bool {
         false
     }
     fn publisher(&self, key: &str, qos: Qos) -> Result<Box<dyn RawPublisher>, BusError>;
@@ -457,15 +469,115 @@ impl Bus {
             .declare_token(&format!("{}/{}", ready_key(&self.sim, name), incarnation()))
     }
 
-    /// Watches `@alive` (`ready == false`) or `@ready` tokens; yields bare names.
-    pub fn presence(&self, ready: bool) -> Result<PresenceWatch, BusError> {
-        let prefix = if ready {
-            format!("auv/{}/@ready/", self.sim)
-        } else {
-            format!("auv/{}/@alive/", self.sim)
+    /// Acknowledges, on transports whose declarations travel per link, every `@alive` token
+    /// this handle sees: `auv/<sim>/@seen/<me>/<name>/<incarnation>` exists while the token
+    /// `auv/<sim>/@alive/<name>/<incarnation>` is visible here. A peer declares its
+    /// subscriptions before its `@alive` token, on every link in that order, so an
+    /// acknowledgement from `me` proves that `me` routes to `<name>`'s subscriptions. `None`
+    /// elsewhere (in-process and iceoryx2 connect publishers to subscribers on send).
+    pub fn acknowledge(&self, me: &str) -> Result<Option<Acknowledger>, BusError> {
+        if !self.transport.declarations_per_link() {
+            return Ok(None);
+        }
+        let bus = self.fork();
+        let mut watch = bus.presence(false)?;
+        // The first set of acknowledgements is declared before this returns.
+        let mut acks = std::collections::BTreeMap::new();
+        let prefix = format!("auv/{}/@seen/{me}/", self.sim);
+        let me = me.to_string();
+        let update = move |bus: &Bus,
+                           watch: &mut PresenceWatch,
+                           acks: &mut std::collections::BTreeMap<String, Token>|
+              -> Result<(), BusError> {
+            let now = watch.incarnations()?;
+            acks.retain(|k, _| now.contains(k));
+            for k in now {
+                if k.split('/').next() != Some(me.as_str()) && !acks.contains_key(&k) {
+                    let t = bus.transport.declare_token(&format!("{prefix}{k}"))?;
+                    acks.insert(k, t);
+                }
+            }
+            Ok(())
         };
+        update(&bus, &mut watch, &mut acks)?;
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let signal = bus.signal.clone();
+        let s = stop.clone();
+        let handle = std::thread::Builder::new()
+            .name("auv-acks".into())
+            .spawn(move || {
+                while !s.load(std::sync::atomic::Ordering::Relaxed) {
+                    let epoch = bus.epoch();
+                    if let Err(e) = update(&bus, &mut watch, &mut acks) {
+                        tracing::warn!("acknowledging tokens: {e}");
+                    }
+                    // Woken by every token change and by `Acknowledger::drop`.
+                    bus.signal.wait(epoch, Duration::from_secs(1));
+                }
+            })
+            .map_err(|e| BusError::Open {
+                transport: "acknowledger thread",
+                detail: e.to_string(),
+            })?;
+        Ok(Some(Acknowledger {
+            stop,
+            signal,
+            handle: Some(handle),
+        }))
+    }
+
+    /// On transports whose declarations travel per link, waits until every peer in `names`
+    /// acknowledges ([`Bus::acknowledge`]) every live `@alive` token of `names` and of
+    /// `me` other than its own: then every subscription of each of them is known to every
+    /// publisher among them. Returns at once elsewhere.
+    pub fn wait_seen(&self, me: &str, names: &[&str], timeout: Duration) -> Result<(), BusError> {
+        if !self.transport.declarations_per_link() {
+            return Ok(());
+        }
+        let mut alive = self.presence(false)?;
+        let mut seen = self.presence_under("@seen")?;
+        let start = Instant::now();
+        loop {
+            let epoch = self.epoch();
+            let live = alive.incarnations()?;
+            let acks = seen.incarnations()?;
+            let mut missing = Vec::new();
+            for p in names {
+                for k in &live {
+                    let name = k.split('/').next().unwrap_or_default();
+                    if name != *p
+                        && (name == me || names.contains(&name))
+                        && !acks.contains(&format!("{p}/{k}"))
+                    {
+                        missing.push(format!("{p} of {k}"));
+                    }
+                }
+            }
+            if missing.is_empty() {
+                return Ok(());
+            }
+            let waited = start.elapsed();
+            if waited >= timeout {
+                return Err(BusError::Timeout {
+                    what: format!("acknowledgements ({})", missing.join(", ")),
+                    waited,
+                });
+            }
+            self.signal
+                .wait(epoch, (timeout - waited).min(Duration::from_millis(100)));
+        }
+    }
+
+    /// Watches the tokens under `auv/<sim>/<dir>/`.
+    fn presence_under(&self, dir: &str) -> Result<PresenceWatch, BusError> {
+        let prefix = format!("auv/{}/{dir}/", self.sim);
         let inner = self.transport.presence(&prefix, self.signal.clone())?;
         Ok(PresenceWatch { inner, prefix })
+    }
+
+    /// Watches `@alive` (`ready == false`) or `@ready` tokens; yields bare names.
+    pub fn presence(&self, ready: bool) -> Result<PresenceWatch, BusError> {
+        self.presence_under(if ready { "@ready" } else { "@alive" })
     }
 
     /// Blocks until something arrives on one of this handle's subscribers, or `timeout`.
@@ -521,6 +633,23 @@ impl Bus {
             if self.transport.polled() {
                 std::thread::sleep(slice);
             }
+        }
+    }
+}
+
+/// The acknowledgements of one peer ([`Bus::acknowledge`]); dropping it withdraws them.
+pub struct Acknowledger {
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    signal: Arc<Signal>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for Acknowledger {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.signal.notify();
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
         }
     }
 }

@@ -187,6 +187,10 @@ impl Transport for ZenohTransport {
         BusKind::Zenoh
     }
 
+    fn declarations_per_link(&self) -> bool {
+        true
+    }
+
     fn publisher(&self, key: &str, qos: Qos) -> Result<Box<dyn RawPublisher>, BusError> {
         let b = self.session.declare_publisher(key.to_string());
         let b = match qos {
