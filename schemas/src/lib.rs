@@ -1,8 +1,10 @@
 //! # auv-schemas: the wire contract of the AUV co-simulation
 //!
 //! Every message that crosses a plugin boundary is defined here, once, as a serde type. The same
-//! types travel over every transport: the in-process bus passes them by value, Zenoh and iceoryx2
-//! carry them as CBOR (RFC 8949) produced by [`encode`] and checked by [`decode`].
+//! types travel over every transport: the in-process bus passes them by value, Zenoh carries them
+//! as CBOR (RFC 8949) produced by [`encode`] and checked by [`decode`], and iceoryx2 shared memory
+//! between this crate's own peers carries the [`compact`] binary layout of the same batches
+//! ([`decode`] accepts both).
 //!
 //! ## One tick
 //!
@@ -34,8 +36,11 @@
 //! assert!(decode::<ActionMsg>(&bytes[..bytes.len() - 1]).is_err());
 //! ```
 
+pub mod compact;
 pub mod keys;
 mod lenient;
+
+pub use compact::{encode_compact, encode_compact_into, Compact};
 
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
@@ -439,7 +444,9 @@ impl Validate for ObservationMsg {
 }
 
 /// A type that travels on the bus.
-pub trait Message: Serialize + DeserializeOwned + Validate + Clone + Send + Sync + 'static {
+pub trait Message:
+    Serialize + DeserializeOwned + Compact + Validate + Clone + Send + Sync + 'static
+{
     /// Short channel name, also the last part of the key expression (see [`keys`]).
     const CHANNEL: &'static str;
     fn stamp(&self) -> Stamp;
@@ -494,10 +501,18 @@ fn classify(err: cbor4ii::serde::DecodeError<std::convert::Infallible>) -> Decod
     }
 }
 
-/// Decodes and validates a batch. Never panics, whatever the bytes.
+/// Decodes and validates a batch, CBOR or the [`compact`] layout (told apart by the first
+/// byte). Never panics, whatever the bytes.
 pub fn decode<T: Message>(bytes: &[u8]) -> Result<Batch<T>, DecodeError> {
     if bytes.is_empty() {
         return Err(DecodeError::Truncated("empty message".into()));
+    }
+    if compact::is_compact(bytes) {
+        let batch = compact::decode_compact::<T>(bytes)?;
+        for item in &batch.items {
+            item.validate()?;
+        }
+        return Ok(batch);
     }
     let probe: VersionProbe = cbor4ii::serde::from_slice(bytes).map_err(classify)?;
     if probe.v != SCHEMA_VERSION {

@@ -327,3 +327,161 @@ proptest! {
         prop_assert_eq!(decode::<SonarFrame>(&encode(&b)).unwrap(), b);
     }
 }
+
+/// Decodes CBOR `bytes` as `T`, re-encodes the batch compactly and decodes that: same batch.
+fn compact_round_trip<T: Message + PartialEq + std::fmt::Debug>(bytes: &[u8]) -> Vec<u8> {
+    let b = decode::<T>(bytes).unwrap();
+    let c = encode_compact(&b);
+    assert!(compact::is_compact(&c));
+    assert_eq!(decode::<T>(&c).unwrap(), b);
+    c
+}
+
+fn every_message_compact() -> Vec<(&'static str, Vec<u8>)> {
+    every_message_encoded()
+        .into_iter()
+        .map(|(rule, bytes)| {
+            let c = match rule {
+                "control-batch" => compact_round_trip::<Control>(&bytes),
+                "action-batch" => compact_round_trip::<ActionMsg>(&bytes),
+                "pose-batch" => compact_round_trip::<Pose>(&bytes),
+                "truth-batch" => compact_round_trip::<ObstacleTruth>(&bytes),
+                "sonar-batch" => compact_round_trip::<SonarFrame>(&bytes),
+                "cpm-batch" => compact_round_trip::<CpmRatings>(&bytes),
+                "reward-batch" => compact_round_trip::<RewardMsg>(&bytes),
+                "obs-batch" => compact_round_trip::<ObservationMsg>(&bytes),
+                _ => unreachable!(),
+            };
+            (rule, c)
+        })
+        .collect()
+}
+
+#[test]
+fn every_message_round_trips_compactly() {
+    assert_eq!(every_message_compact().len(), 8);
+    // Floats keep every bit, including the sign of zero and subnormals.
+    let mut f = sonar();
+    f.origin = [-0.0, f64::MIN_POSITIVE / 4.0, 1e300];
+    let b = Batch::new(vec![f.clone(), f]);
+    let back = decode::<SonarFrame>(&encode_compact(&b)).unwrap();
+    for (x, y) in back.items[0].origin.iter().zip(b.items[0].origin) {
+        assert_eq!(x.to_bits(), y.to_bits());
+    }
+}
+
+#[test]
+fn compact_truncated_wrong_version_bad_fields_and_trailing_bytes_are_rejected() {
+    for (rule, c) in every_message_compact() {
+        for cut in 1..c.len() {
+            let e = match rule {
+                "control-batch" => decode::<Control>(&c[..cut]).err(),
+                "action-batch" => decode::<ActionMsg>(&c[..cut]).err(),
+                "pose-batch" => decode::<Pose>(&c[..cut]).err(),
+                "truth-batch" => decode::<ObstacleTruth>(&c[..cut]).err(),
+                "sonar-batch" => decode::<SonarFrame>(&c[..cut]).err(),
+                "cpm-batch" => decode::<CpmRatings>(&c[..cut]).err(),
+                "reward-batch" => decode::<RewardMsg>(&c[..cut]).err(),
+                "obs-batch" => decode::<ObservationMsg>(&c[..cut]).err(),
+                _ => unreachable!(),
+            };
+            // A cut inside the magic is garbage CBOR; after it, a truncation.
+            match e {
+                Some(DecodeError::Truncated(_)) => {}
+                Some(DecodeError::Malformed(_)) if cut < compact::MAGIC.len() => {}
+                other => panic!("{rule} cut at {cut}: {other:?}"),
+            }
+        }
+    }
+    let mut b = Batch::new(vec![sonar()]);
+    b.v = 7;
+    assert_eq!(
+        decode::<SonarFrame>(&encode_compact(&b)).unwrap_err(),
+        DecodeError::WrongVersion {
+            found: 7,
+            expected: SCHEMA_VERSION
+        }
+    );
+    let mut f = sonar();
+    f.detections[0].center[2] = f64::NAN;
+    assert_eq!(
+        decode::<SonarFrame>(&encode_compact(&Batch::new(vec![f]))).unwrap_err(),
+        DecodeError::NonFinite {
+            field: "detections.center"
+        }
+    );
+    let a = Batch::new(vec![ActionMsg {
+        stamp: stamp(),
+        action: 6,
+    }]);
+    assert!(matches!(
+        decode::<ActionMsg>(&encode_compact(&a)),
+        Err(DecodeError::OutOfRange {
+            field: "action",
+            ..
+        })
+    ));
+    let mut c = encode_compact(&Batch::new(vec![sonar()]));
+    c.push(0);
+    assert!(matches!(
+        decode::<SonarFrame>(&c),
+        Err(DecodeError::Malformed(_))
+    ));
+    // An unknown enum value (the rating of a CPM batch), and a huge claimed count.
+    let r = Batch::new(vec![CpmRatings {
+        stamp: stamp(),
+        ratings: vec![TrackRating {
+            track: 1,
+            g: 1.0,
+            rating: Rating::A,
+            velocity: [0.0; 3],
+        }],
+        action_g: None,
+    }]);
+    let mut c = encode_compact(&r);
+    let rating_at = compact::MAGIC.len() + 2 + 4 + 16 + 4 + 4 + 8;
+    assert_eq!(c[rating_at], 0);
+    c[rating_at] = 9;
+    assert!(matches!(
+        decode::<CpmRatings>(&c),
+        Err(DecodeError::Malformed(_))
+    ));
+    let mut c = encode_compact(&r);
+    c[compact::MAGIC.len() + 2..compact::MAGIC.len() + 6].copy_from_slice(&u32::MAX.to_le_bytes());
+    assert!(matches!(
+        decode::<CpmRatings>(&c),
+        Err(DecodeError::Truncated(_))
+    ));
+    // Garbage that merely starts with the CBOR break code is garbage CBOR.
+    assert!(matches!(
+        decode::<ActionMsg>(&[0xff, 0x00, 0x13, 0x37]),
+        Err(DecodeError::Malformed(_))
+    ));
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 20_000, ..ProptestConfig::default() })]
+
+    #[test]
+    fn decoding_arbitrary_compact_bytes_never_panics(bytes in proptest::collection::vec(any::<u8>(), 0..256)) {
+        let mut c = compact::MAGIC.to_vec();
+        c.extend_from_slice(&SCHEMA_VERSION.to_le_bytes());
+        c.extend_from_slice(&bytes);
+        let _ = decode::<SonarFrame>(&c);
+        let _ = decode::<ObstacleTruth>(&c);
+        let _ = decode::<CpmRatings>(&c);
+        let _ = decode::<ObservationMsg>(&c);
+        let _ = decode::<Pose>(&c);
+    }
+
+    #[test]
+    fn mutating_a_valid_compact_message_never_panics(pos in 0usize..200, byte in any::<u8>(), cut in 0usize..200) {
+        let mut bytes = encode_compact(&Batch::new(vec![sonar(), sonar()]));
+        let n = bytes.len();
+        bytes[pos % n] = byte;
+        bytes.truncate(n - cut % n);
+        if let Ok(b) = decode::<SonarFrame>(&bytes) {
+            for f in &b.items { prop_assert!(f.validate().is_ok()); }
+        }
+    }
+}

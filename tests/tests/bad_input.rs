@@ -1,5 +1,6 @@
 //! Bad input on every key of a running co-simulation: truncated and garbage CBOR, a wrong
-//! schema version, NaN and out-of-range fields, stamps of the wrong tick or episode, duplicates.
+//! schema version, NaN and out-of-range fields, stamps of the wrong tick or episode, duplicates
+//! (over iceoryx2 in the compact layout too).
 //! Each is dropped and counted, nothing panics, and the trajectory stays bit-identical.
 
 use auv_bridge::bus::zenoh_bus::{ZenohOptions, ZenohTransport};
@@ -9,67 +10,94 @@ use auv_bridge::eval::{Policy, ScriptedPolicy};
 use auv_bridge::{InProcessEnv, SimConfig, Tick, VecEnv};
 use auv_plugins::policy::ScriptedKind;
 use auv_plugins::scene::Scene;
-use auv_schemas::{encode, keys, ActionMsg, Batch, Control, ControlKind, Message, Stamp};
+use auv_schemas::{
+    encode, encode_compact, keys, ActionMsg, Batch, Control, ControlKind, Message, Stamp,
+};
 use auv_tests::unique_sim;
 use std::sync::Arc;
 
-fn versioned<T: Message>(item: T, v: u16) -> Vec<u8> {
+fn versioned<T: Message>(item: T, v: u16, compact: bool) -> Vec<u8> {
     let mut b = Batch::new(vec![item]);
     b.v = v;
-    encode(&b)
+    if compact {
+        encode_compact(&b)
+    } else {
+        encode(&b)
+    }
 }
 
-/// Every kind of bad payload for one channel, built from a real message of the last tick.
+/// Every kind of bad payload for one channel, built from a real message of the last tick: in
+/// CBOR, and with `compact` also in the compact layout of the iceoryx2 fast path.
 fn bad_payloads<T: Message>(
     last: T,
     mut nan: impl FnMut(&mut T),
     mut restamp: impl FnMut(&mut T, Stamp),
+    compact: bool,
 ) -> Vec<Vec<u8>> {
-    let good = versioned(last.clone(), auv_schemas::SCHEMA_VERSION);
-    let mut out = vec![
-        good[..good.len() / 2].to_vec(),
-        vec![0xde, 0xad, 0xbe, 0xef, 0xff],
-        versioned(last.clone(), 42),
-    ];
-    let mut n = last.clone();
-    nan(&mut n);
-    out.push(versioned(n, auv_schemas::SCHEMA_VERSION));
-    let mut w = last.clone();
-    restamp(&mut w, Stamp::new(0, 999, 12345));
-    out.push(versioned(w, auv_schemas::SCHEMA_VERSION));
-    out.push(good); // a duplicate of a tick already done
+    let mut out = Vec::new();
+    for c in [false].into_iter().chain(compact.then_some(true)) {
+        let good = versioned(last.clone(), auv_schemas::SCHEMA_VERSION, c);
+        out.extend([
+            good[..good.len() / 2].to_vec(),
+            vec![0xde, 0xad, 0xbe, 0xef, 0xff],
+            versioned(last.clone(), 42, c),
+        ]);
+        let mut n = last.clone();
+        nan(&mut n);
+        out.push(versioned(n, auv_schemas::SCHEMA_VERSION, c));
+        let mut w = last.clone();
+        restamp(&mut w, Stamp::new(0, 999, 12345));
+        out.push(versioned(w, auv_schemas::SCHEMA_VERSION, c));
+        out.push(good); // a duplicate of a tick already done
+    }
     out
 }
 
-fn inject(pubs: &mut [(&'static str, Box<dyn RawPublisher>)], tick: &Tick, prev_action: ActionMsg) {
+fn inject(
+    pubs: &mut [(&'static str, Box<dyn RawPublisher>)],
+    tick: &Tick,
+    prev_action: ActionMsg,
+    compact: bool,
+) {
     for (ch, p) in pubs.iter_mut() {
         let payloads = match *ch {
-            keys::POSE => bad_payloads(tick.pose, |m| m.position[1] = f64::NAN, |m, s| m.stamp = s),
+            keys::POSE => bad_payloads(
+                tick.pose,
+                |m| m.position[1] = f64::NAN,
+                |m, s| m.stamp = s,
+                compact,
+            ),
             keys::TRUTH => bad_payloads(
                 tick.truth.clone(),
                 |m| m.obstacles[0].center[0] = f64::NAN,
                 |m, s| m.stamp = s,
+                compact,
             ),
             keys::SONAR => bad_payloads(
                 tick.frame.clone(),
                 |m| m.origin[2] = f64::INFINITY,
                 |m, s| m.stamp = s,
+                compact,
             ),
             keys::CPM => bad_payloads(
                 tick.ratings.clone(),
                 |m| m.action_g = Some([f64::NAN; 6]),
                 |m, s| m.stamp = s,
+                compact,
             ),
             keys::REWARD => match tick.reward {
-                Some(r) => bad_payloads(r, |m| m.total = f64::NAN, |m, s| m.stamp = s),
+                Some(r) => bad_payloads(r, |m| m.total = f64::NAN, |m, s| m.stamp = s, compact),
                 None => continue,
             },
             keys::OBS => bad_payloads(
                 tick.obs.clone(),
                 |m| m.values[0] = f32::NAN,
                 |m, s| m.stamp = s,
+                compact,
             ),
-            keys::ACTION => bad_payloads(prev_action, |m| m.action = 17, |m, s| m.stamp = s),
+            keys::ACTION => {
+                bad_payloads(prev_action, |m| m.action = 17, |m, s| m.stamp = s, compact)
+            }
             keys::CONTROL => bad_payloads(
                 Control {
                     stamp: tick.pose.stamp,
@@ -82,6 +110,7 @@ fn inject(pubs: &mut [(&'static str, Box<dyn RawPublisher>)], tick: &Tick, prev_
                 },
                 |m| m.stamp.tick = u32::MAX, // a step far ahead: out of sequence
                 |m, s| m.stamp = s,
+                compact,
             ),
             _ => continue,
         };
@@ -126,7 +155,12 @@ fn every_key(kind: BusKind) {
         action: 0,
     };
     for t in 0..150 {
-        inject(&mut pubs, cosim.env.last_tick(0).unwrap(), prev);
+        inject(
+            &mut pubs,
+            cosim.env.last_tick(0).unwrap(),
+            prev,
+            kind == BusKind::Iceoryx2,
+        );
         pa.act(reference.batch(), &mut a);
         pb.act(cosim.env.batch(), &mut b);
         reference.step(&a).unwrap();

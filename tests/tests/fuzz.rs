@@ -1,5 +1,5 @@
-//! Property-based fuzzing of every decoder: arbitrary bytes, and valid encodings truncated or
-//! with flipped bytes. `decode` must never panic, and whatever it accepts must validate.
+//! Property-based fuzzing of every decoder: arbitrary bytes, and valid encodings (CBOR and the
+//! compact layout) truncated or with flipped bytes. `decode` must never panic, and whatever it accepts must validate.
 //! The case count is printed (run with `--nocapture`); `AUV_FUZZ_CASES` overrides it.
 
 use auv_schemas::*;
@@ -14,7 +14,30 @@ fn cases() -> u32 {
         .unwrap_or(20_000)
 }
 
+/// The CBOR samples, then the same batches in the compact layout of the iceoryx2 fast path.
 fn samples() -> Vec<Vec<u8>> {
+    let cbor = cbor_samples();
+    let compact: Vec<Vec<u8>> = cbor.iter().map(|b| compact_of(b)).collect();
+    cbor.into_iter().chain(compact).collect()
+}
+
+/// Re-encodes a CBOR sample compactly, as the first message type that decodes it.
+fn compact_of(b: &[u8]) -> Vec<u8> {
+    fn one<T: Message>(b: &[u8]) -> Option<Vec<u8>> {
+        decode::<T>(b).ok().map(|x| encode_compact(&x))
+    }
+    one::<Control>(b)
+        .or_else(|| one::<ActionMsg>(b))
+        .or_else(|| one::<Pose>(b))
+        .or_else(|| one::<ObstacleTruth>(b))
+        .or_else(|| one::<SonarFrame>(b))
+        .or_else(|| one::<CpmRatings>(b))
+        .or_else(|| one::<RewardMsg>(b))
+        .or_else(|| one::<ObservationMsg>(b))
+        .expect("every sample decodes")
+}
+
+fn cbor_samples() -> Vec<Vec<u8>> {
     let s = Stamp::new(1, 2, 3);
     vec![
         encode(&Batch::new(vec![Control {

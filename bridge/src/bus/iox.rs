@@ -1,7 +1,8 @@
 //! iceoryx2 transport: shared-memory publish-subscribe between processes on one host.
 //!
-//! Each key is a `[u8]` publish-subscribe service of the same name carrying the CBOR batch
-//! (slices grow by powers of two, so large frames work). A token is an iceoryx2 node named
+//! Each key is a `[u8]` publish-subscribe service of the same name carrying the batch in the
+//! compact binary layout of [`auv_schemas::compact`] (CBOR from raw publishers, e.g. a replay,
+//! decodes too; slices grow by powers of two, so large frames work). A token is an iceoryx2 node named
 //! after the token's key; presence lists the nodes, and a node whose process died (SIGKILL) is
 //! reported gone and its stale shared-memory resources are removed. iceoryx2 has no arrival
 //! notification here, so waiting polls ([`super::Backoff`]).
@@ -171,6 +172,10 @@ impl Transport for Iceoryx2Transport {
     }
 
     fn polled(&self) -> bool {
+        true
+    }
+
+    fn compact(&self) -> bool {
         true
     }
 

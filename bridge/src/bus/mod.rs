@@ -49,7 +49,7 @@
 //! |---|---|---|---|
 //! | in-process | [`inproc`] | the `Batch<T>` itself, behind an `Arc` (no serialisation) | token registry |
 //! | Zenoh | [`zenoh_bus`] | CBOR on `auv/<sim>/<channel>` | liveliness tokens |
-//! | iceoryx2 | [`iox`] | CBOR in a `[u8]` shared-memory slice | iceoryx2 nodes named after the token |
+//! | iceoryx2 | [`iox`] | the compact layout ([`auv_schemas::compact`]) in a `[u8]` shared-memory slice; CBOR from other publishers is accepted too | iceoryx2 nodes named after the token |
 //!
 //! Typed access goes through [`Publisher`] and [`Subscriber`]. A subscriber never panics on bad
 //! input: a payload that fails [`auv_schemas::decode`] is dropped, counted in [`DropCounts`] and
@@ -68,7 +68,7 @@ pub mod inproc;
 pub mod iox;
 pub mod zenoh_bus;
 
-use auv_schemas::{decode, encode_into, Batch, DecodeError, Message, Stamp};
+use auv_schemas::{decode, encode_compact_into, encode_into, Batch, DecodeError, Message, Stamp};
 use serde::Serialize;
 use std::any::Any;
 use std::collections::BTreeSet;
@@ -219,6 +219,11 @@ pub trait Transport: Send + Sync {
     }
     /// True when arrivals do not notify and waiting means polling.
     fn polled(&self) -> bool {
+        false
+    }
+    /// True when this crate's publishers send the compact binary layout
+    /// ([`auv_schemas::compact`]) instead of CBOR; subscribers accept both.
+    fn compact(&self) -> bool {
         false
     }
     /// True when declarations travel per link, so that a token can be seen by one peer
@@ -392,6 +397,7 @@ impl Bus {
             raw,
             key,
             values: self.transport.carries_values(),
+            compact: self.transport.compact(),
             buf: Vec::new(),
             _t: PhantomData,
         })
@@ -416,6 +422,7 @@ impl Bus {
             raw,
             key,
             values: self.transport.carries_values(),
+            compact: self.transport.compact(),
             buf: Vec::new(),
             _t: PhantomData,
         })
@@ -732,6 +739,7 @@ pub struct Publisher<T> {
     raw: Box<dyn RawPublisher>,
     key: String,
     values: bool,
+    compact: bool,
     buf: Vec<u8>,
     _t: PhantomData<fn(T)>,
 }
@@ -744,6 +752,9 @@ impl<T: Message> Publisher<T> {
     pub fn publish(&mut self, batch: Batch<T>) -> Result<(), BusError> {
         if self.values {
             self.raw.put_value(Arc::new(batch))
+        } else if self.compact {
+            encode_compact_into(&batch, &mut self.buf);
+            self.raw.put_bytes(&self.buf)
         } else {
             encode_into(&batch, &mut self.buf);
             self.raw.put_bytes(&self.buf)
