@@ -221,6 +221,11 @@ pub trait Transport: Send + Sync {
     fn polled(&self) -> bool {
         false
     }
+    /// Polled transports that can still block until an arrival on one of the subscribers made
+    /// with `signal` (or `timeout`): true when they did, false to fall back to polling.
+    fn wait(&self, _signal: &Arc<Signal>, _timeout: Duration) -> bool {
+        false
+    }
     /// True when this crate's publishers send the compact binary layout
     /// ([`auv_schemas::compact`]) instead of CBOR; subscribers accept both.
     fn compact(&self) -> bool {
@@ -591,7 +596,7 @@ impl Bus {
     /// `epoch` comes from [`Bus::epoch`], read before the last poll.
     pub fn wait(&self, epoch: u64, timeout: Duration, idle: &mut Backoff) {
         if self.transport.polled() {
-            idle.pause(timeout);
+            idle.pause_or_block(timeout, |t| self.transport.wait(&self.signal, t));
         } else {
             self.signal.wait(epoch, timeout);
         }
@@ -712,7 +717,11 @@ fn incarnation() -> String {
     )
 }
 
-/// Polling pause for transports without notifications: yield first, then short sleeps.
+/// Pauses that only yield before [`Backoff`] sleeps or blocks.
+const YIELDS: u32 = 1000;
+
+/// Polling pause for transports without notifications: yield first, then short sleeps (or a
+/// blocking wait where the transport offers one, see [`Transport::wait`]).
 #[derive(Debug, Default)]
 pub struct Backoff {
     idle: u32,
@@ -724,11 +733,17 @@ impl Backoff {
     }
 
     pub fn pause(&mut self, max: Duration) {
+        self.pause_or_block(max, |_| false)
+    }
+
+    /// Like [`Backoff::pause`], but once yielding is over, `block(max)` waits for an arrival
+    /// instead of sleeping (it returns false when it cannot).
+    pub fn pause_or_block(&mut self, max: Duration, block: impl FnOnce(Duration) -> bool) {
         self.idle = self.idle.saturating_add(1);
-        if self.idle < 64 {
+        if self.idle < YIELDS {
             std::thread::yield_now();
-        } else {
-            let us = (self.idle as u64 - 63).min(50) * 2;
+        } else if !block(max) {
+            let us = (self.idle as u64 - YIELDS as u64 + 1).min(50) * 2;
             std::thread::sleep(Duration::from_micros(us).min(max));
         }
     }
