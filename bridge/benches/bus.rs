@@ -160,7 +160,8 @@ fn tick(c: &mut Criterion) {
 }
 
 /// CBOR cost of one tick at batch 64: every batch encoded once and decoded by each of its
-/// subscribers (the fan-out of the six plugin peers and the master), no transport.
+/// subscribers (the fan-out of the six plugin peers and the master), no transport; then the
+/// same in the compact layout.
 fn cbor_tick(c: &mut Criterion) {
     use auv_schemas::{decode, encode_into, ActionMsg, Batch, Control, ControlKind, Message};
     let cfg = config();
@@ -229,6 +230,31 @@ fn cbor_tick(c: &mut Criterion) {
     g.bench_function("ratings_x3", |b| b.iter(|| round(&ratings, 3, &mut buf)));
     g.bench_function("reward_x1", |b| b.iter(|| round(&reward, 1, &mut buf)));
     g.bench_function("obs_x1", |b| b.iter(|| round(&obs, 1, &mut buf)));
+    g.finish();
+    // The same tick in the compact layout of the iceoryx2 fast path.
+    fn compact<T: Message>(b: &Batch<T>, fan_out: usize, buf: &mut Vec<u8>) -> usize {
+        auv_schemas::encode_compact_into(b, buf);
+        for _ in 0..fan_out {
+            std::hint::black_box(decode::<T>(buf).unwrap());
+        }
+        buf.len()
+    }
+    let mut g = c.benchmark_group("compact_tick_batch64");
+    g.sample_size(20).measurement_time(Duration::from_secs(2));
+    g.throughput(Throughput::Elements(n as u64));
+    g.bench_function("all_channels_with_fan_out", |b| {
+        b.iter(|| {
+            compact(&control, 6, &mut buf)
+                + compact(&action, 1, &mut buf)
+                + compact(&pose, 5, &mut buf)
+                + compact(&truth, 3, &mut buf)
+                + compact(&frame, 3, &mut buf)
+                + compact(&ratings, 3, &mut buf)
+                + compact(&reward, 1, &mut buf)
+                + compact(&obs, 1, &mut buf)
+        })
+    });
+    g.bench_function("truth_x3", |b| b.iter(|| compact(&truth, 3, &mut buf)));
     g.finish();
 }
 
