@@ -89,7 +89,9 @@ fn shipped_models_reproduce_their_published_episodes() {
         checked.push(name);
     }
     assert!(
-        checked.iter().any(|n| n == "cpm-lstm-ppo-plus_multi-dynamic"),
+        checked
+            .iter()
+            .any(|n| n == "cpm-lstm-ppo-plus_multi-dynamic"),
         "the headline model was not checked: {checked:?}"
     );
     eprintln!("re-evaluated {} models: {checked:?}", checked.len());
