@@ -190,10 +190,8 @@ fn bench_baseline(args: &BenchTrainArgs) -> Result<train::BenchReport> {
     let config = std::fs::read_to_string(out.join("config.json")).unwrap_or_default();
     let _ = std::fs::remove_dir_all(&out);
     let r = report?;
-    let field = |k: &str| -> Option<u64> {
-        let v: serde_json::Value = serde_json::from_str(&config).ok()?;
-        v.get("config")?.get(k)?.as_u64()
-    };
+    let config: serde_json::Value = serde_json::from_str(&config).unwrap_or_default();
+    let field = |k: &str| config["config"][k].as_u64();
     let (rs, us) = (r.rollout_s, r.update_s);
     Ok(train::BenchReport {
         algo: r.algo,

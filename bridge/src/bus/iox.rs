@@ -164,10 +164,12 @@ impl Iceoryx2Transport {
         })
     }
 
-    fn events(
+    /// Opens or creates the service of `key` with `build`, every failure a `Declare` error.
+    fn declare<F, E: std::fmt::Debug>(
         &self,
         key: &str,
-    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<S>, BusError> {
+        build: impl FnOnce(&Node<S>, &ServiceName) -> Result<F, E>,
+    ) -> Result<F, BusError> {
         let derr = |detail: String| BusError::Declare {
             transport: T,
             key: key.into(),
@@ -175,13 +177,21 @@ impl Iceoryx2Transport {
         };
         let name: ServiceName = key.try_into().map_err(|e| derr(format!("{e:?}")))?;
         let node = self.node.lock().unwrap_or_else(|p| p.into_inner());
-        node.service_builder(&name)
-            .event()
-            .max_notifiers(16)
-            .max_listeners(32)
-            .max_nodes(64)
-            .open_or_create()
-            .map_err(|e| derr(format!("{e:?}")))
+        build(&node, &name).map_err(|e| derr(format!("{e:?}")))
+    }
+
+    fn events(
+        &self,
+        key: &str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<S>, BusError> {
+        self.declare(key, |node, name| {
+            node.service_builder(name)
+                .event()
+                .max_notifiers(16)
+                .max_listeners(32)
+                .max_nodes(64)
+                .open_or_create()
+        })
     }
 
     fn service(
@@ -192,23 +202,17 @@ impl Iceoryx2Transport {
         iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, [u8], ()>,
         BusError,
     > {
-        let derr = |detail: String| BusError::Declare {
-            transport: T,
-            key: key.into(),
-            detail,
-        };
-        let name: ServiceName = key.try_into().map_err(|e| derr(format!("{e:?}")))?;
-        let node = self.node.lock().unwrap_or_else(|p| p.into_inner());
         let _ = qos;
-        node.service_builder(&name)
-            .publish_subscribe::<[u8]>()
-            .subscriber_max_buffer_size(BUFFER)
-            .enable_safe_overflow(true)
-            .max_publishers(16)
-            .max_subscribers(32)
-            .max_nodes(64)
-            .open_or_create()
-            .map_err(|e| derr(format!("{e:?}")))
+        self.declare(key, |node, name| {
+            node.service_builder(name)
+                .publish_subscribe::<[u8]>()
+                .subscriber_max_buffer_size(BUFFER)
+                .enable_safe_overflow(true)
+                .max_publishers(16)
+                .max_subscribers(32)
+                .max_nodes(64)
+                .open_or_create()
+        })
     }
 }
 
