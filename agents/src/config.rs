@@ -13,7 +13,7 @@ fn legacy_heads() -> Heads {
 }
 
 /// Keys that a serialised configuration leaves out when they are unset or off.
-const OMITTED_WHEN_UNSET: [&str; 3] = ["target_kl", "realistic_sonar", "r2_ratings"];
+const OMITTED_WHEN_UNSET: [&str; 4] = ["target_kl", "realistic_sonar", "r2_ratings", "shield_g"];
 
 pub const ALGOS: [&str; 3] = ["cpm-lstm-ppo", "lstm-ppo", "cpm-lstm-ppo+"];
 
@@ -65,6 +65,10 @@ pub struct PpoConfig {
     pub obs_mode: ObsMode,
     pub obs_k: usize,
     pub shield: bool,
+    /// The shield masks a move when its worst action-conditioned G is at or below this
+    /// fraction of G_max (unset: at rating D, 0.2). Written only when set.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shield_g: Option<f64>,
     /// The CPM reward term R2 (off for `lstm-ppo`).
     pub use_cpm_reward: bool,
     /// Train (and, by default, evaluate) with `SonarConfig::realistic()`: position noise
@@ -126,6 +130,7 @@ impl Default for PpoConfig {
             obs_mode: ObsMode::Paper,
             obs_k: 7,
             shield: false,
+            shield_g: None,
             use_cpm_reward: true,
             realistic_sonar: false,
             r2_ratings: None,
@@ -254,6 +259,9 @@ impl PpoConfig {
         if self.clip <= 0.0 || self.max_grad_norm <= 0.0 {
             return bad("clip and max_grad_norm must be positive");
         }
+        if self.shield_g.is_some_and(|g| !(-1.0..=1.0).contains(&g)) {
+            return bad("shield_g must lie in [-1, 1] (a fraction of G_max)");
+        }
         Ok(())
     }
 
@@ -266,6 +274,7 @@ impl PpoConfig {
             mode: self.obs_mode,
             k: self.obs_k,
             shield: self.shield,
+            shield_g: self.shield_g,
         }
     }
 

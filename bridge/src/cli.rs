@@ -52,6 +52,9 @@ pub struct PeerWorld {
     /// Mask moves that leave the box or that the action-conditioned CPM rates D.
     #[arg(long)]
     pub shield: bool,
+    /// With --shield: mask at worst G <= this fraction of G_max instead of at rating D (0.2).
+    #[arg(long, allow_negative_numbers = true)]
+    pub shield_g: Option<f64>,
     #[arg(long, value_enum, default_value = "surface")]
     pub distance: DistanceArg,
     #[arg(long)]
@@ -89,6 +92,7 @@ impl PeerWorld {
         c.obs = ObsConfig {
             mode,
             shield: self.shield,
+            shield_g: self.shield_g,
             ..ObsConfig::default()
         };
         c.cpm.distance = match self.distance {
@@ -151,6 +155,7 @@ impl PeerWorld {
             ("--sonar-range", self.sonar_range),
             ("--sonar-noise", self.sonar_noise),
             ("--sonar-pd", self.sonar_pd),
+            ("--shield-g", self.shield_g),
         ] {
             if let Some(v) = v {
                 // `{:?}` prints the shortest string that parses back to the same f64.

@@ -40,6 +40,9 @@ pub struct ObsConfig {
     pub k: usize,
     /// Mask actions that leave the box or whose action-conditioned rating is D.
     pub shield: bool,
+    /// Mask at `G <= shield_g * G_max` instead of at rating D (`None`: rating D, that is the
+    /// CPM's lowest fraction, 0.2). Lower values let the agent pass obstacles closer.
+    pub shield_g: Option<f64>,
 }
 
 impl Default for ObsConfig {
@@ -48,6 +51,7 @@ impl Default for ObsConfig {
             mode: ObsMode::Paper,
             k: 7,
             shield: false,
+            shield_g: None,
         }
     }
 }
@@ -111,9 +115,10 @@ impl Observer {
         }
         let inside = self.inside_mask(pose);
         let g = ratings.action_g.unwrap_or([self.cpm.g_max(); NUM_ACTIONS]);
+        let floor = self.config.shield_g.unwrap_or(self.cpm.fractions[2]) * self.cpm.g_max();
         let mut safe = 0u8;
         for a in 0..NUM_ACTIONS {
-            if inside & (1 << a) != 0 && self.cpm.rating(g[a]) != Rating::D {
+            if inside & (1 << a) != 0 && g[a] > floor {
                 safe |= 1 << a;
             }
         }
@@ -234,7 +239,12 @@ mod tests {
         let scene = Scene::load("multi-dynamic").unwrap();
         let obs = Observer::new(
             &scene,
-            ObsConfig { mode, k: 2, shield },
+            ObsConfig {
+                mode,
+                k: 2,
+                shield,
+                shield_g: None,
+            },
             15.0,
             CpmParams::default(),
         );
@@ -316,5 +326,31 @@ mod tests {
         // -x leaves the box (x = -9), +y is rated D.
         assert_eq!(m.action_mask, 0b111001);
         assert_eq!(m.values[15 + 1], 0.0);
+    }
+
+    #[test]
+    fn shield_g_moves_the_masking_threshold() {
+        let (_, pose) = setup(ObsMode::Rich, true);
+        let (_, ratings) = frame_and_ratings(&pose);
+        let mask_at = |shield_g| {
+            let scene = Scene::load("multi-dynamic").unwrap();
+            let config = ObsConfig {
+                mode: ObsMode::Rich,
+                k: 2,
+                shield: true,
+                shield_g,
+            };
+            Observer::new(&scene, config, 15.0, CpmParams::default()).action_mask(&pose, &ratings)
+        };
+        // +y has G = 1.0, about 0.03 of G_max: rated D, so masked at the default and at any
+        // threshold above it, allowed below it. -x always leaves the box.
+        assert_eq!(mask_at(None), 0b111001);
+        assert_eq!(mask_at(Some(0.2)), 0b111001);
+        assert_eq!(mask_at(Some(0.04)), 0b111001);
+        assert_eq!(mask_at(Some(0.02)), 0b111101);
+        assert_eq!(mask_at(Some(-0.6)), 0b111101);
+        // G = 31.4 is below G_max = 31.414: a threshold of 1 masks every move, and the shield
+        // falls back to the moves that stay inside.
+        assert_eq!(mask_at(Some(1.0)), 0b111101);
     }
 }

@@ -119,6 +119,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
 fn reject_world_flags_for_checkpoint(w: &WorldArgs) -> Result<()> {
     let given = [
         (w.shield, "--shield"),
+        (w.shield_g.is_some(), "--shield-g"),
         (w.no_cpm_reward, "--no-cpm-reward"),
         (w.action_conditioned, "--action-conditioned"),
         (w.realistic_sonar, "--realistic-sonar"),

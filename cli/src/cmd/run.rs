@@ -60,6 +60,7 @@ fn checkpoint_world(
         ObsMode::Rich => ObsArg::Rich,
     };
     peers.shield = config.obs.shield;
+    peers.shield_g = config.obs.shield_g;
     peers.no_cpm_reward = !config.reward.use_cpm;
     // The peers build their world from the flags: it must come out the same.
     let rebuilt = peers.config()?;
