@@ -177,6 +177,11 @@ impl PpoConfig {
             "cpm-lstm-ppo+" => Ok(Self {
                 obs_mode: ObsMode::Rich,
                 shield: true,
+                // Mask only moves whose roll-out is mostly within 2-3.5 m of an obstacle. At
+                // rating D (0.2) the direct line is often forbidden: shield-greedy succeeds in
+                // 121 of 200 multi-dynamic episodes at 0.2, 200 of 200 at -0.7, and collides
+                // in 26 of 200 at -0.8.
+                shield_g: Some(-0.7),
                 norm_obs: true,
                 freeze_obs_norm: true,
                 heads: Heads::Separate,
