@@ -9,7 +9,7 @@ use crate::error::{AgentError, Result};
 use crate::model;
 use crate::ppo::Learner;
 use auv_bridge::env::{InProcessEnv, VecEnv};
-use auv_bridge::eval::{OraclePolicy, Policy, ScriptedPolicy};
+use auv_bridge::eval::{LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy};
 use auv_bridge::SimConfig;
 use auv_plugins::oracle::Oracle;
 use auv_plugins::policy::ScriptedKind;
@@ -64,9 +64,11 @@ pub fn demos(
         // Privileged teacher: it plans on the true future of the obstacles, which the student
         // only sees through its observation. Near-shortest demonstrations.
         "oracle" => Box::new(OraclePolicy::new(sim, envs)),
+        // Plans on the CPM's predictions of what the student's observation holds.
+        "cpm-lookahead" => Box::new(LookaheadPolicy::new(sim).map_err(AgentError::Other)?),
         other => {
             return Err(AgentError::Other(format!(
-                "unknown bc_teacher `{other}` (cpm-greedy, shield-greedy, oracle)"
+                "unknown bc_teacher `{other}` (cpm-greedy, shield-greedy, cpm-lookahead, oracle)"
             )))
         }
     };
@@ -282,6 +284,7 @@ pub struct DaggerRound {
 pub fn dagger(
     learner: &mut Learner,
     sim: &SimConfig,
+    teacher: &str,
     mut data: Vec<Demo>,
     rounds: usize,
     episodes: usize,
@@ -296,6 +299,17 @@ pub fn dagger(
     let l = learner.agent.obs_len;
     let clip = learner.cfg.obs_clip;
     const BUDGET: usize = 2_000_000;
+    // A closed-loop teacher labels the learner's state directly; the oracle re-plans.
+    let mut closed_loop: Option<LookaheadPolicy> = match teacher {
+        "oracle" => None,
+        "cpm-lookahead" => Some(LookaheadPolicy::new(sim).map_err(AgentError::Other)?),
+        other => {
+            return Err(AgentError::Other(format!(
+                "dagger_rounds needs bc_teacher = \"oracle\" or \"cpm-lookahead\", not `{other}`"
+            )))
+        }
+    };
+    let mut labels = vec![0u8; learner.cfg.envs.clamp(1, episodes.max(1))];
     for round in 0..rounds {
         let mut env = InProcessEnv::new(sim.clone(), envs);
         let base = mix(seed ^ 0x6461_6767_6572 ^ mix(round as u64));
@@ -315,7 +329,9 @@ pub fn dagger(
             let s = episode_seed(base, next);
             next += 1;
             env.reset_one(i, s)?;
-            oracles.push(Oracle::new(&sim.scene, s));
+            if closed_loop.is_none() {
+                oracles.push(Oracle::new(&sim.scene, s));
+            }
             cur.push(new_demo());
         }
         let mut state = learner.agent.net.zero_state(envs as i64);
@@ -328,9 +344,14 @@ pub fn dagger(
             let mask = env.batch().action_mask.clone();
             let (p, _, s) = learner.agent.step(&obs, &mask, &state);
             state = s;
+            if let Some(t) = closed_loop.as_mut() {
+                t.act(env.batch(), &mut labels);
+            }
             for i in 0..envs {
                 let info = &env.batch().info[i];
-                if plans[i].is_empty() {
+                if closed_loop.is_some() {
+                    plans[i] = VecDeque::from([Action::ALL[labels[i] as usize]]);
+                } else if plans[i].is_empty() {
                     if replans_ep[i] >= max_replans {
                         // Each re-plan is a time-expanded A* of tens of ms far from the target;
                         // a learner that keeps leaving the plan has taught what it can.
@@ -351,6 +372,10 @@ pub fn dagger(
                     plans[i].pop_front();
                 } else {
                     plans[i].clear();
+                    // Only the oracle's re-plans are counted and capped.
+                    if closed_loop.is_some() {
+                        replans_ep[i] = 0;
+                    }
                 }
                 let d = &mut cur[i];
                 d.obs.extend_from_slice(env.batch().obs_row(i));
@@ -381,7 +406,9 @@ pub fn dagger(
                 let s = episode_seed(base, next);
                 next += 1;
                 env.reset_one(i, s)?;
-                oracles[i] = Oracle::new(&sim.scene, s);
+                if closed_loop.is_none() {
+                    oracles[i] = Oracle::new(&sim.scene, s);
+                }
                 plans[i].clear();
                 replans_ep[i] = 0;
                 cut[i] = false;

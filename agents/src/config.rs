@@ -86,11 +86,12 @@ pub struct PpoConfig {
     pub bc_episodes: usize,
     pub bc_epochs: usize,
     pub bc_lr: f64,
-    /// `cpm-greedy`, `shield-greedy` (greedy among the moves the shield allows) or `oracle`
-    /// (the ground-truth planner: a privileged teacher, its demonstrations are near-shortest).
+    /// `cpm-greedy`, `shield-greedy` (greedy among the moves the shield allows),
+    /// `cpm-lookahead` (A* on the CPM's predictions of the detections in the observation; needs
+    /// the rich observation) or `oracle` (the ground-truth planner: a privileged teacher).
     pub bc_teacher: String,
-    /// DAgger rounds after cloning (teacher `oracle` only): the learner drives, the oracle
-    /// labels, the learner is refitted on all labels so far.
+    /// DAgger rounds after cloning (teacher `oracle` or `cpm-lookahead`): the learner drives,
+    /// the teacher labels, the learner is refitted on all labels so far.
     pub dagger_rounds: usize,
     pub dagger_episodes: usize,
     pub dagger_epochs: usize,

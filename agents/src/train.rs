@@ -188,15 +188,10 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         let demos = crate::bc::demos(&sim, &cfg.bc_teacher, cfg.bc_episodes, seed, cfg.envs)?;
         let report = crate::bc::pretrain(&mut learner, &demos, cfg.bc_epochs, cfg.bc_lr, seed)?;
         let rounds = if cfg.dagger_rounds > 0 {
-            if cfg.bc_teacher != "oracle" {
-                return Err(AgentError::Other(
-                    "dagger_rounds needs bc_teacher = \"oracle\" (it re-plans from the learner's states)"
-                        .into(),
-                ));
-            }
             crate::bc::dagger(
                 &mut learner,
                 &sim,
+                &cfg.bc_teacher,
                 demos,
                 cfg.dagger_rounds,
                 cfg.dagger_episodes,

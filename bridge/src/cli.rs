@@ -7,7 +7,7 @@ use crate::bus::zenoh_bus::{ZenohOptions, ZenohTransport};
 use crate::bus::{iox::Iceoryx2Transport, Bus, BusKind, Transport};
 use crate::cosim::{Cosim, CosimOptions, Hosting};
 use crate::episode::{record_episode, EpisodeRecord};
-use crate::eval::{OraclePolicy, Policy, ScriptedPolicy};
+use crate::eval::{LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy};
 use crate::master::record_episode_on;
 use crate::peer::{run_peer, PeerOptions, PluginKind};
 use crate::sim::SimConfig;
@@ -533,6 +533,8 @@ pub struct AgentArgs {
 pub enum AgentPolicy {
     Scripted(ScriptedKind),
     Oracle,
+    /// The receding-horizon planner on the CPM's predictions (`cpm-lookahead`).
+    Lookahead,
 }
 
 impl AgentPolicy {
@@ -540,6 +542,7 @@ impl AgentPolicy {
         match self {
             Self::Scripted(k) => k.name(),
             Self::Oracle => "oracle",
+            Self::Lookahead => "cpm-lookahead",
         }
     }
 }
@@ -549,10 +552,11 @@ impl std::str::FromStr for AgentPolicy {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "oracle" => Ok(Self::Oracle),
+            "cpm-lookahead" => Ok(Self::Lookahead),
             other => other
                 .parse()
                 .map(Self::Scripted)
-                .map_err(|e| format!("{e}, or oracle")),
+                .map_err(|e| format!("{e}, cpm-lookahead or oracle")),
         }
     }
 }
@@ -588,6 +592,11 @@ impl AgentArgs {
             AgentPolicy::Oracle => {
                 let policy = OraclePolicy::new(&config, n);
                 (config, Box::new(policy), false)
+            }
+            AgentPolicy::Lookahead => {
+                LookaheadPolicy::prepare(&mut config);
+                let policy = LookaheadPolicy::new(&config).map_err(anyhow::Error::msg)?;
+                (config, Box::new(policy), true)
             }
         })
     }

@@ -88,6 +88,87 @@ impl Policy for OraclePolicy {
     }
 }
 
+/// The receding-horizon planner of [`auv_plugins::lookahead`] as a policy. It reads the
+/// detections of the `rich` observation, the same K nearest that a learner sees, so the world
+/// must use that observation ([`LookaheadPolicy::prepare`]).
+pub struct LookaheadPolicy {
+    scene: auv_plugins::scene::Scene,
+    params: auv_plugins::lookahead::LookaheadParams,
+    sonar_range: f64,
+    slots: usize,
+    tracks: Vec<auv_plugins::lookahead::Track>,
+    /// Ticks on which no plan cleared the predictions (the best action-conditioned G was taken).
+    pub fallbacks: u64,
+}
+
+impl LookaheadPolicy {
+    /// Switches `config` to what the planner reads: the rich observation and the
+    /// action-conditioned CPM (its fallback).
+    pub fn prepare(config: &mut SimConfig) {
+        config.obs.mode = auv_schemas::ObsMode::Rich;
+        config.cpm.action_conditioned = true;
+    }
+
+    pub fn new(config: &SimConfig) -> Result<Self, String> {
+        if config.obs.mode != auv_schemas::ObsMode::Rich {
+            return Err("cpm-lookahead reads the rich observation (--obs rich)".into());
+        }
+        Ok(Self {
+            scene: config.scene.clone(),
+            params: Default::default(),
+            sonar_range: config.sonar.range,
+            slots: config.obs.k,
+            tracks: Vec::new(),
+            fallbacks: 0,
+        })
+    }
+}
+
+impl Policy for LookaheadPolicy {
+    fn begin(&mut self, _env: usize, _seed: u64) {}
+
+    fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
+        use auv_plugins::geometry::v3;
+        use auv_plugins::observation::{RICH_BASE, SLOT_LEN};
+        for (i, a) in actions.iter_mut().enumerate() {
+            let info = &batch.info[i];
+            let row = batch.obs_row(i);
+            let p = v3(info.pose.position);
+            self.tracks.clear();
+            for slot in 0..self.slots {
+                let v = &row[RICH_BASE + slot * SLOT_LEN..RICH_BASE + (slot + 1) * SLOT_LEN];
+                if v[0] == 0.0 {
+                    break;
+                }
+                let f = |j: usize| v[j] as f64;
+                self.tracks.push(auv_plugins::lookahead::Track {
+                    center: p + v3([f(1), f(2), f(3)]) * self.sonar_range,
+                    velocity: v3([f(4), f(5), f(6)]) / 5.0,
+                    half_extents: v3([f(7), f(8), f(9)]) * 5.0,
+                });
+            }
+            *a = match auv_plugins::lookahead::plan(
+                &self.scene,
+                info.pose.lattice,
+                &self.tracks,
+                batch.action_mask[i],
+                &self.params,
+            ) {
+                Some(action) => action.index(),
+                None => {
+                    self.fallbacks += 1;
+                    let inside = &row[RICH_BASE - 6..RICH_BASE];
+                    let g = info.action_g.unwrap_or([0.0; auv_schemas::NUM_ACTIONS]);
+                    (0..auv_schemas::NUM_ACTIONS)
+                        .filter(|&a| inside[a] > 0.5 && batch.action_mask[i] >> a & 1 == 1)
+                        .max_by(|&x, &y| g[x].total_cmp(&g[y]))
+                        .unwrap_or(2) as u8
+                }
+            };
+        }
+    }
+}
+
 /// One finished episode.
 #[derive(Debug, Clone, Serialize)]
 pub struct EpisodeResult {

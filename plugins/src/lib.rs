@@ -19,6 +19,7 @@
 
 pub mod cpm;
 pub mod geometry;
+pub mod lookahead;
 pub mod observation;
 pub mod obstacles;
 pub mod oracle;

@@ -2,7 +2,9 @@
 
 use super::common::{print_json, WorldArgs};
 use anyhow::{bail, Result};
-use auv_bridge::eval::{run_episodes, EvalSummary, OraclePolicy, Policy, ScriptedPolicy};
+use auv_bridge::eval::{
+    run_episodes, EvalSummary, LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy,
+};
 use auv_bridge::{InProcessEnv, VecEnv};
 use auv_plugins::policy::ScriptedKind;
 use clap::Args;
@@ -12,7 +14,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 pub struct EvalArgs {
     #[command(flatten)]
     pub world: WorldArgs,
-    /// Scripted policy: greedy, cpm-greedy, random, or oracle (ground-truth A*, a bound).
+    /// Scripted policy: greedy, cpm-greedy, random, cpm-lookahead (A* on the CPM's predictions),
+    /// or oracle (ground-truth A*, a bound).
     #[arg(long, default_value = "cpm-greedy")]
     pub policy: PolicyArg,
     /// Number of episodes; episode i uses a seed derived from --seed and i.
@@ -85,6 +88,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
     }
     let mut config = a.world.config()?;
     config.cpm.action_conditioned |= a.policy == PolicyArg::Scripted(ScriptedKind::CpmGreedy);
+    if a.policy == PolicyArg::Lookahead {
+        LookaheadPolicy::prepare(&mut config);
+    }
     let min_steps = config.scene.min_steps();
     let mut env = InProcessEnv::new(config.clone(), a.envs.min(a.episodes as usize));
     let mut policy: Box<dyn Policy> = match a.policy {
@@ -92,6 +98,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
             ScriptedPolicy::new(kind, &config, env.num_envs()).map_err(anyhow::Error::msg)?,
         ),
         PolicyArg::Oracle => Box::new(OraclePolicy::new(&config, env.num_envs())),
+        PolicyArg::Lookahead => {
+            Box::new(LookaheadPolicy::new(&config).map_err(anyhow::Error::msg)?)
+        }
     };
     let pb = progress(a.episodes, a.policy.name());
     let mut successes = 0u64;
