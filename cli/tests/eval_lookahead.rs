@@ -1,0 +1,41 @@
+//! `auv eval --policy cpm-lookahead`: the receding-horizon planner on the CPM's predictions
+//! clears `corridor` and takes shorter paths than `cpm-greedy` on the same episodes.
+
+use std::process::{Command, Stdio};
+
+const AUV: &str = env!("CARGO_BIN_EXE_auv");
+
+fn eval(policy: &str) -> serde_json::Value {
+    let out = Command::new(AUV)
+        .args([
+            "eval",
+            "--policy",
+            policy,
+            "--scene",
+            "corridor",
+            "--episodes",
+            "40",
+            "--seed",
+            "77",
+            "--json",
+        ])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{policy}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn lookahead_clears_the_corridor_on_shorter_paths_than_cpm_greedy() {
+    let look = eval("cpm-lookahead");
+    let greedy = eval("cpm-greedy");
+    assert_eq!(look["success"], 40, "{look}");
+    let eff = |v: &serde_json::Value| v["path_efficiency"].as_f64().unwrap();
+    assert!(eff(&look) < eff(&greedy), "{look} vs {greedy}");
+    assert!(eff(&look) < 1.2, "{look}");
+}
