@@ -327,6 +327,7 @@ mod tests {
     fn presets_and_overrides() {
         let p = PpoConfig::preset("cpm-lstm-ppo+").unwrap();
         assert!(p.shield && p.norm_obs && p.obs_mode == ObsMode::Rich);
+        assert_eq!(p.shield_g, Some(-0.7));
         assert!(!PpoConfig::preset("lstm-ppo").unwrap().use_cpm_reward);
         assert!(matches!(
             PpoConfig::preset("dqn++"),
