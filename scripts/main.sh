@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job on a fresh machine: install, build, train cpm-lstm-ppo+ on multi-dynamic, then
-# evaluate it on 1000 held-out episodes beside the cpm-greedy yardstick and the oracle bound.
+# evaluate it on 1000 held-out episodes beside the cpm-greedy and cpm-lookahead yardsticks and
+# the oracle bound.
 # OUT=dir to choose the run folder (an existing complete run is re-evaluated, not retrained).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -21,5 +22,11 @@ echo "== cpm-lstm-ppo+ ($OUT)"
 $AUV eval --checkpoint "$OUT" --scene multi-dynamic --episodes 1000 --seed 1000003 --json
 echo "== cpm-greedy (yardstick)"
 $AUV eval --policy cpm-greedy --scene multi-dynamic --episodes 1000 --seed 1000003 --json
+echo "== cpm-lookahead (A* on the CPM's predictions: the stronger scripted yardstick)"
+$AUV eval --policy cpm-lookahead --scene multi-dynamic --episodes 200 --seed 1000003 --json
 echo "== oracle (ground-truth A*, a lower bound on path length)"
 $AUV eval --policy oracle --scene multi-dynamic --episodes 200 --seed 1000003 --json
+echo "== figures: training curves and the path of held-out episode 0, in $OUT/plots"
+$AUV plot "$OUT" --out "$OUT/plots"
+$AUV plot path --checkpoint "$OUT" --seed 1000003 --episode 0 --out "$OUT/plots" --name path
+ls "$OUT/plots"
