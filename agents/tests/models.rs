@@ -112,7 +112,7 @@ fn shipped_multi_dynamic_model_clears_other_held_out_episodes() {
     )
     .expect("the shipped checkpoint loads");
     assert_eq!(results.len(), 100);
-    // Published: 5000/5000 at efficiency 1.289; allow a little for other seeds.
+    // Published: 5000/5000 at efficiency 1.241; allow a little for other seeds.
     assert!(summary.success >= 97, "{summary:?}");
     let eff = summary.path_efficiency.expect("successes");
     assert!(eff < 1.4, "path efficiency {eff}");
