@@ -6,7 +6,7 @@
 //! processes, as in `auv bench bus`; in-process peers are threads.
 
 use auv_bridge::bench::echo;
-use auv_bridge::bus::zenoh_bus::{free_port, ZenohOptions, ZenohTransport};
+use auv_bridge::bus::zenoh_bus::{reserve_port, ZenohOptions, ZenohTransport};
 use auv_bridge::bus::{
     inproc::InProcess, iox::Iceoryx2Transport, Backoff, Bus, BusKind, Qos, Transport,
 };
@@ -43,7 +43,8 @@ fn pair(kind: BusKind, sim: &str) -> (Bus, Bus) {
             Arc::new(Iceoryx2Transport::open().expect("iceoryx2")),
         ),
         BusKind::Zenoh => {
-            let port = free_port().expect("port");
+            let reserved = reserve_port().expect("port");
+            let port = reserved.port();
             (
                 Arc::new(ZenohTransport::open(&ZenohOptions::listen_on(port)).expect("zenoh")),
                 Arc::new(ZenohTransport::open(&ZenohOptions::connect_to(port)).expect("zenoh")),

@@ -3,7 +3,7 @@
 
 use crate::bus::inproc::InProcess;
 use crate::bus::iox::Iceoryx2Transport;
-use crate::bus::zenoh_bus::{free_port, ZenohOptions, ZenohTransport};
+use crate::bus::zenoh_bus::{reserve_port, PortReservation, ZenohOptions, ZenohTransport};
 use crate::bus::{Bus, BusError, BusKind, Transport};
 use crate::master::{BusEnv, MasterError, MasterOptions};
 use crate::peer::{PeerOptions, PeerThread, PluginKind};
@@ -70,7 +70,9 @@ pub struct Cosim {
 }
 
 /// Starts `plugin` peer processes that join this co-simulation. Zenoh peers connect to the
-/// master and to every peer spawned before them, and listen on a port of their own.
+/// master and to every peer spawned before them, and listen on a port of their own, reserved
+/// here ([`PortReservation`]) for as long as the spawner lives, so no parallel process can
+/// take it before the peer binds it.
 #[derive(Debug, Clone)]
 pub struct PeerSpawner {
     pub exe: PathBuf,
@@ -82,6 +84,8 @@ pub struct PeerSpawner {
     pub extra: Vec<String>,
     /// The listen endpoint of each spawned peer (dropped from `mesh` when it is re-spawned).
     pub own: Vec<(PluginKind, String)>,
+    /// The reserved ports of `own`.
+    ports: Vec<(PluginKind, Arc<PortReservation>)>,
 }
 
 impl PeerSpawner {
@@ -94,15 +98,18 @@ impl PeerSpawner {
             .arg("--sim")
             .arg(&self.sim);
         if self.kind == BusKind::Zenoh {
-            let port = free_port().map_err(|e| BusError::Open {
+            let port = reserve_port().map_err(|e| BusError::Open {
                 transport: "zenoh",
                 detail: e.to_string(),
             })?;
-            let own = format!("tcp/127.0.0.1:{port}");
+            let own = port.endpoint();
             if let Some(i) = self.own.iter().position(|(p, _)| *p == k) {
                 let (_, old) = self.own.remove(i);
                 self.mesh.retain(|e| *e != old);
             }
+            // The previous incarnation's port is no longer needed.
+            self.ports.retain(|(p, _)| *p != k);
+            self.ports.push((k, Arc::new(port)));
             self.own.push((k, own.clone()));
             for e in &self.mesh {
                 cmd.arg("--connect").arg(e);
@@ -158,8 +165,9 @@ pub fn peer_transport(
 impl Cosim {
     pub fn start(config: &SimConfig, mut o: CosimOptions) -> Result<Cosim, CosimError> {
         let mut endpoint = None;
+        // Held until the session that listens on it is open.
         let port = || {
-            free_port().map_err(|e| BusError::Open {
+            reserve_port().map_err(|e| BusError::Open {
                 transport: "zenoh",
                 detail: e.to_string(),
             })
@@ -171,8 +179,11 @@ impl Cosim {
         let master_t: Arc<dyn Transport> = match o.kind {
             BusKind::InProcess => Arc::new(InProcess::new()),
             BusKind::Zenoh => {
+                let mut reserved = None;
                 if o.zenoh.listen.is_empty() && o.zenoh.config_file.is_none() {
-                    o.zenoh.listen = vec![format!("tcp/127.0.0.1:{}", port()?)];
+                    let p = port()?;
+                    o.zenoh.listen = vec![p.endpoint()];
+                    reserved = Some(p);
                 }
                 if spawning {
                     o.zenoh.no_gossip = true;
@@ -181,7 +192,9 @@ impl Cosim {
                 mesh.extend(endpoint.clone());
                 // Endpoints the master connects to (e.g. an agent peer's) join the mesh too.
                 mesh.extend(o.zenoh.connect.iter().cloned());
-                Arc::new(ZenohTransport::open(&o.zenoh)?)
+                let t = Arc::new(ZenohTransport::open(&o.zenoh)?);
+                drop(reserved);
+                t
             }
             BusKind::Iceoryx2 => Arc::new(Iceoryx2Transport::open()?),
         };
@@ -221,8 +234,11 @@ impl Cosim {
         match &hosting {
             Hosting::Threads => {
                 for &k in &o.plugins {
+                    let mut reserved = None;
                     let z = if o.kind == BusKind::Zenoh {
-                        let own = format!("tcp/127.0.0.1:{}", port()?);
+                        let p = port()?;
+                        let own = p.endpoint();
+                        reserved = Some(p);
                         let z = ZenohOptions {
                             listen: vec![own.clone()],
                             connect: mesh.clone(),
@@ -235,6 +251,7 @@ impl Cosim {
                         ZenohOptions::default()
                     };
                     let t = peer_transport(o.kind, Some(&master_t), &z)?;
+                    drop(reserved);
                     threads.push(PeerThread::spawn(
                         k,
                         Bus::new(t, &o.sim)?,
@@ -256,6 +273,7 @@ impl Cosim {
                     },
                     extra: extra.clone(),
                     own: Vec::new(),
+                    ports: Vec::new(),
                 };
                 spawner = Some(sp);
                 for &k in &o.plugins {

@@ -56,13 +56,12 @@ fn checkpoint_over(bus: &str, seed: &str) {
         "--seed", seed, "--json", "--tracks",
     ];
     let endpoint;
+    // Held (not freed) while the agent runs, so no parallel test can take the port.
+    let _reserved;
     if bus == "zenoh" {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        endpoint = format!("tcp/127.0.0.1:{port}");
+        let r = auv_bridge::bus::zenoh_bus::reserve_port().unwrap();
+        endpoint = r.endpoint();
+        _reserved = r;
         agent.args(["--listen", &endpoint, "--no-gossip"]);
         master.extend(["--connect", &endpoint]);
     }

@@ -2,7 +2,7 @@
 
 use auv_bridge::bus::inproc::InProcess;
 use auv_bridge::bus::iox::Iceoryx2Transport;
-use auv_bridge::bus::zenoh_bus::{free_port, ZenohOptions, ZenohTransport};
+use auv_bridge::bus::zenoh_bus::{reserve_port, ZenohOptions, ZenohTransport};
 use auv_bridge::bus::{Bus, BusKind, Transport};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Arc;
@@ -35,7 +35,9 @@ pub fn handles(kind: BusKind, sim: &str, n: usize) -> Vec<Bus> {
             }
         }
         BusKind::Zenoh => {
-            let port = free_port().unwrap();
+            // Held until the first session listens on it.
+            let reserved = reserve_port().unwrap();
+            let port = reserved.port();
             for i in 0..n {
                 let opts = if i == 0 {
                     ZenohOptions::listen_on(port)

@@ -2,7 +2,7 @@
 //! the master, and a lost agent is a clear error, not a hang.
 
 use auv_bridge::agent::{AgentOptions, AgentThread, ExternalAgent};
-use auv_bridge::bus::zenoh_bus::{free_port, ZenohOptions, ZenohTransport};
+use auv_bridge::bus::zenoh_bus::{reserve_port, PortReservation, ZenohOptions, ZenohTransport};
 use auv_bridge::bus::{iox::Iceoryx2Transport, Bus, BusKind, Transport};
 use auv_bridge::cosim::{Cosim, CosimOptions, Hosting};
 use auv_bridge::eval::{run_episodes, EpisodeResult, OraclePolicy, Policy, ScriptedPolicy};
@@ -30,7 +30,8 @@ fn key(r: &EpisodeResult) -> (u64, u64, auv_schemas::Outcome, u32, u64) {
 fn agent_bus(kind: BusKind, sim: &str) -> (Bus, ZenohOptions) {
     match kind {
         BusKind::Zenoh => {
-            let port = free_port().unwrap();
+            let reserved = reserve_port().unwrap();
+            let port = reserved.port();
             let t: Arc<dyn Transport> = Arc::new(
                 ZenohTransport::open(&ZenohOptions {
                     no_gossip: true,
@@ -137,8 +138,13 @@ fn run_cli(args: &[&str]) -> Output {
     out
 }
 
-/// Starts `auv-test-peer agent ...`; Zenoh agents listen on a free port, returned for the master.
-fn spawn_agent(kind: BusKind, sim: &str, extra: &[&str]) -> (Child, Vec<String>) {
+/// Starts `auv-test-peer agent ...`; Zenoh agents listen on a reserved port, returned for the
+/// master with its reservation (keep it while the agent runs).
+fn spawn_agent(
+    kind: BusKind,
+    sim: &str,
+    extra: &[&str],
+) -> (Child, Vec<String>, Option<PortReservation>) {
     let mut cmd = Command::new(PEER);
     cmd.args(["agent", "--bus", kind.name(), "--sim", sim])
         .args(extra)
@@ -146,12 +152,15 @@ fn spawn_agent(kind: BusKind, sim: &str, extra: &[&str]) -> (Child, Vec<String>)
         .stdout(Stdio::null())
         .env("AUV_LOG", "warn,zenoh=error");
     let mut master = Vec::new();
+    let mut reserved = None;
     if kind == BusKind::Zenoh {
-        let e = format!("tcp/127.0.0.1:{}", free_port().unwrap());
+        let r = reserve_port().unwrap();
+        let e = r.endpoint();
+        reserved = Some(r);
         cmd.args(["--listen", &e, "--no-gossip"]);
         master = vec!["--connect".to_string(), e];
     }
-    (cmd.spawn().unwrap(), master)
+    (cmd.spawn().unwrap(), master, reserved)
 }
 
 /// Waits for a child's exit for at most `limit` (on a thread; no polling sleeps).
@@ -172,7 +181,7 @@ fn same_json(kind: BusKind, scene: &str, policy: &str, seed: &str) {
     let want = run_cli(&[
         "run", "--scene", scene, "--policy", policy, "--seed", seed, "--json", "--tracks",
     ]);
-    let (agent, connect) = spawn_agent(kind, &sim, &["--scene", scene, "--policy", policy]);
+    let (agent, connect, _port) = spawn_agent(kind, &sim, &["--scene", scene, "--policy", policy]);
     let mut args = vec![
         "run",
         "--bus",
@@ -225,7 +234,7 @@ fn agent_process_same_json_iceoryx2() {
 fn agent_killed(kind: BusKind) {
     let cfg = config("multi-dynamic");
     let sim = unique_sim("agentkill");
-    let (agent, connect) = spawn_agent(kind, &sim, &["--policy", "greedy", "--envs", "2"]);
+    let (agent, connect, _port) = spawn_agent(kind, &sim, &["--policy", "greedy", "--envs", "2"]);
     let mut o = CosimOptions::new(kind, &sim, 2);
     o.hosting = Hosting::Processes {
         exe: PEER.into(),

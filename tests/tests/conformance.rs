@@ -228,9 +228,10 @@ conformance!(iceoryx2, BusKind::Iceoryx2);
 /// The reference config file parses and opens a loopback peer that works like the default.
 #[test]
 fn zenoh_reference_config_file_opens() {
-    use auv_bridge::bus::zenoh_bus::{free_port, ZenohOptions, ZenohTransport};
+    use auv_bridge::bus::zenoh_bus::{reserve_port, ZenohOptions, ZenohTransport};
     let file = concat!(env!("CARGO_MANIFEST_DIR"), "/../bridge/zenoh.json5");
-    let port = free_port().unwrap();
+    let reserved = reserve_port().unwrap();
+    let port = reserved.port();
     let a = ZenohOptions {
         config_file: Some(file.into()),
         listen: vec![format!("tcp/127.0.0.1:{port}")],

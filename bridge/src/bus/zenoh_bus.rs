@@ -95,11 +95,50 @@ impl ZenohOptions {
     }
 }
 
-/// A free TCP port on 127.0.0.1 (bound and released; good enough for tests and spawning).
-pub fn free_port() -> std::io::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
+/// A TCP port on 127.0.0.1 held for a Zenoh listener, of this process or of a child.
+///
+/// The socket is bound with `SO_REUSEADDR` but never listens. The kernel gives a bound port to
+/// no other `bind` to port 0, so a parallel test or process cannot pick it. A Zenoh listener
+/// also sets `SO_REUSEADDR`, so it can still bind and listen on the port. Keep the reservation
+/// until that listener is up; while it lasts, nobody else can take the port. Binding a port,
+/// freeing it and handing its number over would leave a window for someone else.
+#[derive(Debug)]
+pub struct PortReservation {
+    _socket: socket2::Socket,
+    port: u16,
+}
+
+impl PortReservation {
+    pub fn new() -> std::io::Result<Self> {
+        use socket2::{Domain, Socket, Type};
+        let socket = Socket::new(Domain::IPV4, Type::STREAM, None)?;
+        socket.set_reuse_address(true)?;
+        let any: std::net::SocketAddr = ([127, 0, 0, 1], 0).into();
+        socket.bind(&any.into())?;
+        let port = socket
+            .local_addr()?
+            .as_socket()
+            .map(|a| a.port())
+            .ok_or_else(|| std::io::Error::other("bound socket has no IP address"))?;
+        Ok(Self {
+            _socket: socket,
+            port,
+        })
+    }
+
+    pub fn port(&self) -> u16 {
+        self.port
+    }
+
+    /// `tcp/127.0.0.1:<port>`.
+    pub fn endpoint(&self) -> String {
+        format!("tcp/127.0.0.1:{}", self.port)
+    }
+}
+
+/// Reserves a loopback port for a Zenoh listener ([`PortReservation`]).
+pub fn reserve_port() -> std::io::Result<PortReservation> {
+    PortReservation::new()
 }
 
 /// One Zenoh session on its own tokio multi-thread runtime.
