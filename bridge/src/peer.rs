@@ -21,6 +21,7 @@ use auv_schemas::{
 };
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// The plugins that can run as peers, in tick order.
@@ -228,8 +229,239 @@ impl Default for PeerOptions {
     }
 }
 
+/// The inputs, state and output of one plugin peer: everything but the waiting.
+struct Core {
+    kind: PluginKind,
+    config: SimConfig,
+    control: Inbox<Control>,
+    action: Option<Inbox<ActionMsg>>,
+    pose: Option<Inbox<Pose>>,
+    truth: Option<Inbox<ObstacleTruth>>,
+    frame: Option<Inbox<SonarFrame>>,
+    ratings: Option<Inbox<CpmRatings>>,
+    out: Outputs,
+    states: HashMap<u32, (State, Stamp)>,
+    report: PeerReport,
+    current: Option<Batch<Control>>,
+    done: Vec<Stamp>,
+}
+
+impl Core {
+    fn new(
+        kind: PluginKind,
+        bus: &Bus,
+        config: &SimConfig,
+        opts: &PeerOptions,
+    ) -> Result<Self, BusError> {
+        let control = Inbox::<Control>::new(bus)?;
+        let action = (kind == PluginKind::Vehicle)
+            .then(|| Inbox::<ActionMsg>::new(bus))
+            .transpose()?;
+        let needs_pose = matches!(
+            kind,
+            PluginKind::Sonar | PluginKind::Cpm | PluginKind::Reward | PluginKind::Observation
+        );
+        let pose = needs_pose.then(|| Inbox::<Pose>::new(bus)).transpose()?;
+        let truth = matches!(kind, PluginKind::Sonar | PluginKind::Reward)
+            .then(|| Inbox::<ObstacleTruth>::new(bus))
+            .transpose()?;
+        let frame = matches!(kind, PluginKind::Cpm | PluginKind::Observation)
+            .then(|| Inbox::<SonarFrame>::with_qos_on(bus, &opts.sonar_channel))
+            .transpose()?;
+        let ratings = matches!(kind, PluginKind::Reward | PluginKind::Observation)
+            .then(|| Inbox::<CpmRatings>::new(bus))
+            .transpose()?;
+        let out = Outputs::new(kind, bus, &opts.sonar_channel)?;
+        Ok(Self {
+            kind,
+            config: config.clone(),
+            control,
+            action,
+            pose,
+            truth,
+            frame,
+            ratings,
+            out,
+            states: HashMap::new(),
+            report: PeerReport::default(),
+            current: None,
+            done: Vec::new(),
+        })
+    }
+
+    /// Takes in whatever arrived and steps every tick whose inputs are complete. True when it
+    /// stepped (or rejected) a tick.
+    fn pump(&mut self) -> Result<bool, BusError> {
+        let mut progressed = false;
+        while self.pump_once()? {
+            progressed = true;
+        }
+        Ok(progressed)
+    }
+
+    fn pump_once(&mut self) -> Result<bool, BusError> {
+        let kind = self.kind;
+        self.control.poll()?;
+        if let Some(a) = self.action.as_mut() {
+            a.poll()?;
+        }
+        if let Some(x) = self.pose.as_mut() {
+            x.poll()?;
+        }
+        if let Some(x) = self.truth.as_mut() {
+            x.poll()?;
+        }
+        if let Some(x) = self.frame.as_mut() {
+            x.poll()?;
+        }
+        if let Some(x) = self.ratings.as_mut() {
+            x.poll()?;
+        }
+        // The master sends tick t+1 only after all outputs of t: a newer control means the older
+        // one was abandoned (peer loss), so only the newest counts.
+        while let Some(c) = self.control.pending.pop_front() {
+            let s = stamps(&c);
+            if s == self.done {
+                self.control.sub.note_duplicate();
+                continue;
+            }
+            if let Err(why) = check_control(&self.states, &c) {
+                self.control.sub.note_wrong_stamp(&why);
+                continue;
+            }
+            if self.current.is_some() {
+                tracing::debug!(
+                    plugin = kind.name(),
+                    "tick superseded before its inputs were complete"
+                );
+            }
+            self.current = Some(c);
+        }
+        let Some(c) = self.current.as_ref() else {
+            return Ok(false);
+        };
+        let all = stamps(c);
+        let steps: Vec<Stamp> = c
+            .items
+            .iter()
+            .filter(|i| i.kind == ControlKind::Step)
+            .map(|i| i.stamp)
+            .collect();
+        let ready = self
+            .action
+            .as_ref()
+            .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == steps))
+            && self
+                .pose
+                .as_ref()
+                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
+            && self
+                .truth
+                .as_ref()
+                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
+            && self
+                .frame
+                .as_ref()
+                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
+            && self
+                .ratings
+                .as_ref()
+                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all));
+        if !ready {
+            return Ok(false);
+        }
+        let c = self.current.take().expect("checked above");
+        let done = &self.done;
+        let acts = self.action.as_mut().and_then(|a| a.take(&steps, done));
+        let poses = self.pose.as_mut().and_then(|a| a.take(&all, done));
+        let truths = self.truth.as_mut().and_then(|a| a.take(&all, done));
+        let frames = self.frame.as_mut().and_then(|a| a.take(&all, done));
+        let rates = self.ratings.as_mut().and_then(|a| a.take(&all, done));
+        match step_plugin(
+            kind,
+            &self.config,
+            &mut self.states,
+            &c,
+            acts.as_ref(),
+            poses.as_ref(),
+            truths.as_ref(),
+            frames.as_ref(),
+            rates.as_ref(),
+            &mut self.out,
+        ) {
+            Ok(()) => {
+                self.out.publish()?;
+                self.report.ticks += 1;
+            }
+            Err(why) => {
+                self.report.bad_control += 1;
+                if self.report.bad_control == 1 {
+                    tracing::warn!(
+                        plugin = kind.name(),
+                        "rejected a control batch: {why} (further rejections are only counted)"
+                    );
+                }
+                self.out.clear();
+            }
+        }
+        self.done = all;
+        let done = &self.done;
+        if let Some(a) = self.action.as_mut() {
+            a.clear_after(&steps);
+        }
+        if let Some(x) = self.pose.as_mut() {
+            x.clear_after(done);
+        }
+        if let Some(x) = self.truth.as_mut() {
+            x.clear_after(done);
+        }
+        if let Some(x) = self.frame.as_mut() {
+            x.clear_after(done);
+        }
+        if let Some(x) = self.ratings.as_mut() {
+            x.clear_after(done);
+        }
+        Ok(true)
+    }
+
+    fn finish(self) -> PeerReport {
+        let mut report = self.report;
+        let mut drops = self.control.sub.drops();
+        for d in [
+            self.action.map(|a| a.sub.drops()),
+            self.pose.map(|a| a.sub.drops()),
+            self.truth.map(|a| a.sub.drops()),
+            self.frame.map(|a| a.sub.drops()),
+            self.ratings.map(|a| a.sub.drops()),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            drops.add(&d);
+        }
+        report.drops = drops;
+        report
+    }
+}
+
+/// A [`Core`] shared with the transport's threads when the peer steps inline.
+#[derive(Default)]
+struct Shared {
+    core: Option<Core>,
+    /// The first error of an inline step; the peer's own thread returns it.
+    error: Option<BusError>,
+}
+
+fn lock(m: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 /// Runs plugin `kind` on `bus` until `stop` is set. Declares `@alive/<name>` once subscribed,
 /// `@ready/<name>` once everyone in `opts.wait_for` is alive.
+///
+/// On transports that notify from their I/O threads (Zenoh), the plugin steps and publishes
+/// right on the thread that delivered its last input ([`Bus::with_hook`]): one thread hand-over
+/// less per hop of the tick. The peer's own thread then only watches for the master and `stop`.
 pub fn run_peer(
     kind: PluginKind,
     bus: &Bus,
@@ -237,25 +469,25 @@ pub fn run_peer(
     opts: &PeerOptions,
     stop: &AtomicBool,
 ) -> Result<PeerReport, BusError> {
-    let mut control = Inbox::<Control>::new(bus)?;
-    let mut action = (kind == PluginKind::Vehicle)
-        .then(|| Inbox::<ActionMsg>::new(bus))
-        .transpose()?;
-    let needs_pose = matches!(
-        kind,
-        PluginKind::Sonar | PluginKind::Cpm | PluginKind::Reward | PluginKind::Observation
-    );
-    let mut pose = needs_pose.then(|| Inbox::<Pose>::new(bus)).transpose()?;
-    let mut truth = matches!(kind, PluginKind::Sonar | PluginKind::Reward)
-        .then(|| Inbox::<ObstacleTruth>::new(bus))
-        .transpose()?;
-    let mut frame = matches!(kind, PluginKind::Cpm | PluginKind::Observation)
-        .then(|| Inbox::<SonarFrame>::with_qos_on(bus, &opts.sonar_channel))
-        .transpose()?;
-    let mut ratings = matches!(kind, PluginKind::Reward | PluginKind::Observation)
-        .then(|| Inbox::<CpmRatings>::new(bus))
-        .transpose()?;
-    let mut out = Outputs::new(kind, bus, &opts.sonar_channel)?;
+    let shared: Arc<Mutex<Shared>> = Arc::default();
+    let weak = Arc::downgrade(&shared);
+    let inline = bus.with_hook(move || {
+        let Some(shared) = weak.upgrade() else {
+            return;
+        };
+        let mut g = lock(&shared);
+        if g.error.is_some() {
+            return;
+        }
+        if let Some(core) = g.core.as_mut() {
+            if let Err(e) = core.pump() {
+                g.error = Some(e);
+            }
+        }
+    });
+    let data_bus = inline.as_ref().unwrap_or(bus);
+    let core = Core::new(kind, data_bus, config, opts)?;
+    lock(&shared).core = Some(core);
 
     let mut master_watch = opts
         .exit_without_master
@@ -270,161 +502,54 @@ pub fn run_peer(
         plugin = kind.name(),
         bus = bus.kind().name(),
         sim = bus.sim(),
+        inline = inline.is_some(),
         "peer ready"
     );
 
-    let mut states: HashMap<u32, (State, Stamp)> = HashMap::new();
-    let mut report = PeerReport::default();
-    let mut current: Option<Batch<Control>> = None;
-    let mut done: Vec<Stamp> = Vec::new();
     let mut idle = Backoff::default();
     let mut next_master_check = std::time::Instant::now();
     let mut seen_master = false;
-    while !stop.load(Ordering::Relaxed) {
-        let epoch = bus.epoch();
+    let result = loop {
+        if stop.load(Ordering::Relaxed) {
+            break Ok(());
+        }
+        let epoch = data_bus.epoch();
         if let Some(w) = master_watch.as_mut() {
             if std::time::Instant::now() >= next_master_check {
                 next_master_check = std::time::Instant::now() + Duration::from_millis(500);
-                let here = w.names()?.contains(MASTER);
+                let here = match w.names() {
+                    Ok(n) => n.contains(MASTER),
+                    Err(e) => break Err(e),
+                };
                 seen_master |= here;
                 if seen_master && !here {
                     tracing::info!(plugin = kind.name(), "master gone, exiting");
-                    break;
+                    break Ok(());
                 }
             }
         }
-        control.poll()?;
-        if let Some(a) = action.as_mut() {
-            a.poll()?;
-        }
-        if let Some(x) = pose.as_mut() {
-            x.poll()?;
-        }
-        if let Some(x) = truth.as_mut() {
-            x.poll()?;
-        }
-        if let Some(x) = frame.as_mut() {
-            x.poll()?;
-        }
-        if let Some(x) = ratings.as_mut() {
-            x.poll()?;
-        }
-        // The master sends tick t+1 only after all outputs of t: a newer control means the older
-        // one was abandoned (peer loss), so only the newest counts.
-        while let Some(c) = control.pending.pop_front() {
-            let s = stamps(&c);
-            if s == done {
-                control.sub.note_duplicate();
-                continue;
+        let progressed = {
+            let mut g = lock(&shared);
+            if let Some(e) = g.error.take() {
+                break Err(e);
             }
-            if let Err(why) = check_control(&states, &c) {
-                control.sub.note_wrong_stamp(&why);
-                continue;
+            match g.core.as_mut().map(Core::pump) {
+                Some(Ok(p)) => p,
+                Some(Err(e)) => break Err(e),
+                None => false,
             }
-            if current.is_some() {
-                tracing::debug!(
-                    plugin = kind.name(),
-                    "tick superseded before its inputs were complete"
-                );
-            }
-            current = Some(c);
-        }
-        let Some(c) = current.as_ref() else {
-            bus.wait(epoch, Duration::from_millis(50), &mut idle);
-            continue;
         };
-        let all = stamps(c);
-        let steps: Vec<Stamp> = c
-            .items
-            .iter()
-            .filter(|i| i.kind == ControlKind::Step)
-            .map(|i| i.stamp)
-            .collect();
-        let ready = action
-            .as_ref()
-            .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == steps))
-            && pose
-                .as_ref()
-                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
-            && truth
-                .as_ref()
-                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
-            && frame
-                .as_ref()
-                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
-            && ratings
-                .as_ref()
-                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all));
-        if !ready {
-            bus.wait(epoch, Duration::from_millis(50), &mut idle);
+        if progressed {
+            idle.reset();
             continue;
         }
-        idle.reset();
-        let c = current.take().expect("checked above");
-        let acts = action.as_mut().and_then(|a| a.take(&steps, &done));
-        let poses = pose.as_mut().and_then(|a| a.take(&all, &done));
-        let truths = truth.as_mut().and_then(|a| a.take(&all, &done));
-        let frames = frame.as_mut().and_then(|a| a.take(&all, &done));
-        let rates = ratings.as_mut().and_then(|a| a.take(&all, &done));
-        match step_plugin(
-            kind,
-            config,
-            &mut states,
-            &c,
-            acts.as_ref(),
-            poses.as_ref(),
-            truths.as_ref(),
-            frames.as_ref(),
-            rates.as_ref(),
-            &mut out,
-        ) {
-            Ok(()) => {
-                out.publish()?;
-                report.ticks += 1;
-            }
-            Err(why) => {
-                report.bad_control += 1;
-                if report.bad_control == 1 {
-                    tracing::warn!(
-                        plugin = kind.name(),
-                        "rejected a control batch: {why} (further rejections are only counted)"
-                    );
-                }
-                out.clear();
-            }
-        }
-        done = all;
-        if let Some(a) = action.as_mut() {
-            a.clear_after(&steps);
-        }
-        if let Some(x) = pose.as_mut() {
-            x.clear_after(&done);
-        }
-        if let Some(x) = truth.as_mut() {
-            x.clear_after(&done);
-        }
-        if let Some(x) = frame.as_mut() {
-            x.clear_after(&done);
-        }
-        if let Some(x) = ratings.as_mut() {
-            x.clear_after(&done);
-        }
-    }
-    let mut drops = control.sub.drops();
-    for d in [
-        action.map(|a| a.sub.drops()),
-        pose.map(|a| a.sub.drops()),
-        truth.map(|a| a.sub.drops()),
-        frame.map(|a| a.sub.drops()),
-        ratings.map(|a| a.sub.drops()),
-    ]
-    .into_iter()
-    .flatten()
-    {
-        drops.add(&d);
-    }
-    report.drops = drops;
-    Ok(report)
+        // Inline: arrivals run the hook, not this thread; the wait only bounds the checks.
+        data_bus.wait(epoch, Duration::from_millis(50), &mut idle);
+    };
+    // Dropped here, on this thread, not on a transport thread running the hook.
+    let core = lock(&shared).core.take();
+    result?;
+    Ok(core.map(Core::finish).unwrap_or_default())
 }
 
 /// The one output channel of a peer, with its batch under construction.

@@ -160,15 +160,21 @@ pub enum Payload {
     Value(Arc<dyn Any + Send + Sync>),
 }
 
-/// Wakes a thread waiting on several subscribers at once.
+/// Wakes a thread waiting on several subscribers at once, or, with a hook
+/// ([`Bus::with_hook`]), runs the hook on the notifying thread instead.
 #[derive(Default)]
 pub struct Signal {
     epoch: Mutex<u64>,
     cv: Condvar,
+    hook: Option<Box<dyn Fn() + Send + Sync>>,
 }
 
 impl Signal {
     pub fn notify(&self) {
+        if let Some(h) = &self.hook {
+            h();
+            return;
+        }
         let mut e = self.epoch.lock().unwrap_or_else(|p| p.into_inner());
         *e = e.wrapping_add(1);
         self.cv.notify_all();
@@ -229,6 +235,13 @@ pub trait Transport: Send + Sync {
     /// True when this crate's publishers send the compact binary layout
     /// ([`auv_schemas::compact`]) instead of CBOR; subscribers accept both.
     fn compact(&self) -> bool {
+        false
+    }
+    /// True when arrivals are notified from the transport's own I/O threads, outside any lock
+    /// of the transport, so that a subscriber may do its work there ([`Bus::with_hook`]): a
+    /// peer then steps and publishes on the thread that received its last input, without a
+    /// hand-over to a waiting thread (Zenoh).
+    fn notifies_from_io_threads(&self) -> bool {
         false
     }
     /// True when declarations travel per link, so that a token can be seen by one peer
@@ -373,6 +386,21 @@ impl Bus {
             sim: self.sim.clone(),
             signal: Arc::new(Signal::default()),
         }
+    }
+
+    /// A handle sharing the transport whose subscribers, on every arrival, run `hook` on the
+    /// transport's thread instead of waking a waiting one. `None` unless the transport
+    /// [notifies from its I/O threads](Transport::notifies_from_io_threads). The hook must not
+    /// block for long; waits on this handle then only end by their timeouts.
+    pub fn with_hook(&self, hook: impl Fn() + Send + Sync + 'static) -> Option<Bus> {
+        self.transport.notifies_from_io_threads().then(|| Bus {
+            transport: self.transport.clone(),
+            sim: self.sim.clone(),
+            signal: Arc::new(Signal {
+                hook: Some(Box::new(hook)),
+                ..Signal::default()
+            }),
+        })
     }
 
     pub fn sim(&self) -> &str {

@@ -230,6 +230,10 @@ impl Transport for ZenohTransport {
         true
     }
 
+    fn notifies_from_io_threads(&self) -> bool {
+        true
+    }
+
     fn publisher(&self, key: &str, qos: Qos) -> Result<Box<dyn RawPublisher>, BusError> {
         let b = self.session.declare_publisher(key.to_string());
         let b = match qos {
