@@ -93,6 +93,11 @@ impl Default for MasterOptions {
 /// A [`VecEnv`] over the bus: the same rows as [`crate::InProcessEnv`], bit for bit.
 pub struct BusEnv {
     bus: Bus,
+    /// Handles of their own (own wake-up signals) for the two outputs that come last in a
+    /// tick, observation and reward: the master waits on those first, so that the earlier
+    /// outputs' arrivals do not wake it.
+    obs_bus: Bus,
+    reward_bus: Bus,
     opts: MasterOptions,
     n: usize,
     ctl: Publisher<Control>,
@@ -136,8 +141,9 @@ impl BusEnv {
         let truth = bus.subscriber()?;
         let frame = bus.subscriber_on(&opts.sonar_channel, crate::bus::Qos::Reliable)?;
         let ratings = bus.subscriber()?;
-        let reward = bus.subscriber()?;
-        let obs = bus.subscriber()?;
+        let (obs_bus, reward_bus) = (bus.fork(), bus.fork());
+        let reward = reward_bus.subscriber()?;
+        let obs = obs_bus.subscriber()?;
         let ctl = bus.publisher()?;
         let (act, agent_act) = if opts.external_agent {
             (None, Some(bus.subscriber()?))
@@ -151,6 +157,8 @@ impl BusEnv {
         let ready_timeout = opts.ready_timeout;
         let mut env = Self {
             bus,
+            obs_bus,
+            reward_bus,
             n: num_envs,
             ctl,
             act,
@@ -369,12 +377,16 @@ impl BusEnv {
             self.check_presence()?;
         }
         let (actions, items) = (Batch::new(actions), Batch::new(items));
-        let deadline = Instant::now() + self.opts.tick_timeout;
+        let tick_deadline = Instant::now() + self.opts.tick_timeout;
         let period = self.opts.presence_period;
         let done = std::mem::take(&mut self.last_done);
         macro_rules! get {
-            ($sub:expr, $want:expr) => {{
-                let (bus, sub, log) = (&self.bus, $sub, &mut self.log);
+            ($sub:expr, $want:expr) => {
+                get!(&self.bus, $sub, $want, tick_deadline)?
+            };
+            ($bus:expr, $sub:expr, $want:expr, $deadline:expr) => {{
+                let deadline = $deadline;
+                let (bus, sub, log) = ($bus, $sub, &mut self.log);
                 let presence = &mut self.presence;
                 let serving = &self.serving;
                 let mut lost: Option<String> = None;
@@ -401,7 +413,7 @@ impl BusEnv {
                         *s = false;
                     }
                 }
-                r?
+                r
             }};
         }
         if self.act.is_some() {
@@ -434,12 +446,27 @@ impl BusEnv {
                 self.record(keys::CONTROL, &items)?;
             }
         }
+        // The last outputs first: one wake-up for the tick in the common case.
+        let late = get!(&self.obs_bus, &mut self.obs, &all, tick_deadline).and_then(|obs| {
+            get!(&self.reward_bus, &mut self.reward, &steps, tick_deadline).map(|r| (obs, r))
+        });
+        let (obs, reward) = match late {
+            Ok(x) => x,
+            Err(e @ MasterError::Timeout { .. }) => {
+                // Name the first missing output in tick order, not the last one waited for.
+                let now = Instant::now();
+                get!(&self.bus, &mut self.pose, &all, now)?;
+                get!(&self.bus, &mut self.truth, &all, now)?;
+                get!(&self.bus, &mut self.frame, &all, now)?;
+                get!(&self.bus, &mut self.ratings, &all, now)?;
+                return Err(e);
+            }
+            Err(e) => return Err(e),
+        };
         let pose = get!(&mut self.pose, &all);
         let truth = get!(&mut self.truth, &all);
         let frame = get!(&mut self.frame, &all);
         let ratings = get!(&mut self.ratings, &all);
-        let reward = get!(&mut self.reward, &steps);
-        let obs = get!(&mut self.obs, &all);
         if self.recorder.is_some() {
             self.record(keys::POSE, &pose)?;
             self.record(keys::TRUTH, &truth)?;
