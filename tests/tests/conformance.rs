@@ -262,3 +262,30 @@ fn zenoh_reference_config_file_opens() {
         3
     );
 }
+
+/// A reserved port is given to no `bind` to port 0 while it is held, and a Zenoh session still
+/// listens on it (both sides set `SO_REUSEADDR`; the reservation never listens).
+#[test]
+fn a_reserved_port_is_not_handed_out_and_zenoh_listens_on_it() {
+    use auv_bridge::bus::zenoh_bus::{reserve_port, ZenohOptions, ZenohTransport};
+    let reserved = reserve_port().unwrap();
+    let port = reserved.port();
+    let others: Vec<std::net::TcpListener> = (0..2000)
+        .map(|_| std::net::TcpListener::bind("127.0.0.1:0").unwrap())
+        .collect();
+    assert!(
+        others
+            .iter()
+            .all(|l| l.local_addr().unwrap().port() != port),
+        "port {port} was handed out while reserved"
+    );
+    drop(others);
+    let ta: std::sync::Arc<dyn auv_bridge::bus::Transport> =
+        std::sync::Arc::new(ZenohTransport::open(&ZenohOptions::listen_on(port)).unwrap());
+    let tb: std::sync::Arc<dyn auv_bridge::bus::Transport> =
+        std::sync::Arc::new(ZenohTransport::open(&ZenohOptions::connect_to(port)).unwrap());
+    let sim = unique_sim("rsv");
+    let (a, b) = (Bus::new(ta, &sim).unwrap(), Bus::new(tb, &sim).unwrap());
+    let _t = b.alive_token("b").unwrap();
+    a.wait_for(&["b"], false, WAIT).unwrap();
+}
