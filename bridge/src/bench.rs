@@ -53,28 +53,69 @@ fn summary_us(mut xs: Vec<f64>) -> serde_json::Value {
     json!({"p50_us": pct(&xs, 0.5), "p99_us": pct(&xs, 0.99), "n": xs.len()})
 }
 
-/// Echoes every payload of `auv/<sim>/bench/ping` onto `auv/<sim>/bench/pong`.
+/// The echo's ports; on transports that notify from their I/O threads the hook answers.
+struct EchoPorts {
+    sub: Box<dyn RawSubscriber>,
+    publ: Box<dyn RawPublisher>,
+}
+
+impl EchoPorts {
+    /// Answers everything queued; true when there was something.
+    fn pump(&mut self) -> Result<bool, crate::bus::BusError> {
+        let mut any = false;
+        while let Some(p) = self.sub.try_recv()? {
+            any = true;
+            match p {
+                crate::bus::Payload::Bytes(b) => self.publ.put_bytes(&b)?,
+                crate::bus::Payload::Value(v) => self.publ.put_value(v)?,
+            }
+        }
+        Ok(any)
+    }
+}
+
+/// Echoes every payload of `auv/<sim>/bench/ping` onto `auv/<sim>/bench/pong`. Like the plugin
+/// peers ([`crate::peer::run_peer`]), it answers on the transport's receiving thread where the
+/// transport allows it (Zenoh), so the raw round trip has no thread hand-over the ticks lack.
 pub fn echo(bus: &Bus, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
-    let t = bus.transport();
-    let mut sub = t.subscriber(
-        &bus.key("bench/ping"),
+    use std::sync::{Arc, Mutex};
+    let shared: Arc<Mutex<Option<EchoPorts>>> = Arc::default();
+    let weak = Arc::downgrade(&shared);
+    let inline = bus.with_hook(move || {
+        if let Some(s) = weak.upgrade() {
+            if let Some(p) = s.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
+                if let Err(e) = p.pump() {
+                    tracing::warn!("echo: {e}");
+                }
+            }
+        }
+    });
+    let data = inline.as_ref().unwrap_or(bus);
+    let t = data.transport();
+    let sub = t.subscriber(
+        &data.key("bench/ping"),
         crate::bus::Qos::Lockstep,
-        bus.signal(),
+        data.signal(),
     )?;
-    let mut publ = t.publisher(&bus.key("bench/pong"), crate::bus::Qos::Lockstep)?;
+    let publ = t.publisher(&data.key("bench/pong"), crate::bus::Qos::Lockstep)?;
+    *shared.lock().unwrap_or_else(|p| p.into_inner()) = Some(EchoPorts { sub, publ });
     let _token = bus.alive_token("echo")?;
     let mut idle = Backoff::default();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-        let epoch = bus.epoch();
-        match sub.try_recv()? {
-            Some(crate::bus::Payload::Bytes(b)) => {
-                idle.reset();
-                publ.put_bytes(&b)?
-            }
-            Some(crate::bus::Payload::Value(v)) => publ.put_value(v)?,
-            None => bus.wait(epoch, Duration::from_millis(50), &mut idle),
+        let epoch = data.epoch();
+        let any = match shared.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
+            Some(p) => p.pump()?,
+            None => false,
+        };
+        if any {
+            idle.reset();
+        } else {
+            data.wait(epoch, Duration::from_millis(50), &mut idle);
         }
     }
+    // Dropped here, not on a transport thread running the hook.
+    let ports = shared.lock().unwrap_or_else(|p| p.into_inner()).take();
+    drop(ports);
     Ok(())
 }
 
