@@ -180,8 +180,8 @@ pub struct BusArgs {
     /// Zenoh: endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447.
     #[arg(long)]
     pub connect: Vec<String>,
-    /// Zenoh: endpoint to listen on (repeatable). Default tcp/127.0.0.1:0 (peers) or a free
-    /// loopback port (master).
+    /// Zenoh: endpoint to listen on (repeatable). Default tcp/127.0.0.1:0 (peers) or a
+    /// reserved loopback port (master).
     #[arg(long)]
     pub listen: Vec<String>,
     /// Zenoh: JSON5 config file (router/client mode, TLS...); see bridge/zenoh.json5.

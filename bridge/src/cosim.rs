@@ -30,7 +30,8 @@ pub struct CosimOptions {
     pub sim: String,
     pub num_envs: usize,
     pub hosting: Hosting,
-    /// Zenoh options of the master session (listen defaults to a free loopback port).
+    /// Zenoh options of the master session (listen defaults to a reserved loopback port,
+    /// see [`PortReservation`]).
     pub zenoh: ZenohOptions,
     pub master: MasterOptions,
     /// Plugins to host (default: all; five with an external sonar).

@@ -4,7 +4,10 @@
 //! master's `control` batch and for its input batches carrying the same stamps, steps the
 //! plugin once per environment exactly as [`crate::sim::Sim`] does, and publishes one output
 //! batch. Inputs with other stamps are held back (they may belong to the next tick) and dropped
-//! when a newer control supersedes them; bad payloads are dropped by the subscribers.
+//! when a newer control supersedes them; bad payloads are dropped by the subscribers. On Zenoh
+//! this happens on the Zenoh thread that delivered the input that completes the tick
+//! ([`run_peer`]). The plugins run in parallel wherever the data flow allows: vehicle and
+//! obstacles on `control`, then sonar, then CPM, then reward and observation.
 
 use crate::bus::{stamps, Backoff, Bus, BusError, DropCounts, Qos, Subscriber, Token};
 use crate::sim::SimConfig;

@@ -23,7 +23,7 @@ pub fn unique_sim(tag: &str) -> String {
 }
 
 /// Opens `n` bus handles on one simulation that can all reach each other: in-process handles
-/// share one hub; Zenoh handles are separate sessions, the first listening on a free loopback
+/// share one hub; Zenoh handles are separate sessions, the first listening on a reserved loopback
 /// port and the others connecting to it; iceoryx2 handles are separate nodes.
 pub fn handles(kind: BusKind, sim: &str, n: usize) -> Vec<Bus> {
     let mut out = Vec::new();

@@ -29,7 +29,10 @@
 //! error naming the peer and key; a peer whose liveliness token goes aborts the tick at once
 //! ([`crate::master::MasterError::PeerLost`]). [`crate::master::run_episodes_resilient`]
 //! drops the aborted episodes (never counted, never returned) and re-runs them once the peer
-//! is back. The same seeds give bit-identical trajectories on every transport.
+//! is back. The same seeds give bit-identical trajectories on every transport. On Zenoh a
+//! plugin peer steps on the thread that delivered its last input ([`Bus::with_hook`]), so a
+//! hop of the tick costs no hand-over to a waiting thread. The master waits for the last
+//! outputs (observation, reward) first, each on its own signal, so it wakes about once per tick.
 //!
 //! **Bad input** on any key (truncated or garbage CBOR, wrong schema version, NaN or
 //! out-of-range fields, stamps of another tick or episode, duplicates) is dropped, counted in
