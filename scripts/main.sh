@@ -9,13 +9,17 @@ scripts/setup-libtorch.sh
 cargo build --release -p auv-cli
 AUV=target/release/auv
 OUT="${OUT:-runs/main}"
-STEPS="${STEPS:-2000000}"
+STEPS="${STEPS:-4000000}"
+# The short-path overrides of the shipped model (configs/short-paths.toml); CONFIG= for the plain
+# preset (2 M steps of it give efficiency about 1.36).
+CONFIG="${CONFIG-configs/short-paths.toml}"
 
 if [[ ! -f "$OUT/final/meta.json" ]]; then
     if [[ -d "$OUT" ]]; then
         $AUV train --resume "$OUT"
     else
-        $AUV train --algo cpm-lstm-ppo+ --scene multi-dynamic --seed 1 --steps "$STEPS" --out "$OUT"
+        $AUV train --algo cpm-lstm-ppo+ --scene multi-dynamic --seed 1 --steps "$STEPS" \
+            ${CONFIG:+--config "$CONFIG"} --out "$OUT"
     fi
 fi
 echo "== cpm-lstm-ppo+ ($OUT)"
