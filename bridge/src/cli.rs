@@ -67,6 +67,9 @@ pub struct PeerWorld {
     pub sonar_pd: Option<f64>,
     #[arg(long)]
     pub no_cpm_reward: bool,
+    /// R2 per rating A, B, C, D instead of the paper's 0.2,0.1,-10,-30.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub r2_ratings: Option<Vec<f64>>,
     /// Compute the action-conditioned CPM (what `cpm-greedy` reads).
     #[arg(long)]
     pub action_conditioned: bool,
@@ -113,6 +116,12 @@ impl PeerWorld {
             c.sonar.detection_probability = p;
         }
         c.reward.use_cpm = !self.no_cpm_reward;
+        if let Some(r) = &self.r2_ratings {
+            c.reward.rating = r
+                .as_slice()
+                .try_into()
+                .map_err(|_| anyhow::anyhow!("--r2-ratings takes 4 values, got {}", r.len()))?;
+        }
         if let Err(e) = c.validate() {
             bail!("invalid configuration: {e}");
         }
@@ -163,6 +172,10 @@ impl PeerWorld {
             }
         }
         flag(&mut a, self.no_cpm_reward, "--no-cpm-reward");
+        if let Some(r) = &self.r2_ratings {
+            let values: Vec<String> = r.iter().map(|v| format!("{v:?}")).collect();
+            a.extend(["--r2-ratings".into(), values.join(",")]);
+        }
         flag(&mut a, self.action_conditioned, "--action-conditioned");
         a
     }

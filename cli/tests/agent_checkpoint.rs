@@ -33,6 +33,26 @@ fn sim(tag: &str) -> String {
     format!("{tag}-{}-{nanos}", std::process::id())
 }
 
+/// The world flags of the shipped model's configuration (rich observation, shield, its
+/// threshold and R2 constants).
+fn checkpoint_world_flags() -> Vec<String> {
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(format!("{MODEL}/meta.json")).unwrap())
+            .unwrap();
+    let c = &meta["config"];
+    assert_eq!(c["obs_mode"], "rich");
+    assert_eq!(c["shield"], true);
+    let mut flags = vec!["--obs".to_string(), "rich".into(), "--shield".into()];
+    if let Some(g) = c["shield_g"].as_f64() {
+        flags.push(format!("--shield-g={g}"));
+    }
+    if let Some(r) = c["r2_ratings"].as_array() {
+        let r: Vec<String> = r.iter().map(|v| v.as_f64().unwrap().to_string()).collect();
+        flags.push(format!("--r2-ratings={}", r.join(",")));
+    }
+    flags
+}
+
 fn checkpoint_over(bus: &str, seed: &str) {
     let want = run(&[
         "run",
@@ -50,11 +70,13 @@ fn checkpoint_over(bus: &str, seed: &str) {
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .env("AUV_LOG", "warn,zenoh=error");
-    // The checkpoint's world: rich observation with the shield.
+    // The master's world comes from its flags: give it the checkpoint's.
+    let world = checkpoint_world_flags();
     let mut master = vec![
-        "run", "--bus", bus, "--sim", &sim, "--agent", "external", "--obs", "rich", "--shield",
-        "--seed", seed, "--json", "--tracks",
+        "run", "--bus", bus, "--sim", &sim, "--agent", "external", "--seed", seed, "--json",
+        "--tracks",
     ];
+    master.extend(world.iter().map(String::as_str));
     let endpoint;
     // Held (not freed) while the agent runs, so no parallel test can take the port.
     let _reserved;

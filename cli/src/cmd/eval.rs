@@ -130,6 +130,7 @@ fn reject_world_flags_for_checkpoint(w: &WorldArgs) -> Result<()> {
         (w.shield, "--shield"),
         (w.shield_g.is_some(), "--shield-g"),
         (w.no_cpm_reward, "--no-cpm-reward"),
+        (w.r2_ratings.is_some(), "--r2-ratings"),
         (w.action_conditioned, "--action-conditioned"),
         (w.realistic_sonar, "--realistic-sonar"),
         (w.sonar_range.is_some(), "--sonar-range"),

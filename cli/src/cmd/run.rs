@@ -62,12 +62,21 @@ fn checkpoint_world(
     peers.shield = config.obs.shield;
     peers.shield_g = config.obs.shield_g;
     peers.no_cpm_reward = !config.reward.use_cpm;
+    if config.reward.rating != rebuilt_default_r2() {
+        peers.r2_ratings = Some(config.reward.rating.to_vec());
+    }
+    peers.realistic_sonar = config.sonar == auv_plugins::sonar::SonarConfig::realistic();
     // The peers build their world from the flags: it must come out the same.
     let rebuilt = peers.config()?;
-    if rebuilt.obs != config.obs || rebuilt.reward.use_cpm != config.reward.use_cpm {
+    if rebuilt.obs != config.obs || rebuilt.reward != config.reward || rebuilt.sonar != config.sonar
+    {
         bail!("the checkpoint's observation settings cannot be given to plugin peers as flags");
     }
     Ok((config, peers))
+}
+
+fn rebuilt_default_r2() -> [f64; 4] {
+    auv_plugins::reward::RewardParams::default().rating
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
