@@ -62,7 +62,7 @@ fn checkpoint_world(
     peers.shield = config.obs.shield;
     peers.shield_g = config.obs.shield_g;
     peers.no_cpm_reward = !config.reward.use_cpm;
-    if config.reward.rating != rebuilt_default_r2() {
+    if config.reward.rating != auv_plugins::reward::RewardParams::default().rating {
         peers.r2_ratings = Some(config.reward.rating.to_vec());
     }
     peers.realistic_sonar = config.sonar == auv_plugins::sonar::SonarConfig::realistic();
@@ -73,10 +73,6 @@ fn checkpoint_world(
         bail!("the checkpoint's observation settings cannot be given to plugin peers as flags");
     }
     Ok((config, peers))
-}
-
-fn rebuilt_default_r2() -> [f64; 4] {
-    auv_plugins::reward::RewardParams::default().rating
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
