@@ -309,7 +309,7 @@ pub fn dagger(
             )))
         }
     };
-    let mut labels = vec![0u8; learner.cfg.envs.clamp(1, episodes.max(1))];
+    let mut labels = vec![0u8; envs];
     for round in 0..rounds {
         let mut env = InProcessEnv::new(sim.clone(), envs);
         let base = mix(seed ^ 0x6461_6767_6572 ^ mix(round as u64));
@@ -372,10 +372,6 @@ pub fn dagger(
                     plans[i].pop_front();
                 } else {
                     plans[i].clear();
-                    // Only the oracle's re-plans are counted and capped.
-                    if closed_loop.is_some() {
-                        replans_ep[i] = 0;
-                    }
                 }
                 let d = &mut cur[i];
                 d.obs.extend_from_slice(env.batch().obs_row(i));

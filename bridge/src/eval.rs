@@ -97,8 +97,6 @@ pub struct LookaheadPolicy {
     sonar_range: f64,
     slots: usize,
     tracks: Vec<auv_plugins::lookahead::Track>,
-    /// Ticks on which no plan cleared the predictions (the best action-conditioned G was taken).
-    pub fallbacks: u64,
 }
 
 impl LookaheadPolicy {
@@ -119,7 +117,6 @@ impl LookaheadPolicy {
             sonar_range: config.sonar.range,
             slots: config.obs.k,
             tracks: Vec::new(),
-            fallbacks: 0,
         })
     }
 }
@@ -155,8 +152,9 @@ impl Policy for LookaheadPolicy {
                 &self.params,
             ) {
                 Some(action) => action.index(),
+                // No plan clears the predictions: the best action-conditioned G that stays
+                // inside the box and the mask.
                 None => {
-                    self.fallbacks += 1;
                     let inside = &row[RICH_BASE - 6..RICH_BASE];
                     let g = info.action_g.unwrap_or([0.0; auv_schemas::NUM_ACTIONS]);
                     (0..auv_schemas::NUM_ACTIONS)

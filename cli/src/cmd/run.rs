@@ -70,7 +70,10 @@ fn checkpoint_world(
     let rebuilt = peers.config()?;
     if rebuilt.obs != config.obs || rebuilt.reward != config.reward || rebuilt.sonar != config.sonar
     {
-        bail!("the checkpoint's observation settings cannot be given to plugin peers as flags");
+        bail!(
+            "the checkpoint's observation, reward or sonar settings cannot be given to plugin \
+             peers as flags"
+        );
     }
     Ok((config, peers))
 }
