@@ -124,10 +124,27 @@ pub struct BusEnv {
     aborted: Option<String>,
     /// Ticks completed, for benchmarks.
     pub rounds: u64,
+    /// Re-sent rounds ([`RESEND_FIRST`]).
+    pub resends: u64,
     recorder: Option<crate::record::Recorder>,
     /// The incarnations of the plugins this master works with; losing one aborts.
     serving: Vec<(String, BTreeSet<String>)>,
+    /// Set by readiness, cleared by the next good round, which re-sends its inputs while
+    /// outputs are missing (see [`RESEND_FIRST`]).
+    first_round: bool,
+    /// The last round was re-sent: duplicates of its outputs are expected, not bad input.
+    resent: bool,
 }
+
+/// When the first round after readiness re-sends its action and control batches (then at
+/// twice the previous wait, until `tick_timeout`).
+///
+/// Readiness on Zenoh rests on acknowledged `@alive` tokens ([`Bus::wait_seen`]), but under
+/// load a publisher was seen to route to a re-spawned peer's subscriptions only some hundred
+/// milliseconds after it acknowledged the peer's token: the first tick's output never reached
+/// the new peer. The first round proves every route of the lockstep end to end, and a peer
+/// answers a repeated control with the outputs it already sent, so re-sending is safe.
+pub const RESEND_FIRST: Duration = Duration::from_millis(500);
 
 impl BusEnv {
     /// Subscribes, announces `@alive/master` and waits until every plugin peer is ready.
@@ -181,8 +198,11 @@ impl BusEnv {
             last_done: Vec::new(),
             aborted: None,
             rounds: 0,
+            resends: 0,
             recorder: None,
             serving: Vec::new(),
+            first_round: true,
+            resent: false,
             opts,
         };
         env.snapshot(ready_timeout)?;
@@ -251,6 +271,7 @@ impl BusEnv {
         )?;
         self.snapshot(timeout)?;
         self.aborted = None;
+        self.first_round = true;
         Ok(())
     }
 
@@ -311,6 +332,7 @@ impl BusEnv {
         log: &mut DropLog,
         want: &[Stamp],
         done: &[Stamp],
+        count_duplicates: bool,
         deadline: Instant,
         tick: u32,
         mut presence: impl FnMut() -> Result<(), MasterError>,
@@ -327,7 +349,9 @@ impl BusEnv {
                     return Ok(b);
                 }
                 if s == done {
-                    log.duplicate(sub.key());
+                    if count_duplicates {
+                        log.duplicate(sub.key());
+                    }
                 } else {
                     log.wrong_stamp(
                         sub.key(),
@@ -380,6 +404,7 @@ impl BusEnv {
         let tick_deadline = Instant::now() + self.opts.tick_timeout;
         let period = self.opts.presence_period;
         let done = std::mem::take(&mut self.last_done);
+        let count_duplicates = !std::mem::take(&mut self.resent);
         macro_rules! get {
             ($sub:expr, $want:expr) => {
                 get!(&self.bus, $sub, $want, tick_deadline)?
@@ -396,6 +421,7 @@ impl BusEnv {
                     log,
                     $want,
                     &done,
+                    count_duplicates,
                     deadline,
                     tick,
                     || {
@@ -447,9 +473,40 @@ impl BusEnv {
             }
         }
         // The last outputs first: one wake-up for the tick in the common case.
-        let late = get!(&self.obs_bus, &mut self.obs, &all, tick_deadline).and_then(|obs| {
-            get!(&self.reward_bus, &mut self.reward, &steps, tick_deadline).map(|r| (obs, r))
-        });
+        let mut wait = RESEND_FIRST;
+        let mut resend_at = (self.first_round && self.act.is_some()).then(|| Instant::now() + wait);
+        let mut obs = None;
+        let late = loop {
+            let deadline = resend_at.map_or(tick_deadline, |r| r.min(tick_deadline));
+            let got = match obs.take() {
+                Some(o) => Ok(o),
+                None => get!(&self.obs_bus, &mut self.obs, &all, deadline),
+            }
+            .and_then(|o| {
+                let r = get!(&self.reward_bus, &mut self.reward, &steps, deadline);
+                obs = Some(o);
+                r
+            });
+            match got {
+                Ok(r) => break Ok((obs.take().expect("set with the reward"), r)),
+                Err(MasterError::Timeout { .. })
+                    if resend_at.is_some() && Instant::now() < tick_deadline =>
+                {
+                    let act = self.act.as_mut().expect("resend_at needs it");
+                    act.republish()?;
+                    self.ctl.republish()?;
+                    self.resent = true;
+                    self.resends += 1;
+                    tracing::info!(
+                        tick,
+                        "re-sent the first round after readiness: outputs missing"
+                    );
+                    wait *= 2;
+                    resend_at = Some(Instant::now() + wait);
+                }
+                Err(e) => break Err(e),
+            }
+        };
         let (obs, reward) = match late {
             Ok(x) => x,
             Err(e @ MasterError::Timeout { .. }) => {
@@ -477,6 +534,7 @@ impl BusEnv {
         }
         self.last_done = all;
         self.aborted = None;
+        self.first_round = false;
         self.rounds += 1;
         let mut rewards = reward.items.into_iter();
         let parts = pose

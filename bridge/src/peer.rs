@@ -247,6 +247,8 @@ struct Core {
     report: PeerReport,
     current: Option<Batch<Control>>,
     done: Vec<Stamp>,
+    /// The outputs of `done` were published (not rejected).
+    answered: bool,
 }
 
 impl Core {
@@ -289,6 +291,7 @@ impl Core {
             report: PeerReport::default(),
             current: None,
             done: Vec::new(),
+            answered: false,
         })
     }
 
@@ -325,7 +328,12 @@ impl Core {
         while let Some(c) = self.control.pending.pop_front() {
             let s = stamps(&c);
             if s == self.done {
+                // The master re-sends a control whose outputs it lacks (the first tick after
+                // readiness, see `crate::master`): answer with the same outputs again.
                 self.control.sub.note_duplicate();
+                if self.answered {
+                    self.out.republish()?;
+                }
                 continue;
             }
             if let Err(why) = check_control(&self.states, &c) {
@@ -395,6 +403,7 @@ impl Core {
             Ok(()) => {
                 self.out.publish()?;
                 self.report.ticks += 1;
+                self.answered = true;
             }
             Err(why) => {
                 self.report.bad_control += 1;
@@ -405,6 +414,7 @@ impl Core {
                     );
                 }
                 self.out.clear();
+                self.answered = false;
             }
         }
         self.done = all;
@@ -587,6 +597,17 @@ impl Outputs {
             Outputs::Ratings(p, v) => p.publish(Batch::new(std::mem::take(v))),
             Outputs::Reward(p, v) => p.publish(Batch::new(std::mem::take(v))),
             Outputs::Obs(p, v) => p.publish(Batch::new(std::mem::take(v))),
+        }
+    }
+
+    fn republish(&mut self) -> Result<(), BusError> {
+        match self {
+            Outputs::Pose(p, _) => p.republish(),
+            Outputs::Truth(p, _) => p.republish(),
+            Outputs::Frame(p, _) => p.republish(),
+            Outputs::Ratings(p, _) => p.republish(),
+            Outputs::Reward(p, _) => p.republish(),
+            Outputs::Obs(p, _) => p.republish(),
         }
     }
 

@@ -108,10 +108,16 @@ fn kill_a_peer(kind: BusKind) {
         .push((PluginKind::Sonar, sp.spawn(PluginKind::Sonar).unwrap()));
     cosim.spawner = Some(sp);
     cosim.env.wait_ready(Duration::from_secs(20)).unwrap();
-    // Ready means routed: every peer has acknowledged the new sonar's token, so the first tick
-    // after resumption goes through (no retries).
+    // The first tick after resumption goes through: the master re-sends it while outputs are
+    // missing (a fresh route can lag its acknowledged token).
+    let resends = cosim.env.resends;
     cosim.env.reset(&[5, 6]).unwrap();
     cosim.env.step(&[2, 2]).unwrap();
+    eprintln!(
+        "{}: first tick after resumption re-sent {} times",
+        kind.name(),
+        cosim.env.resends - resends
+    );
 
     // Part 2: a kill in the middle of an evaluation aborts the running episodes, which are not
     // counted, and re-runs them when the peer is back: the results equal an undisturbed run.

@@ -65,7 +65,9 @@
 //! therefore acknowledges each `@alive` token it sees with `auv/<sim>/@seen/<name>/<token>`
 //! ([`Bus::acknowledge`]), and the master starts (or resumes after a re-spawn) only once every
 //! peer has acknowledged every other ([`Bus::wait_seen`]): the subscriptions declared before a
-//! token are then routed by everyone.
+//! token are then known to everyone. Under load a route was still seen to lag its acknowledged
+//! token, so the first round after readiness also re-sends its inputs while outputs are missing
+//! ([`crate::master::RESEND_FIRST`]); peers answer a repeated control with the same outputs.
 
 pub mod inproc;
 pub mod iox;
@@ -427,16 +429,7 @@ impl Bus {
     }
 
     pub fn publisher_with<T: Message>(&self, qos: Qos) -> Result<Publisher<T>, BusError> {
-        let key = self.key(T::CHANNEL);
-        let raw = self.transport.publisher(&key, qos)?;
-        Ok(Publisher {
-            raw,
-            key,
-            values: self.transport.carries_values(),
-            compact: self.transport.compact(),
-            buf: Vec::new(),
-            _t: PhantomData,
-        })
+        self.publisher_on(T::CHANNEL, qos)
     }
 
     /// Bytes on a channel, for drivers and bad-input tests (in-process: unsupported, the
@@ -460,6 +453,7 @@ impl Bus {
             values: self.transport.carries_values(),
             compact: self.transport.compact(),
             buf: Vec::new(),
+            last_value: None,
             _t: PhantomData,
         })
     }
@@ -786,7 +780,9 @@ pub struct Publisher<T> {
     key: String,
     values: bool,
     compact: bool,
+    /// The last payload sent: encoded in `buf`, or here on transports that carry values.
     buf: Vec<u8>,
+    last_value: Option<Arc<dyn Any + Send + Sync>>,
     _t: PhantomData<fn(T)>,
 }
 
@@ -797,12 +793,30 @@ impl<T: Message> Publisher<T> {
 
     pub fn publish(&mut self, batch: Batch<T>) -> Result<(), BusError> {
         if self.values {
-            self.raw.put_value(Arc::new(batch))
+            let value: Arc<dyn Any + Send + Sync> = Arc::new(batch);
+            self.last_value = Some(value.clone());
+            self.raw.put_value(value)
         } else if self.compact {
             encode_compact_into(&batch, &mut self.buf);
             self.raw.put_bytes(&self.buf)
         } else {
             encode_into(&batch, &mut self.buf);
+            self.raw.put_bytes(&self.buf)
+        }
+    }
+
+    /// Sends the last batch again, unchanged (nothing if nothing was published yet). The
+    /// lockstep's retransmission ([`crate::master`]) uses it; the copy costs nothing on
+    /// serialising transports, whose encoding buffer still holds the payload.
+    pub fn republish(&mut self) -> Result<(), BusError> {
+        if self.values {
+            match &self.last_value {
+                Some(v) => self.raw.put_value(v.clone()),
+                None => Ok(()),
+            }
+        } else if self.buf.is_empty() {
+            Ok(())
+        } else {
             self.raw.put_bytes(&self.buf)
         }
     }
