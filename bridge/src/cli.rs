@@ -73,6 +73,10 @@ pub struct PeerWorld {
     /// Compute the action-conditioned CPM (what `cpm-greedy` reads).
     #[arg(long)]
     pub action_conditioned: bool,
+    /// The CPM's velocity estimate: paper (two consecutive centres), filtered (alpha-beta,
+    /// for noisy sonars) or alpha-beta:ALPHA,BETA,GATE,COAST.
+    #[arg(long, value_parser = auv_plugins::cpm::Tracker::parse)]
+    pub cpm_tracker: Option<auv_plugins::cpm::Tracker>,
 }
 
 /// The scene of `--scene` when none is given (and no checkpoint names one).
@@ -103,6 +107,9 @@ impl PeerWorld {
             DistanceArg::Centre => DistanceMode::Centre,
         };
         c.cpm.action_conditioned |= self.action_conditioned;
+        if let Some(t) = self.cpm_tracker {
+            c.cpm.tracker = t;
+        }
         if self.realistic_sonar {
             c.sonar = SonarConfig::realistic();
         }
@@ -160,6 +167,9 @@ impl PeerWorld {
             .into(),
         ]);
         flag(&mut a, self.realistic_sonar, "--realistic-sonar");
+        if let Some(t) = self.cpm_tracker {
+            a.extend(["--cpm-tracker".into(), t.spec()]);
+        }
         for (f, v) in [
             ("--sonar-range", self.sonar_range),
             ("--sonar-noise", self.sonar_noise),

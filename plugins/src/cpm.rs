@@ -1,7 +1,7 @@
 //! The collision prediction model (SPEC §5, eq 8-16).
 //!
-//! For each detected obstacle the CPM estimates a velocity from two consecutive sonar centres,
-//! rolls the AUV (repeating an action) and the obstacle (keeping its velocity) forward `m` steps,
+//! For each detected obstacle the CPM estimates a velocity from two consecutive sonar centres
+//! (or, beyond the paper, with an alpha-beta filter per track: [`Tracker`]), rolls the AUV (repeating an action) and the obstacle (keeping its velocity) forward `m` steps,
 //! scores each predicted distance, and sums the scores with discount `gamma` into `G`. `G` is
 //! rated A (safe) to D (collision predicted), with thresholds kept as fractions of the maximum.
 
@@ -38,6 +38,116 @@ pub struct CpmParams {
     /// Also compute the action-conditioned CPM (worst G per action). The environment turns it
     /// on whenever the observation, the shield or a planner reads it.
     pub action_conditioned: bool,
+    /// How a track's velocity is estimated.
+    #[serde(skip_serializing_if = "Tracker::is_paper")]
+    pub tracker: Tracker,
+}
+
+/// The velocity estimate of a track.
+///
+/// The paper differences two consecutive centres. Under a noisy sonar (σ = 0.1 m per
+/// coordinate) that velocity has a noise of 0.14 m/step per axis, as much as the obstacles'
+/// speeds, and a 30-step roll-out turns it into metres. The alpha-beta filter smooths it.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "kind", deny_unknown_fields)]
+pub enum Tracker {
+    /// SPEC §5: the difference of the last two centres; a track lives one frame.
+    #[default]
+    TwoFrame,
+    /// Per track, `x += v dt + alpha r`, `v += beta r / dt`, with `r` the residual of the new
+    /// centre against the prediction. A residual beyond `gate` metres (a bounce, or a track
+    /// re-acquired far off) restarts the track from its last two centres. A track unseen for
+    /// up to `coast` frames (a missed detection, an occlusion) keeps its state.
+    AlphaBeta {
+        alpha: f64,
+        beta: f64,
+        gate: f64,
+        coast: u32,
+    },
+}
+
+impl Tracker {
+    /// The filter tuned for `SonarConfig::realistic()` (see docs/RESULTS.md).
+    pub const FILTERED: Tracker = Tracker::AlphaBeta {
+        alpha: 0.4,
+        beta: 0.1,
+        gate: 0.6,
+        coast: 5,
+    };
+
+    pub fn is_paper(&self) -> bool {
+        *self == Tracker::TwoFrame
+    }
+
+    /// `paper`, `filtered` ([`Tracker::FILTERED`]) or `alpha-beta:ALPHA,BETA,GATE,COAST`.
+    pub fn parse(s: &str) -> Result<Tracker, String> {
+        let t = match s {
+            "paper" => Tracker::TwoFrame,
+            "filtered" => Tracker::FILTERED,
+            _ => {
+                let bad = || {
+                    format!(
+                        "tracker `{s}`: expected paper, filtered or alpha-beta:ALPHA,BETA,GATE,COAST"
+                    )
+                };
+                let args = s.strip_prefix("alpha-beta:").ok_or_else(bad)?;
+                let v: Vec<&str> = args.split(',').collect();
+                let [a, b, g, c] = v.as_slice() else {
+                    return Err(bad());
+                };
+                let f = |x: &str| x.trim().parse::<f64>().map_err(|_| bad());
+                Tracker::AlphaBeta {
+                    alpha: f(a)?,
+                    beta: f(b)?,
+                    gate: f(g)?,
+                    coast: c.trim().parse().map_err(|_| bad())?,
+                }
+            }
+        };
+        t.validate()?;
+        Ok(t)
+    }
+
+    /// The inverse of [`Tracker::parse`].
+    pub fn spec(&self) -> String {
+        match *self {
+            Tracker::TwoFrame => "paper".into(),
+            t if t == Tracker::FILTERED => "filtered".into(),
+            Tracker::AlphaBeta {
+                alpha,
+                beta,
+                gate,
+                coast,
+            } => format!("alpha-beta:{alpha:?},{beta:?},{gate:?},{coast}"),
+        }
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        match *self {
+            Tracker::TwoFrame => Ok(()),
+            Tracker::AlphaBeta {
+                alpha,
+                beta,
+                gate,
+                coast,
+            } => {
+                if !(0.0..=1.0).contains(&alpha) || !(0.0..=1.0).contains(&beta) {
+                    return Err(format!(
+                        "tracker alpha = {alpha} and beta = {beta} must lie in [0, 1]"
+                    ));
+                }
+                if !(gate.is_finite() && gate > 0.0) {
+                    return Err(format!("tracker gate = {gate} must be a positive distance"));
+                }
+                if coast > 1000 {
+                    return Err(format!(
+                        "tracker coast = {coast} frames must be at most 1000"
+                    ));
+                }
+                Ok(())
+            }
+        }
+    }
 }
 
 impl Default for CpmParams {
@@ -51,6 +161,7 @@ impl Default for CpmParams {
             distance: DistanceMode::Surface,
             auv_radius: 0.5,
             action_conditioned: false,
+            tracker: Tracker::TwoFrame,
         }
     }
 }
@@ -78,7 +189,7 @@ impl CpmParams {
         {
             return Err("levels, scores and fractions must be finite".into());
         }
-        Ok(())
+        self.tracker.validate()
     }
 
     /// eq 12.
@@ -305,7 +416,10 @@ impl Predictor {
 #[derive(Debug, Clone, Copy)]
 struct Track {
     id: u32,
+    /// The last centre (two-frame) or the filtered one (alpha-beta).
     center: V3,
+    /// Alpha-beta only; `None` until the track has two centres.
+    velocity: Option<V3>,
     tick: u32,
 }
 
@@ -356,12 +470,8 @@ impl Cpm {
         let mut ratings = Vec::with_capacity(frame.detections.len());
         self.scratch.clear();
         for d in &frame.detections {
-            let e = self.estimate(d, tick);
-            self.scratch.push(Track {
-                id: d.track,
-                center: e.center,
-                tick,
-            });
+            let (e, track) = self.estimate(d, tick);
+            self.scratch.push(track);
             let mut per_action = [0.0; NUM_ACTIONS];
             if conditioned {
                 for ((slot, worst), step) in
@@ -386,6 +496,19 @@ impl Cpm {
                 velocity: [e.velocity.x, e.velocity.y, e.velocity.z],
             });
         }
+        if let Tracker::AlphaBeta { coast, .. } = self.predictor.params.tracker {
+            // Tracks missed by this frame live on for `coast` frames.
+            let seen = &self.scratch;
+            let kept: Vec<Track> = self
+                .tracks
+                .iter()
+                .filter(|t| {
+                    tick.saturating_sub(t.tick) <= coast && !seen.iter().any(|s| s.id == t.id)
+                })
+                .copied()
+                .collect();
+            self.scratch.extend(kept);
+        }
         std::mem::swap(&mut self.tracks, &mut self.scratch);
         CpmRatings {
             stamp: frame.stamp,
@@ -394,18 +517,52 @@ impl Cpm {
         }
     }
 
-    fn estimate(&self, d: &Detection, tick: u32) -> Estimate {
-        let center = v3(d.center);
-        let velocity = match self.tracks.iter().find(|t| t.id == d.track) {
-            Some(t) if tick > t.tick => (center - t.center) / (tick - t.tick) as f64,
-            _ => V3::zeros(),
+    /// The detection's estimate, and its track after this frame.
+    fn estimate(&self, d: &Detection, tick: u32) -> (Estimate, Track) {
+        let z = v3(d.center);
+        let prev = self
+            .tracks
+            .iter()
+            .find(|t| t.id == d.track && tick > t.tick);
+        let (center, velocity, filtered) = match (self.predictor.params.tracker, prev) {
+            (_, None) => (z, V3::zeros(), None),
+            (Tracker::TwoFrame, Some(t)) => (z, (z - t.center) / (tick - t.tick) as f64, None),
+            (
+                Tracker::AlphaBeta {
+                    alpha, beta, gate, ..
+                },
+                Some(t),
+            ) => {
+                let dt = (tick - t.tick) as f64;
+                let restart = (z, (z - t.center) / dt);
+                let (x, v) = match t.velocity {
+                    None => restart,
+                    Some(v) => {
+                        let predicted = t.center + v * dt;
+                        let r = z - predicted;
+                        if r.norm() > gate {
+                            restart
+                        } else {
+                            (predicted + r * alpha, v + r * (beta / dt))
+                        }
+                    }
+                };
+                (x, v, Some(v))
+            }
         };
-        Estimate {
+        let track = Track {
+            id: d.track,
+            center,
+            velocity: filtered,
+            tick,
+        };
+        let e = Estimate {
             track: d.track,
             center,
             velocity,
             half_extents: v3(d.half_extents),
-        }
+        };
+        (e, track)
     }
 }
 
@@ -644,5 +801,160 @@ mod tests {
         let g = r1.action_g.expect("action-conditioned CPM requested");
         assert!(g[2] < g[3]);
         assert!(g.iter().all(|g| *g <= cpm.predictor().g_max()));
+    }
+
+    /// Runs a CPM over frames of one track (`None`: missed) and returns the velocity estimates.
+    fn velocities(tracker: Tracker, centres: &[Option<V3>]) -> Vec<Option<V3>> {
+        let mut cpm = Cpm::new(CpmParams {
+            tracker,
+            ..CpmParams::default()
+        });
+        let pose = Pose {
+            stamp: Stamp::default(),
+            lattice: [0; 3],
+            position: [0.0, 0.0, 6.0],
+            last_action: None,
+        };
+        centres
+            .iter()
+            .enumerate()
+            .map(|(tick, c)| {
+                let frame = SonarFrame {
+                    stamp: Stamp::new(0, 0, tick as u32),
+                    origin: pose.position,
+                    detections: c
+                        .iter()
+                        .map(|c| Detection {
+                            track: 7,
+                            center: [c.x, c.y, c.z],
+                            half_extents: [0.5; 3],
+                        })
+                        .collect(),
+                };
+                cpm.step(&pose, &frame)
+                    .ratings
+                    .first()
+                    .map(|r| v3(r.velocity))
+            })
+            .collect()
+    }
+
+    /// A bouncing obstacle's true centres: velocity `v`, its x flipped at tick `flip`.
+    fn bouncing(v: V3, flip: usize, n: usize) -> Vec<V3> {
+        let mut c = v3([1.0, 8.0, 6.0]);
+        let mut out = vec![c];
+        for k in 1..n {
+            let vk = if k >= flip {
+                V3::new(-v.x, v.y, v.z)
+            } else {
+                v
+            };
+            c += vk;
+            out.push(c);
+        }
+        out
+    }
+
+    #[test]
+    fn alpha_beta_is_exact_without_noise_and_restarts_at_a_bounce() {
+        let v = V3::new(0.35, -0.1, 0.05);
+        let truth = bouncing(v, 20, 40);
+        let est = velocities(
+            Tracker::FILTERED,
+            &truth.iter().map(|c| Some(*c)).collect::<Vec<_>>(),
+        );
+        assert_eq!(est[0], Some(V3::zeros()), "first sight");
+        for k in 1..40 {
+            let want = if k >= 20 { V3::new(-v.x, v.y, v.z) } else { v };
+            // The flip (0.7 m of residual) is beyond the gate: restarted from two centres.
+            assert!(
+                (est[k].unwrap() - want).norm() < 1e-9,
+                "tick {k}: {:?}",
+                est[k]
+            );
+        }
+    }
+
+    #[test]
+    fn alpha_beta_filters_sonar_noise_far_better_than_two_frames() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let noise = Normal::new(0.0, 0.1).unwrap();
+        let v = V3::new(0.15, -0.1, 0.05);
+        let truth = bouncing(v, usize::MAX, 400);
+        let noisy: Vec<Option<V3>> = truth
+            .iter()
+            .map(|c| {
+                Some(
+                    c + V3::new(
+                        noise.sample(&mut rng),
+                        noise.sample(&mut rng),
+                        noise.sample(&mut rng),
+                    ),
+                )
+            })
+            .collect();
+        let rms = |est: &[Option<V3>]| {
+            let e: Vec<f64> = est[20..]
+                .iter()
+                .map(|e| (e.unwrap() - v).norm_squared())
+                .collect();
+            (e.iter().sum::<f64>() / e.len() as f64).sqrt()
+        };
+        let two = rms(&velocities(Tracker::TwoFrame, &noisy));
+        let ab = rms(&velocities(Tracker::FILTERED, &noisy));
+        // Two frames: sqrt(3 * 2) * 0.1 = 0.245 m/step expected.
+        assert!((0.2..0.3).contains(&two), "two-frame rms {two}");
+        assert!(ab < two / 4.0, "alpha-beta rms {ab} vs two-frame {two}");
+    }
+
+    #[test]
+    fn a_missed_frame_keeps_the_alpha_beta_track_and_loses_the_two_frame_one() {
+        let v = V3::new(0.1, 0.0, 0.0);
+        let mut c: Vec<Option<V3>> = bouncing(v, usize::MAX, 6).into_iter().map(Some).collect();
+        c[3] = None;
+        let ab = velocities(Tracker::FILTERED, &c);
+        assert!((ab[4].unwrap() - v).norm() < 1e-9, "{:?}", ab[4]);
+        let two = velocities(Tracker::TwoFrame, &c);
+        assert_eq!(
+            two[4],
+            Some(V3::zeros()),
+            "the paper's track is gone after a miss"
+        );
+    }
+
+    #[test]
+    fn the_paper_tracker_is_omitted_from_saved_params_and_others_round_trip() {
+        let text = toml::to_string(&CpmParams::default()).unwrap();
+        assert!(!text.contains("tracker"), "{text}");
+        let p = CpmParams {
+            tracker: Tracker::FILTERED,
+            ..CpmParams::default()
+        };
+        let back: CpmParams = toml::from_str(&toml::to_string(&p).unwrap()).unwrap();
+        assert_eq!(back, p);
+        let bad = CpmParams {
+            tracker: Tracker::AlphaBeta {
+                alpha: 1.5,
+                beta: 0.1,
+                gate: 0.4,
+                coast: 5,
+            },
+            ..CpmParams::default()
+        };
+        assert!(bad.validate().unwrap_err().contains("alpha"));
+        for spec in ["paper", "filtered", "alpha-beta:0.5,0.2,0.3,2"] {
+            assert_eq!(Tracker::parse(spec).unwrap().spec(), spec);
+        }
+        for spec in [
+            "",
+            "kalman",
+            "alpha-beta:0.5,0.2",
+            "alpha-beta:x,0.2,0.3,2",
+            "alpha-beta:0.5,0.2,-1,2",
+        ] {
+            assert!(Tracker::parse(spec).is_err(), "{spec}");
+        }
     }
 }
