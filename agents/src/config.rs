@@ -3,6 +3,7 @@
 
 use crate::model::Heads;
 use auv_bridge::SimConfig;
+use auv_plugins::cpm::Tracker;
 use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
 use auv_schemas::ObsMode;
@@ -13,7 +14,13 @@ fn legacy_heads() -> Heads {
 }
 
 /// Keys that a serialised configuration leaves out when they are unset or off.
-const OMITTED_WHEN_UNSET: [&str; 4] = ["target_kl", "realistic_sonar", "r2_ratings", "shield_g"];
+const OMITTED_WHEN_UNSET: [&str; 5] = [
+    "target_kl",
+    "realistic_sonar",
+    "r2_ratings",
+    "shield_g",
+    "cpm_tracker",
+];
 
 pub const ALGOS: [&str; 3] = ["cpm-lstm-ppo", "lstm-ppo", "cpm-lstm-ppo+"];
 
@@ -80,6 +87,11 @@ pub struct PpoConfig {
     /// when set).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub r2_ratings: Option<[f64; 4]>,
+    /// The CPM's velocity estimate: `paper` (two consecutive centres), `filtered` or
+    /// `alpha-beta:ALPHA,BETA,GATE,COAST` (see `auv_plugins::cpm::Tracker`). Written only when
+    /// not the paper's.
+    #[serde(skip_serializing_if = "Tracker::is_paper")]
+    pub cpm_tracker: Tracker,
     pub torch_threads: usize,
     pub checkpoint_every: usize,
     /// Behaviour-cloning warm start: `cpm-greedy` episodes to imitate before PPO (0 = off).
@@ -135,6 +147,7 @@ impl Default for PpoConfig {
             use_cpm_reward: true,
             realistic_sonar: false,
             r2_ratings: None,
+            cpm_tracker: Tracker::TwoFrame,
             torch_threads: 1,
             checkpoint_every: 20,
             bc_episodes: 0,
@@ -295,6 +308,7 @@ impl PpoConfig {
         if let Some(r) = self.r2_ratings {
             sim.reward.rating = r;
         }
+        sim.cpm.tracker = self.cpm_tracker;
         sim
     }
 }
@@ -321,6 +335,16 @@ mod tests {
         // Unset options stay out of the written config (experiment hashes do not move).
         let text = serde_json::to_string(&p).unwrap();
         assert!(!text.contains("r2_ratings") && !text.contains("realistic_sonar"));
+        assert!(!text.contains("cpm_tracker"));
+        let f = p.set("cpm_tracker=filtered").unwrap();
+        assert_eq!(
+            f.sim_config(Scene::load("corridor").unwrap()).cpm.tracker,
+            Tracker::FILTERED
+        );
+        let back: PpoConfig = serde_json::from_str(&serde_json::to_string(&f).unwrap()).unwrap();
+        assert_eq!(back, f);
+        let e = p.set("cpm_tracker=kalman").unwrap_err().to_string();
+        assert!(e.contains("kalman"), "{e}");
     }
 
     #[test]

@@ -27,6 +27,7 @@ use crate::trpo::TrpoConfig;
 use auv_bridge::env::InProcessEnv;
 use auv_bridge::eval::{run_episodes, wilson95, EvalSummary, OraclePolicy, Policy, ScriptedPolicy};
 use auv_bridge::SimConfig;
+use auv_plugins::cpm::Tracker;
 use auv_plugins::policy::ScriptedKind;
 use auv_plugins::sonar::SonarConfig;
 use serde::{Deserialize, Serialize};
@@ -183,6 +184,9 @@ pub struct EvalSpec {
     pub seed: Option<u64>,
     #[serde(default)]
     pub sonar: SonarCondition,
+    /// The CPM's velocity estimate for this evaluation (`paper`, `filtered`, ...), over the
+    /// checkpoint's own. Default: the checkpoint's, or the paper's for a scripted policy.
+    pub cpm_tracker: Option<Tracker>,
     #[serde(default)]
     pub stochastic: bool,
     pub envs: Option<usize>,
@@ -675,6 +679,7 @@ pub enum StepKind {
         episodes: u64,
         seed: u64,
         sonar: SonarCondition,
+        cpm_tracker: Option<Tracker>,
         stochastic: bool,
         envs: usize,
         train_seed: Option<u64>,
@@ -894,10 +899,14 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
             .unwrap_or(8)
             .min(episodes as usize)
             .max(1);
-        let base = serde_json::json!({
+        let mut base = serde_json::json!({
             "kind": "eval", "scene": scene, "episodes": episodes, "seed": seed,
             "sonar": e.sonar, "stochastic": e.stochastic,
         });
+        if let Some(t) = e.cpm_tracker {
+            // Only when set: the ids of existing evaluations do not move.
+            base["cpm_tracker"] = t.spec().into();
+        }
         let slug = format!("{row:02}-{}", slug(&label));
         let mut sources = Vec::new();
         if let Some(run) = &e.run {
@@ -946,6 +955,7 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
                     episodes,
                     seed,
                     sonar: e.sonar,
+                    cpm_tracker: e.cpm_tracker,
                     stochastic: e.stochastic,
                     envs,
                     train_seed,
@@ -1306,6 +1316,7 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
             episodes,
             seed,
             sonar,
+            cpm_tracker,
             stochastic,
             envs,
             ..
@@ -1326,6 +1337,9 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
                     let mut sim = SimConfig::new(load_scene(scene)?);
                     sim.cpm.action_conditioned = true;
                     sonar.apply(&mut sim);
+                    if let Some(t) = cpm_tracker {
+                        sim.cpm.tracker = *t;
+                    }
                     let pol: Box<dyn Policy> = if name == "oracle" {
                         Box::new(OraclePolicy::new(&sim, *envs))
                     } else {
@@ -1336,6 +1350,9 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
                 }
             };
             sonar.apply(&mut sim);
+            if let Some(t) = cpm_tracker {
+                sim.cpm.tracker = *t;
+            }
             sim.validate().map_err(AgentError::Other)?;
             let min_steps = sim.scene.min_steps();
             let mut env = InProcessEnv::new(sim, *envs);

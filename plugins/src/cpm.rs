@@ -49,7 +49,7 @@ pub struct CpmParams {
 /// coordinate) that velocity has a noise of 0.14 m/step per axis, as much as the obstacles'
 /// speeds, and a 30-step roll-out turns it into metres. The alpha-beta filter smooths it.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case", tag = "kind", deny_unknown_fields)]
+#[serde(try_from = "String", into = "String")]
 pub enum Tracker {
     /// SPEC §5: the difference of the last two centres; a track lives one frame.
     #[default]
@@ -66,12 +66,25 @@ pub enum Tracker {
     },
 }
 
+impl TryFrom<String> for Tracker {
+    type Error = String;
+    fn try_from(s: String) -> Result<Self, String> {
+        Tracker::parse(&s)
+    }
+}
+
+impl From<Tracker> for String {
+    fn from(t: Tracker) -> String {
+        t.spec()
+    }
+}
+
 impl Tracker {
     /// The filter tuned for `SonarConfig::realistic()` (see docs/RESULTS.md).
     pub const FILTERED: Tracker = Tracker::AlphaBeta {
         alpha: 0.4,
         beta: 0.1,
-        gate: 0.6,
+        gate: 0.8,
         coast: 5,
     };
 
@@ -856,23 +869,27 @@ mod tests {
     }
 
     #[test]
-    fn alpha_beta_is_exact_without_noise_and_restarts_at_a_bounce() {
-        let v = V3::new(0.35, -0.1, 0.05);
-        let truth = bouncing(v, 20, 40);
-        let est = velocities(
-            Tracker::FILTERED,
-            &truth.iter().map(|c| Some(*c)).collect::<Vec<_>>(),
-        );
+    fn alpha_beta_is_exact_without_noise_and_restarts_at_a_bounce_beyond_its_gate() {
+        let v = V3::new(0.2, -0.1, 0.05);
+        let truth: Vec<Option<V3>> = bouncing(v, 20, 40).into_iter().map(Some).collect();
+        let tight = Tracker::AlphaBeta {
+            alpha: 0.4,
+            beta: 0.1,
+            gate: 0.3,
+            coast: 5,
+        };
+        let est = velocities(tight, &truth);
         assert_eq!(est[0], Some(V3::zeros()), "first sight");
-        for k in 1..40 {
+        for (k, e) in est.iter().enumerate().skip(1) {
             let want = if k >= 20 { V3::new(-v.x, v.y, v.z) } else { v };
-            // The flip (0.7 m of residual) is beyond the gate: restarted from two centres.
-            assert!(
-                (est[k].unwrap() - want).norm() < 1e-9,
-                "tick {k}: {:?}",
-                est[k]
-            );
+            // The flip (0.4 m of residual) is beyond the gate: restarted from two centres.
+            assert!((e.unwrap() - want).norm() < 1e-9, "tick {k}: {e:?}");
         }
+        // Within the gate the filter converges on the new velocity instead.
+        let est = velocities(Tracker::FILTERED, &truth);
+        let flipped = V3::new(-v.x, v.y, v.z);
+        assert!((est[21].unwrap() - flipped).norm() > 0.1, "not restarted");
+        assert!((est[39].unwrap() - flipped).norm() < 0.03, "{:?}", est[39]);
     }
 
     #[test]

@@ -136,6 +136,7 @@ fn reject_world_flags_for_checkpoint(w: &WorldArgs) -> Result<()> {
         (w.sonar_range.is_some(), "--sonar-range"),
         (w.sonar_noise.is_some(), "--sonar-noise"),
         (w.sonar_pd.is_some(), "--sonar-pd"),
+        (w.cpm_tracker.is_some(), "--cpm-tracker"),
     ];
     let flags: Vec<&str> = given.iter().filter(|g| g.0).map(|g| g.1).collect();
     if !flags.is_empty() {

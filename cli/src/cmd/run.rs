@@ -66,13 +66,17 @@ fn checkpoint_world(
         peers.r2_ratings = Some(config.reward.rating.to_vec());
     }
     peers.realistic_sonar = config.sonar == auv_plugins::sonar::SonarConfig::realistic();
+    peers.cpm_tracker = (!config.cpm.tracker.is_paper()).then_some(config.cpm.tracker);
     // The peers build their world from the flags: it must come out the same.
     let rebuilt = peers.config()?;
-    if rebuilt.obs != config.obs || rebuilt.reward != config.reward || rebuilt.sonar != config.sonar
+    if rebuilt.obs != config.obs
+        || rebuilt.reward != config.reward
+        || rebuilt.sonar != config.sonar
+        || rebuilt.cpm.tracker != config.cpm.tracker
     {
         bail!(
-            "the checkpoint's observation, reward or sonar settings cannot be given to plugin \
-             peers as flags"
+            "the checkpoint's observation, reward, sonar or CPM tracker settings cannot be \
+             given to plugin peers as flags"
         );
     }
     Ok((config, peers))
