@@ -25,7 +25,9 @@ use crate::plot;
 use crate::train::{self, load_scene, TrainOptions, TrainReport};
 use crate::trpo::TrpoConfig;
 use auv_bridge::env::InProcessEnv;
-use auv_bridge::eval::{run_episodes, wilson95, EvalSummary, OraclePolicy, Policy, ScriptedPolicy};
+use auv_bridge::eval::{
+    run_episodes, wilson95, EvalSummary, LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy,
+};
 use auv_bridge::SimConfig;
 use auv_plugins::cpm::Tracker;
 use auv_plugins::policy::ScriptedKind;
@@ -34,6 +36,9 @@ use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+/// The receding-horizon planner on the CPM's predictions, as an `[[eval]] policy`.
+const LOOKAHEAD: &str = "cpm-lookahead";
 
 /// Bump when the meaning of a step's outputs changes, so old outputs are not reused.
 pub const STEP_FORMAT: u32 = 1;
@@ -174,7 +179,7 @@ pub struct EvalSpec {
     pub name: Option<String>,
     /// Exactly one of: a run of this experiment (every training seed is evaluated)...
     pub run: Option<String>,
-    /// ...a scripted policy (greedy, cpm-greedy, random, oracle)...
+    /// ...a scripted policy (greedy, cpm-greedy, random, oracle, cpm-lookahead)...
     pub policy: Option<String>,
     /// ...or a checkpoint directory (e.g. a shipped model).
     pub checkpoint: Option<String>,
@@ -536,9 +541,10 @@ impl Experiment {
                 }
             }
             if let Some(p) = &e.policy {
-                if p != "oracle" {
-                    p.parse::<ScriptedKind>()
-                        .map_err(|m| self.err(format!("{at}.policy: {m}, or oracle")))?;
+                if p != "oracle" && p != LOOKAHEAD {
+                    p.parse::<ScriptedKind>().map_err(|m| {
+                        self.err(format!("{at}.policy: {m}, oracle or {LOOKAHEAD}"))
+                    })?;
                 }
             }
             let scene = self
@@ -1342,6 +1348,9 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
                     }
                     let pol: Box<dyn Policy> = if name == "oracle" {
                         Box::new(OraclePolicy::new(&sim, *envs))
+                    } else if name == LOOKAHEAD {
+                        LookaheadPolicy::prepare(&mut sim);
+                        Box::new(LookaheadPolicy::new(&sim).map_err(AgentError::Other)?)
                     } else {
                         let kind: ScriptedKind = name.parse().map_err(AgentError::Other)?;
                         Box::new(ScriptedPolicy::new(kind, &sim, *envs).map_err(AgentError::Other)?)
