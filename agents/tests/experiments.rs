@@ -55,6 +55,7 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
         "exp2-multi-dynamic",
         "exp3-random",
         "hard-dense-sonar",
+        "dense-realistic",
     ] {
         assert!(names.iter().any(|n| n == want), "missing {want}.toml");
     }
