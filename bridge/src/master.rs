@@ -140,9 +140,10 @@ pub struct BusEnv {
 /// twice the previous wait, until `tick_timeout`).
 ///
 /// Readiness on Zenoh rests on acknowledged `@alive` tokens ([`Bus::wait_seen`]), but under
-/// load a publisher was seen to route to a re-spawned peer's subscriptions only some hundred
-/// milliseconds after it acknowledged the peer's token: the first tick's output never reached
-/// the new peer. The first round proves every route of the lockstep end to end, and a peer
+/// load a publisher was seen to route to a re-spawned peer's subscriptions only after it had
+/// acknowledged the peer's token, by up to about a second: the first tick's output never
+/// reached the new peer (`sigkill_a_zenoh_peer`, 7 failures in 40 runs beside two CPU hogs;
+/// none in 60 with the re-send). The first round proves every route of the lockstep end to end, and a peer
 /// answers a repeated control with the outputs it already sent, so re-sending is safe.
 pub const RESEND_FIRST: Duration = Duration::from_millis(500);
 
