@@ -1343,9 +1343,6 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
                     let mut sim = SimConfig::new(load_scene(scene)?);
                     sim.cpm.action_conditioned = true;
                     sonar.apply(&mut sim);
-                    if let Some(t) = cpm_tracker {
-                        sim.cpm.tracker = *t;
-                    }
                     let pol: Box<dyn Policy> = if name == "oracle" {
                         Box::new(OraclePolicy::new(&sim, *envs))
                     } else if name == LOOKAHEAD {

@@ -511,16 +511,14 @@ impl Cpm {
         }
         if let Tracker::AlphaBeta { coast, .. } = self.predictor.params.tracker {
             // Tracks missed by this frame live on for `coast` frames.
-            let seen = &self.scratch;
-            let kept: Vec<Track> = self
-                .tracks
-                .iter()
-                .filter(|t| {
-                    tick.saturating_sub(t.tick) <= coast && !seen.iter().any(|s| s.id == t.id)
-                })
-                .copied()
-                .collect();
-            self.scratch.extend(kept);
+            let seen = self.scratch.len();
+            for t in &self.tracks {
+                if tick.saturating_sub(t.tick) <= coast
+                    && !self.scratch[..seen].iter().any(|s| s.id == t.id)
+                {
+                    self.scratch.push(*t);
+                }
+            }
         }
         std::mem::swap(&mut self.tracks, &mut self.scratch);
         CpmRatings {
@@ -537,9 +535,10 @@ impl Cpm {
             .tracks
             .iter()
             .find(|t| t.id == d.track && tick > t.tick);
-        let (center, velocity, filtered) = match (self.predictor.params.tracker, prev) {
-            (_, None) => (z, V3::zeros(), None),
-            (Tracker::TwoFrame, Some(t)) => (z, (z - t.center) / (tick - t.tick) as f64, None),
+        let tracker = self.predictor.params.tracker;
+        let (center, velocity) = match (tracker, prev) {
+            (_, None) => (z, V3::zeros()),
+            (Tracker::TwoFrame, Some(t)) => (z, (z - t.center) / (tick - t.tick) as f64),
             (
                 Tracker::AlphaBeta {
                     alpha, beta, gate, ..
@@ -560,13 +559,13 @@ impl Cpm {
                         }
                     }
                 };
-                (x, v, Some(v))
+                (x, v)
             }
         };
         let track = Track {
             id: d.track,
             center,
-            velocity: filtered,
+            velocity: (prev.is_some() && !tracker.is_paper()).then_some(velocity),
             tick,
         };
         let e = Estimate {
