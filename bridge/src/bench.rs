@@ -24,6 +24,15 @@ pub struct BenchBusArgs {
         default_value = "in-process,iceoryx2,zenoh"
     )]
     pub buses: Vec<BusKind>,
+    /// Peer layouts to measure (see `run --peers`): `per-plugin` is 6 plugin peer processes,
+    /// `sim-group` 4 (vehicle, obstacles and sonar in one).
+    #[arg(
+        long,
+        value_delimiter = ';',
+        default_value = "per-plugin;sim-group",
+        value_parser = crate::cli::parse_peers
+    )]
+    pub layouts: Vec<crate::cli::PeerLayout>,
     /// Batch sizes (environments per tick).
     #[arg(long, value_delimiter = ',', default_value = "1,64")]
     pub batches: Vec<usize>,
@@ -234,16 +243,21 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
                 let _ = c.kill();
                 let _ = c.wait();
             }
-            for &b in &a.batches {
-                drop(cosim);
-                let mut ob = o.clone();
-                ob.num_envs = b;
-                ob.sim = format!("{sim}-b{b}");
-                cosim = Cosim::start(&config, ob)?;
-                let (lat, sps) = ticks(&mut cosim, a.ticks, b)?;
-                let mut sorted = lat.clone();
-                sorted.sort_by(|x, y| x.total_cmp(y));
-                rows.push((b, summary_us(lat), sps, pct(&sorted, 0.5)));
+            for (l, layout) in a.layouts.iter().enumerate() {
+                for &b in &a.batches {
+                    drop(cosim);
+                    let mut ob = o.clone();
+                    ob.num_envs = b;
+                    ob.sim = format!("{sim}-l{l}-b{b}");
+                    ob.peers = layout.groups.clone();
+                    cosim = Cosim::start(&config, ob).with_context(|| {
+                        format!("starting peers {} over {}", layout.spec, kind.name())
+                    })?;
+                    let (lat, sps) = ticks(&mut cosim, a.ticks, b)?;
+                    let mut sorted = lat.clone();
+                    sorted.sort_by(|x, y| x.total_cmp(y));
+                    rows.push((layout, b, summary_us(lat), sps, pct(&sorted, 0.5)));
+                }
             }
             (
                 rtt,
@@ -260,9 +274,10 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
         results.push(json!({
             "bus": kind.name(),
             "peers": hosting,
-            "plugin_peers": 6,
             "raw_round_trip_64B": summary_us(rtt),
-            "ticks": rows.iter().map(|(b, s, sps, p50)| json!({
+            "ticks": rows.iter().map(|(layout, b, s, sps, p50)| json!({
+                "layout": layout.spec,
+                "plugin_peers": layout.groups.len(),
                 "batch": b,
                 "tick": s,
                 "env_steps_per_s": sps,

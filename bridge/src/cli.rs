@@ -9,7 +9,7 @@ use crate::cosim::{Cosim, CosimOptions, Hosting};
 use crate::episode::{record_episode, EpisodeRecord};
 use crate::eval::{LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy};
 use crate::master::record_episode_on;
-use crate::peer::{run_peer, PeerOptions, PluginKind};
+use crate::peer::{run_group, PeerGroup, PeerOptions};
 use crate::sim::SimConfig;
 use anyhow::{bail, Context, Result};
 use auv_plugins::cpm::DistanceMode;
@@ -223,6 +223,32 @@ pub struct BusArgs {
     /// With `--sonar external`: the longest wait for a frame of the current tick, ms.
     #[arg(long, default_value_t = 200)]
     pub staleness_ms: u64,
+    /// How `run` groups the plugins into peers it spawns: comma-separated groups, members
+    /// joined by `+`. Co-hosted plugins exchange their messages inside one process (they still
+    /// publish them), so the tick has fewer hops. `per-plugin` (6 peers) or `sim-group`
+    /// (`vehicle+obstacles+sonar,cpm,reward,observation`, 4 peers) name the two usual ones.
+    #[arg(long, default_value = "per-plugin", value_parser = parse_peers)]
+    pub peers: PeerLayout,
+}
+
+/// A layout of plugin peers ([`crate::peer::parse_layout`]), as given on the command line.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct PeerLayout {
+    pub spec: String,
+    pub groups: Vec<PeerGroup>,
+}
+
+/// `per-plugin`, `sim-group`, or an explicit layout.
+pub fn parse_peers(s: &str) -> Result<PeerLayout, String> {
+    let spec = match s {
+        "per-plugin" => crate::peer::layouts::PER_PLUGIN,
+        "sim-group" => crate::peer::layouts::SIM_GROUP,
+        other => other,
+    };
+    Ok(PeerLayout {
+        spec: s.to_string(),
+        groups: crate::peer::parse_layout(spec)?,
+    })
 }
 
 impl BusArgs {
@@ -248,11 +274,13 @@ impl BusArgs {
     }
 }
 
-/// `plugin <name>`: host one plugin as a peer until killed or until the master is gone.
+/// `plugin <name>`: host one plugin (or a group of them) as a peer until killed or until the
+/// master is gone.
 #[derive(Args, Clone, Debug)]
 pub struct PluginArgs {
-    /// vehicle, obstacles, sonar, cpm, reward or observation (or `echo`, the raw round-trip
-    /// peer of `bench bus`).
+    /// vehicle, obstacles, sonar, cpm, reward or observation; several joined by `+` run in
+    /// one process (e.g. `vehicle+obstacles+sonar`); or `echo`, the raw round-trip peer of
+    /// `bench bus`.
     pub name: PeerRole,
     #[command(flatten)]
     pub bus: BusArgs,
@@ -276,9 +304,9 @@ pub enum SonarSource {
 }
 
 /// What a `plugin` process hosts.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub enum PeerRole {
-    Plugin(PluginKind),
+    Plugins(PeerGroup),
     Echo,
 }
 
@@ -288,7 +316,7 @@ impl std::str::FromStr for PeerRole {
         if s == "echo" {
             Ok(PeerRole::Echo)
         } else {
-            s.parse().map(PeerRole::Plugin)
+            s.parse().map(PeerRole::Plugins)
         }
     }
 }
@@ -296,9 +324,9 @@ impl std::str::FromStr for PeerRole {
 pub fn plugin(a: PluginArgs) -> Result<()> {
     let config = a.world.config()?;
     let bus = Bus::new(a.bus.open()?, &a.bus.sim)?;
-    let kind = match a.name {
+    let group = match a.name {
         PeerRole::Echo => return crate::bench::echo(&bus, &AtomicBool::new(false)),
-        PeerRole::Plugin(k) => k,
+        PeerRole::Plugins(g) => g,
     };
     let mut opts = PeerOptions {
         ready_timeout: Duration::from_secs_f64(a.ready_timeout),
@@ -312,8 +340,8 @@ pub fn plugin(a: PluginArgs) -> Result<()> {
         opts.sonar_channel = crate::bus::SONAR_LOCKSTEP.into();
     }
     let stop = AtomicBool::new(false);
-    let report = run_peer(kind, &bus, &config, &opts, &stop)
-        .with_context(|| format!("plugin {}", kind.name()))?;
+    let report = run_group(&group, &bus, &config, &opts, &stop)
+        .with_context(|| format!("plugin {group}"))?;
     eprintln!("{}", serde_json::to_string(&report)?);
     Ok(())
 }
@@ -441,6 +469,7 @@ pub fn record_over_bus_with(
     };
     let mut o = CosimOptions::new(bus.bus, &bus.sim, 1);
     o.hosting = hosting;
+    o.peers = bus.peers.groups.clone();
     o.zenoh = bus.zenoh();
     o.master.tick_timeout = tick_timeout;
     if external {

@@ -6,7 +6,7 @@ use crate::bus::iox::Iceoryx2Transport;
 use crate::bus::zenoh_bus::{reserve_port, PortReservation, ZenohOptions, ZenohTransport};
 use crate::bus::{Bus, BusError, BusKind, Transport};
 use crate::master::{BusEnv, MasterError, MasterOptions};
-use crate::peer::{PeerOptions, PeerThread, PluginKind};
+use crate::peer::{PeerGroup, PeerOptions, PeerThread, PluginKind};
 use crate::sim::SimConfig;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
@@ -15,10 +15,11 @@ use std::sync::Arc;
 /// Where the plugin peers run.
 #[derive(Debug, Clone)]
 pub enum Hosting {
-    /// One thread per plugin in this process, each with its own session or node.
+    /// One thread per peer group in this process, each with its own session or node.
     Threads,
-    /// One child process per plugin: `exe plugin <name> --bus <kind> --sim <sim> [--connect E]
-    /// <extra...>`; `extra` carries the world options (see [`crate::cli::PeerWorld`]).
+    /// One child process per peer group: `exe plugin <group> --bus <kind> --sim <sim>
+    /// [--connect E] <extra...>`; `extra` carries the world options (see
+    /// [`crate::cli::PeerWorld`]).
     Processes { exe: PathBuf, extra: Vec<String> },
     /// The peers are already running (or will be started by someone else); just wait for them.
     Join,
@@ -34,8 +35,10 @@ pub struct CosimOptions {
     /// see [`PortReservation`]).
     pub zenoh: ZenohOptions,
     pub master: MasterOptions,
-    /// Plugins to host (default: all; five with an external sonar).
-    pub plugins: Vec<PluginKind>,
+    /// The plugin peers to host, each group in one process or thread (default: every plugin
+    /// alone, [`crate::peer::layouts::PER_PLUGIN`]; the sonar is left out with an external
+    /// sonar).
+    pub peers: Vec<PeerGroup>,
     /// HIL: no sonar emulator; a relay takes external frames with this staleness bound.
     pub external_sonar: Option<std::time::Duration>,
 }
@@ -49,7 +52,7 @@ impl CosimOptions {
             hosting: Hosting::Threads,
             zenoh: ZenohOptions::default(),
             master: MasterOptions::default(),
-            plugins: PluginKind::ALL.to_vec(),
+            peers: PeerGroup::each(&PluginKind::ALL),
             external_sonar: None,
         }
     }
@@ -59,7 +62,7 @@ impl CosimOptions {
 pub struct Cosim {
     pub env: BusEnv,
     threads: Vec<PeerThread>,
-    pub children: Vec<(PluginKind, Child)>,
+    pub children: Vec<(PeerGroup, Child)>,
     /// The external-sonar relay, with `--sonar external`.
     pub relay: Option<crate::hil::RelayThread>,
     /// Zenoh endpoint the peers connect to, if any.
@@ -84,13 +87,13 @@ pub struct PeerSpawner {
     pub wait_for: Vec<String>,
     pub extra: Vec<String>,
     /// The listen endpoint of each spawned peer (dropped from `mesh` when it is re-spawned).
-    pub own: Vec<(PluginKind, String)>,
+    pub own: Vec<(PeerGroup, String)>,
     /// The reserved ports of `own`.
-    ports: Vec<(PluginKind, Arc<PortReservation>)>,
+    ports: Vec<(PeerGroup, Arc<PortReservation>)>,
 }
 
 impl PeerSpawner {
-    pub fn spawn(&mut self, k: PluginKind) -> Result<Child, CosimError> {
+    pub fn spawn(&mut self, k: &PeerGroup) -> Result<Child, CosimError> {
         let mut cmd = Command::new(&self.exe);
         cmd.arg("plugin")
             .arg(k.name())
@@ -104,14 +107,14 @@ impl PeerSpawner {
                 detail: e.to_string(),
             })?;
             let own = port.endpoint();
-            if let Some(i) = self.own.iter().position(|(p, _)| *p == k) {
+            if let Some(i) = self.own.iter().position(|(p, _)| p == k) {
                 let (_, old) = self.own.remove(i);
                 self.mesh.retain(|e| *e != old);
             }
             // The previous incarnation's port is no longer needed.
-            self.ports.retain(|(p, _)| *p != k);
-            self.ports.push((k, Arc::new(port)));
-            self.own.push((k, own.clone()));
+            self.ports.retain(|(p, _)| p != k);
+            self.ports.push((k.clone(), Arc::new(port)));
+            self.own.push((k.clone(), own.clone()));
             for e in &self.mesh {
                 cmd.arg("--connect").arg(e);
             }
@@ -142,7 +145,7 @@ pub enum CosimError {
     Master(#[from] MasterError),
     #[error("cannot spawn peer `{peer}` from {exe}: {source}")]
     Spawn {
-        peer: &'static str,
+        peer: String,
         exe: String,
         source: std::io::Error,
     },
@@ -201,8 +204,12 @@ impl Cosim {
         };
         let master_bus = Bus::new(master_t.clone(), &o.sim)?;
         let mut peer_opts = PeerOptions::default();
-        peer_opts.wait_for = o
-            .plugins
+        let plugins: Vec<PluginKind> = o
+            .peers
+            .iter()
+            .flat_map(|g| g.kinds().iter().copied())
+            .collect();
+        peer_opts.wait_for = plugins
             .iter()
             .map(|k| k.name().to_string())
             .chain([crate::peer::MASTER.to_string()])
@@ -216,13 +223,17 @@ impl Cosim {
         let mut children = Vec::new();
         let mut relay = None;
         let mut mo = o.master.clone();
-        mo.plugins = o.plugins.clone();
+        mo.plugins = plugins;
         let mut hosting = o.hosting.clone();
         if let Some(staleness) = o.external_sonar {
             peer_opts.sonar_channel = crate::bus::SONAR_LOCKSTEP.into();
             mo.sonar_channel = crate::bus::SONAR_LOCKSTEP.into();
             // The relay answers for `sonar` and runs in this process.
-            o.plugins.retain(|k| *k != PluginKind::Sonar);
+            o.peers = o
+                .peers
+                .iter()
+                .filter_map(|g| g.without(PluginKind::Sonar))
+                .collect();
             relay = Some(crate::hil::RelayThread::spawn(
                 master_bus.fork(),
                 peer_opts.clone(),
@@ -234,7 +245,7 @@ impl Cosim {
         }
         match &hosting {
             Hosting::Threads => {
-                for &k in &o.plugins {
+                for k in &o.peers {
                     let mut reserved = None;
                     let z = if o.kind == BusKind::Zenoh {
                         let p = port()?;
@@ -254,7 +265,7 @@ impl Cosim {
                     let t = peer_transport(o.kind, Some(&master_t), &z)?;
                     drop(reserved);
                     threads.push(PeerThread::spawn(
-                        k,
+                        k.clone(),
                         Bus::new(t, &o.sim)?,
                         config.clone(),
                         peer_opts.clone(),
@@ -277,9 +288,9 @@ impl Cosim {
                     ports: Vec::new(),
                 };
                 spawner = Some(sp);
-                for &k in &o.plugins {
+                for k in &o.peers {
                     let sp = spawner.as_mut().expect("set above");
-                    children.push((k, sp.spawn(k)?));
+                    children.push((k.clone(), sp.spawn(k)?));
                 }
             }
             Hosting::Join => {}
@@ -312,8 +323,11 @@ impl Cosim {
     }
 
     /// Stops thread peers and returns their reports.
-    pub fn stop_threads(&mut self) -> Vec<(PluginKind, Result<crate::peer::PeerReport, BusError>)> {
-        self.threads.drain(..).map(|t| (t.kind, t.stop())).collect()
+    pub fn stop_threads(&mut self) -> Vec<(PeerGroup, Result<crate::peer::PeerReport, BusError>)> {
+        self.threads
+            .drain(..)
+            .map(|t| (t.group.clone(), t.stop()))
+            .collect()
     }
 }
 

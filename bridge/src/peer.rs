@@ -92,6 +92,103 @@ impl std::str::FromStr for PluginKind {
     }
 }
 
+/// Plugins hosted together by one peer: one process (or thread) steps them in turn, so a
+/// message between two of them never leaves the process, and the tick's critical path loses
+/// a hop for each co-hosted link on it. Every member still publishes its own channel and
+/// declares its own tokens, so the master and the other peers see no difference.
+///
+/// Written `vehicle+obstacles+sonar`; a layout of groups is written
+/// `vehicle+obstacles+sonar,cpm,reward,observation` ([`parse_layout`]).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct PeerGroup(Vec<PluginKind>);
+
+impl PeerGroup {
+    /// Members in tick order, without repeats; `None` when empty.
+    pub fn new(kinds: impl IntoIterator<Item = PluginKind>) -> Option<Self> {
+        let mut v: Vec<PluginKind> = kinds.into_iter().collect();
+        v.sort_by_key(|k| PluginKind::ALL.iter().position(|a| a == k));
+        v.dedup();
+        (!v.is_empty()).then_some(Self(v))
+    }
+
+    /// One plugin per peer: the layout where every plugin is its own process.
+    pub fn each(kinds: &[PluginKind]) -> Vec<PeerGroup> {
+        kinds.iter().map(|&k| PeerGroup::from(k)).collect()
+    }
+
+    pub fn kinds(&self) -> &[PluginKind] {
+        &self.0
+    }
+
+    pub fn hosts(&self, k: PluginKind) -> bool {
+        self.0.contains(&k)
+    }
+
+    /// The group without `k`; `None` when nothing is left.
+    pub fn without(&self, k: PluginKind) -> Option<PeerGroup> {
+        PeerGroup::new(self.0.iter().copied().filter(|&m| m != k))
+    }
+
+    pub fn name(&self) -> String {
+        let names: Vec<&str> = self.0.iter().map(|k| k.name()).collect();
+        names.join("+")
+    }
+}
+
+impl From<PluginKind> for PeerGroup {
+    fn from(k: PluginKind) -> Self {
+        Self(vec![k])
+    }
+}
+
+impl std::fmt::Display for PeerGroup {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.name())
+    }
+}
+
+impl std::str::FromStr for PeerGroup {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let kinds = s
+            .split('+')
+            .map(|m| m.trim().parse::<PluginKind>())
+            .collect::<Result<Vec<_>, _>>()?;
+        let n = kinds.len();
+        let g = PeerGroup::new(kinds).ok_or_else(|| format!("empty plugin group `{s}`"))?;
+        if g.0.len() != n {
+            return Err(format!("plugin group `{s}` names a plugin twice"));
+        }
+        Ok(g)
+    }
+}
+
+/// Parses a layout such as `vehicle+obstacles+sonar,cpm,reward,observation`: comma-separated
+/// groups that together host each of the six plugins exactly once.
+pub fn parse_layout(s: &str) -> Result<Vec<PeerGroup>, String> {
+    let groups = s
+        .split(',')
+        .map(str::parse::<PeerGroup>)
+        .collect::<Result<Vec<_>, _>>()?;
+    for k in PluginKind::ALL {
+        match groups.iter().filter(|g| g.hosts(k)).count() {
+            1 => {}
+            0 => return Err(format!("layout `{s}` hosts no `{}`", k.name())),
+            _ => return Err(format!("layout `{s}` hosts `{}` twice", k.name())),
+        }
+    }
+    Ok(groups)
+}
+
+/// Named layouts of [`parse_layout`].
+pub mod layouts {
+    /// Each plugin its own peer: 6 processes, a critical path of 5 hops.
+    pub const PER_PLUGIN: &str = "vehicle,obstacles,sonar,cpm,reward,observation";
+    /// What a real vehicle provides (pose, obstacles, sonar) in one peer: 4 processes, a
+    /// critical path of 4 hops (master, sim group, CPM, reward and observation in parallel).
+    pub const SIM_GROUP: &str = "vehicle+obstacles+sonar,cpm,reward,observation";
+}
+
 /// The name under which the master announces itself.
 pub const MASTER: &str = "master";
 
@@ -202,6 +299,15 @@ pub struct PeerReport {
     pub drops: DropCounts,
     /// Control batches rejected (unknown environment, tick out of sequence, duplicate).
     pub bad_control: u64,
+}
+
+impl PeerReport {
+    /// Folds in a co-hosted member's report (the members step the same ticks).
+    fn add(&mut self, o: &PeerReport) {
+        self.ticks = self.ticks.max(o.ticks);
+        self.drops.add(&o.drops);
+        self.bad_control += o.bad_control;
+    }
 }
 
 /// Options of a peer.
@@ -457,24 +563,70 @@ impl Core {
     }
 }
 
-/// A [`Core`] shared with the transport's threads when the peer steps inline.
+/// The [`Core`]s of one peer, shared with the transport's threads when the peer steps inline.
 #[derive(Default)]
 struct Shared {
-    core: Option<Core>,
+    cores: Vec<Core>,
     /// The first error of an inline step; the peer's own thread returns it.
     error: Option<BusError>,
 }
 
-fn lock(m: &Mutex<Shared>) -> std::sync::MutexGuard<'_, Shared> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
+/// Whoever holds `shared` pumps; an arrival while it is held only sets `dirty`, and the holder
+/// pumps again before it lets go. So nothing waits for the lock, and a co-hosted plugin's
+/// publication, which Zenoh delivers to the same session on the publishing thread, never
+/// re-enters it.
+#[derive(Default)]
+struct Host {
+    shared: Mutex<Shared>,
+    dirty: AtomicBool,
 }
 
-/// Runs plugin `kind` on `bus` until `stop` is set. Declares `@alive/<name>` once subscribed,
-/// `@ready/<name>` once everyone in `opts.wait_for` is alive.
-///
-/// On transports that notify from their I/O threads (Zenoh), the plugin steps and publishes
-/// right on the thread that delivered its last input ([`Bus::with_hook`]): one thread hand-over
-/// less per hop of the tick. The peer's own thread then only watches for the master and `stop`.
+impl Host {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Shared> {
+        self.shared.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Steps every core whose inputs are complete, until none can; true when one did. Returns
+    /// false at once when another thread is pumping (it will see what arrived).
+    fn kick(&self) -> bool {
+        self.dirty.store(true, Ordering::SeqCst);
+        let mut progressed = false;
+        loop {
+            let mut g = match self.shared.try_lock() {
+                Ok(g) => g,
+                Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner(),
+                Err(std::sync::TryLockError::WouldBlock) => return progressed,
+            };
+            while self.dirty.swap(false, Ordering::SeqCst) {
+                if g.error.is_some() {
+                    return progressed;
+                }
+                let Shared { cores, error } = &mut *g;
+                let mut pass = false;
+                for c in cores.iter_mut() {
+                    match c.pump() {
+                        Ok(p) => pass |= p,
+                        Err(e) => {
+                            *error = Some(e);
+                            return progressed;
+                        }
+                    }
+                }
+                if pass && cores.len() > 1 {
+                    // One member's output may complete another's inputs: pass again.
+                    self.dirty.store(true, Ordering::SeqCst);
+                }
+                progressed |= pass;
+            }
+            drop(g);
+            if !self.dirty.load(Ordering::SeqCst) {
+                return progressed;
+            }
+        }
+    }
+}
+
+/// Runs plugin `kind` on `bus` until `stop` is set: [`run_group`] with one member.
 pub fn run_peer(
     kind: PluginKind,
     bus: &Bus,
@@ -482,37 +634,56 @@ pub fn run_peer(
     opts: &PeerOptions,
     stop: &AtomicBool,
 ) -> Result<PeerReport, BusError> {
-    let shared: Arc<Mutex<Shared>> = Arc::default();
-    let weak = Arc::downgrade(&shared);
+    run_group(&PeerGroup::from(kind), bus, config, opts, stop)
+}
+
+/// Runs the plugins of `group` on `bus` until `stop` is set. Declares `@alive/<name>` for each
+/// once subscribed, `@ready/<name>` once everyone in `opts.wait_for` is alive.
+///
+/// On transports that notify from their I/O threads (Zenoh), the plugins step and publish
+/// right on the thread that delivered the last input ([`Bus::with_hook`]): one thread
+/// hand-over less per hop of the tick. The peer's own thread then only watches for the master
+/// and `stop`.
+pub fn run_group(
+    group: &PeerGroup,
+    bus: &Bus,
+    config: &SimConfig,
+    opts: &PeerOptions,
+    stop: &AtomicBool,
+) -> Result<PeerReport, BusError> {
+    let host: Arc<Host> = Arc::default();
+    let weak = Arc::downgrade(&host);
     let inline = bus.with_hook(move || {
-        let Some(shared) = weak.upgrade() else {
-            return;
-        };
-        let mut g = lock(&shared);
-        if g.error.is_some() {
-            return;
-        }
-        if let Some(core) = g.core.as_mut() {
-            if let Err(e) = core.pump() {
-                g.error = Some(e);
-            }
+        if let Some(host) = weak.upgrade() {
+            host.kick();
         }
     });
     let data_bus = inline.as_ref().unwrap_or(bus);
-    let core = Core::new(kind, data_bus, config, opts)?;
-    lock(&shared).core = Some(core);
+    let cores = group
+        .kinds()
+        .iter()
+        .map(|&k| Core::new(k, data_bus, config, opts))
+        .collect::<Result<Vec<_>, _>>()?;
+    host.lock().cores = cores;
+    let name = group.name();
 
     let mut master_watch = opts
         .exit_without_master
         .then(|| bus.presence(false))
         .transpose()?;
-    let _alive: Token = bus.alive_token(kind.name())?;
-    let _acks = bus.acknowledge(kind.name())?;
+    let mut tokens: Vec<Token> = Vec::new();
+    let mut acks = Vec::new();
+    for k in group.kinds() {
+        tokens.push(bus.alive_token(k.name())?);
+        acks.push(bus.acknowledge(k.name())?);
+    }
     let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
-    let _ready: Token = bus.ready_token(kind.name())?;
+    for k in group.kinds() {
+        tokens.push(bus.ready_token(k.name())?);
+    }
     tracing::info!(
-        plugin = kind.name(),
+        plugins = name,
         bus = bus.kind().name(),
         sim = bus.sim(),
         inline = inline.is_some(),
@@ -536,22 +707,15 @@ pub fn run_peer(
                 };
                 seen_master |= here;
                 if seen_master && !here {
-                    tracing::info!(plugin = kind.name(), "master gone, exiting");
+                    tracing::info!(plugins = name, "master gone, exiting");
                     break Ok(());
                 }
             }
         }
-        let progressed = {
-            let mut g = lock(&shared);
-            if let Some(e) = g.error.take() {
-                break Err(e);
-            }
-            match g.core.as_mut().map(Core::pump) {
-                Some(Ok(p)) => p,
-                Some(Err(e)) => break Err(e),
-                None => false,
-            }
-        };
+        let progressed = host.kick();
+        if let Some(e) = host.lock().error.take() {
+            break Err(e);
+        }
         if progressed {
             idle.reset();
             continue;
@@ -560,9 +724,15 @@ pub fn run_peer(
         data_bus.wait(epoch, Duration::from_millis(50), &mut idle);
     };
     // Dropped here, on this thread, not on a transport thread running the hook.
-    let core = lock(&shared).core.take();
+    let cores = std::mem::take(&mut host.lock().cores);
+    drop(acks);
+    drop(tokens);
     result?;
-    Ok(core.map(Core::finish).unwrap_or_default())
+    let mut report = PeerReport::default();
+    for c in cores {
+        report.add(&c.finish());
+    }
+    Ok(report)
 }
 
 /// The one output channel of a peer, with its batch under construction.
@@ -738,16 +908,17 @@ fn step_plugin(
 
 /// A peer running on its own thread (tests, `auv run` without spawned processes).
 pub struct PeerThread {
-    pub kind: PluginKind,
+    pub group: PeerGroup,
     thread: StoppableThread<Result<PeerReport, BusError>>,
 }
 
 impl PeerThread {
-    pub fn spawn(kind: PluginKind, bus: Bus, config: SimConfig, opts: PeerOptions) -> Self {
-        let thread = StoppableThread::spawn(format!("peer-{}", kind.name()), move |stop| {
-            run_peer(kind, &bus, &config, &opts, stop)
+    pub fn spawn(group: PeerGroup, bus: Bus, config: SimConfig, opts: PeerOptions) -> Self {
+        let g = group.clone();
+        let thread = StoppableThread::spawn(format!("peer-{}", group.name()), move |stop| {
+            run_group(&g, &bus, &config, &opts, stop)
         });
-        Self { kind, thread }
+        Self { group, thread }
     }
 
     /// Stops the peer and returns what it saw.

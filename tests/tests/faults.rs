@@ -4,7 +4,7 @@ use auv_bridge::bus::{BusKind, Token};
 use auv_bridge::cosim::{Cosim, CosimOptions, Hosting};
 use auv_bridge::eval::{run_episodes, Policy, ScriptedPolicy};
 use auv_bridge::master::run_episodes_resilient;
-use auv_bridge::peer::PluginKind;
+use auv_bridge::peer::{layouts, parse_layout, PeerGroup, PluginKind};
 use auv_bridge::{InProcessEnv, SimConfig, StepBatch, VecEnv};
 use auv_plugins::policy::ScriptedKind;
 use auv_plugins::scene::Scene;
@@ -17,8 +17,9 @@ fn config() -> SimConfig {
     c
 }
 
-fn processes(kind: BusKind, num_envs: usize) -> Cosim {
+fn processes(kind: BusKind, num_envs: usize, layout: &str) -> Cosim {
     let mut o = CosimOptions::new(kind, &unique_sim("kill"), num_envs);
+    o.peers = parse_layout(layout).unwrap();
     o.hosting = Hosting::Processes {
         exe: env!("CARGO_BIN_EXE_auv-test-peer").into(),
         extra: vec![
@@ -30,12 +31,17 @@ fn processes(kind: BusKind, num_envs: usize) -> Cosim {
     Cosim::start(&config(), o).unwrap()
 }
 
-/// Kills `sonar` with SIGKILL after `after` actions, then starts a new one.
+/// The peer process hosting the sonar (alone or with others).
+fn hosts_sonar(g: &PeerGroup) -> bool {
+    g.hosts(PluginKind::Sonar)
+}
+
+/// Kills the sonar's peer with SIGKILL after `after` actions, then starts a new one.
 struct KillingPolicy {
     inner: ScriptedPolicy,
     acts: u32,
     after: u32,
-    cosim_children: Vec<(PluginKind, std::process::Child)>,
+    cosim_children: Vec<(PeerGroup, std::process::Child)>,
     spawner: auv_bridge::cosim::PeerSpawner,
     killed: u32,
 }
@@ -50,22 +56,22 @@ impl Policy for KillingPolicy {
             let i = self
                 .cosim_children
                 .iter()
-                .position(|(k, _)| *k == PluginKind::Sonar)
+                .position(|(g, _)| hosts_sonar(g))
                 .unwrap();
-            let (_, mut c) = self.cosim_children.remove(i);
+            let (g, mut c) = self.cosim_children.remove(i);
             c.kill().unwrap(); // SIGKILL
             c.wait().unwrap();
             self.killed += 1;
-            let new = self.spawner.spawn(PluginKind::Sonar).unwrap();
-            self.cosim_children.push((PluginKind::Sonar, new));
+            let new = self.spawner.spawn(&g).unwrap();
+            self.cosim_children.push((g, new));
         }
         self.inner.act(batch, actions)
     }
 }
 
-fn kill_a_peer(kind: BusKind) {
+fn kill_a_peer(kind: BusKind, layout: &str) {
     let cfg = config();
-    let mut cosim = processes(kind, 2);
+    let mut cosim = processes(kind, 2, layout);
     // Part 1: the kill is seen within 1 s as an aborted tick naming the peer.
     cosim.env.reset(&[5, 6]).unwrap();
     for _ in 0..20 {
@@ -74,9 +80,10 @@ fn kill_a_peer(kind: BusKind) {
     let i = cosim
         .children
         .iter()
-        .position(|(k, _)| *k == PluginKind::Sonar)
+        .position(|(g, _)| hosts_sonar(g))
         .unwrap();
-    let (_, mut sonar) = cosim.children.remove(i);
+    let (victim, mut sonar) = cosim.children.remove(i);
+    let named = |s: &str| victim.kinds().iter().any(|k| s.contains(k.name()));
     sonar.kill().unwrap();
     let t0 = Instant::now();
     let err = loop {
@@ -91,21 +98,24 @@ fn kill_a_peer(kind: BusKind) {
     let noticed = t0.elapsed();
     sonar.wait().unwrap();
     assert!(noticed < Duration::from_secs(1), "{noticed:?}");
-    assert!(err.to_string().contains("sonar"), "{err}");
-    assert_eq!(cosim.env.aborted(), Some("sonar"));
+    assert!(named(&err.to_string()), "{err}");
+    assert!(
+        cosim.env.aborted().is_some_and(named),
+        "{:?}",
+        cosim.env.aborted()
+    );
     assert!(
         cosim.env.step(&[2, 2]).is_err(),
         "aborted episodes must be reset before stepping again"
     );
     eprintln!(
-        "{}: SIGKILL of sonar noticed after {noticed:?}: {err}",
+        "{}: SIGKILL of {victim} noticed after {noticed:?}: {err}",
         kind.name()
     );
     // Resumption: a new sonar, and the run goes on.
     let mut sp = cosim.spawner.clone().unwrap();
-    cosim
-        .children
-        .push((PluginKind::Sonar, sp.spawn(PluginKind::Sonar).unwrap()));
+    let new = sp.spawn(&victim).unwrap();
+    cosim.children.push((victim.clone(), new));
     cosim.spawner = Some(sp);
     cosim.env.wait_ready(Duration::from_secs(20)).unwrap();
     // The first tick after resumption goes through: the master re-sends it while outputs are
@@ -143,7 +153,11 @@ fn kill_a_peer(kind: BusKind) {
     .unwrap();
     cosim.children = std::mem::take(&mut killing.cosim_children);
     assert_eq!(killing.killed, 1);
-    assert_eq!(run.peer_losses, vec!["sonar".to_string()]);
+    assert!(
+        !run.peer_losses.is_empty() && run.peer_losses.iter().all(|p| named(p)),
+        "{:?}",
+        run.peer_losses
+    );
     assert!(!run.aborted.is_empty(), "the running episodes were aborted");
     let key = |r: &auv_bridge::eval::EpisodeResult| {
         (r.index, r.seed, r.outcome, r.steps, r.ret.to_bits())
@@ -162,12 +176,18 @@ fn kill_a_peer(kind: BusKind) {
 
 #[test]
 fn sigkill_a_zenoh_peer() {
-    kill_a_peer(BusKind::Zenoh);
+    kill_a_peer(BusKind::Zenoh, layouts::PER_PLUGIN);
+}
+
+/// The process hosting vehicle, obstacles and sonar together goes at once.
+#[test]
+fn sigkill_a_zenoh_peer_hosting_three_plugins() {
+    kill_a_peer(BusKind::Zenoh, layouts::SIM_GROUP);
 }
 
 #[test]
 fn sigkill_an_iceoryx2_peer() {
-    kill_a_peer(BusKind::Iceoryx2);
+    kill_a_peer(BusKind::Iceoryx2, layouts::PER_PLUGIN);
 }
 
 /// A missing peer (it never answers) fails the tick with an error naming it and its key.
@@ -176,13 +196,13 @@ fn tick_timeout_names_the_missing_peer() {
     let cfg = config();
     let mut o = CosimOptions::new(BusKind::InProcess, &unique_sim("mute"), 1);
     o.master.tick_timeout = Duration::from_millis(300);
-    o.plugins = vec![
+    o.peers = PeerGroup::each(&[
         PluginKind::Vehicle,
         PluginKind::Obstacles,
         PluginKind::Cpm,
         PluginKind::Reward,
         PluginKind::Observation,
-    ];
+    ]);
     let mut cosim = Cosim::start(&cfg, o).unwrap();
     let err = cosim.env.reset(&[1]).unwrap_err().to_string();
     assert!(

@@ -5,6 +5,7 @@ use auv_bridge::cosim::{Cosim, CosimOptions};
 use auv_bridge::episode::record_episode;
 use auv_bridge::eval::{run_episodes, ScriptedPolicy};
 use auv_bridge::master::record_episode_on;
+use auv_bridge::peer::{layouts, parse_layout};
 use auv_bridge::{InProcessEnv, SimConfig, VecEnv};
 use auv_plugins::policy::ScriptedKind;
 use auv_plugins::scene::Scene;
@@ -20,11 +21,18 @@ fn bits(p: &[[f64; 3]]) -> Vec<[u64; 3]> {
     p.iter().map(|v| v.map(f64::to_bits)).collect()
 }
 
+fn options(kind: BusKind, name: &str, n: usize, layout: &str) -> CosimOptions {
+    let mut o = CosimOptions::new(kind, &unique_sim(name), n);
+    o.peers = parse_layout(layout).unwrap();
+    o
+}
+
 /// One recorded episode per seed, then a batched run stepped side by side with the
-/// in-process env, comparing every message of every tick.
-fn identical(kind: BusKind, scene: &str) {
+/// in-process env, comparing every message of every tick. `layout` groups the plugins into
+/// peers (one thread each).
+fn identical(kind: BusKind, scene: &str, layout: &str) {
     let cfg = config(scene);
-    let mut one = Cosim::start(&cfg, CosimOptions::new(kind, &unique_sim("lock1"), 1)).unwrap();
+    let mut one = Cosim::start(&cfg, options(kind, "lock1", 1, layout)).unwrap();
     for seed in [1u64, 2] {
         let mut p1 = ScriptedPolicy::new(ScriptedKind::CpmGreedy, &cfg, 1).unwrap();
         let mut p2 = ScriptedPolicy::new(ScriptedKind::CpmGreedy, &cfg, 1).unwrap();
@@ -42,14 +50,14 @@ fn identical(kind: BusKind, scene: &str) {
             assert_eq!(bits(&x.centers), bits(&y.centers));
         }
         eprintln!(
-            "{} {scene} seed {seed}: {} after {} steps, identical",
+            "{} {scene} ({layout}) seed {seed}: {} after {} steps, identical",
             kind.name(),
             a.outcome.as_str(),
             a.steps
         );
     }
     drop(one);
-    let mut cosim = Cosim::start(&cfg, CosimOptions::new(kind, &unique_sim("lock4"), 4)).unwrap();
+    let mut cosim = Cosim::start(&cfg, options(kind, "lock4", 4, layout)).unwrap();
     // Side by side, four environments, random policy (varied actions), 120 ticks.
     let mut inproc = InProcessEnv::new(cfg.clone(), 4);
     let seeds = [11, 12, 13, 14];
@@ -103,25 +111,47 @@ fn identical(kind: BusKind, scene: &str) {
 
 #[test]
 fn in_process_multi_dynamic() {
-    identical(BusKind::InProcess, "multi-dynamic");
+    identical(BusKind::InProcess, "multi-dynamic", layouts::PER_PLUGIN);
 }
 #[test]
 fn in_process_random() {
-    identical(BusKind::InProcess, "random");
+    identical(BusKind::InProcess, "random", layouts::PER_PLUGIN);
 }
 #[test]
 fn zenoh_multi_dynamic() {
-    identical(BusKind::Zenoh, "multi-dynamic");
+    identical(BusKind::Zenoh, "multi-dynamic", layouts::PER_PLUGIN);
 }
 #[test]
 fn zenoh_random() {
-    identical(BusKind::Zenoh, "random");
+    identical(BusKind::Zenoh, "random", layouts::PER_PLUGIN);
 }
 #[test]
 fn iceoryx2_multi_dynamic() {
-    identical(BusKind::Iceoryx2, "multi-dynamic");
+    identical(BusKind::Iceoryx2, "multi-dynamic", layouts::PER_PLUGIN);
 }
 #[test]
 fn iceoryx2_random() {
-    identical(BusKind::Iceoryx2, "random");
+    identical(BusKind::Iceoryx2, "random", layouts::PER_PLUGIN);
+}
+
+// Co-hosted plugins: vehicle, obstacles and sonar in one peer; then all six in one.
+#[test]
+fn zenoh_multi_dynamic_sim_group() {
+    identical(BusKind::Zenoh, "multi-dynamic", layouts::SIM_GROUP);
+}
+#[test]
+fn iceoryx2_random_sim_group() {
+    identical(BusKind::Iceoryx2, "random", layouts::SIM_GROUP);
+}
+#[test]
+fn in_process_multi_dynamic_sim_group() {
+    identical(BusKind::InProcess, "multi-dynamic", layouts::SIM_GROUP);
+}
+#[test]
+fn zenoh_random_all_plugins_in_one_peer() {
+    identical(
+        BusKind::Zenoh,
+        "random",
+        "vehicle+obstacles+sonar+cpm+reward+observation",
+    );
 }
