@@ -93,11 +93,6 @@ impl Default for MasterOptions {
 /// A [`VecEnv`] over the bus: the same rows as [`crate::InProcessEnv`], bit for bit.
 pub struct BusEnv {
     bus: Bus,
-    /// Handles of their own (own wake-up signals) for the two outputs that come last in a
-    /// tick, observation and reward: the master waits on those first, so that the earlier
-    /// outputs' arrivals do not wake it.
-    obs_bus: Bus,
-    reward_bus: Bus,
     opts: MasterOptions,
     n: usize,
     ctl: Publisher<Control>,
@@ -159,9 +154,8 @@ impl BusEnv {
         let truth = bus.subscriber()?;
         let frame = bus.subscriber_on(&opts.sonar_channel, crate::bus::Qos::Reliable)?;
         let ratings = bus.subscriber()?;
-        let (obs_bus, reward_bus) = (bus.fork(), bus.fork());
-        let reward = reward_bus.subscriber()?;
-        let obs = obs_bus.subscriber()?;
+        let reward = bus.subscriber()?;
+        let obs = bus.subscriber()?;
         let ctl = bus.publisher()?;
         let (act, agent_act) = if opts.external_agent {
             (None, Some(bus.subscriber()?))
@@ -175,8 +169,6 @@ impl BusEnv {
         let ready_timeout = opts.ready_timeout;
         let mut env = Self {
             bus,
-            obs_bus,
-            reward_bus,
             n: num_envs,
             ctl,
             act,
@@ -344,21 +336,10 @@ impl BusEnv {
         let mut next_check = Instant::now() + period;
         loop {
             let epoch = bus.epoch();
-            while let Some(b) = sub.try_recv()? {
-                let s = stamps(&b);
-                if s == want {
-                    return Ok(b);
-                }
-                if s == done {
-                    if count_duplicates {
-                        log.duplicate(sub.key());
-                    }
-                } else {
-                    log.wrong_stamp(
-                        sub.key(),
-                        &format!("{:?} while assembling {:?}", s.first(), want.first()),
-                    );
-                }
+            let mut got = None;
+            take_into(&mut got, sub, want, done, count_duplicates, log)?;
+            if let Some(b) = got {
+                return Ok(b);
             }
             let now = Instant::now();
             if now >= next_check {
@@ -366,20 +347,8 @@ impl BusEnv {
                 next_check = now + period;
             }
             if now >= deadline {
-                let channel = sub
-                    .key()
-                    .rsplit_once(&format!("auv/{}/", bus.sim()))
-                    .map(|(_, c)| c.to_string())
-                    .unwrap_or_default();
-                let peer = if channel == keys::ACTION {
-                    crate::agent::AGENT.to_string()
-                } else {
-                    PluginKind::of_channel(&channel)
-                        .map(|k| k.name().to_string())
-                        .unwrap_or(channel)
-                };
                 return Err(MasterError::Timeout {
-                    peer,
+                    peer: peer_of(bus, sub.key()),
                     key: sub.key().into(),
                     tick,
                     waited: now - start,
@@ -473,58 +442,89 @@ impl BusEnv {
                 self.record(keys::CONTROL, &items)?;
             }
         }
-        // The last outputs first: one wake-up for the tick in the common case.
+        // Every output as it arrives, so that decoding the early ones (pose, truth, frame)
+        // overlaps the later plugins' work.
         let mut wait = RESEND_FIRST;
         let mut resend_at = (self.first_round && self.act.is_some()).then(|| Instant::now() + wait);
-        let mut obs = None;
-        let late = loop {
-            let deadline = resend_at.map_or(tick_deadline, |r| r.min(tick_deadline));
-            let got = match obs.take() {
-                Some(o) => Ok(o),
-                None => get!(&self.obs_bus, &mut self.obs, &all, deadline),
+        let (mut pose, mut truth, mut frame, mut ratings, mut obs, mut reward) =
+            (None, None, None, None, None, None);
+        let mut idle = Backoff::default();
+        let mut next_check = Instant::now() + period;
+        let start = Instant::now();
+        loop {
+            let epoch = self.bus.epoch();
+            let log = &mut self.log;
+            let dups = count_duplicates;
+            take_into(&mut pose, &mut self.pose, &all, &done, dups, log)?;
+            take_into(&mut truth, &mut self.truth, &all, &done, dups, log)?;
+            take_into(&mut frame, &mut self.frame, &all, &done, dups, log)?;
+            take_into(&mut ratings, &mut self.ratings, &all, &done, dups, log)?;
+            take_into(&mut obs, &mut self.obs, &all, &done, dups, log)?;
+            take_into(&mut reward, &mut self.reward, &steps, &done, dups, log)?;
+            if pose.is_some()
+                && truth.is_some()
+                && frame.is_some()
+                && ratings.is_some()
+                && obs.is_some()
+                && reward.is_some()
+            {
+                break;
             }
-            .and_then(|o| {
-                let r = get!(&self.reward_bus, &mut self.reward, &steps, deadline);
-                obs = Some(o);
-                r
-            });
-            match got {
-                Ok(r) => break Ok((obs.take().expect("set with the reward"), r)),
-                Err(MasterError::Timeout { .. })
-                    if resend_at.is_some() && Instant::now() < tick_deadline =>
-                {
-                    let act = self.act.as_mut().expect("resend_at needs it");
-                    act.republish()?;
-                    self.ctl.republish()?;
-                    self.resent = true;
-                    self.resends += 1;
-                    tracing::info!(
-                        tick,
-                        "re-sent the first round after readiness: outputs missing"
-                    );
-                    wait *= 2;
-                    resend_at = Some(Instant::now() + wait);
-                }
-                Err(e) => break Err(e),
+            let now = Instant::now();
+            if now >= next_check {
+                self.check_presence()?;
+                next_check = now + period;
             }
-        };
-        let (obs, reward) = match late {
-            Ok(x) => x,
-            Err(e @ MasterError::Timeout { .. }) => {
-                // Name the first missing output in tick order, not the last one waited for.
-                let now = Instant::now();
-                get!(&self.bus, &mut self.pose, &all, now)?;
-                get!(&self.bus, &mut self.truth, &all, now)?;
-                get!(&self.bus, &mut self.frame, &all, now)?;
-                get!(&self.bus, &mut self.ratings, &all, now)?;
-                return Err(e);
+            if now >= tick_deadline {
+                // Name the first missing output in tick order.
+                let missing = [
+                    (pose.is_none(), self.pose.key()),
+                    (truth.is_none(), self.truth.key()),
+                    (frame.is_none(), self.frame.key()),
+                    (ratings.is_none(), self.ratings.key()),
+                    (obs.is_none(), self.obs.key()),
+                    (reward.is_none(), self.reward.key()),
+                ];
+                let key = missing
+                    .iter()
+                    .find(|(m, _)| *m)
+                    .map(|(_, k)| *k)
+                    .unwrap_or("");
+                return Err(MasterError::Timeout {
+                    peer: peer_of(&self.bus, key),
+                    key: key.into(),
+                    tick,
+                    waited: now - start,
+                });
             }
-            Err(e) => return Err(e),
-        };
-        let pose = get!(&mut self.pose, &all);
-        let truth = get!(&mut self.truth, &all);
-        let frame = get!(&mut self.frame, &all);
-        let ratings = get!(&mut self.ratings, &all);
+            if resend_at.is_some_and(|at| now >= at) {
+                let act = self.act.as_mut().expect("resend_at needs it");
+                act.republish()?;
+                self.ctl.republish()?;
+                self.resent = true;
+                self.resends += 1;
+                tracing::info!(
+                    tick,
+                    "re-sent the first round after readiness: outputs missing"
+                );
+                wait *= 2;
+                resend_at = Some(now + wait);
+            }
+            let until = resend_at.map_or(tick_deadline, |r| r.min(tick_deadline));
+            self.bus.wait(
+                epoch,
+                until.saturating_duration_since(now).min(period),
+                &mut idle,
+            );
+        }
+        let (pose, truth, frame, ratings, obs, reward) = (
+            pose.expect("complete"),
+            truth.expect("complete"),
+            frame.expect("complete"),
+            ratings.expect("complete"),
+            obs.expect("complete"),
+            reward.expect("complete"),
+        );
         if self.recorder.is_some() {
             self.record(keys::POSE, &pose)?;
             self.record(keys::TRUTH, &truth)?;
@@ -567,6 +567,54 @@ impl BusEnv {
             self.ticks[i] = Some(t);
         }
         Ok(())
+    }
+}
+
+/// Moves the batch with stamps `want` from `sub` into `slot` once it is there; drops and
+/// counts the others (a repeat of the last tick, `done`, only when `count_duplicates`).
+fn take_into<T: Message>(
+    slot: &mut Option<Batch<T>>,
+    sub: &mut Subscriber<T>,
+    want: &[Stamp],
+    done: &[Stamp],
+    count_duplicates: bool,
+    log: &mut DropLog,
+) -> Result<(), MasterError> {
+    if slot.is_some() {
+        return Ok(());
+    }
+    while let Some(b) = sub.try_recv()? {
+        let s = stamps(&b);
+        if s == want {
+            *slot = Some(b);
+            return Ok(());
+        }
+        if s == done {
+            if count_duplicates {
+                log.duplicate(sub.key());
+            }
+        } else {
+            log.wrong_stamp(
+                sub.key(),
+                &format!("{:?} while assembling {:?}", s.first(), want.first()),
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The peer that publishes on `key`, for error messages.
+fn peer_of(bus: &Bus, key: &str) -> String {
+    let channel = key
+        .rsplit_once(&format!("auv/{}/", bus.sim()))
+        .map(|(_, c)| c.to_string())
+        .unwrap_or_default();
+    if channel == keys::ACTION {
+        crate::agent::AGENT.to_string()
+    } else {
+        PluginKind::of_channel(&channel)
+            .map(|k| k.name().to_string())
+            .unwrap_or(channel)
     }
 }
 

@@ -9,7 +9,7 @@
 //! ([`run_peer`]). The plugins run in parallel wherever the data flow allows: vehicle and
 //! obstacles on `control`, then sonar, then CPM, then reward and observation.
 
-use crate::bus::{stamps, Backoff, Bus, BusError, DropCounts, Qos, Subscriber, Token};
+use crate::bus::{stamps, Backoff, Bus, BusError, DropCounts, DropLog, Qos, Subscriber, Token};
 use crate::sim::SimConfig;
 use crate::stoppable::StoppableThread;
 use auv_plugins::cpm::Cpm;
@@ -47,6 +47,17 @@ impl PluginKind {
         PluginKind::Reward,
         PluginKind::Observation,
     ];
+
+    /// Plugins that read `control` (for the seeds of resets and the action's tick). The others
+    /// (CPM, reward, observation) are driven by their inputs alone: a tick is a reset where its
+    /// stamp's tick is 0. So the master's control goes to fewer peers, and the ones on the
+    /// critical path get it sooner.
+    pub fn reads_control(self) -> bool {
+        matches!(
+            self,
+            PluginKind::Vehicle | PluginKind::Obstacles | PluginKind::Sonar
+        )
+    }
 
     pub fn name(self) -> &'static str {
         match self {
@@ -194,37 +205,81 @@ pub const MASTER: &str = "master";
 
 /// Input batches of one channel waiting for their tick.
 struct Inbox<T: Message> {
-    sub: Subscriber<T>,
+    /// `None` when a co-hosted plugin produces the channel: its batches are handed over in
+    /// memory ([`Core::feed`]), and the bus's copy is not subscribed to.
+    sub: Option<Subscriber<T>>,
+    /// Drops of a co-hosted channel (a subscriber counts its own).
+    log: DropLog,
     pending: VecDeque<Batch<T>>,
 }
 
 impl<T: Message> Inbox<T> {
     fn new(bus: &Bus) -> Result<Self, BusError> {
-        Ok(Self {
-            sub: bus.subscriber::<T>()?,
-            pending: VecDeque::new(),
-        })
+        Ok(Self::of(Some(bus.subscriber::<T>()?)))
     }
 
-    fn with_qos_on(bus: &Bus, channel: &str) -> Result<Self, BusError> {
-        Ok(Self {
-            sub: bus.subscriber_on::<T>(channel, Qos::for_channel(channel))?,
+    fn of(sub: Option<Subscriber<T>>) -> Self {
+        Self {
+            sub,
+            log: DropLog::default(),
             pending: VecDeque::new(),
-        })
+        }
+    }
+
+    /// Subscribed on `bus` unless `local` (a co-hosted plugin produces the channel).
+    fn on(bus: &Bus, channel: &str, local: bool) -> Result<Self, BusError> {
+        Ok(Self::of(if local {
+            None
+        } else {
+            Some(bus.subscriber_on::<T>(channel, Qos::for_channel(channel))?)
+        }))
+    }
+
+    fn note_duplicate(&mut self) {
+        match self.sub.as_mut() {
+            Some(s) => s.note_duplicate(),
+            None => self.log.duplicate(T::CHANNEL),
+        }
+    }
+
+    fn note_wrong_stamp(&mut self, detail: &str) {
+        match self.sub.as_mut() {
+            Some(s) => s.note_wrong_stamp(detail),
+            None => self.log.wrong_stamp(T::CHANNEL, detail),
+        }
+    }
+
+    fn drops(&self) -> DropCounts {
+        let mut d = self.log.counts;
+        if let Some(s) = &self.sub {
+            d.add(&s.drops());
+        }
+        d
     }
 
     fn poll(&mut self) -> Result<bool, BusError> {
         let mut got = false;
-        while let Some(b) = self.sub.try_recv()? {
-            self.pending.push_back(b);
+        let Some(sub) = self.sub.as_mut() else {
+            return Ok(false);
+        };
+        let mut arrived = Vec::new();
+        while let Some(b) = sub.try_recv()? {
+            arrived.push(b);
             got = true;
-            if self.pending.len() > 16 {
-                self.pending.pop_front();
-                self.sub
-                    .note_wrong_stamp("too many batches ahead of their tick");
-            }
+        }
+        for b in arrived {
+            self.push(b);
         }
         Ok(got)
+    }
+
+    /// Queues a batch for its tick; a backlog beyond 16 batches loses its oldest.
+    fn push(&mut self, b: Batch<T>) {
+        self.pending.push_back(b);
+        if self.pending.len() > 16 {
+            self.pending.pop_front();
+            self.note_wrong_stamp("too many batches ahead of their tick");
+        }
     }
 
     /// Removes and returns the batch whose stamps are `want`; older mismatching ones are dropped.
@@ -233,9 +288,9 @@ impl<T: Message> Inbox<T> {
         for b in self.pending.drain(..pos).collect::<Vec<_>>() {
             let s = stamps(&b);
             if s == done {
-                self.sub.note_duplicate();
+                self.note_duplicate();
             } else {
-                self.sub.note_wrong_stamp(&format!(
+                self.note_wrong_stamp(&format!(
                     "{:?} while assembling {:?}",
                     s.first(),
                     want.first()
@@ -250,12 +305,19 @@ impl<T: Message> Inbox<T> {
     fn clear_after(&mut self, done: &[Stamp]) {
         for b in std::mem::take(&mut self.pending) {
             if stamps(&b) == done {
-                self.sub.note_duplicate();
+                self.note_duplicate();
             } else {
-                self.sub.note_wrong_stamp("batch matches no tick");
+                self.note_wrong_stamp("batch matches no tick");
             }
         }
     }
+}
+
+/// True when `inbox` is absent or holds a batch with exactly these stamps.
+fn holds<T: Message>(inbox: &Option<Inbox<T>>, s: &[Stamp]) -> bool {
+    inbox
+        .as_ref()
+        .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == s))
 }
 
 /// Per-environment plugin state, created on the first reset of that environment.
@@ -342,7 +404,8 @@ impl Default for PeerOptions {
 struct Core {
     kind: PluginKind,
     config: SimConfig,
-    control: Inbox<Control>,
+    /// `None` for plugins driven by their inputs ([`PluginKind::reads_control`]).
+    control: Option<Inbox<Control>>,
     action: Option<Inbox<ActionMsg>>,
     pose: Option<Inbox<Pose>>,
     truth: Option<Inbox<ObstacleTruth>>,
@@ -355,16 +418,24 @@ struct Core {
     done: Vec<Stamp>,
     /// The outputs of `done` were published (not rejected).
     answered: bool,
+    /// The output of the tick just stepped, for the host to hand to co-hosted plugins and
+    /// publish ([`Host::kick`]).
+    staged: Option<Produced>,
 }
 
 impl Core {
+    /// `kind`'s core; inputs produced by a plugin in `co_hosted` come in memory, not by bus.
     fn new(
         kind: PluginKind,
         bus: &Bus,
         config: &SimConfig,
         opts: &PeerOptions,
+        co_hosted: &[PluginKind],
     ) -> Result<Self, BusError> {
-        let control = Inbox::<Control>::new(bus)?;
+        use auv_schemas::keys;
+        let local = |producer: PluginKind| co_hosted.contains(&producer);
+        // Filled by the host from its one subscription ([`Shared::control`]).
+        let control = kind.reads_control().then(|| Inbox::of(None));
         let action = (kind == PluginKind::Vehicle)
             .then(|| Inbox::<ActionMsg>::new(bus))
             .transpose()?;
@@ -372,15 +443,17 @@ impl Core {
             kind,
             PluginKind::Sonar | PluginKind::Cpm | PluginKind::Reward | PluginKind::Observation
         );
-        let pose = needs_pose.then(|| Inbox::<Pose>::new(bus)).transpose()?;
+        let pose = needs_pose
+            .then(|| Inbox::<Pose>::on(bus, keys::POSE, local(PluginKind::Vehicle)))
+            .transpose()?;
         let truth = matches!(kind, PluginKind::Sonar | PluginKind::Reward)
-            .then(|| Inbox::<ObstacleTruth>::new(bus))
+            .then(|| Inbox::<ObstacleTruth>::on(bus, keys::TRUTH, local(PluginKind::Obstacles)))
             .transpose()?;
         let frame = matches!(kind, PluginKind::Cpm | PluginKind::Observation)
-            .then(|| Inbox::<SonarFrame>::with_qos_on(bus, &opts.sonar_channel))
+            .then(|| Inbox::<SonarFrame>::on(bus, &opts.sonar_channel, local(PluginKind::Sonar)))
             .transpose()?;
         let ratings = matches!(kind, PluginKind::Reward | PluginKind::Observation)
-            .then(|| Inbox::<CpmRatings>::new(bus))
+            .then(|| Inbox::<CpmRatings>::on(bus, keys::CPM, local(PluginKind::Cpm)))
             .transpose()?;
         let out = Outputs::new(kind, bus, &opts.sonar_channel)?;
         Ok(Self {
@@ -398,6 +471,7 @@ impl Core {
             current: None,
             done: Vec::new(),
             answered: false,
+            staged: None,
         })
     }
 
@@ -413,7 +487,9 @@ impl Core {
 
     fn pump_once(&mut self) -> Result<bool, BusError> {
         let kind = self.kind;
-        self.control.poll()?;
+        if let Some(c) = self.control.as_mut() {
+            c.poll()?;
+        }
         if let Some(a) = self.action.as_mut() {
             a.poll()?;
         }
@@ -429,30 +505,35 @@ impl Core {
         if let Some(x) = self.ratings.as_mut() {
             x.poll()?;
         }
-        // The master sends tick t+1 only after all outputs of t: a newer control means the older
-        // one was abandoned (peer loss), so only the newest counts.
-        while let Some(c) = self.control.pending.pop_front() {
-            let s = stamps(&c);
-            if s == self.done {
-                // The master re-sends a control whose outputs it lacks (the first tick after
-                // readiness, see `crate::master`): answer with the same outputs again.
-                self.control.sub.note_duplicate();
-                if self.answered {
-                    self.out.republish()?;
+        match self.control.as_mut() {
+            Some(control) => {
+                // The master sends tick t+1 only after all outputs of t: a newer control means
+                // the older one was abandoned (peer loss), so only the newest counts.
+                while let Some(c) = control.pending.pop_front() {
+                    let s = stamps(&c);
+                    if s == self.done {
+                        // The master re-sends a control whose outputs it lacks (the first tick
+                        // after readiness, see `crate::master`): answer with the same outputs.
+                        control.note_duplicate();
+                        if self.answered {
+                            self.out.republish()?;
+                        }
+                        continue;
+                    }
+                    if let Err(why) = check_control(&self.states, &c) {
+                        control.note_wrong_stamp(&why);
+                        continue;
+                    }
+                    if self.current.is_some() {
+                        tracing::debug!(
+                            plugin = kind.name(),
+                            "tick superseded before its inputs were complete"
+                        );
+                    }
+                    self.current = Some(c);
                 }
-                continue;
             }
-            if let Err(why) = check_control(&self.states, &c) {
-                self.control.sub.note_wrong_stamp(&why);
-                continue;
-            }
-            if self.current.is_some() {
-                tracing::debug!(
-                    plugin = kind.name(),
-                    "tick superseded before its inputs were complete"
-                );
-            }
-            self.current = Some(c);
+            None => self.derive_control()?,
         }
         let Some(c) = self.current.as_ref() else {
             return Ok(false);
@@ -464,26 +545,11 @@ impl Core {
             .filter(|i| i.kind == ControlKind::Step)
             .map(|i| i.stamp)
             .collect();
-        let ready = self
-            .action
-            .as_ref()
-            .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == steps))
-            && self
-                .pose
-                .as_ref()
-                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
-            && self
-                .truth
-                .as_ref()
-                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
-            && self
-                .frame
-                .as_ref()
-                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all))
-            && self
-                .ratings
-                .as_ref()
-                .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == all));
+        let ready = holds(&self.action, &steps)
+            && holds(&self.pose, &all)
+            && holds(&self.truth, &all)
+            && holds(&self.frame, &all)
+            && holds(&self.ratings, &all);
         if !ready {
             return Ok(false);
         }
@@ -507,7 +573,7 @@ impl Core {
             &mut self.out,
         ) {
             Ok(()) => {
-                self.out.publish()?;
+                self.staged = Some(self.out.take());
                 self.report.ticks += 1;
                 self.answered = true;
             }
@@ -543,15 +609,79 @@ impl Core {
         Ok(true)
     }
 
+    /// A control batch from the host's subscription, if this plugin reads control.
+    fn feed_control(&mut self, b: &Batch<Control>) {
+        if let Some(i) = self.control.as_mut() {
+            i.push(b.clone());
+        }
+    }
+
+    /// Hands a co-hosted plugin's output to the inbox waiting for it in memory, if any.
+    fn feed(&mut self, p: &Produced) {
+        fn give<T: Message>(inbox: &mut Option<Inbox<T>>, b: &Batch<T>) {
+            if let Some(i) = inbox.as_mut().filter(|i| i.sub.is_none()) {
+                i.push(b.clone());
+            }
+        }
+        match p {
+            Produced::Pose(b) => give(&mut self.pose, b),
+            Produced::Truth(b) => give(&mut self.truth, b),
+            Produced::Frame(b) => give(&mut self.frame, b),
+            Produced::Ratings(b) => give(&mut self.ratings, b),
+            Produced::Reward(_) | Produced::Obs(_) => {}
+        }
+    }
+
+    /// The tick of a plugin driven by its inputs: the newest pose batch whose stamps every other
+    /// input has too. Repeats of the last tick are answered again (the master re-sends the
+    /// first round after readiness, and the sources repeat their outputs); batches out of
+    /// sequence are dropped.
+    fn derive_control(&mut self) -> Result<(), BusError> {
+        let pose = self
+            .pose
+            .as_mut()
+            .expect("every input-driven plugin reads the pose");
+        let mut i = 0;
+        while i < pose.pending.len() {
+            let s = stamps(&pose.pending[i]);
+            if s == self.done {
+                pose.pending.remove(i);
+                pose.note_duplicate();
+                if self.answered {
+                    self.out.republish()?;
+                }
+                continue;
+            }
+            if let Err(why) = check_control(&self.states, &control_of(&s)) {
+                pose.pending.remove(i);
+                pose.note_wrong_stamp(&why);
+                continue;
+            }
+            i += 1;
+        }
+        self.current = None;
+        for b in pose.pending.iter().rev() {
+            let s = stamps(b);
+            let complete =
+                holds(&self.truth, &s) && holds(&self.frame, &s) && holds(&self.ratings, &s);
+            if complete {
+                self.current = Some(control_of(&s));
+                break;
+            }
+        }
+        Ok(())
+    }
+
     fn finish(self) -> PeerReport {
         let mut report = self.report;
-        let mut drops = self.control.sub.drops();
+        let mut drops = DropCounts::default();
         for d in [
-            self.action.map(|a| a.sub.drops()),
-            self.pose.map(|a| a.sub.drops()),
-            self.truth.map(|a| a.sub.drops()),
-            self.frame.map(|a| a.sub.drops()),
-            self.ratings.map(|a| a.sub.drops()),
+            self.control.map(|a| a.drops()),
+            self.action.map(|a| a.drops()),
+            self.pose.map(|a| a.drops()),
+            self.truth.map(|a| a.drops()),
+            self.frame.map(|a| a.drops()),
+            self.ratings.map(|a| a.drops()),
         ]
         .into_iter()
         .flatten()
@@ -567,6 +697,9 @@ impl Core {
 #[derive(Default)]
 struct Shared {
     cores: Vec<Core>,
+    /// The one `control` subscription of the peer, whose batches go to every member that reads
+    /// control: one delivery and one decoding however many plugins the peer hosts.
+    control: Option<Subscriber<Control>>,
     /// The first error of an inline step; the peer's own thread returns it.
     error: Option<BusError>,
 }
@@ -601,15 +734,48 @@ impl Host {
                 if g.error.is_some() {
                     return progressed;
                 }
-                let Shared { cores, error } = &mut *g;
+                let Shared {
+                    cores,
+                    control,
+                    error,
+                } = &mut *g;
+                if let Some(sub) = control.as_mut() {
+                    loop {
+                        match sub.try_recv() {
+                            Ok(Some(b)) => cores.iter_mut().for_each(|c| c.feed_control(&b)),
+                            Ok(None) => break,
+                            Err(e) => {
+                                *error = Some(e);
+                                return progressed;
+                            }
+                        }
+                    }
+                }
                 let mut pass = false;
-                for c in cores.iter_mut() {
-                    match c.pump() {
+                let mut out: Vec<(usize, Produced)> = Vec::new();
+                for i in 0..cores.len() {
+                    match cores[i].pump() {
                         Ok(p) => pass |= p,
                         Err(e) => {
                             *error = Some(e);
                             return progressed;
                         }
+                    }
+                    if let Some(p) = cores[i].staged.take() {
+                        for (j, c) in cores.iter_mut().enumerate() {
+                            if j != i {
+                                c.feed(&p);
+                            }
+                        }
+                        out.push((i, p));
+                    }
+                }
+                // The next hop's inputs first: the sonar frame and the pose feed the CPM.
+                out.sort_by_key(|(_, p)| p.rank());
+                for (i, p) in out {
+                    if let Err(e) = cores[i].out.publish(p) {
+                        *error = Some(e);
+                        return progressed;
                     }
                 }
                 if pass && cores.len() > 1 {
@@ -662,9 +828,19 @@ pub fn run_group(
     let cores = group
         .kinds()
         .iter()
-        .map(|&k| Core::new(k, data_bus, config, opts))
+        .map(|&k| Core::new(k, data_bus, config, opts, group.kinds()))
         .collect::<Result<Vec<_>, _>>()?;
-    host.lock().cores = cores;
+    let control = group
+        .kinds()
+        .iter()
+        .any(|k| k.reads_control())
+        .then(|| data_bus.subscriber::<Control>())
+        .transpose()?;
+    {
+        let mut g = host.lock();
+        g.cores = cores;
+        g.control = control;
+    }
     let name = group.name();
 
     let mut master_watch = opts
@@ -724,15 +900,45 @@ pub fn run_group(
         data_bus.wait(epoch, Duration::from_millis(50), &mut idle);
     };
     // Dropped here, on this thread, not on a transport thread running the hook.
-    let cores = std::mem::take(&mut host.lock().cores);
+    let (cores, control) = {
+        let mut g = host.lock();
+        (std::mem::take(&mut g.cores), g.control.take())
+    };
     drop(acks);
     drop(tokens);
     result?;
     let mut report = PeerReport::default();
+    if let Some(c) = control {
+        report.drops.add(&c.drops());
+    }
     for c in cores {
         report.add(&c.finish());
     }
     Ok(report)
+}
+
+/// One output batch of a plugin, on its way to co-hosted plugins and the bus.
+enum Produced {
+    Pose(Batch<Pose>),
+    Truth(Batch<ObstacleTruth>),
+    Frame(Batch<SonarFrame>),
+    Ratings(Batch<CpmRatings>),
+    Reward(Batch<RewardMsg>),
+    Obs(Batch<ObservationMsg>),
+}
+
+impl Produced {
+    /// Publication order within a pass: what the next hop (the CPM) waits for goes first.
+    fn rank(&self) -> u8 {
+        match self {
+            Produced::Frame(_) => 0,
+            Produced::Pose(_) => 1,
+            Produced::Ratings(_) => 2,
+            Produced::Truth(_) => 3,
+            Produced::Reward(_) => 4,
+            Produced::Obs(_) => 5,
+        }
+    }
 }
 
 /// The one output channel of a peer, with its batch under construction.
@@ -759,14 +965,30 @@ impl Outputs {
         })
     }
 
-    fn publish(&mut self) -> Result<(), BusError> {
+    /// The batch of the tick just stepped.
+    fn take(&mut self) -> Produced {
+        fn batch<T: Message>(v: &mut Vec<T>) -> Batch<T> {
+            Batch::new(std::mem::take(v))
+        }
         match self {
-            Outputs::Pose(p, v) => p.publish(Batch::new(std::mem::take(v))),
-            Outputs::Truth(p, v) => p.publish(Batch::new(std::mem::take(v))),
-            Outputs::Frame(p, v) => p.publish(Batch::new(std::mem::take(v))),
-            Outputs::Ratings(p, v) => p.publish(Batch::new(std::mem::take(v))),
-            Outputs::Reward(p, v) => p.publish(Batch::new(std::mem::take(v))),
-            Outputs::Obs(p, v) => p.publish(Batch::new(std::mem::take(v))),
+            Outputs::Pose(_, v) => Produced::Pose(batch(v)),
+            Outputs::Truth(_, v) => Produced::Truth(batch(v)),
+            Outputs::Frame(_, v) => Produced::Frame(batch(v)),
+            Outputs::Ratings(_, v) => Produced::Ratings(batch(v)),
+            Outputs::Reward(_, v) => Produced::Reward(batch(v)),
+            Outputs::Obs(_, v) => Produced::Obs(batch(v)),
+        }
+    }
+
+    fn publish(&mut self, p: Produced) -> Result<(), BusError> {
+        match (self, p) {
+            (Outputs::Pose(p, _), Produced::Pose(b)) => p.publish(b),
+            (Outputs::Truth(p, _), Produced::Truth(b)) => p.publish(b),
+            (Outputs::Frame(p, _), Produced::Frame(b)) => p.publish(b),
+            (Outputs::Ratings(p, _), Produced::Ratings(b)) => p.publish(b),
+            (Outputs::Reward(p, _), Produced::Reward(b)) => p.publish(b),
+            (Outputs::Obs(p, _), Produced::Obs(b)) => p.publish(b),
+            _ => unreachable!("a plugin publishes only what it produces"),
         }
     }
 
@@ -791,6 +1013,24 @@ impl Outputs {
             Outputs::Obs(_, v) => v.clear(),
         }
     }
+}
+
+/// The control an input-driven plugin infers from its inputs' stamps: a reset at tick 0.
+fn control_of(stamps: &[Stamp]) -> Batch<Control> {
+    Batch::new(
+        stamps
+            .iter()
+            .map(|&stamp| Control {
+                stamp,
+                kind: if stamp.tick == 0 {
+                    ControlKind::Reset
+                } else {
+                    ControlKind::Step
+                },
+                seed: 0,
+            })
+            .collect(),
+    )
 }
 
 /// A control batch fits the plugin's state: steps follow the last tick of the same episode,
