@@ -7,12 +7,12 @@
 //! peers on a bus is the bridge's business.
 //!
 //! - [`sim`]: one environment, the plugins in tick order, every message of a tick in [`sim::Tick`].
-//! - [`env`]: the batched interface and [`env::InProcessEnv`], the in-process implementation.
+//! - [`env`](mod@env): the batched interface and [`env::InProcessEnv`], the in-process implementation.
 //! - [`eval`]: running episodes with a [`eval::Policy`], outcome counts, Wilson intervals.
 //! - [`episode`]: one recorded episode (paths and obstacle tracks) for `auv run` and plots.
 //! - [`bus`]: the co-simulation bus over Zenoh, iceoryx2 or in-process queues; start with its
 //!   user guide. [`master`] (lockstep [`master::BusEnv`]), [`peer`] (plugins as peers),
-//!   [`cosim`] (start-up), [`hil`] (external sonar), [`record`] (MCAP), [`bench`], [`cli`],
+//!   [`cosim`] (start-up), [`hil`] (external sonar), [`record`] (MCAP), [`bench`](mod@bench), [`cli`],
 //!   [`agent`] (the policy as its own peer).
 
 pub mod agent;

@@ -1,13 +1,23 @@
-//! Plugin peers: one pure plugin of [`auv_plugins`] hosted on the bus, unchanged.
+//! Plugin peers: pure plugins of [`auv_plugins`] hosted on the bus, unchanged.
 //!
-//! A peer hosts its plugin for every environment of the batch. Per tick it waits for the
-//! master's `control` batch and for its input batches carrying the same stamps, steps the
-//! plugin once per environment exactly as [`crate::sim::Sim`] does, and publishes one output
-//! batch. Inputs with other stamps are held back (they may belong to the next tick) and dropped
-//! when a newer control supersedes them; bad payloads are dropped by the subscribers. On Zenoh
-//! this happens on the Zenoh thread that delivered the input that completes the tick
-//! ([`run_peer`]). The plugins run in parallel wherever the data flow allows: vehicle and
-//! obstacles on `control`, then sonar, then CPM, then reward and observation.
+//! A peer hosts one plugin, or a [`PeerGroup`] of them, for every environment of the batch.
+//! Per tick each plugin waits for its input batches carrying the same stamps, steps once per
+//! environment exactly as [`crate::sim::Sim`] does, and publishes one output batch.
+//! - The sources (vehicle, obstacles, sonar) take the tick from the master's `control` batch,
+//!   which carries the reset seeds. The others (CPM, reward, observation) take it from the
+//!   stamps of their inputs; a stamp at tick 0 is a reset. So `control` reaches only the
+//!   peers that need it, and those on the critical path get it sooner.
+//! - Inputs with other stamps are held back (they may belong to the next tick) and dropped
+//!   once a newer tick supersedes them. Bad payloads are dropped by the subscribers.
+//! - Plugins of one group hand their batches to each other in memory and publish them for
+//!   everyone else, the next hop's inputs first. The group declares one token per plugin, so
+//!   the master and the other peers cannot tell a group from separate peers.
+//! - On Zenoh a peer steps on the Zenoh thread that delivered the input completing the tick
+//!   ([`run_group`]).
+//!
+//! The plugins run in parallel wherever the data flow allows: vehicle and obstacles on
+//! `control`, then sonar, then CPM, then reward and observation. Its critical path is 5 hops
+//! with one plugin per peer, 4 in the [`layouts::SIM_GROUP`] layout.
 
 use crate::bus::{stamps, Backoff, Bus, BusError, DropCounts, DropLog, Qos, Subscriber, Token};
 use crate::sim::SimConfig;

@@ -8,6 +8,8 @@
 //! ```text
 //! auv run --bus zenoh --scene random --seed 7 --json      # spawns six `auv plugin` processes
 //! auv run --bus iceoryx2 --seed 7 --json                  # same JSON as plain `auv run`
+//! auv run --bus zenoh --peers sim-group --seed 7 --json   # 4 peers: vehicle+obstacles+sonar in one
+//! auv plugin vehicle+obstacles+sonar --bus iceoryx2       # a group of plugins as one peer
 //! auv plugin sonar --bus zenoh --sim s1 --connect tcp/127.0.0.1:7447   # one peer by hand
 //! auv run --bus zenoh --sim s1 --listen tcp/127.0.0.1:7447 --join      # ... and its master
 //! auv run --seed 7 --record run.mcap                      # MCAP recording of every batch
@@ -25,14 +27,22 @@
 //!
 //! **Lockstep.** Per tick the master publishes `action` and `control` batches (one item per
 //! environment, stamped `(env, episode, tick)`), and collects one output batch per plugin
-//! with exactly those stamps. A missing output fails the tick after `tick_timeout` with an
+//! with exactly those stamps. Only the sources (vehicle, obstacles, sonar) read `control`;
+//! the CPM, reward and observation follow the stamps of their inputs ([`crate::peer`]). A missing output fails the tick after `tick_timeout` with an
 //! error naming the peer and key; a peer whose liveliness token goes aborts the tick at once
 //! ([`crate::master::MasterError::PeerLost`]). [`crate::master::run_episodes_resilient`]
 //! drops the aborted episodes (never counted, never returned) and re-runs them once the peer
 //! is back. The same seeds give bit-identical trajectories on every transport. On Zenoh a
 //! plugin peer steps on the thread that delivered its last input ([`Bus::with_hook`]), so a
-//! hop of the tick costs no hand-over to a waiting thread. The master waits for the last
-//! outputs (observation, reward) first, each on its own signal, so it wakes about once per tick.
+//! hop of the tick costs no hand-over to a waiting thread. The master takes the outputs as
+//! they arrive, so decoding the early ones overlaps the later plugins' work.
+//!
+//! **Layouts** (`--peers`): which plugins share a peer process. `per-plugin` (the default)
+//! gives six peers and a 5-hop critical path; `sim-group`
+//! (`vehicle+obstacles+sonar,cpm,reward,observation`) gives four peers and 4 hops, and the
+//! group is what a real vehicle replaces (with `--sonar external` it keeps vehicle and
+//! obstacles). Any grouping that hosts each plugin once is accepted
+//! ([`crate::peer::parse_layout`]); the trajectories are the same bit for bit.
 //!
 //! **Bad input** on any key (truncated or garbage CBOR, wrong schema version, NaN or
 //! out-of-range fields, stamps of another tick or episode, duplicates) is dropped, counted in
