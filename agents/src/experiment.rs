@@ -250,6 +250,9 @@ pub struct Experiment {
     /// Relative paths in the file (checkpoints) resolve against this directory.
     pub base_dir: PathBuf,
     pub spec: ExperimentFile,
+    /// A budget given on the command line ([`Experiment::with_budget`]), also applied to the
+    /// experiments this one takes checkpoints from.
+    pub budget: Option<SmokeSpec>,
 }
 
 /// The directory shipped experiment files live in: `./experiments` if present, else the
@@ -338,9 +341,28 @@ impl Experiment {
             file: file.to_path_buf(),
             base_dir: base_dir.to_path_buf(),
             spec,
+            budget: None,
         };
         e.check()?;
         Ok(e)
+    }
+
+    /// Runs under `budget` (its `seeds`, `steps` and `eval_episodes` replace the file's where
+    /// given) in place of the file's `[smoke]` section: run it with [`Options::smoke`] set and
+    /// an output root of its own. For a reduced budget that still means something, where the
+    /// full one does not fit the machine.
+    pub fn with_budget(mut self, budget: SmokeSpec) -> Result<Self> {
+        if budget.seeds.as_ref().is_some_and(|s| s.is_empty()) {
+            return Err(self.err("the budget's seed list is empty".into()).into());
+        }
+        if budget.steps == Some(0) || budget.eval_episodes == Some(0) {
+            return Err(self
+                .err("the budget's steps and episodes must be positive".into())
+                .into());
+        }
+        self.spec.smoke = Some(budget.clone());
+        self.budget = Some(budget);
+        Ok(self)
     }
 
     fn err(&self, msg: String) -> ExperimentError {
@@ -874,6 +896,9 @@ impl Planner<'_> {
         }
         let mut e = Experiment::load(&path)?;
         e.base_dir = exp.base_dir.clone();
+        if let Some(b) = exp.budget.clone() {
+            e = e.with_budget(b)?;
+        }
         self.loaded.insert(name.to_string(), e.clone());
         Ok(e)
     }
@@ -1613,7 +1638,7 @@ fn write_report(
     });
     let doc = serde_json::json!({
         "experiment": exp.name, "description": exp.spec.description, "file": exp.file,
-        "smoke": opts.smoke, "wall_s_this_invocation": summary.wall_s, "machine": machine,
+        "smoke": opts.smoke && exp.budget.is_none(), "budget": exp.budget, "wall_s_this_invocation": summary.wall_s, "machine": machine,
         "steps": markers.iter().map(|(s, m)| serde_json::json!({
             "id": s.id, "dir": s.dir, "hash": s.hash,
             "status": m.as_ref().map(|m| m.status.clone()),

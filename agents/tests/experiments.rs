@@ -387,3 +387,63 @@ fn hashes_are_fnv1a_of_sorted_json_and_spread_is_the_sample_sd() {
     assert_eq!(experiment::mean_sd(&[0.3]), (Some(0.3), None));
     assert_eq!(experiment::mean_sd(&[]), (None, None));
 }
+
+/// A reduced budget (`auv experiment NAME --seeds .. --steps .. --eval-episodes ..`) replaces
+/// the file's seeds, steps and episode counts, also in the experiment it transfers from, and
+/// drops the smoke section's per-algorithm overrides; an empty budget is an error.
+#[test]
+fn a_reduced_budget_replaces_seeds_steps_and_episodes() {
+    use auv_agents::experiment::{SmokeSpec, StepKind};
+    let file = shipped_dir().join("exp3-random.toml");
+    let budget = SmokeSpec {
+        steps: Some(1234),
+        seeds: Some(vec![7]),
+        eval_episodes: Some(9),
+        set: Default::default(),
+    };
+    let e = Experiment::load(&file)
+        .unwrap()
+        .with_budget(budget)
+        .unwrap();
+    let steps = experiment::plan(&e, &opts(&tmp("budget"))).unwrap();
+    let (mut trains, mut evals) = (0, 0);
+    for s in &steps {
+        match &s.kind {
+            StepKind::Train {
+                seed, steps, sets, ..
+            } => {
+                trains += 1;
+                assert_eq!((*seed, *steps), (7, 1234), "{}", s.id);
+                assert!(
+                    !sets.iter().any(|x| x == "checkpoint_every=2"),
+                    "{}: {sets:?}",
+                    s.id
+                );
+            }
+            StepKind::Eval { episodes, .. } => {
+                evals += 1;
+                assert_eq!(*episodes, 9, "{}", s.id);
+            }
+            _ => {}
+        }
+    }
+    // exp3 trains from exp2's checkpoints: those runs are in the plan, under the budget too.
+    assert!(
+        steps
+            .iter()
+            .any(|s| s.id.starts_with("exp2-multi-dynamic/train/")),
+        "{:?}",
+        steps.iter().map(|s| &s.id).collect::<Vec<_>>()
+    );
+    assert!(trains >= 3 && evals >= 2, "{trains} {evals}");
+    let empty = SmokeSpec {
+        seeds: Some(vec![]),
+        ..Default::default()
+    };
+    let err = Experiment::load(&file)
+        .unwrap()
+        .with_budget(empty)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("seed list is empty"), "{err}");
+}

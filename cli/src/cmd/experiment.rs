@@ -1,8 +1,8 @@
-//! `auv experiment NAME|PATH [--smoke] [--out DIR] [--dry-run]` and `auv experiment list`:
-//! one command per experiment file of `experiments/`.
+//! `auv experiment NAME|PATH [--smoke | --seeds S --steps N --eval-episodes E] [--out DIR]
+//! [--dry-run]` and `auv experiment list`: one command per experiment file of `experiments/`.
 
 use anyhow::Result;
-use auv_agents::experiment::{self, Experiment, Options, StepStatus};
+use auv_agents::experiment::{self, Experiment, Options, SmokeSpec, StepStatus};
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
 
@@ -15,10 +15,20 @@ pub struct ExperimentArgs {
     #[arg(required = true)]
     pub name: Option<String>,
     /// The tiny budget of the file's [smoke] section (what CI runs).
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["seeds", "steps", "eval_episodes"])]
     pub smoke: bool,
-    /// Output root; the experiment writes to OUT/NAME (default runs/experiments, or
-    /// runs/experiments-smoke with --smoke).
+    /// A reduced budget: these training seeds instead of the file's (e.g. 0 or 0,1).
+    #[arg(long, value_delimiter = ',')]
+    pub seeds: Option<Vec<u64>>,
+    /// A reduced budget: training steps per run instead of the file's.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// A reduced budget: episodes per evaluation instead of the file's.
+    #[arg(long)]
+    pub eval_episodes: Option<u64>,
+    /// Output root; the experiment writes to OUT/NAME (default runs/experiments,
+    /// runs/experiments-smoke with --smoke, runs/experiments-budget/<budget> with a reduced
+    /// budget).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Print the steps and whether each would run, resume or be skipped; run nothing.
@@ -45,18 +55,45 @@ pub fn run(a: ExperimentArgs) -> Result<()> {
     }
     let name = a.name.unwrap_or_default();
     let file = experiment::find(&name, &dir)?;
-    let exp = Experiment::load(&file)?;
+    let mut exp = Experiment::load(&file)?;
+    let reduced = a.seeds.is_some() || a.steps.is_some() || a.eval_episodes.is_some();
+    let mut tag = String::new();
+    if reduced {
+        let b = SmokeSpec {
+            steps: a.steps,
+            seeds: a.seeds.clone(),
+            eval_episodes: a.eval_episodes,
+            set: Default::default(),
+        };
+        let seeds = a.seeds.as_ref().map(|s| {
+            let v: Vec<String> = s.iter().map(u64::to_string).collect();
+            v.join("-")
+        });
+        tag = [
+            seeds.map(|s| format!("seeds{s}")),
+            a.steps.map(|n| format!("steps{n}")),
+            a.eval_episodes.map(|n| format!("eval{n}")),
+        ]
+        .into_iter()
+        .flatten()
+        .collect::<Vec<_>>()
+        .join("_");
+        exp = exp.with_budget(b)?;
+    }
     let out = a.out.unwrap_or_else(|| {
-        // Keep smoke outputs apart so they never satisfy (or clobber) a full run's steps.
-        PathBuf::from(if a.smoke {
-            "runs/experiments-smoke"
+        // Keep smoke and reduced outputs apart so they never satisfy (or clobber) a full
+        // run's steps.
+        if a.smoke {
+            PathBuf::from("runs/experiments-smoke")
+        } else if reduced {
+            PathBuf::from("runs/experiments-budget").join(&tag)
         } else {
-            "runs/experiments"
-        })
+            PathBuf::from("runs/experiments")
+        }
     });
     let opts = Options {
         out,
-        smoke: a.smoke,
+        smoke: a.smoke || reduced,
         dry_run: a.dry_run,
         progress: !a.quiet,
     };
