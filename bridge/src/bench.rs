@@ -84,7 +84,7 @@ impl EchoPorts {
 }
 
 /// Echoes every payload of `auv/<sim>/bench/ping` onto `auv/<sim>/bench/pong`. Like the plugin
-/// peers ([`crate::peer::run_peer`]), it answers on the transport's receiving thread where the
+/// peers ([`crate::peer::run_group`]), it answers on the transport's receiving thread where the
 /// transport allows it (Zenoh), so the raw round trip has no thread hand-over the ticks lack.
 pub fn echo(bus: &Bus, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
     use std::sync::{Arc, Mutex};

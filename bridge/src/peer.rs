@@ -744,55 +744,20 @@ impl Host {
                 if g.error.is_some() {
                     return progressed;
                 }
-                let Shared {
-                    cores,
-                    control,
-                    error,
-                } = &mut *g;
-                if let Some(sub) = control.as_mut() {
-                    loop {
-                        match sub.try_recv() {
-                            Ok(Some(b)) => cores.iter_mut().for_each(|c| c.feed_control(&b)),
-                            Ok(None) => break,
-                            Err(e) => {
-                                *error = Some(e);
-                                return progressed;
-                            }
+                let Shared { cores, control, .. } = &mut *g;
+                match pass(cores, control) {
+                    Ok(p) => {
+                        if p && cores.len() > 1 {
+                            // One member's output may complete another's inputs: pass again.
+                            self.dirty.store(true, Ordering::SeqCst);
                         }
+                        progressed |= p;
                     }
-                }
-                let mut pass = false;
-                let mut out: Vec<(usize, Produced)> = Vec::new();
-                for i in 0..cores.len() {
-                    match cores[i].pump() {
-                        Ok(p) => pass |= p,
-                        Err(e) => {
-                            *error = Some(e);
-                            return progressed;
-                        }
-                    }
-                    if let Some(p) = cores[i].staged.take() {
-                        for (j, c) in cores.iter_mut().enumerate() {
-                            if j != i {
-                                c.feed(&p);
-                            }
-                        }
-                        out.push((i, p));
-                    }
-                }
-                // The next hop's inputs first: the sonar frame and the pose feed the CPM.
-                out.sort_by_key(|(_, p)| p.rank());
-                for (i, p) in out {
-                    if let Err(e) = cores[i].out.publish(p) {
-                        *error = Some(e);
+                    Err(e) => {
+                        g.error = Some(e);
                         return progressed;
                     }
                 }
-                if pass && cores.len() > 1 {
-                    // One member's output may complete another's inputs: pass again.
-                    self.dirty.store(true, Ordering::SeqCst);
-                }
-                progressed |= pass;
             }
             drop(g);
             if !self.dirty.load(Ordering::SeqCst) {
@@ -802,15 +767,34 @@ impl Host {
     }
 }
 
-/// Runs plugin `kind` on `bus` until `stop` is set: [`run_group`] with one member.
-pub fn run_peer(
-    kind: PluginKind,
-    bus: &Bus,
-    config: &SimConfig,
-    opts: &PeerOptions,
-    stop: &AtomicBool,
-) -> Result<PeerReport, BusError> {
-    run_group(&PeerGroup::from(kind), bus, config, opts, stop)
+/// One pass over a peer's plugins: hands out the arrived control batches, steps every plugin
+/// whose inputs are complete, gives each output to the other members and publishes it.
+/// True when a plugin stepped.
+fn pass(cores: &mut [Core], control: &mut Option<Subscriber<Control>>) -> Result<bool, BusError> {
+    if let Some(sub) = control.as_mut() {
+        while let Some(b) = sub.try_recv()? {
+            cores.iter_mut().for_each(|c| c.feed_control(&b));
+        }
+    }
+    let mut stepped = false;
+    let mut out: Vec<(usize, Produced)> = Vec::new();
+    for i in 0..cores.len() {
+        stepped |= cores[i].pump()?;
+        if let Some(p) = cores[i].staged.take() {
+            for (j, c) in cores.iter_mut().enumerate() {
+                if j != i {
+                    c.feed(&p);
+                }
+            }
+            out.push((i, p));
+        }
+    }
+    // The next hop's inputs first: the sonar frame and the pose feed the CPM.
+    out.sort_by_key(|(_, p)| p.rank());
+    for (i, p) in out {
+        cores[i].out.publish(p)?;
+    }
+    Ok(stepped)
 }
 
 /// Runs the plugins of `group` on `bus` until `stop` is set. Declares `@alive/<name>` for each
