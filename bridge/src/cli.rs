@@ -712,7 +712,7 @@ pub fn replay(a: ReplayArgs) -> Result<()> {
 /// The subcommands of `auv-peer`.
 #[derive(Subcommand)]
 pub enum PeerCommand {
-    /// Host one plugin as a peer process.
+    /// Host one plugin, or several joined by `+`, as a peer process.
     Plugin(PluginArgs),
     /// Run one episode over a bus (spawning the plugin peers) and print it like `auv run`.
     Run(RunArgs),

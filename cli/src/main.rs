@@ -38,7 +38,7 @@ enum Command {
     /// Measure speed; prints JSON.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
-    /// Host one plugin (vehicle, obstacles, sonar, cpm, reward, observation) as a bus peer.
+    /// Host one plugin (vehicle, obstacles, sonar, cpm, reward, observation), or several joined by `+`, as a bus peer.
     Plugin(auv_bridge::cli::PluginArgs),
     /// Republish an MCAP recording on a bus, whole or only its sonar frames.
     Replay(auv_bridge::cli::ReplayArgs),
