@@ -431,6 +431,8 @@ struct Core {
     /// The output of the tick just stepped, for the host to hand to co-hosted plugins and
     /// publish ([`Host::kick`]).
     staged: Option<Produced>,
+    /// An input arrived since the last look (by bus or from a co-hosted plugin).
+    fresh: bool,
 }
 
 impl Core {
@@ -482,6 +484,7 @@ impl Core {
             done: Vec::new(),
             answered: false,
             staged: None,
+            fresh: false,
         })
     }
 
@@ -497,24 +500,15 @@ impl Core {
 
     fn pump_once(&mut self) -> Result<bool, BusError> {
         let kind = self.kind;
-        if let Some(c) = self.control.as_mut() {
-            c.poll()?;
+        fn poll<T: Message>(inbox: &mut Option<Inbox<T>>) -> Result<bool, BusError> {
+            inbox.as_mut().map_or(Ok(false), Inbox::poll)
         }
-        if let Some(a) = self.action.as_mut() {
-            a.poll()?;
-        }
-        if let Some(x) = self.pose.as_mut() {
-            x.poll()?;
-        }
-        if let Some(x) = self.truth.as_mut() {
-            x.poll()?;
-        }
-        if let Some(x) = self.frame.as_mut() {
-            x.poll()?;
-        }
-        if let Some(x) = self.ratings.as_mut() {
-            x.poll()?;
-        }
+        self.fresh |= poll(&mut self.control)?;
+        self.fresh |= poll(&mut self.action)?;
+        self.fresh |= poll(&mut self.pose)?;
+        self.fresh |= poll(&mut self.truth)?;
+        self.fresh |= poll(&mut self.frame)?;
+        self.fresh |= poll(&mut self.ratings)?;
         match self.control.as_mut() {
             Some(control) => {
                 // The master sends tick t+1 only after all outputs of t: a newer control means
@@ -543,7 +537,9 @@ impl Core {
                     self.current = Some(c);
                 }
             }
-            None => self.derive_control()?,
+            // Nothing new, nothing to derive: spinning peers do not re-scan their inboxes.
+            None if std::mem::take(&mut self.fresh) => self.derive_control()?,
+            None => {}
         }
         let Some(c) = self.current.as_ref() else {
             return Ok(false);
@@ -623,23 +619,28 @@ impl Core {
     fn feed_control(&mut self, b: &Batch<Control>) {
         if let Some(i) = self.control.as_mut() {
             i.push(b.clone());
+            self.fresh = true;
         }
     }
 
     /// Hands a co-hosted plugin's output to the inbox waiting for it in memory, if any.
     fn feed(&mut self, p: &Produced) {
-        fn give<T: Message>(inbox: &mut Option<Inbox<T>>, b: &Batch<T>) {
-            if let Some(i) = inbox.as_mut().filter(|i| i.sub.is_none()) {
-                i.push(b.clone());
+        fn give<T: Message>(inbox: &mut Option<Inbox<T>>, b: &Batch<T>) -> bool {
+            match inbox.as_mut().filter(|i| i.sub.is_none()) {
+                Some(i) => {
+                    i.push(b.clone());
+                    true
+                }
+                None => false,
             }
         }
-        match p {
+        self.fresh |= match p {
             Produced::Pose(b) => give(&mut self.pose, b),
             Produced::Truth(b) => give(&mut self.truth, b),
             Produced::Frame(b) => give(&mut self.frame, b),
             Produced::Ratings(b) => give(&mut self.ratings, b),
-            Produced::Reward(_) | Produced::Obs(_) => {}
-        }
+            Produced::Reward(_) | Produced::Obs(_) => false,
+        };
     }
 
     /// The tick of a plugin driven by its inputs: the newest pose batch whose stamps every other
