@@ -9,6 +9,7 @@ use auv_bridge::bus::BusKind;
 use auv_bridge::cosim::{Cosim, CosimOptions};
 use auv_bridge::eval::ScriptedPolicy;
 use auv_bridge::master::record_episode_on;
+use auv_bridge::peer::{layouts, parse_layout};
 use auv_bridge::SimConfig;
 use auv_plugins::policy::ScriptedKind;
 use auv_plugins::scene::Scene;
@@ -76,6 +77,16 @@ fn python_ready() -> bool {
 
 #[test]
 fn agent_avoids_obstacles_known_only_from_the_external_feed() {
+    hil(layouts::PER_PLUGIN);
+}
+
+/// The sim group without its sonar: vehicle and obstacles in one peer, frames from outside.
+#[test]
+fn external_feed_with_vehicle_and_obstacles_in_one_peer() {
+    hil(layouts::SIM_GROUP);
+}
+
+fn hil(layout: &str) {
     if !python_ready() {
         eprintln!("SKIPPED: python3 with eclipse-zenoh and cbor2 is needed: pip install eclipse-zenoh cbor2");
         return;
@@ -85,6 +96,7 @@ fn agent_avoids_obstacles_known_only_from_the_external_feed() {
     let sim = unique_sim("hil");
     let mut o = CosimOptions::new(BusKind::Zenoh, &sim, 1);
     o.external_sonar = Some(Duration::from_millis(500));
+    o.peers = parse_layout(layout).unwrap();
     let mut cosim = Cosim::start(&cfg, o).unwrap();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/hil_sonar.py");
     let mut cmd = Command::new("python3");
