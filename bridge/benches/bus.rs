@@ -122,7 +122,8 @@ fn timed_ticks(env: &mut dyn VecEnv, iters: u64, t: &mut u64) -> Duration {
     busy
 }
 
-/// One lockstep tick through the bus, six plugin peers, batch 1 and 64.
+/// One lockstep tick through the bus, batch 1 and 64, with six plugin peers (`per-plugin`) and
+/// with four (`sim-group`: vehicle, obstacles and sonar in one).
 fn tick(c: &mut Criterion) {
     let cfg = config();
     let mut g = c.benchmark_group("tick");
@@ -136,9 +137,19 @@ fn tick(c: &mut Criterion) {
         g.bench_with_input(BenchmarkId::new("direct-calls", batch), &batch, |b, _| {
             b.iter_custom(|iters| timed_ticks(&mut direct, iters, &mut t))
         });
-        for kind in KINDS {
-            let mut o =
-                CosimOptions::new(kind, &sim(&format!("tick-{}-{batch}", kind.name())), batch);
+        for (kind, layout) in KINDS
+            .iter()
+            .flat_map(|&k| [(k, "per-plugin"), (k, "sim-group")])
+        {
+            let name = format!("{}/{layout}", kind.name());
+            let mut o = CosimOptions::new(
+                kind,
+                &sim(&format!("tick-{}-{layout}-{batch}", kind.name())),
+                batch,
+            );
+            o.peers = auv_bridge::cli::parse_peers(layout)
+                .expect("a named layout")
+                .groups;
             if kind != BusKind::InProcess {
                 o.hosting = Hosting::Processes {
                     exe: env!("CARGO_BIN_EXE_auv-peer").into(),
@@ -152,7 +163,7 @@ fn tick(c: &mut Criterion) {
             let mut cosim = Cosim::start(&cfg, o).expect("starting the peers");
             cosim.env.reset(&seeds).unwrap();
             let mut t = 1000;
-            g.bench_with_input(BenchmarkId::new(kind.name(), batch), &batch, |b, _| {
+            g.bench_with_input(BenchmarkId::new(&name, batch), &batch, |b, _| {
                 b.iter_custom(|iters| timed_ticks(&mut cosim.env, iters, &mut t))
             });
         }
