@@ -269,16 +269,12 @@ impl<T: Message> Inbox<T> {
 
     fn poll(&mut self) -> Result<bool, BusError> {
         let mut got = false;
-        let Some(sub) = self.sub.as_mut() else {
-            return Ok(false);
-        };
-        let mut arrived = Vec::new();
-        while let Some(b) = sub.try_recv()? {
-            arrived.push(b);
-            got = true;
-        }
-        for b in arrived {
+        while let Some(b) = match self.sub.as_mut() {
+            Some(sub) => sub.try_recv()?,
+            None => None,
+        } {
             self.push(b);
+            got = true;
         }
         Ok(got)
     }
@@ -429,7 +425,7 @@ struct Core {
     /// The outputs of `done` were published (not rejected).
     answered: bool,
     /// The output of the tick just stepped, for the host to hand to co-hosted plugins and
-    /// publish ([`Host::kick`]).
+    /// publish ([`pass`]).
     staged: Option<Produced>,
     /// An input arrived since the last look (by bus or from a co-hosted plugin).
     fresh: bool,
@@ -716,9 +712,7 @@ struct Shared {
 }
 
 /// Whoever holds `shared` pumps; an arrival while it is held only sets `dirty`, and the holder
-/// pumps again before it lets go. So nothing waits for the lock, and a co-hosted plugin's
-/// publication, which Zenoh delivers to the same session on the publishing thread, never
-/// re-enters it.
+/// pumps again before it lets go. So no transport thread waits for the lock.
 #[derive(Default)]
 struct Host {
     shared: Mutex<Shared>,
