@@ -166,18 +166,30 @@ fn round_trips(master: &Bus, n: usize) -> Result<Vec<f64>> {
 }
 
 /// Lockstep ticks: per-tick wall time (µs) and env-steps/s. Actions shuttle +x/-x near the
-/// start so episodes run the whole measurement.
-fn ticks(cosim: &mut Cosim, n: usize, batch: usize) -> Result<(Vec<f64>, f64)> {
-    let seeds: Vec<u64> = (0..batch as u64).map(|i| episode_seed(1, i)).collect();
-    cosim.env.reset(&seeds)?;
+/// start; an environment whose episode ends (the time limit) is reset between ticks, untimed,
+/// so every measured tick steps the whole batch however long the run.
+fn ticks(env: &mut impl VecEnv, n: usize, batch: usize) -> Result<(Vec<f64>, f64)> {
+    let mut next_episode = 0u64;
+    let mut seeds = Vec::with_capacity(batch);
+    for _ in 0..batch {
+        seeds.push(episode_seed(1, next_episode));
+        next_episode += 1;
+    }
+    env.reset(&seeds)?;
     let mut lat = Vec::with_capacity(n);
     let mut steps = 0u64;
     let mut busy = 0.0;
     for t in 0..n + 50 {
+        for i in 0..batch {
+            if env.batch().done(i) {
+                env.reset_one(i, episode_seed(1, next_episode))?;
+                next_episode += 1;
+            }
+        }
         let a = vec![(t % 2) as u8; batch];
-        let live = (0..batch).filter(|&i| !cosim.env.batch().done(i)).count();
+        let live = (0..batch).filter(|&i| !env.batch().done(i)).count();
         let t0 = Instant::now();
-        cosim.env.step(&a)?;
+        env.step(&a)?;
         let dt = t0.elapsed().as_secs_f64();
         if t >= 50 {
             lat.push(dt * 1e6);
@@ -253,7 +265,7 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
                     cosim = Cosim::start(&config, ob).with_context(|| {
                         format!("starting peers {} over {}", layout.spec, kind.name())
                     })?;
-                    let (lat, sps) = ticks(&mut cosim, a.ticks, b)?;
+                    let (lat, sps) = ticks(&mut cosim.env, a.ticks, b)?;
                     let mut sorted = lat.clone();
                     sorted.sort_by(|x, y| x.total_cmp(y));
                     rows.push((layout, b, summary_us(lat), sps, pct(&sorted, 0.5)));
@@ -289,24 +301,8 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
     let mut reference = Vec::new();
     for &b in &a.batches {
         let mut env = crate::InProcessEnv::new(config.clone(), b);
-        let seeds: Vec<u64> = (0..b as u64).map(|i| episode_seed(1, i)).collect();
-        env.reset(&seeds)?;
-        let mut lat = Vec::new();
-        let (mut steps, mut busy) = (0u64, 0.0);
-        for t in 0..a.ticks + 50 {
-            let live = (0..b).filter(|&i| !env.batch().done(i)).count();
-            let t0 = Instant::now();
-            env.step(&vec![(t % 2) as u8; b])?;
-            let dt = t0.elapsed().as_secs_f64();
-            if t >= 50 {
-                lat.push(dt * 1e6);
-                steps += live as u64;
-                busy += dt;
-            }
-        }
-        reference.push(
-            json!({"batch": b, "tick": summary_us(lat), "env_steps_per_s": steps as f64 / busy}),
-        );
+        let (lat, sps) = ticks(&mut env, a.ticks, b)?;
+        reference.push(json!({"batch": b, "tick": summary_us(lat), "env_steps_per_s": sps}));
     }
     Ok(
         json!({"scene": config.scene.name, "ticks_per_point": a.ticks, "direct_calls": reference, "results": results}),

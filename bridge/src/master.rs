@@ -55,7 +55,9 @@ pub struct MasterOptions {
     pub ready_timeout: Duration,
     /// The plugin peers this master needs (all six, or five with an external sonar).
     pub plugins: Vec<PluginKind>,
-    /// How often presence is re-read while waiting (bounds the peer-loss detection delay).
+    /// How long a round waits before it reads presence, and how often after that (bounds the
+    /// peer-loss detection delay). Peers that answer are alive, so a flowing run never reads
+    /// it: on iceoryx2 a read lists every node on the host.
     pub presence_period: Duration,
     /// Channel of the lockstep sonar frames ([`crate::bus::SONAR_LOCKSTEP`] with an external sonar).
     pub sonar_channel: String,
@@ -107,7 +109,6 @@ pub struct BusEnv {
     reward: Subscriber<RewardMsg>,
     obs: Subscriber<ObservationMsg>,
     presence: PresenceWatch,
-    last_presence: Instant,
     _alive: Token,
     log: DropLog,
     ticks: Vec<Option<Tick>>,
@@ -180,7 +181,6 @@ impl BusEnv {
             reward,
             obs,
             presence,
-            last_presence: Instant::now(),
             _alive: alive,
             log: DropLog::default(),
             ticks: vec![None; num_envs],
@@ -308,7 +308,6 @@ impl BusEnv {
     }
 
     fn check_presence(&mut self) -> Result<(), MasterError> {
-        self.last_presence = Instant::now();
         if let Some(peer) = lost_peer(&mut self.presence, &self.serving)? {
             self.aborted = Some(peer.clone());
             for s in self.started.iter_mut() {
@@ -367,9 +366,6 @@ impl BusEnv {
             .map(|c| c.stamp)
             .collect();
         let tick = all.iter().map(|s| s.tick).max().unwrap_or(0);
-        if self.last_presence.elapsed() >= self.opts.presence_period {
-            self.check_presence()?;
-        }
         let (actions, items) = (Batch::new(actions), Batch::new(items));
         let tick_deadline = Instant::now() + self.opts.tick_timeout;
         let period = self.opts.presence_period;

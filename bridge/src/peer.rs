@@ -213,6 +213,10 @@ pub mod layouts {
 /// The name under which the master announces itself.
 pub const MASTER: &str = "master";
 
+/// How long a peer goes without work before it checks that its master is still there (a
+/// read of presence lists every node on the host on iceoryx2).
+const MASTER_CHECK: Duration = Duration::from_millis(500);
+
 /// Input batches of one channel waiting for their tick.
 struct Inbox<T: Message> {
     /// `None` when a co-hosted plugin produces the channel: its batches are handed over in
@@ -865,7 +869,7 @@ pub fn run_group(
         let epoch = data_bus.epoch();
         if let Some(w) = master_watch.as_mut() {
             if std::time::Instant::now() >= next_master_check {
-                next_master_check = std::time::Instant::now() + Duration::from_millis(500);
+                next_master_check = std::time::Instant::now() + MASTER_CHECK;
                 let here = match w.names() {
                     Ok(n) => n.contains(MASTER),
                     Err(e) => break Err(e),
@@ -882,6 +886,10 @@ pub fn run_group(
             break Err(e);
         }
         if progressed {
+            // While work flows, look for a master already seen only after a quiet spell.
+            if seen_master {
+                next_master_check = std::time::Instant::now() + MASTER_CHECK;
+            }
             idle.reset();
             continue;
         }

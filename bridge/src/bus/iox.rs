@@ -142,6 +142,77 @@ fn node(name: Option<&str>) -> Result<Node<S>, String> {
     b.create::<S>().map_err(|e| format!("{e:?}"))
 }
 
+/// Removes what iceoryx2 leaves of nodes whose process was killed while creating or cleaning
+/// them up: a details file without a monitor token (listed as not existing, so never cleaned),
+/// a directory whose details are gone, or a monitor token without its directory (cleanup fails
+/// on these every time; the tokens go on the next pass, once their directory is gone). Every node listing
+/// reads each one again; 87 of them made a presence read take about 6 ms here. Only entries
+/// older than `age` whose recorded process is gone, or whose details hold no PID, are removed.
+fn remove_leftover_nodes(config: &Config, age: Duration) -> usize {
+    let g = &config.global;
+    let dir = std::path::PathBuf::from(g.node_dir().to_string());
+    let (prefix, monitor) = (g.prefix.to_string(), g.node.monitor_suffix.to_string());
+    let details = g.node.static_config_suffix.to_string();
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for e in entries.flatten() {
+        let path = e.path();
+        let Some(id) = path.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        let old_enough = e
+            .metadata()
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.elapsed().ok())
+            .is_some_and(|t| t >= age);
+        if !old_enough {
+            continue;
+        }
+        if !path.is_dir() {
+            // A monitor token (`<prefix><id><monitor>…`) without its node directory.
+            let orphan = id
+                .strip_prefix(&prefix)
+                .and_then(|r| r.split_once(&monitor))
+                .is_some_and(|(node, _)| !dir.join(node).exists());
+            if orphan && std::fs::remove_file(&path).is_ok() {
+                removed += 1;
+            }
+            continue;
+        }
+        // `process = PID` in the details file (TOML).
+        let pid = std::fs::read_dir(&path)
+            .ok()
+            .and_then(|mut d| {
+                d.find_map(|f| {
+                    f.ok()
+                        .filter(|f| f.file_name().to_string_lossy().ends_with(&details))
+                })
+            })
+            .and_then(|f| std::fs::read_to_string(f.path()).ok())
+            .and_then(|t| {
+                t.lines()
+                    .find_map(|l| l.strip_prefix("process = ")?.trim().parse::<i32>().ok())
+            });
+        // A live node wrote its details before its monitor token and keeps both.
+        let gone = pid.is_none_or(|p| {
+            // SAFETY: signal 0 only asks whether the process exists.
+            p > 0
+                && unsafe { libc::kill(p, 0) } == -1
+                && std::io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH)
+        });
+        if gone && std::fs::remove_dir_all(&path).is_ok() {
+            removed += 1;
+        }
+    }
+    if removed > 0 {
+        tracing::info!(removed, "removed leftover iceoryx2 nodes of dead processes");
+    }
+    removed
+}
+
 impl Iceoryx2Transport {
     pub fn open() -> Result<Self, BusError> {
         // iceoryx2 warns on stderr that it runs without a config file; its defaults are fine.
@@ -158,6 +229,7 @@ impl Iceoryx2Transport {
             }
             CallbackProgression::Continue
         });
+        remove_leftover_nodes(Config::global_config(), Duration::from_secs(60));
         Ok(Self {
             node: Mutex::new(n),
             waits: Arc::default(),
@@ -421,5 +493,60 @@ impl Transport for Iceoryx2Transport {
         Ok(Box::new(Watch {
             prefix: prefix.into(),
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A node tree under a fresh root: what a killed process leaves, beside a live node.
+    #[test]
+    fn leftover_nodes_go_and_live_ones_stay() {
+        let root = std::env::temp_dir().join(format!("auv-iox-leftovers-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let mut config = Config::default();
+        config.global.set_root_path(
+            &Path::new(root.to_string_lossy().as_bytes()).expect("a valid root path"),
+        );
+        let nodes = std::path::PathBuf::from(config.global.node_dir().to_string());
+        let details = |id: &str, text: &str| {
+            std::fs::create_dir_all(nodes.join(id)).unwrap();
+            std::fs::write(nodes.join(id).join("iox2_node.details"), text).unwrap();
+        };
+        let monitor = |id: &str| {
+            std::fs::write(nodes.join(format!("iox2_{id}.node_monitor_owner_lock")), "").unwrap();
+        };
+        // Live: this process, with its monitor token.
+        details(
+            "1",
+            &format!("executable = \"x\"\nprocess = {}\n", std::process::id()),
+        );
+        monitor("1");
+        // Killed while writing its details: no PID yet, no token.
+        details("2", "executable = \"x\"\n");
+        // Dead process (PIDs above the kernel's limit do not exist), no token.
+        details("3", "process = 2147483600\n");
+        // Details gone, a service tag and its token left.
+        std::fs::create_dir_all(nodes.join("4")).unwrap();
+        std::fs::write(nodes.join("4").join("iox2_abc.service_tag"), "").unwrap();
+        monitor("4");
+        // A token without any directory.
+        monitor("5");
+
+        let first = remove_leftover_nodes(&config, Duration::ZERO);
+        let second = remove_leftover_nodes(&config, Duration::ZERO);
+        let mut left: Vec<String> = std::fs::read_dir(&nodes)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(left, ["1", "iox2_1.node_monitor_owner_lock"]);
+        assert_eq!(first + second, 5, "3 directories and 2 tokens");
+        // Nothing is young enough to be spared here; with an age bound nothing is touched.
+        details("6", "executable = \"x\"\n");
+        assert_eq!(remove_leftover_nodes(&config, Duration::from_secs(3600)), 0);
+        assert!(nodes.join("6").exists());
+        std::fs::remove_dir_all(&root).unwrap();
     }
 }
