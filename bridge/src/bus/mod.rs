@@ -755,16 +755,6 @@ fn incarnation() -> String {
 /// Pauses that only yield before [`Backoff`] sleeps or blocks.
 const YIELDS: u32 = 1000;
 
-fn yields() -> u32 {
-    static Y: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
-    *Y.get_or_init(|| {
-        std::env::var("AUV_BUS_YIELDS")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(YIELDS)
-    })
-}
-
 /// Polling pause for transports without notifications: yield first, then short sleeps (or a
 /// blocking wait where the transport offers one, see [`Transport::wait`]).
 #[derive(Debug, Default)]
@@ -785,10 +775,10 @@ impl Backoff {
     /// instead of sleeping (it returns false when it cannot).
     pub fn pause_or_block(&mut self, max: Duration, block: impl FnOnce(Duration) -> bool) {
         self.idle = self.idle.saturating_add(1);
-        if self.idle < yields() {
+        if self.idle < YIELDS {
             std::thread::yield_now();
         } else if !block(max) {
-            let us = (self.idle as u64 - yields() as u64 + 1).min(50) * 2;
+            let us = (self.idle as u64 - YIELDS as u64 + 1).min(50) * 2;
             std::thread::sleep(Duration::from_micros(us).min(max));
         }
     }
