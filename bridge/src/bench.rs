@@ -200,6 +200,53 @@ fn ticks(env: &mut impl VecEnv, n: usize, batch: usize) -> Result<(Vec<f64>, f64
     Ok((lat, steps as f64 / busy))
 }
 
+/// The master's thread on one CPU and a peer process's main thread on another, for as long as
+/// this lives; the master thread's own mask comes back on drop. `None` with fewer than two CPUs or when refused.
+struct Affinity {
+    saved: libc::cpu_set_t,
+}
+
+impl Affinity {
+    fn split(peer: libc::pid_t) -> Option<Self> {
+        let size = std::mem::size_of::<libc::cpu_set_t>();
+        // SAFETY: cpu_set_t is plain data; every call gets a valid pointer and its size.
+        unsafe {
+            let mut saved: libc::cpu_set_t = std::mem::zeroed();
+            if libc::sched_getaffinity(0, size, &mut saved) != 0 {
+                return None;
+            }
+            let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
+                .filter(|&c| libc::CPU_ISSET(c, &saved))
+                .take(2)
+                .collect();
+            let [mine, theirs] = cpus[..] else {
+                return None;
+            };
+            let one = |c: usize| {
+                let mut s: libc::cpu_set_t = std::mem::zeroed();
+                libc::CPU_SET(c, &mut s);
+                s
+            };
+            if libc::sched_setaffinity(peer, size, &one(theirs)) != 0 {
+                return None;
+            }
+            if libc::sched_setaffinity(0, size, &one(mine)) != 0 {
+                return None;
+            }
+            Some(Self { saved })
+        }
+    }
+}
+
+impl Drop for Affinity {
+    fn drop(&mut self) {
+        // SAFETY: restores the mask read in `split`.
+        unsafe {
+            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &self.saved);
+        }
+    }
+}
+
 pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
     let mut world = a.world.clone();
     world.action_conditioned = true;
@@ -222,7 +269,7 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
             }
         };
         let mut rows = Vec::new();
-        let (rtt, hosting) = {
+        let (rtt, rtt_pinned, hosting) = {
             let mut cosim = Cosim::start(&config, o.clone())
                 .with_context(|| format!("starting peers over {}", kind.name()))?;
             let master = cosim.env.bus().clone();
@@ -245,8 +292,18 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
                 None
             };
             master.wait_for(&["echo"], false, Duration::from_secs(20))?;
+            // The raw figure is the transport's: each side polling on a core of its own. Left
+            // to the scheduler, both sometimes share one core, and the round trip doubles.
+            // Only iceoryx2 polls on the processes' main threads; Zenoh works on its own threads.
+            let pinned = match &echo_child {
+                Some(c) if kind == BusKind::Iceoryx2 => Affinity::split(c.id() as libc::pid_t),
+                _ => None,
+            };
             // The echo peer subscribes before it announces; give the pong path one warm-up.
-            let rtt = round_trips(&master, a.round_trips)?;
+            let rtt = round_trips(&master, a.round_trips);
+            let rtt_pinned = pinned.is_some();
+            drop(pinned);
+            let rtt = rtt?;
             stop.store(true, std::sync::atomic::Ordering::Relaxed);
             if let Some(h) = echo_thread {
                 let _ = h.join();
@@ -273,6 +330,7 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
             }
             (
                 rtt,
+                rtt_pinned,
                 if kind == BusKind::InProcess {
                     "threads"
                 } else {
@@ -287,6 +345,7 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
             "bus": kind.name(),
             "peers": hosting,
             "raw_round_trip_64B": summary_us(rtt),
+            "raw_round_trip_pinned": rtt_pinned,
             "ticks": rows.iter().map(|(layout, b, s, sps, p50)| json!({
                 "layout": layout.spec,
                 "plugin_peers": layout.groups.len(),
