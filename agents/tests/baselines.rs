@@ -213,7 +213,8 @@ fn trpo_reaches_the_target_in_the_open_corridor() {
 /// it far more than R1 rewards progress, and undirected exploration never reaches the target
 /// 12 m away, so the +30000 of R3 is never seen (TRPO with R1+R3 only, 200k steps: also 0 %).
 /// The rich observation alone does not help (seventh session: DQN 0 % at 200k and 600k steps,
-/// TRPO 0 % at 400k); with it and R1+R3, TRPO learns (the test below) and DQN reaches 69 %.
+/// TRPO 0 % at 400k); with it and R1+R3, TRPO learns in 1 seed of 4 (the test below) and DQN
+/// reaches 69 %.
 #[test]
 #[ignore = "fails: 0 % success for DQN (200k steps) on the corridor; see the comment"]
 fn dqn_learns_the_corridor() {
@@ -238,10 +239,13 @@ fn trpo_learns_the_corridor() {
 
 /// What the corridor needs from a feed-forward baseline: where the cube is (the rich
 /// observation) and no R2, whose penalties near the cube outweigh the progress reward and make
-/// hovering the optimum. Measured (seventh session): TRPO 200 / 200 at 65.7 steps (efficiency
-/// 1.09; cpm-greedy takes 129.8) after 800k steps, in about 60 s with other jobs running.
+/// hovering the optimum. Measured (seventh session): seed 0 gives 200 / 200 at 65.7 steps
+/// (efficiency 1.09; cpm-greedy takes 129.8) after 800k steps, in about 60 s with other jobs
+/// running. Seeds 1, 2 and 3 give 0 / 200 (time limits): TRPO learns here in 1 seed of 4, so
+/// this guards the seed that learns; it is not evidence that TRPO learns reliably. DQN with the
+/// same settings reached 69 % (400k steps), 68.5 % (double DQN) and 46.5 % (800k).
 #[test]
-fn trpo_learns_the_corridor_with_the_rich_observation_and_r1_r3() {
+fn trpo_can_learn_the_corridor_with_the_rich_observation_and_r1_r3() {
     let s = learn(
         "corridor-trpo-rich",
         "--algo trpo --seed 0 --steps 800000 --set obs_mode=\"rich\" --set use_cpm_reward=false",
