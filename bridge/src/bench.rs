@@ -201,7 +201,8 @@ fn ticks(env: &mut impl VecEnv, n: usize, batch: usize) -> Result<(Vec<f64>, f64
 }
 
 /// The master's thread on one CPU and a peer process's main thread on another, for as long as
-/// this lives; the master thread's own mask comes back on drop. `None` with fewer than two CPUs or when refused.
+/// this lives; the master thread's own mask comes back on drop. `None` with fewer than two
+/// CPUs or when refused.
 struct Affinity {
     saved: libc::cpu_set_t,
 }

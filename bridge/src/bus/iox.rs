@@ -145,9 +145,9 @@ fn node(name: Option<&str>) -> Result<Node<S>, String> {
 /// Removes what iceoryx2 leaves of nodes whose process was killed while creating or cleaning
 /// them up: a details file without a monitor token (listed as not existing, so never cleaned),
 /// a directory whose details are gone, or a monitor token without its directory (cleanup fails
-/// on these every time; the tokens go on the next pass, once their directory is gone). Every node listing
-/// reads each one again; 87 of them made a presence read take about 6 ms here. Only entries
-/// older than `age` whose recorded process is gone, or whose details hold no PID, are removed.
+/// on these every time; a token goes on the pass after its directory). Every node listing reads
+/// each one again; 87 of them made a presence read take about 6 ms here. Only entries older
+/// than `age` whose recorded process is gone, or whose details hold no PID, are removed.
 fn remove_leftover_nodes(config: &Config, age: Duration) -> usize {
     let g = &config.global;
     let dir = std::path::PathBuf::from(g.node_dir().to_string());
