@@ -169,13 +169,9 @@ fn round_trips(master: &Bus, n: usize) -> Result<Vec<f64>> {
 /// start; an environment whose episode ends (the time limit) is reset between ticks, untimed,
 /// so every measured tick steps the whole batch however long the run.
 fn ticks(env: &mut impl VecEnv, n: usize, batch: usize) -> Result<(Vec<f64>, f64)> {
-    let mut next_episode = 0u64;
-    let mut seeds = Vec::with_capacity(batch);
-    for _ in 0..batch {
-        seeds.push(episode_seed(1, next_episode));
-        next_episode += 1;
-    }
+    let seeds: Vec<u64> = (0..batch as u64).map(|i| episode_seed(1, i)).collect();
     env.reset(&seeds)?;
+    let mut next_episode = batch as u64;
     let mut lat = Vec::with_capacity(n);
     let mut steps = 0u64;
     let mut busy = 0.0;
