@@ -32,7 +32,9 @@ use tch::{Device, Kind, Tensor};
 
 pub const FORMAT: &str = "auv-agents-baseline";
 pub const FORMAT_VERSION: u32 = 1;
-pub const ALGOS: [&str; 2] = ["dqn", "trpo"];
+/// The paper's baselines, and ours (`+`): the same learners with what `cpm-lstm-ppo+` adds to
+/// PPO (the rich observation, the shield, a warm start from `cpm-greedy`'s episodes).
+pub const ALGOS: [&str; 4] = ["dqn", "trpo", "dqn+", "trpo+"];
 
 pub fn is_baseline_algo(algo: &str) -> bool {
     ALGOS.contains(&algo)
@@ -53,7 +55,7 @@ pub fn apply_overrides<T: Serialize + DeserializeOwned>(
     let mut table = toml::Table::try_from(base).map_err(|e| bad(e.to_string()))?;
     let mut apply = |text: &str, origin: &str| -> Result<()> {
         let t: toml::Table = toml::from_str(text).map_err(|e| bad(format!("{origin}: {e}")))?;
-        table.extend(t);
+        merge(&mut table, t);
         Ok(())
     };
     if let Some(p) = file {
@@ -75,6 +77,19 @@ pub fn apply_overrides<T: Serialize + DeserializeOwned>(
     toml::Value::Table(table)
         .try_into()
         .map_err(|e: toml::de::Error| bad(e.to_string()))
+}
+
+/// Merges `top` into `base`, table by table, so that `demos.episodes` and `demos.teacher` given
+/// apart both apply.
+fn merge(base: &mut toml::Table, top: toml::Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => merge(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
 }
 
 /// Writes per-step `[f32]` slices into one tensor `[rows, len]`.
@@ -624,7 +639,30 @@ pub fn report(
     }
 }
 
-/// `auv train --algo dqn|trpo`: builds the configuration from the CLI's overrides and trains.
+/// The `+` presets' changes to a baseline's defaults, as overrides.
+const PLUS: [&str; 3] = ["obs_mode=rich", "shield=true", "demos.episodes=64"];
+
+/// A baseline's defaults: the paper's comparison for `dqn` and `trpo`; with [`PLUS`] for
+/// `dqn+` and `trpo+`.
+fn preset<T: Serialize + DeserializeOwned>(base: T, algo: &str) -> Result<T> {
+    if algo.ends_with('+') {
+        let plus: Vec<String> = PLUS.iter().map(|s| s.to_string()).collect();
+        apply_overrides(&base, None, &plus)
+    } else {
+        Ok(base)
+    }
+}
+
+pub fn dqn_preset(algo: &str) -> Result<DqnConfig> {
+    preset(DqnConfig::default(), algo)
+}
+
+pub fn trpo_preset(algo: &str) -> Result<TrpoConfig> {
+    preset(TrpoConfig::default(), algo)
+}
+
+/// `auv train --algo dqn|trpo|dqn+|trpo+`: builds the configuration from the CLI's overrides
+/// and trains.
 pub fn train(
     algo: &str,
     file: Option<&Path>,
@@ -633,16 +671,16 @@ pub fn train(
     opts: &TrainOptions,
 ) -> Result<TrainReport> {
     match algo {
-        "dqn" => {
-            let mut cfg = apply_overrides(&DqnConfig::default(), file, sets)?;
+        "dqn" | "dqn+" => {
+            let mut cfg = apply_overrides(&dqn_preset(algo)?, file, sets)?;
             if let Some(e) = envs {
                 cfg.envs = e;
             }
             cfg.validate()?;
             dqn::train(&cfg, opts)
         }
-        "trpo" => {
-            let mut cfg = apply_overrides(&TrpoConfig::default(), file, sets)?;
+        "trpo" | "trpo+" => {
+            let mut cfg = apply_overrides(&trpo_preset(algo)?, file, sets)?;
             if let Some(e) = envs {
                 cfg.envs = e;
             }
@@ -668,6 +706,19 @@ mod tests {
         assert_eq!((c.lr, c.double), (1e-3, true));
         assert!(apply_overrides(&DqnConfig::default(), None, &["nonsense=1".into()]).is_err());
         assert!(apply_overrides(&DqnConfig::default(), None, &["lr=abc".into()]).is_err());
+        // Dotted keys given apart merge into one table; the rest keeps its defaults.
+        let c = apply_overrides(
+            &TrpoConfig::default(),
+            None,
+            &["demos.episodes=8".into(), "demos.teacher=oracle".into()],
+        )
+        .unwrap();
+        let d = c.demos.unwrap();
+        assert_eq!((d.episodes, d.teacher.as_str()), (8, "oracle"));
+        assert_eq!(d.lr, DemoConfig::default().lr);
+        assert!(apply_overrides(&TrpoConfig::default(), None, &["demos.nope=1".into()]).is_err());
+        let bad = apply_overrides(&DqnConfig::default(), None, &["demos.fraction=1.5".into()]);
+        assert!(bad.unwrap().validate().is_err());
     }
 
     #[test]
@@ -729,4 +780,142 @@ mod tests {
         ));
         let _ = std::fs::remove_dir_all(&dir);
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Demonstrations (ours, beyond the paper): the warm start PPO's `cpm-lstm-ppo+` uses.
+
+/// Teacher demonstrations for a baseline: `episodes` episodes of the scripted `teacher`
+/// (`crate::bc::demos`) before learning starts. Off (`None`) in the paper's comparison.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DemoConfig {
+    pub episodes: usize,
+    /// `cpm-greedy` (the planner PPO clones), `shield-greedy`, `cpm-lookahead` or `oracle`.
+    pub teacher: String,
+    /// TRPO: epochs of cross-entropy on the demonstrations before the first rollout. DQN:
+    /// gradient steps on demonstrations alone before the first transition of its own.
+    pub pretrain: usize,
+    pub lr: f64,
+    /// DQN only: share of every minibatch drawn from the demonstrations, which are never
+    /// overwritten (DQfD).
+    pub fraction: f64,
+    /// DQN only: the large-margin loss `max_a [Q(s,a) + margin (a != a_E)] - Q(s,a_E)` on the
+    /// demonstrated transitions, weighted by `margin_weight` (0 turns it off).
+    pub margin: f64,
+    pub margin_weight: f64,
+}
+
+impl Default for DemoConfig {
+    fn default() -> Self {
+        Self {
+            episodes: 64,
+            teacher: "cpm-greedy".into(),
+            pretrain: 50,
+            lr: 1e-3,
+            fraction: 0.25,
+            margin: 0.8,
+            margin_weight: 1.0,
+        }
+    }
+}
+
+impl DemoConfig {
+    pub fn validate(&self, algo: &str) -> Result<()> {
+        let ok = self.episodes > 0
+            && self.lr > 0.0
+            && self.lr.is_finite()
+            && (0.0..1.0).contains(&self.fraction)
+            && self.margin >= 0.0
+            && self.margin_weight >= 0.0;
+        if ok {
+            Ok(())
+        } else {
+            Err(crate::config::ConfigError::Invalid(format!(
+                "{algo}: demos need episodes > 0, lr > 0, fraction in [0, 1), margin and \
+                 margin_weight >= 0"
+            ))
+            .into())
+        }
+    }
+
+    /// Records the demonstrations on `sim` (seeds disjoint from training and evaluation).
+    pub fn record(&self, sim: &SimConfig, seed: u64, envs: usize) -> Result<Vec<crate::bc::Demo>> {
+        let mut sim = sim.clone();
+        // The planners read the action-conditioned CPM; the observation is unchanged by it.
+        sim.cpm.action_conditioned = true;
+        let demos = crate::bc::demos(&sim, &self.teacher, self.episodes, seed, envs)?;
+        if !demos.iter().any(|d| d.outcome == Outcome::Success) {
+            return Err(AgentError::Other(format!(
+                "demos: {} succeeded in none of {} episodes",
+                self.teacher, self.episodes
+            )));
+        }
+        Ok(demos)
+    }
+}
+
+/// The labelled steps of successful demonstrations whose action the mask allows:
+/// `(obs [n * len], action [n], mask [n])`.
+pub fn demo_steps(demos: &[crate::bc::Demo]) -> (Vec<f32>, Vec<i64>, Vec<u8>) {
+    let (mut obs, mut act, mut mask) = (vec![], vec![], vec![]);
+    for d in demos.iter().filter(|d| d.outcome == Outcome::Success) {
+        let l = d.obs.len() / d.actions.len().max(1);
+        for (t, &a) in d.actions.iter().enumerate() {
+            if a >= 0 && d.mask[t] >> a & 1 == 1 {
+                obs.extend_from_slice(&d.obs[t * l..(t + 1) * l]);
+                act.push(a);
+                mask.push(d.mask[t]);
+            }
+        }
+    }
+    (obs, act, mask)
+}
+
+/// Fits the logits of `net` to the demonstrated actions by masked cross-entropy (`epochs`
+/// passes of Adam, minibatches of 256); returns the final epoch's (loss, accuracy).
+pub fn clone_policy(
+    net: &nn::Sequential,
+    vs: &nn::VarStore,
+    demos: &[crate::bc::Demo],
+    epochs: usize,
+    lr: f64,
+    rng: &mut impl Rng,
+) -> Result<(f64, f64)> {
+    use nn::OptimizerConfig;
+    use rand::seq::SliceRandom;
+    let (obs, act, mask) = demo_steps(demos);
+    let n = act.len();
+    if n == 0 {
+        return Err(AgentError::Other("demos: no labelled step to clone".into()));
+    }
+    let l = obs.len() / n;
+    let x = rows_tensor(&obs, l);
+    let a = Tensor::from_slice(&act);
+    let m = model::mask_tensor(&mask);
+    let mut opt = nn::Adam::default().build(vs, lr)?;
+    let mut order: Vec<i64> = (0..n as i64).collect();
+    let (mut loss, mut acc) = (f64::NAN, f64::NAN);
+    for _ in 0..epochs {
+        order.shuffle(rng);
+        let (mut sl, mut sa, mut nb) = (0.0, 0.0, 0.0);
+        for mb in order.chunks(256) {
+            let idx = Tensor::from_slice(mb);
+            let logp = model::masked_log_softmax(
+                &net.forward(&x.index_select(0, &idx)),
+                &m.index_select(0, &idx),
+            );
+            let ai = a.index_select(0, &idx);
+            let ce = -logp.gather(-1, &ai.unsqueeze(-1), false).mean(Kind::Float);
+            opt.zero_grad();
+            ce.backward();
+            opt.step();
+            let hit = tch::no_grad(|| logp.argmax(-1, false).eq_tensor(&ai).to_kind(Kind::Float));
+            sl += f64::try_from(ce.detach())?;
+            sa += f64::try_from(hit.mean(Kind::Float))?;
+            nb += 1.0;
+        }
+        (loss, acc) = (sl / nb, sa / nb);
+    }
+    Ok((loss, acc))
 }

@@ -11,7 +11,7 @@
 //!    actions), stores the transitions, and makes one gradient step per `train_freq`
 //!    transitions once `learning_starts` transitions are stored.
 
-use crate::baseline::{self, masked, random_allowed, rows_tensor, Meta, UpdateLine};
+use crate::baseline::{self, masked, random_allowed, rows_tensor, DemoConfig, Meta, UpdateLine};
 use crate::error::Result;
 use crate::ppo::argmax;
 use crate::train::{TrainOptions, TrainReport};
@@ -20,7 +20,7 @@ use auv_bridge::SimConfig;
 use auv_plugins::observation::{ObsConfig, OBS_LAYOUT_VERSION};
 use auv_plugins::scene::Scene;
 use auv_plugins::seed::mix;
-use auv_schemas::{ObsMode, NUM_ACTIONS};
+use auv_schemas::{ObsMode, Outcome, NUM_ACTIONS};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -59,7 +59,20 @@ pub struct DqnConfig {
     pub reward_scale: f64,
     pub fc_hidden: usize,
     pub obs_mode: ObsMode,
+    /// The safety shield of `cpm-lstm-ppo+` (SPEC §8): masks the moves whose action-conditioned
+    /// rating is D (or worst G at or below `shield_g` of G_max) and those that leave the box.
+    /// Off in the paper's comparison; written only when on, so older configurations keep their
+    /// experiment hashes.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub shield: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shield_g: Option<f64>,
     pub use_cpm_reward: bool,
+    /// Learning from demonstrations (DQfD; ours, off in the paper's comparison): a planner's
+    /// episodes kept in a replay of their own, a share of every minibatch, with a
+    /// large-margin loss that ranks the demonstrated action first.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub demos: Option<DemoConfig>,
     pub torch_threads: usize,
     /// Transitions between lines of `updates.jsonl` (and the unit of `checkpoint_every`).
     pub log_every: usize,
@@ -88,7 +101,10 @@ impl Default for DqnConfig {
             reward_scale: 1e-2,
             fc_hidden: 64,
             obs_mode: ObsMode::Paper,
+            shield: false,
+            shield_g: None,
             use_cpm_reward: true,
+            demos: None,
             torch_threads: 1,
             log_every: 2048,
             checkpoint_every: 20,
@@ -120,12 +136,17 @@ impl DqnConfig {
         if self.huber_delta <= 0.0 || self.max_grad_norm <= 0.0 || self.reward_scale <= 0.0 {
             return bad("huber_delta, max_grad_norm and reward_scale must be positive");
         }
+        if let Some(d) = &self.demos {
+            d.validate("dqn")?;
+        }
         Ok(())
     }
 
     pub fn obs_config(&self) -> ObsConfig {
         ObsConfig {
             mode: self.obs_mode,
+            shield: self.shield,
+            shield_g: self.shield_g,
             ..ObsConfig::default()
         }
     }
@@ -177,6 +198,70 @@ pub fn td_targets(
     reward + gamma * (terminated.ones_like() - terminated) * next_v
 }
 
+/// The large-margin loss of DQfD, mean over rows: `max_a [Q(s,a) + margin (a != a_E)] -
+/// Q(s,a_E)` over the allowed actions (`mask`, bool `[N, 6]`); zero when the demonstrated
+/// action `a_E` `[N]` leads every other by at least `margin`.
+pub fn margin_loss(q: &Tensor, a_e: &Tensor, mask: &Tensor, margin: f64) -> Tensor {
+    let expert = a_e.unsqueeze(-1);
+    let bonus = q.ones_like().scatter_value(-1, &expert, 0.0) * margin;
+    let best = (q + bonus)
+        .masked_fill(&mask.logical_not(), f64::NEG_INFINITY)
+        .amax([-1].as_slice(), false);
+    (best - q.gather(-1, &expert, false).squeeze_dim(-1)).mean(Kind::Float)
+}
+
+/// The demonstrations' transitions and the action masks of their observations.
+pub struct DemoReplay {
+    pub replay: Replay,
+    pub mask: Vec<u8>,
+}
+
+impl DemoReplay {
+    /// The steps of the successful demonstrations (`reward_scale` applied); the last step of
+    /// each ends the episode, so it is terminal and needs no next observation.
+    pub fn new(demos: &[crate::bc::Demo], obs_len: usize, reward_scale: f64) -> Self {
+        let good: Vec<_> = demos
+            .iter()
+            .filter(|d| d.outcome == Outcome::Success)
+            .collect();
+        let n: usize = good.iter().map(|d| d.actions.len()).sum();
+        let mut replay = Replay::new(n.max(1), obs_len);
+        let mut mask = Vec::with_capacity(n);
+        let zeros = vec![0f32; obs_len];
+        for d in good {
+            let t_len = d.actions.len();
+            for t in 0..t_len {
+                let last = t + 1 == t_len;
+                let next = if last {
+                    &zeros[..]
+                } else {
+                    &d.obs[(t + 1) * obs_len..(t + 2) * obs_len]
+                };
+                let next_mask = if last { 0b11_1111 } else { d.mask[t + 1] };
+                replay.push(
+                    &d.obs[t * obs_len..(t + 1) * obs_len],
+                    d.actions[t].max(0) as usize,
+                    (d.rewards[t] * reward_scale) as f32,
+                    next,
+                    last,
+                    next_mask,
+                );
+                mask.push(d.mask[t]);
+            }
+        }
+        Self { replay, mask }
+    }
+
+    /// A minibatch and the masks of its observations (bool `[n, 6]`).
+    pub fn sample(&self, n: usize, rng: &mut impl Rng) -> (Sample, Tensor) {
+        let idx: Vec<usize> = (0..n)
+            .map(|_| rng.random_range(0..self.replay.len()))
+            .collect();
+        let masks: Vec<u8> = idx.iter().map(|&i| self.mask[i]).collect();
+        (self.replay.gather(&idx), crate::model::mask_tensor(&masks))
+    }
+}
+
 /// Uniform replay of transitions, stored flat.
 pub struct Replay {
     pub cap: usize,
@@ -199,6 +284,21 @@ pub struct Sample {
     pub reward: Tensor,
     pub terminated: Tensor,
     pub next_mask: Tensor,
+}
+
+impl Sample {
+    /// The rows of `self`, then those of `other`.
+    pub fn cat(&self, other: &Sample) -> Sample {
+        let c = |a: &Tensor, b: &Tensor| Tensor::cat(&[a, b], 0);
+        Sample {
+            obs: c(&self.obs, &other.obs),
+            next_obs: c(&self.next_obs, &other.next_obs),
+            action: c(&self.action, &other.action),
+            reward: c(&self.reward, &other.reward),
+            terminated: c(&self.terminated, &other.terminated),
+            next_mask: c(&self.next_mask, &other.next_mask),
+        }
+    }
 }
 
 impl Replay {
@@ -247,24 +347,28 @@ impl Replay {
     }
 
     pub fn sample(&self, n: usize, rng: &mut impl Rng) -> Sample {
-        let l = self.obs_len;
         let idx: Vec<usize> = (0..n).map(|_| rng.random_range(0..self.len)).collect();
+        self.gather(&idx)
+    }
+
+    /// The transitions at `idx` as tensors.
+    pub fn gather(&self, idx: &[usize]) -> Sample {
+        let (l, n) = (self.obs_len, idx.len());
         let gather = |src: &[f32]| {
             let mut v = Vec::with_capacity(n * l);
-            for &i in &idx {
+            for &i in idx {
                 v.extend_from_slice(&src[i * l..(i + 1) * l]);
             }
             rows_tensor(&v, l)
         };
         let masks: Vec<u8> = idx.iter().map(|&i| self.next_mask[i]).collect();
+        let idx = idx.iter();
         Sample {
             obs: gather(&self.obs),
             next_obs: gather(&self.next_obs),
-            action: Tensor::from_slice(&idx.iter().map(|&i| self.action[i]).collect::<Vec<_>>()),
-            reward: Tensor::from_slice(&idx.iter().map(|&i| self.reward[i]).collect::<Vec<_>>()),
-            terminated: Tensor::from_slice(
-                &idx.iter().map(|&i| self.terminated[i]).collect::<Vec<_>>(),
-            ),
+            action: Tensor::from_slice(&idx.clone().map(|&i| self.action[i]).collect::<Vec<_>>()),
+            reward: Tensor::from_slice(&idx.clone().map(|&i| self.reward[i]).collect::<Vec<_>>()),
+            terminated: Tensor::from_slice(&idx.map(|&i| self.terminated[i]).collect::<Vec<_>>()),
             next_mask: crate::model::mask_tensor(&masks),
         }
     }
@@ -313,8 +417,11 @@ impl Dqn {
         })
     }
 
-    /// One gradient step on a sampled minibatch; returns (loss, mean Q of the taken actions).
-    pub fn learn(&mut self, s: &Sample) -> (f64, f64) {
+    /// One gradient step on a sampled minibatch whose first rows are demonstrations if
+    /// `demo_mask` (bool `[rows, 6]`, their observations' masks) is given: TD loss on all rows,
+    /// plus the margin loss on the demonstrated ones. Returns (TD loss, mean Q of the taken
+    /// actions).
+    pub fn learn(&mut self, s: &Sample, demo_mask: Option<&Tensor>) -> (f64, f64) {
         let y = tch::no_grad(|| {
             let qt = self.target.forward(&s.next_obs);
             let qo = self.cfg.double.then(|| self.q.forward(&s.next_obs));
@@ -327,14 +434,22 @@ impl Dqn {
                 self.cfg.gamma,
             )
         });
-        let q = self
-            .q
-            .forward(&s.obs)
+        let q_all = self.q.forward(&s.obs);
+        let q = q_all
             .gather(-1, &s.action.unsqueeze(-1), false)
             .squeeze_dim(-1);
         let loss = q.huber_loss(&y, Reduction::Mean, self.cfg.huber_delta);
+        let mut total = loss.shallow_clone();
+        if let (Some(mask), Some(d)) = (demo_mask, &self.cfg.demos) {
+            let n_demo = mask.size()[0];
+            if n_demo > 0 && d.margin_weight > 0.0 {
+                let qd = q_all.narrow(0, 0, n_demo);
+                let ad = s.action.narrow(0, 0, n_demo);
+                total = total + margin_loss(&qd, &ad, mask, d.margin) * d.margin_weight;
+            }
+        }
         self.opt.zero_grad();
-        loss.backward();
+        total.backward();
         self.opt.clip_grad_norm(self.cfg.max_grad_norm);
         self.opt.step();
         self.grad_steps += 1;
@@ -393,6 +508,18 @@ pub fn train(cfg: &DqnConfig, opts: &TrainOptions) -> Result<TrainReport> {
     let mut replay = Replay::new(cfg.buffer_size, l);
     let mut rng = ChaCha8Rng::seed_from_u64(mix(opts.seed ^ 0x7265_706c_6179));
     let start = Instant::now();
+    let demos = match &cfg.demos {
+        Some(d) => {
+            let demos = d.record(&run.sim, opts.seed, cfg.envs)?;
+            let dr = DemoReplay::new(&demos, l, cfg.reward_scale);
+            for _ in 0..d.pretrain {
+                let (ds, dm) = dr.sample(cfg.batch_size, &mut rng);
+                dqn.learn(&ds, Some(&dm));
+            }
+            Some(dr)
+        }
+        None => None,
+    };
     let (mut act_s, mut learn_s) = (0.0, 0.0);
     let (mut global_step, mut updates, mut pending) = (0u64, 0u64, 0usize);
     let (mut since_log, mut loss_sum, mut q_sum, mut n_learn) = (0usize, 0.0, 0.0, 0u64);
@@ -437,8 +564,17 @@ pub fn train(cfg: &DqnConfig, opts: &TrainOptions) -> Result<TrainReport> {
         if replay.len() >= cfg.learning_starts.max(cfg.batch_size) {
             while pending >= cfg.train_freq {
                 pending -= cfg.train_freq;
-                let s = replay.sample(cfg.batch_size, &mut rng);
-                let (loss, q) = dqn.learn(&s);
+                let (loss, q) = match (&demos, &cfg.demos) {
+                    (Some(dr), Some(d)) => {
+                        let k = ((cfg.batch_size as f64 * d.fraction).round() as usize).max(1);
+                        let (ds, dm) = dr.sample(k, &mut rng);
+                        let s = ds.cat(
+                            &replay.sample(cfg.batch_size - k.min(cfg.batch_size - 1), &mut rng),
+                        );
+                        dqn.learn(&s, Some(&dm))
+                    }
+                    _ => dqn.learn(&replay.sample(cfg.batch_size, &mut rng), None),
+                };
                 loss_sum += loss;
                 q_sum += q;
                 n_learn += 1;
@@ -594,5 +730,46 @@ mod tests {
             assert_eq!(next[2 * k], rewards[k] + 1.0);
             assert_eq!(term[k], (rewards[k] == 4.0) as u8 as f32);
         }
+    }
+
+    #[test]
+    fn margin_loss_ranks_the_demonstrated_action_first_among_the_allowed() {
+        let all = crate::model::mask_tensor(&[0b11_1111; 2]);
+        let q = t2(
+            &[
+                1.0, 2.0, 0.0, 0.0, 0.0, 0.0, // a_E = 1 leads by 1.0 >= 0.8: no loss
+                1.0, 1.5, 0.0, 0.0, 0.0, 0.0, // a_E = 1: max(1 + 0.8, 1.5) - 1.5 = 0.3
+            ],
+            6,
+        );
+        let a = Tensor::from_slice(&[1i64, 1]);
+        let l = f64::try_from(margin_loss(&q, &a, &all, 0.8)).unwrap();
+        assert!((l - 0.15).abs() < 1e-6, "{l}");
+        // A masked action never counts, however high its value.
+        let q = t2(&[5.0, 1.0, 0.0, 0.0, 0.0, 0.0], 6);
+        let m = crate::model::mask_tensor(&[0b11_1110]);
+        let l = f64::try_from(margin_loss(&q, &Tensor::from_slice(&[1i64]), &m, 0.8)).unwrap();
+        assert!(l.abs() < 1e-6, "{l}");
+    }
+
+    #[test]
+    fn demonstrations_end_in_a_terminal_step() {
+        let l = 2;
+        let demo = |outcome| crate::bc::Demo {
+            obs: vec![0.0, 0.1, 1.0, 1.1, 2.0, 2.1],
+            mask: vec![0b11_1111, 0b01_1111, 0b11_1110],
+            actions: vec![3, 1, 2],
+            rewards: vec![3.0, -4.0, 30000.0],
+            outcome,
+            relabelled: false,
+        };
+        // Failed demonstrations are not imitated.
+        let d = DemoReplay::new(&[demo(Outcome::Success), demo(Outcome::Collision)], l, 1e-2);
+        assert_eq!((d.replay.len(), d.mask.len()), (3, 3));
+        let s = d.replay.gather(&[0, 1, 2]);
+        assert_eq!(vec(&s.terminated), [0.0, 0.0, 1.0]);
+        assert_eq!(vec(&s.reward), [0.03, -0.04, 300.0]);
+        assert_eq!(vec(&s.next_obs)[..4], [1.0, 1.1, 2.0, 2.1]);
+        assert_eq!(Vec::<i64>::try_from(&s.action).unwrap(), [3, 1, 2]);
     }
 }

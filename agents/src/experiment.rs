@@ -19,11 +19,9 @@
 use crate::baseline;
 use crate::checkpoint;
 use crate::cli::{self, ConfigArgs, PlotArgs, PlotCommand, PlotPathArgs};
-use crate::dqn::DqnConfig;
 use crate::error::AgentError;
 use crate::plot;
 use crate::train::{self, load_scene, TrainOptions, TrainReport};
-use crate::trpo::TrpoConfig;
 use auv_bridge::env::InProcessEnv;
 use auv_bridge::eval::{
     run_episodes, wilson95, EvalSummary, LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy,
@@ -647,13 +645,13 @@ fn resolve_config(algo: &str, sets: &[String]) -> Result<serde_json::Value, Agen
     let json =
         |v: serde_json::Result<serde_json::Value>| v.map_err(|e| AgentError::Other(e.to_string()));
     match algo {
-        "dqn" => {
-            let c = baseline::apply_overrides(&DqnConfig::default(), None, sets)?;
+        "dqn" | "dqn+" => {
+            let c = baseline::apply_overrides(&baseline::dqn_preset(algo)?, None, sets)?;
             c.validate()?;
             json(serde_json::to_value(c))
         }
-        "trpo" => {
-            let c = baseline::apply_overrides(&TrpoConfig::default(), None, sets)?;
+        "trpo" | "trpo+" => {
+            let c = baseline::apply_overrides(&baseline::trpo_preset(algo)?, None, sets)?;
             c.validate()?;
             json(serde_json::to_value(c))
         }

@@ -12,7 +12,7 @@
 //! 4. [`train`]: rollouts on a [`VecEnv`] like PPO's (truncation bootstraps the value of the
 //!    final observation; termination does not), GAE from [`crate::ppo::gae`].
 
-use crate::baseline::{self, rows_tensor, Meta, UpdateLine};
+use crate::baseline::{self, rows_tensor, DemoConfig, Meta, UpdateLine};
 use crate::error::{AgentError, Result};
 use crate::model::{self, mask_tensor, masked_log_softmax};
 use crate::ppo::{explained_variance, gae, sample};
@@ -22,7 +22,7 @@ use auv_bridge::SimConfig;
 use auv_plugins::observation::{ObsConfig, OBS_LAYOUT_VERSION};
 use auv_plugins::scene::Scene;
 use auv_plugins::seed::mix;
-use auv_schemas::{ObsMode, NUM_ACTIONS};
+use auv_schemas::{ObsMode, Outcome, NUM_ACTIONS};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -56,7 +56,19 @@ pub struct TrpoConfig {
     pub reward_scale: f64,
     pub fc_hidden: usize,
     pub obs_mode: ObsMode,
+    /// The safety shield of `cpm-lstm-ppo+` (SPEC §8): masks the moves whose action-conditioned
+    /// rating is D (or worst G at or below `shield_g` of G_max) and those that leave the box.
+    /// Off in the paper's comparison; written only when on, so older configurations keep their
+    /// experiment hashes.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub shield: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shield_g: Option<f64>,
     pub use_cpm_reward: bool,
+    /// Behaviour-cloning warm start from a planner's episodes (ours; off in the paper's
+    /// comparison): the policy is fitted to them, the value function to their returns.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub demos: Option<DemoConfig>,
     pub torch_threads: usize,
     /// Updates between periodic checkpoints (0: final only).
     pub checkpoint_every: usize,
@@ -82,7 +94,10 @@ impl Default for TrpoConfig {
             reward_scale: 1e-3,
             fc_hidden: 64,
             obs_mode: ObsMode::Paper,
+            shield: false,
+            shield_g: None,
             use_cpm_reward: true,
+            demos: None,
             torch_threads: 1,
             checkpoint_every: 20,
         }
@@ -111,6 +126,9 @@ impl TrpoConfig {
         if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
             return bad("gamma and gae_lambda must lie in [0, 1]");
         }
+        if let Some(d) = &self.demos {
+            d.validate("trpo")?;
+        }
         Ok(())
     }
 
@@ -121,6 +139,8 @@ impl TrpoConfig {
     pub fn obs_config(&self) -> ObsConfig {
         ObsConfig {
             mode: self.obs_mode,
+            shield: self.shield,
+            shield_g: self.shield_g,
             ..ObsConfig::default()
         }
     }
@@ -308,6 +328,46 @@ impl Trpo {
             vf_opt,
             updates: 0,
         })
+    }
+
+    /// Clones the demonstrations into the policy and fits the value function to their
+    /// discounted (scaled) returns; returns the cloning's final (loss, accuracy).
+    pub fn warm_start(
+        &mut self,
+        d: &DemoConfig,
+        sim: &SimConfig,
+        seed: u64,
+        rng: &mut impl Rng,
+    ) -> Result<(f64, f64)> {
+        let demos = d.record(sim, seed, self.cfg.envs)?;
+        let (loss, acc) =
+            baseline::clone_policy(&self.pi, &self.pi_vs, &demos, d.pretrain, d.lr, rng)?;
+        let (mut obs, mut ret) = (Vec::new(), Vec::new());
+        for demo in demos.iter().filter(|x| x.outcome == Outcome::Success) {
+            let mut g = 0.0;
+            let mut r = vec![0f32; demo.rewards.len()];
+            for t in (0..r.len()).rev() {
+                g = demo.rewards[t] * self.cfg.reward_scale + self.cfg.gamma * g;
+                r[t] = g as f32;
+            }
+            obs.extend_from_slice(&demo.obs);
+            ret.extend(r);
+        }
+        let x = rows_tensor(&obs, self.obs_len);
+        let y = Tensor::from_slice(&ret);
+        let mut order: Vec<i64> = (0..ret.len() as i64).collect();
+        for _ in 0..d.pretrain {
+            order.shuffle(rng);
+            for mb in order.chunks(self.cfg.vf_minibatch) {
+                let idx = Tensor::from_slice(mb);
+                let v = self.vf.forward(&x.index_select(0, &idx)).squeeze_dim(-1);
+                let loss = (v - y.index_select(0, &idx)).square().mean(Kind::Float);
+                self.vf_opt.zero_grad();
+                loss.backward();
+                self.vf_opt.step();
+            }
+        }
+        Ok((loss, acc))
     }
 
     /// Probabilities `[n * 6]` and values `[n]` of a batch of observations.
@@ -537,6 +597,15 @@ pub fn train(cfg: &TrpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     let mut run = baseline::setup_run("trpo", cfg, |s| cfg.sim_config(s), cfg.envs, opts)?;
     let mut trpo = Trpo::new(cfg, run.obs_len, opts.seed)?;
     let mut rng = ChaCha8Rng::seed_from_u64(mix(opts.seed ^ 0x726f_6c6c));
+    if let Some(d) = &cfg.demos {
+        let (loss, acc) = trpo.warm_start(d, &run.sim, opts.seed, &mut rng)?;
+        if opts.progress {
+            eprintln!(
+                "trpo: cloned {} {} episodes (loss {loss:.3}, accuracy {acc:.3})",
+                d.episodes, d.teacher
+            );
+        }
+    }
     let start = Instant::now();
     let (mut rollout_total, mut update_total, mut global_step) = (0.0, 0.0, 0u64);
     let meta = |t: &Trpo, global_step: u64, episodes_done: u64, secs: f64| Meta {

@@ -237,6 +237,30 @@ fn trpo_learns_the_corridor() {
     assert!(s >= 0.9, "success {s}");
 }
 
+/// The baselines with what `cpm-lstm-ppo+` adds to PPO (`dqn+`, `trpo+`: the rich
+/// observation, the shield, and a warm start from 64 `cpm-greedy` episodes; DQN keeps them in a
+/// replay of their own with DQfD's margin loss), at the bar of the PPO learning test, which
+/// trains that configuration. See docs/RESULTS.md for the seeds measured.
+#[test]
+fn dqn_plus_learns_the_corridor() {
+    let s = learn(
+        "corridor-dqn-plus",
+        "--algo dqn+ --seed 0 --steps 200000",
+        "corridor",
+    );
+    assert!(s >= 0.9, "success {s}");
+}
+
+#[test]
+fn trpo_plus_learns_the_corridor() {
+    let s = learn(
+        "corridor-trpo-plus",
+        "--algo trpo+ --seed 0 --steps 400000",
+        "corridor",
+    );
+    assert!(s >= 0.9, "success {s}");
+}
+
 /// What the corridor needs from a feed-forward baseline: where the cube is (the rich
 /// observation) and no R2, whose penalties near the cube outweigh the progress reward and make
 /// hovering the optimum. Measured (seventh session): seed 0 gives 200 / 200 at 65.7 steps
