@@ -19,7 +19,8 @@ use std::path::{Path, PathBuf};
 /// Hyper-parameter overrides shared by `train` and `bench train`.
 #[derive(Debug, Clone, Args)]
 pub struct ConfigArgs {
-    /// Algorithm preset: cpm-lstm-ppo, lstm-ppo or cpm-lstm-ppo+; or a baseline, dqn or trpo.
+    /// Algorithm preset: cpm-lstm-ppo, lstm-ppo or cpm-lstm-ppo+; or a baseline: dqn, trpo
+    /// (the paper's), dqn+ or trpo+ (with the rich observation, the shield and demonstrations).
     #[arg(long, default_value = "cpm-lstm-ppo+")]
     pub algo: String,
     /// TOML file of hyper-parameter overrides (keys as in the run's config.json).

@@ -10,6 +10,9 @@
 //! 3. [`train`]: steps every env of a [`VecEnv`] once per iteration (ε-greedy over allowed
 //!    actions), stores the transitions, and makes one gradient step per `train_freq`
 //!    transitions once `learning_starts` transitions are stored.
+//! 4. With `demos` (the `dqn+` preset, beyond the paper), DQfD: [`DemoReplay`] holds a planner's
+//!    successful episodes for the whole run, part of every minibatch comes from it, and
+//!    [`margin_loss`] on those rows ranks the demonstrated action first.
 
 use crate::baseline::{self, masked, random_allowed, rows_tensor, DemoConfig, Meta, UpdateLine};
 use crate::error::Result;

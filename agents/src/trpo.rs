@@ -11,6 +11,8 @@
 //!    bound, line search), then a few Adam epochs on the value function.
 //! 4. [`train`]: rollouts on a [`VecEnv`] like PPO's (truncation bootstraps the value of the
 //!    final observation; termination does not), GAE from [`crate::ppo::gae`].
+//! 5. With `demos` (the `trpo+` preset, beyond the paper), [`Trpo::warm_start`] clones a
+//!    planner's episodes into the policy before the first rollout.
 
 use crate::baseline::{self, rows_tensor, DemoConfig, Meta, UpdateLine};
 use crate::error::{AgentError, Result};
