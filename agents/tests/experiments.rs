@@ -56,6 +56,7 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
         "exp3-random",
         "hard-dense-sonar",
         "dense-realistic",
+        "baselines-plus",
     ] {
         assert!(names.iter().any(|n| n == want), "missing {want}.toml");
     }
