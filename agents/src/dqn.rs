@@ -567,13 +567,14 @@ pub fn train(cfg: &DqnConfig, opts: &TrainOptions) -> Result<TrainReport> {
         if replay.len() >= cfg.learning_starts.max(cfg.batch_size) {
             while pending >= cfg.train_freq {
                 pending -= cfg.train_freq;
-                let (loss, q) = match (&demos, &cfg.demos) {
-                    (Some(dr), Some(d)) => {
-                        let k = ((cfg.batch_size as f64 * d.fraction).round() as usize).max(1);
+                // Demonstration rows of this minibatch; at least one agent row stays.
+                let k = cfg.demos.as_ref().map_or(0, |d| {
+                    ((cfg.batch_size as f64 * d.fraction).round() as usize).min(cfg.batch_size - 1)
+                });
+                let (loss, q) = match &demos {
+                    Some(dr) if k > 0 => {
                         let (ds, dm) = dr.sample(k, &mut rng);
-                        let s = ds.cat(
-                            &replay.sample(cfg.batch_size - k.min(cfg.batch_size - 1), &mut rng),
-                        );
+                        let s = ds.cat(&replay.sample(cfg.batch_size - k, &mut rng));
                         dqn.learn(&s, Some(&dm))
                     }
                     _ => dqn.learn(&replay.sample(cfg.batch_size, &mut rng), None),
