@@ -356,20 +356,29 @@ impl Trpo {
             ret.extend(r);
         }
         let x = rows_tensor(&obs, self.obs_len);
-        let y = Tensor::from_slice(&ret);
-        let mut order: Vec<i64> = (0..ret.len() as i64).collect();
-        for _ in 0..d.pretrain {
+        self.fit_value(&x, &Tensor::from_slice(&ret), d.pretrain, rng);
+        Ok((loss, acc))
+    }
+
+    /// `epochs` of Adam on the value function's squared error to `ret` `[rows]`, in
+    /// minibatches of `vf_minibatch`; returns the mean loss.
+    fn fit_value(&mut self, obs: &Tensor, ret: &Tensor, epochs: usize, rng: &mut impl Rng) -> f64 {
+        let mut order: Vec<i64> = (0..ret.size()[0]).collect();
+        let (mut sum, mut n) = (0.0, 0);
+        for _ in 0..epochs {
             order.shuffle(rng);
             for mb in order.chunks(self.cfg.vf_minibatch) {
                 let idx = Tensor::from_slice(mb);
-                let v = self.vf.forward(&x.index_select(0, &idx)).squeeze_dim(-1);
-                let loss = (v - y.index_select(0, &idx)).square().mean(Kind::Float);
+                let v = self.vf.forward(&obs.index_select(0, &idx)).squeeze_dim(-1);
+                let loss = (v - ret.index_select(0, &idx)).square().mean(Kind::Float);
                 self.vf_opt.zero_grad();
                 loss.backward();
                 self.vf_opt.step();
+                sum += f64::try_from(loss.detach()).unwrap_or(f64::NAN);
+                n += 1;
             }
         }
-        Ok((loss, acc))
+        sum / n.max(1) as f64
     }
 
     /// Probabilities `[n * 6]` and values `[n]` of a batch of observations.
@@ -494,26 +503,11 @@ impl Trpo {
         });
 
         // Value function: a few epochs of Adam on the squared error to the GAE returns.
-        let ret_t = Tensor::from_slice(&ret);
-        let mut order: Vec<i64> = (0..n_rows as i64).collect();
-        let (mut vl_sum, mut vl_n) = (0.0, 0);
-        for _ in 0..cfg.vf_epochs {
-            order.shuffle(rng);
-            for mb in order.chunks(cfg.vf_minibatch) {
-                let idx = Tensor::from_slice(mb);
-                let v = self.vf.forward(&obs.index_select(0, &idx)).squeeze_dim(-1);
-                let loss = (v - ret_t.index_select(0, &idx)).square().mean(Kind::Float);
-                self.vf_opt.zero_grad();
-                loss.backward();
-                self.vf_opt.step();
-                vl_sum += f64::try_from(loss.detach()).unwrap_or(f64::NAN);
-                vl_n += 1;
-            }
-        }
+        let value_loss = self.fit_value(&obs, &Tensor::from_slice(&ret), cfg.vf_epochs, rng);
         self.updates += 1;
         Ok(TrpoStats {
             policy_loss,
-            value_loss: vl_sum / vl_n.max(1) as f64,
+            value_loss,
             entropy,
             approx_kl: if ls.accepted { ls.kl } else { 0.0 },
             explained_variance: explained_variance(&ro.values, &ret),
