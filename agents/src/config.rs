@@ -164,7 +164,7 @@ impl Default for PpoConfig {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("unknown algorithm `{0}` (expected one of cpm-lstm-ppo, lstm-ppo, cpm-lstm-ppo+)")]
+    #[error("unknown algorithm `{0}` (expected one of cpm-lstm-ppo, lstm-ppo, cpm-lstm-ppo+, dqn, trpo, dqn+, trpo+)")]
     UnknownAlgo(String),
     #[error("invalid configuration: {0}")]
     Invalid(String),
