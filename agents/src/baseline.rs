@@ -691,6 +691,142 @@ pub fn train(
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// Demonstrations (ours, beyond the paper): the warm start PPO's `cpm-lstm-ppo+` uses.
+
+/// Teacher demonstrations for a baseline: `episodes` episodes of the scripted `teacher`
+/// (`crate::bc::demos`) before learning starts. Off (`None`) in the paper's comparison.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DemoConfig {
+    pub episodes: usize,
+    /// `cpm-greedy` (the planner PPO clones), `shield-greedy`, `cpm-lookahead` or `oracle`.
+    pub teacher: String,
+    /// TRPO: epochs of cross-entropy on the demonstrations before the first rollout. DQN:
+    /// gradient steps on demonstrations alone before the first transition of its own.
+    pub pretrain: usize,
+    pub lr: f64,
+    /// DQN only: share of every minibatch drawn from the demonstrations, which are never
+    /// overwritten (DQfD).
+    pub fraction: f64,
+    /// DQN only: the large-margin loss `max_a [Q(s,a) + margin (a != a_E)] - Q(s,a_E)` on the
+    /// demonstrated transitions, weighted by `margin_weight` (0 turns it off).
+    pub margin: f64,
+    pub margin_weight: f64,
+}
+
+impl Default for DemoConfig {
+    fn default() -> Self {
+        Self {
+            episodes: 64,
+            teacher: "cpm-greedy".into(),
+            pretrain: 50,
+            lr: 1e-3,
+            fraction: 0.25,
+            margin: 0.8,
+            margin_weight: 1.0,
+        }
+    }
+}
+
+impl DemoConfig {
+    pub fn validate(&self, algo: &str) -> Result<()> {
+        let ok = self.episodes > 0
+            && self.lr > 0.0
+            && self.lr.is_finite()
+            && (0.0..1.0).contains(&self.fraction)
+            && self.margin >= 0.0
+            && self.margin_weight >= 0.0;
+        if ok {
+            Ok(())
+        } else {
+            Err(crate::config::ConfigError::Invalid(format!(
+                "{algo}: demos need episodes > 0, lr > 0, fraction in [0, 1), margin and \
+                 margin_weight >= 0"
+            ))
+            .into())
+        }
+    }
+
+    /// Records the demonstrations on `sim` (seeds disjoint from training and evaluation).
+    pub fn record(&self, sim: &SimConfig, seed: u64, envs: usize) -> Result<Vec<crate::bc::Demo>> {
+        let mut sim = sim.clone();
+        // The planners read the action-conditioned CPM; the observation is unchanged by it.
+        sim.cpm.action_conditioned = true;
+        let demos = crate::bc::demos(&sim, &self.teacher, self.episodes, seed, envs)?;
+        if !demos.iter().any(|d| d.outcome == Outcome::Success) {
+            return Err(AgentError::Other(format!(
+                "demos: {} succeeded in none of {} episodes",
+                self.teacher, self.episodes
+            )));
+        }
+        Ok(demos)
+    }
+}
+
+/// The labelled steps of successful demonstrations whose action the mask allows:
+/// `(obs [n * len], action [n], mask [n])`.
+pub fn demo_steps(demos: &[crate::bc::Demo]) -> (Vec<f32>, Vec<i64>, Vec<u8>) {
+    let (mut obs, mut act, mut mask) = (vec![], vec![], vec![]);
+    for d in demos.iter().filter(|d| d.outcome == Outcome::Success) {
+        let l = d.obs.len() / d.actions.len().max(1);
+        for t in (0..d.actions.len()).filter(|&t| d.labelled(t)) {
+            obs.extend_from_slice(&d.obs[t * l..(t + 1) * l]);
+            act.push(d.actions[t]);
+            mask.push(d.mask[t]);
+        }
+    }
+    (obs, act, mask)
+}
+
+/// Fits the logits of `net` to the demonstrated actions by masked cross-entropy (`epochs`
+/// passes of Adam, minibatches of 256); returns the final epoch's (loss, accuracy).
+pub fn clone_policy(
+    net: &nn::Sequential,
+    vs: &nn::VarStore,
+    demos: &[crate::bc::Demo],
+    epochs: usize,
+    lr: f64,
+    rng: &mut impl Rng,
+) -> Result<(f64, f64)> {
+    use nn::OptimizerConfig;
+    use rand::seq::SliceRandom;
+    let (obs, act, mask) = demo_steps(demos);
+    let n = act.len();
+    if n == 0 {
+        return Err(AgentError::Other("demos: no labelled step to clone".into()));
+    }
+    let l = obs.len() / n;
+    let x = rows_tensor(&obs, l);
+    let a = Tensor::from_slice(&act);
+    let m = model::mask_tensor(&mask);
+    let mut opt = nn::Adam::default().build(vs, lr)?;
+    let mut order: Vec<i64> = (0..n as i64).collect();
+    let (mut loss, mut acc) = (f64::NAN, f64::NAN);
+    for _ in 0..epochs {
+        order.shuffle(rng);
+        let (mut sl, mut sa, mut nb) = (0.0, 0.0, 0.0);
+        for mb in order.chunks(256) {
+            let idx = Tensor::from_slice(mb);
+            let logp = model::masked_log_softmax(
+                &net.forward(&x.index_select(0, &idx)),
+                &m.index_select(0, &idx),
+            );
+            let ai = a.index_select(0, &idx);
+            let ce = -logp.gather(-1, &ai.unsqueeze(-1), false).mean(Kind::Float);
+            opt.zero_grad();
+            ce.backward();
+            opt.step();
+            let hit = tch::no_grad(|| logp.argmax(-1, false).eq_tensor(&ai).to_kind(Kind::Float));
+            sl += f64::try_from(ce.detach())?;
+            sa += f64::try_from(hit.mean(Kind::Float))?;
+            nb += 1.0;
+        }
+        (loss, acc) = (sl / nb, sa / nb);
+    }
+    Ok((loss, acc))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -780,142 +916,4 @@ mod tests {
         ));
         let _ = std::fs::remove_dir_all(&dir);
     }
-}
-
-// ---------------------------------------------------------------------------------------------
-// Demonstrations (ours, beyond the paper): the warm start PPO's `cpm-lstm-ppo+` uses.
-
-/// Teacher demonstrations for a baseline: `episodes` episodes of the scripted `teacher`
-/// (`crate::bc::demos`) before learning starts. Off (`None`) in the paper's comparison.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DemoConfig {
-    pub episodes: usize,
-    /// `cpm-greedy` (the planner PPO clones), `shield-greedy`, `cpm-lookahead` or `oracle`.
-    pub teacher: String,
-    /// TRPO: epochs of cross-entropy on the demonstrations before the first rollout. DQN:
-    /// gradient steps on demonstrations alone before the first transition of its own.
-    pub pretrain: usize,
-    pub lr: f64,
-    /// DQN only: share of every minibatch drawn from the demonstrations, which are never
-    /// overwritten (DQfD).
-    pub fraction: f64,
-    /// DQN only: the large-margin loss `max_a [Q(s,a) + margin (a != a_E)] - Q(s,a_E)` on the
-    /// demonstrated transitions, weighted by `margin_weight` (0 turns it off).
-    pub margin: f64,
-    pub margin_weight: f64,
-}
-
-impl Default for DemoConfig {
-    fn default() -> Self {
-        Self {
-            episodes: 64,
-            teacher: "cpm-greedy".into(),
-            pretrain: 50,
-            lr: 1e-3,
-            fraction: 0.25,
-            margin: 0.8,
-            margin_weight: 1.0,
-        }
-    }
-}
-
-impl DemoConfig {
-    pub fn validate(&self, algo: &str) -> Result<()> {
-        let ok = self.episodes > 0
-            && self.lr > 0.0
-            && self.lr.is_finite()
-            && (0.0..1.0).contains(&self.fraction)
-            && self.margin >= 0.0
-            && self.margin_weight >= 0.0;
-        if ok {
-            Ok(())
-        } else {
-            Err(crate::config::ConfigError::Invalid(format!(
-                "{algo}: demos need episodes > 0, lr > 0, fraction in [0, 1), margin and \
-                 margin_weight >= 0"
-            ))
-            .into())
-        }
-    }
-
-    /// Records the demonstrations on `sim` (seeds disjoint from training and evaluation).
-    pub fn record(&self, sim: &SimConfig, seed: u64, envs: usize) -> Result<Vec<crate::bc::Demo>> {
-        let mut sim = sim.clone();
-        // The planners read the action-conditioned CPM; the observation is unchanged by it.
-        sim.cpm.action_conditioned = true;
-        let demos = crate::bc::demos(&sim, &self.teacher, self.episodes, seed, envs)?;
-        if !demos.iter().any(|d| d.outcome == Outcome::Success) {
-            return Err(AgentError::Other(format!(
-                "demos: {} succeeded in none of {} episodes",
-                self.teacher, self.episodes
-            )));
-        }
-        Ok(demos)
-    }
-}
-
-/// The labelled steps of successful demonstrations whose action the mask allows:
-/// `(obs [n * len], action [n], mask [n])`.
-pub fn demo_steps(demos: &[crate::bc::Demo]) -> (Vec<f32>, Vec<i64>, Vec<u8>) {
-    let (mut obs, mut act, mut mask) = (vec![], vec![], vec![]);
-    for d in demos.iter().filter(|d| d.outcome == Outcome::Success) {
-        let l = d.obs.len() / d.actions.len().max(1);
-        for (t, &a) in d.actions.iter().enumerate() {
-            if a >= 0 && d.mask[t] >> a & 1 == 1 {
-                obs.extend_from_slice(&d.obs[t * l..(t + 1) * l]);
-                act.push(a);
-                mask.push(d.mask[t]);
-            }
-        }
-    }
-    (obs, act, mask)
-}
-
-/// Fits the logits of `net` to the demonstrated actions by masked cross-entropy (`epochs`
-/// passes of Adam, minibatches of 256); returns the final epoch's (loss, accuracy).
-pub fn clone_policy(
-    net: &nn::Sequential,
-    vs: &nn::VarStore,
-    demos: &[crate::bc::Demo],
-    epochs: usize,
-    lr: f64,
-    rng: &mut impl Rng,
-) -> Result<(f64, f64)> {
-    use nn::OptimizerConfig;
-    use rand::seq::SliceRandom;
-    let (obs, act, mask) = demo_steps(demos);
-    let n = act.len();
-    if n == 0 {
-        return Err(AgentError::Other("demos: no labelled step to clone".into()));
-    }
-    let l = obs.len() / n;
-    let x = rows_tensor(&obs, l);
-    let a = Tensor::from_slice(&act);
-    let m = model::mask_tensor(&mask);
-    let mut opt = nn::Adam::default().build(vs, lr)?;
-    let mut order: Vec<i64> = (0..n as i64).collect();
-    let (mut loss, mut acc) = (f64::NAN, f64::NAN);
-    for _ in 0..epochs {
-        order.shuffle(rng);
-        let (mut sl, mut sa, mut nb) = (0.0, 0.0, 0.0);
-        for mb in order.chunks(256) {
-            let idx = Tensor::from_slice(mb);
-            let logp = model::masked_log_softmax(
-                &net.forward(&x.index_select(0, &idx)),
-                &m.index_select(0, &idx),
-            );
-            let ai = a.index_select(0, &idx);
-            let ce = -logp.gather(-1, &ai.unsqueeze(-1), false).mean(Kind::Float);
-            opt.zero_grad();
-            ce.backward();
-            opt.step();
-            let hit = tch::no_grad(|| logp.argmax(-1, false).eq_tensor(&ai).to_kind(Kind::Float));
-            sl += f64::try_from(ce.detach())?;
-            sa += f64::try_from(hit.mean(Kind::Float))?;
-            nb += 1.0;
-        }
-        (loss, acc) = (sl / nb, sa / nb);
-    }
-    Ok((loss, acc))
 }

@@ -35,6 +35,14 @@ pub struct Demo {
     pub relabelled: bool,
 }
 
+impl Demo {
+    /// Step `t` has a teacher's action that the mask allows: something to imitate.
+    pub fn labelled(&self, t: usize) -> bool {
+        let a = self.actions[t];
+        a >= 0 && self.mask[t] >> a & 1 == 1
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct BcReport {
     pub demos: usize,

@@ -220,20 +220,24 @@ pub struct DemoReplay {
 }
 
 impl DemoReplay {
-    /// The steps of the successful demonstrations (`reward_scale` applied); the last step of
-    /// each ends the episode, so it is terminal and needs no next observation.
+    /// The labelled steps of the successful demonstrations (`reward_scale` applied), as
+    /// [`baseline::demo_steps`] takes them; the last step of each ends the episode, so it is
+    /// terminal and needs no next observation.
     pub fn new(demos: &[crate::bc::Demo], obs_len: usize, reward_scale: f64) -> Self {
         let good: Vec<_> = demos
             .iter()
             .filter(|d| d.outcome == Outcome::Success)
             .collect();
-        let n: usize = good.iter().map(|d| d.actions.len()).sum();
+        let n: usize = good
+            .iter()
+            .map(|d| (0..d.actions.len()).filter(|&t| d.labelled(t)).count())
+            .sum();
         let mut replay = Replay::new(n.max(1), obs_len);
         let mut mask = Vec::with_capacity(n);
         let zeros = vec![0f32; obs_len];
         for d in good {
             let t_len = d.actions.len();
-            for t in 0..t_len {
+            for t in (0..t_len).filter(|&t| d.labelled(t)) {
                 let last = t + 1 == t_len;
                 let next = if last {
                     &zeros[..]
@@ -243,7 +247,7 @@ impl DemoReplay {
                 let next_mask = if last { 0b11_1111 } else { d.mask[t + 1] };
                 replay.push(
                     &d.obs[t * obs_len..(t + 1) * obs_len],
-                    d.actions[t].max(0) as usize,
+                    d.actions[t] as usize,
                     (d.rewards[t] * reward_scale) as f32,
                     next,
                     last,
@@ -775,5 +779,13 @@ mod tests {
         assert_eq!(vec(&s.reward), [0.03, -0.04, 300.0]);
         assert_eq!(vec(&s.next_obs)[..4], [1.0, 1.1, 2.0, 2.1]);
         assert_eq!(Vec::<i64>::try_from(&s.action).unwrap(), [3, 1, 2]);
+        // A teacher's move the shield forbids is not a demonstration.
+        let mut masked = demo(Outcome::Success);
+        masked.actions[1] = 5;
+        let d = DemoReplay::new(&[masked], l, 1e-2);
+        let s = d.replay.gather(&[0, 1]);
+        assert_eq!(d.replay.len(), 2);
+        assert_eq!(Vec::<i64>::try_from(&s.action).unwrap(), [3, 2]);
+        assert_eq!(vec(&s.terminated), [0.0, 1.0]);
     }
 }
