@@ -522,7 +522,7 @@ pub fn load(path: &Path, stochastic: bool) -> Result<Loaded> {
     let bad = |e: serde_json::Error| AgentError::ckpt(&p, format!("bad config: {e}"));
     let mut vs = nn::VarStore::new(Device::Cpu);
     type SimOf = Box<dyn Fn(auv_plugins::scene::Scene) -> SimConfig>;
-    let (net, sim_of, pick, expect): (_, SimOf, _, _) = match meta.algo.as_str() {
+    let (net, sim_of, pick, expect): (_, SimOf, _, _) = match meta.algo.trim_end_matches('+') {
         "dqn" => {
             let cfg: DqnConfig = serde_json::from_value(meta.config.clone()).map_err(bad)?;
             cfg.validate()?;
@@ -677,7 +677,7 @@ pub fn train(
                 cfg.envs = e;
             }
             cfg.validate()?;
-            dqn::train(&cfg, opts)
+            dqn::train_as(algo, &cfg, opts)
         }
         "trpo" | "trpo+" => {
             let mut cfg = apply_overrides(&trpo_preset(algo)?, file, sets)?;
@@ -685,7 +685,7 @@ pub fn train(
                 cfg.envs = e;
             }
             cfg.validate()?;
-            trpo::train(&cfg, opts)
+            trpo::train_as(algo, &cfg, opts)
         }
         other => Err(AgentError::Other(format!("`{other}` is not a baseline"))),
     }

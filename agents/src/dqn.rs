@@ -507,9 +507,14 @@ impl Dqn {
 /// Trains DQN on `opts.scene` for `opts.total_steps` transitions; writes the same run directory
 /// as PPO (`config.json`, `episodes.jsonl`, `updates.jsonl`, `checkpoints/`, `final/`).
 pub fn train(cfg: &DqnConfig, opts: &TrainOptions) -> Result<TrainReport> {
+    train_as("dqn", cfg, opts)
+}
+
+/// [`train`] under the name of a preset (`dqn+`), which the run's files and checkpoints carry.
+pub fn train_as(algo: &str, cfg: &DqnConfig, opts: &TrainOptions) -> Result<TrainReport> {
     cfg.validate()?;
     tch::set_num_threads(cfg.torch_threads as i32);
-    let mut run = baseline::setup_run("dqn", cfg, |s| cfg.sim_config(s), cfg.envs, opts)?;
+    let mut run = baseline::setup_run(algo, cfg, |s| cfg.sim_config(s), cfg.envs, opts)?;
     let (b, l) = (cfg.envs, run.obs_len);
     let mut dqn = Dqn::new(cfg, l, opts.seed)?;
     let mut replay = Replay::new(cfg.buffer_size, l);
@@ -535,7 +540,7 @@ pub fn train(cfg: &DqnConfig, opts: &TrainOptions) -> Result<TrainReport> {
     let meta = |dqn: &Dqn, global_step: u64, updates: u64, episodes_done: u64, secs: f64| Meta {
         format: baseline::FORMAT.into(),
         version: baseline::FORMAT_VERSION,
-        algo: "dqn".into(),
+        algo: algo.into(),
         obs_layout_version: OBS_LAYOUT_VERSION,
         obs_len: l,
         scene: opts.scene.clone(),
@@ -644,7 +649,7 @@ pub fn train(cfg: &DqnConfig, opts: &TrainOptions) -> Result<TrainReport> {
     baseline::save(&opts.out.join("final"), &[&dqn.vs], &m)?;
     Ok(baseline::report(
         opts,
-        "dqn",
+        algo,
         &run.files,
         global_step,
         updates,

@@ -588,9 +588,14 @@ fn collect(
 /// Trains TRPO on `opts.scene` for `opts.total_steps` transitions; writes the same run
 /// directory as PPO.
 pub fn train(cfg: &TrpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
+    train_as("trpo", cfg, opts)
+}
+
+/// [`train`] under the name of a preset (`trpo+`), which the run's files and checkpoints carry.
+pub fn train_as(algo: &str, cfg: &TrpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     cfg.validate()?;
     tch::set_num_threads(cfg.torch_threads as i32);
-    let mut run = baseline::setup_run("trpo", cfg, |s| cfg.sim_config(s), cfg.envs, opts)?;
+    let mut run = baseline::setup_run(algo, cfg, |s| cfg.sim_config(s), cfg.envs, opts)?;
     let mut trpo = Trpo::new(cfg, run.obs_len, opts.seed)?;
     let mut rng = ChaCha8Rng::seed_from_u64(mix(opts.seed ^ 0x726f_6c6c));
     if let Some(d) = &cfg.demos {
@@ -607,7 +612,7 @@ pub fn train(cfg: &TrpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     let meta = |t: &Trpo, global_step: u64, episodes_done: u64, secs: f64| Meta {
         format: baseline::FORMAT.into(),
         version: baseline::FORMAT_VERSION,
-        algo: "trpo".into(),
+        algo: algo.into(),
         obs_layout_version: OBS_LAYOUT_VERSION,
         obs_len: t.obs_len,
         scene: opts.scene.clone(),
@@ -659,7 +664,7 @@ pub fn train(cfg: &TrpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     baseline::save(&opts.out.join("final"), &[&trpo.pi_vs, &trpo.vf_vs], &m)?;
     Ok(baseline::report(
         opts,
-        "trpo",
+        algo,
         &run.files,
         global_step,
         trpo.updates,
