@@ -743,7 +743,19 @@ pub struct PeerCli {
 }
 
 /// `main` of the `auv-peer` binary.
+/// Lets a closed standard output (`auv eval ... | head`) end the process quietly, as it ends
+/// other Unix tools, instead of panicking in `println!`. Rust ignores SIGPIPE by default; the
+/// bus is unaffected, since its sockets send with `MSG_NOSIGNAL` (TCP) or are datagrams.
+pub fn default_sigpipe() {
+    // SAFETY: called first thing in `main`, before any other thread exists; `SIG_DFL` is a
+    // valid disposition for SIGPIPE.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 pub fn peer_main() -> std::process::ExitCode {
+    default_sigpipe();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("AUV_LOG")

@@ -47,6 +47,7 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    auv_bridge::cli::default_sigpipe();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("AUV_LOG")
