@@ -15,7 +15,7 @@
 //!    [`margin_loss`] on those rows ranks the demonstrated action first.
 
 use crate::baseline::{self, masked, random_allowed, rows_tensor, DemoConfig, Meta, UpdateLine};
-use crate::error::Result;
+use crate::error::{AgentError, Result};
 use crate::ppo::argmax;
 use crate::train::{TrainOptions, TrainReport};
 use auv_bridge::env::VecEnv;
@@ -524,6 +524,11 @@ pub fn train_as(algo: &str, cfg: &DqnConfig, opts: &TrainOptions) -> Result<Trai
         Some(d) => {
             let demos = d.record(&run.sim, opts.seed, cfg.envs)?;
             let dr = DemoReplay::new(&demos, l, cfg.reward_scale);
+            if dr.replay.is_empty() {
+                return Err(AgentError::Other(
+                    "demos: no step of the teacher's successful episodes is one to imitate".into(),
+                ));
+            }
             for _ in 0..d.pretrain {
                 let (ds, dm) = dr.sample(cfg.batch_size, &mut rng);
                 dqn.learn(&ds, Some(&dm));
