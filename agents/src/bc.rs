@@ -41,6 +41,17 @@ impl Demo {
         let a = self.actions[t];
         a >= 0 && self.mask[t] >> a & 1 == 1
     }
+
+    /// The discounted return from every step, of rewards multiplied by `scale`.
+    pub fn returns(&self, scale: f64, gamma: f64) -> Vec<f32> {
+        let mut ret = vec![0f32; self.rewards.len()];
+        let mut g = 0.0;
+        for t in (0..ret.len()).rev() {
+            g = self.rewards[t] * scale + gamma * g;
+            ret[t] = g as f32;
+        }
+        ret
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -177,13 +188,7 @@ pub fn pretrain(
                 obs.chunks_exact_mut(l)
                     .for_each(|r| norm.apply(r, cfg.obs_clip));
             }
-            let mut ret = vec![0f32; d.rewards.len()];
-            let mut g = 0.0;
-            for t in (0..d.rewards.len()).rev() {
-                g = d.rewards[t] * cfg.reward_scale + cfg.gamma * g;
-                ret[t] = g as f32;
-            }
-            (obs, ret)
+            (obs, d.returns(cfg.reward_scale, cfg.gamma))
         })
         .collect();
     learner.opt.set_lr(lr);

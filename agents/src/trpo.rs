@@ -346,14 +346,8 @@ impl Trpo {
             baseline::clone_policy(&self.pi, &self.pi_vs, &demos, d.pretrain, d.lr, rng)?;
         let (mut obs, mut ret) = (Vec::new(), Vec::new());
         for demo in demos.iter().filter(|x| x.outcome == Outcome::Success) {
-            let mut g = 0.0;
-            let mut r = vec![0f32; demo.rewards.len()];
-            for t in (0..r.len()).rev() {
-                g = demo.rewards[t] * self.cfg.reward_scale + self.cfg.gamma * g;
-                r[t] = g as f32;
-            }
             obs.extend_from_slice(&demo.obs);
-            ret.extend(r);
+            ret.extend(demo.returns(self.cfg.reward_scale, self.cfg.gamma));
         }
         let x = rows_tensor(&obs, self.obs_len);
         self.fit_value(&x, &Tensor::from_slice(&ret), d.pretrain, rng);

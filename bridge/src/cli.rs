@@ -744,8 +744,9 @@ pub struct PeerCli {
 
 /// `main` of the `auv-peer` binary.
 /// Lets a closed standard output (`auv eval ... | head`) end the process quietly, as it ends
-/// other Unix tools, instead of panicking in `println!`. Rust ignores SIGPIPE by default; the
-/// bus is unaffected, since its sockets send with `MSG_NOSIGNAL` (TCP) or are datagrams.
+/// other Unix tools, instead of panicking in `println!`. Rust ignores SIGPIPE by default. The
+/// bus should be unaffected (std's TCP sends on Linux pass `MSG_NOSIGNAL`; iceoryx2 notifies
+/// by datagram), and the SIGKILL fault tests pass with it.
 pub fn default_sigpipe() {
     // SAFETY: called first thing in `main`, before any other thread exists; `SIG_DFL` is a
     // valid disposition for SIGPIPE.
