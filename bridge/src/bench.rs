@@ -62,53 +62,142 @@ fn summary_us(mut xs: Vec<f64>) -> serde_json::Value {
     json!({"p50_us": pct(&xs, 0.5), "p99_us": pct(&xs, 0.99), "n": xs.len()})
 }
 
-/// The echo's ports; on transports that notify from their I/O threads the hook answers.
-struct EchoPorts {
-    sub: Box<dyn RawSubscriber>,
+/// The raw stand-in for the tick's data flow in the `sim-group` layout: each stage is a
+/// process that answers once it holds one payload from each of its inputs, with one 64 B
+/// payload of its own. The master sends `m` and waits for all four stages' outputs, as the
+/// learner-view master waits for pose, ratings, reward and observation. No plugin works, no
+/// schema is encoded: this is what the transport alone costs for the tick's hops and fan-out.
+pub const DATAFLOW: [(&str, &[&str]); 4] = [
+    ("df-s", &["df-m"]),
+    ("df-c", &["df-s"]),
+    ("df-r", &["df-s", "df-c"]),
+    ("df-o", &["df-s", "df-c"]),
+];
+
+/// A relay's ports; on transports that notify from their I/O threads the hook answers.
+///
+/// Data-flow payloads carry their round in the first 8 bytes (little endian). A relay answers
+/// round r once every input has reached it, and answers a repeat of the round it last
+/// answered with its last payload again, so the master's re-send heals a message lost while
+/// Zenoh routes were still being set up (see [`crate::master::RESEND_FIRST`]). The echo has
+/// one input and answers every payload as it is.
+struct RelayPorts {
+    subs: Vec<Box<dyn RawSubscriber>>,
+    /// The newest round seen per input.
+    seen: Vec<u64>,
+    answered: u64,
+    last: Option<crate::bus::Payload>,
     publ: Box<dyn RawPublisher>,
+    echo: bool,
 }
 
-impl EchoPorts {
-    /// Answers everything queued; true when there was something.
+fn round_of(p: &crate::bus::Payload) -> u64 {
+    let bytes: &[u8] = match p {
+        crate::bus::Payload::Bytes(b) => b,
+        crate::bus::Payload::Value(v) => v
+            .downcast_ref::<[u8; 64]>()
+            .map(|a| a.as_slice())
+            .unwrap_or(&[]),
+    };
+    bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
+        .unwrap_or(0)
+}
+
+impl RelayPorts {
+    fn send(&mut self, p: &crate::bus::Payload) -> Result<(), crate::bus::BusError> {
+        match p {
+            crate::bus::Payload::Bytes(b) => self.publ.put_bytes(b),
+            crate::bus::Payload::Value(v) => self.publ.put_value(v.clone()),
+        }
+    }
+
+    /// Answers whatever the queued payloads complete; true when something arrived.
     fn pump(&mut self) -> Result<bool, crate::bus::BusError> {
         let mut any = false;
-        while let Some(p) = self.sub.try_recv()? {
-            any = true;
-            match p {
-                crate::bus::Payload::Bytes(b) => self.publ.put_bytes(&b)?,
-                crate::bus::Payload::Value(v) => self.publ.put_value(v)?,
+        for i in 0..self.subs.len() {
+            while let Some(p) = self.subs[i].try_recv()? {
+                any = true;
+                if self.echo {
+                    self.send(&p)?;
+                    continue;
+                }
+                let r = round_of(&p);
+                if r == self.answered {
+                    if let Some(last) = self.last.take() {
+                        self.send(&last)?;
+                        self.last = Some(last);
+                    }
+                }
+                self.seen[i] = self.seen[i].max(r);
+                let complete = self.seen.iter().copied().min().unwrap_or(0);
+                if complete > self.answered {
+                    self.answered = complete;
+                    self.send(&p)?;
+                    self.last = Some(p);
+                }
             }
         }
         Ok(any)
     }
 }
 
-/// Echoes every payload of `auv/<sim>/bench/ping` onto `auv/<sim>/bench/pong`. Like the plugin
-/// peers ([`crate::peer::run_group`]), it answers on the transport's receiving thread where the
-/// transport allows it (Zenoh), so the raw round trip has no thread hand-over the ticks lack.
+/// Echoes every payload of `auv/<sim>/bench/ping` onto `auv/<sim>/bench/pong`.
 pub fn echo(bus: &Bus, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
+    relay(bus, "echo", &["ping"], "pong", stop)
+}
+
+/// Publishes one payload on `auv/<sim>/bench/<output>` for each set of one payload per input
+/// (`auv/<sim>/bench/<input>`), and declares the token `name`. Like the plugin peers
+/// ([`crate::peer::run_group`]), it answers on the transport's receiving thread where the
+/// transport allows it (Zenoh), so the raw figures have no thread hand-over the ticks lack.
+pub fn relay(
+    bus: &Bus,
+    name: &str,
+    inputs: &[&str],
+    output: &str,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<()> {
     use std::sync::{Arc, Mutex};
-    let shared: Arc<Mutex<Option<EchoPorts>>> = Arc::default();
+    let shared: Arc<Mutex<Option<RelayPorts>>> = Arc::default();
     let weak = Arc::downgrade(&shared);
     let inline = bus.with_hook(move || {
         if let Some(s) = weak.upgrade() {
             if let Some(p) = s.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
                 if let Err(e) = p.pump() {
-                    tracing::warn!("echo: {e}");
+                    tracing::warn!("relay: {e}");
                 }
             }
         }
     });
     let data = inline.as_ref().unwrap_or(bus);
     let t = data.transport();
-    let sub = t.subscriber(
-        &data.key("bench/ping"),
+    let subs = inputs
+        .iter()
+        .map(|i| {
+            t.subscriber(
+                &data.key(&format!("bench/{i}")),
+                crate::bus::Qos::Lockstep,
+                data.signal(),
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let publ = t.publisher(
+        &data.key(&format!("bench/{output}")),
         crate::bus::Qos::Lockstep,
-        data.signal(),
     )?;
-    let publ = t.publisher(&data.key("bench/pong"), crate::bus::Qos::Lockstep)?;
-    *shared.lock().unwrap_or_else(|p| p.into_inner()) = Some(EchoPorts { sub, publ });
-    let _token = bus.alive_token("echo")?;
+    *shared.lock().unwrap_or_else(|p| p.into_inner()) = Some(RelayPorts {
+        seen: vec![0; subs.len()],
+        subs,
+        answered: 0,
+        last: None,
+        publ,
+        echo: output == "pong",
+    });
+    // Zenoh: tell the others which routes this relay sees ([`Bus::wait_seen`]).
+    let _acks = bus.acknowledge(name)?;
+    let _token = bus.alive_token(name)?;
     let mut idle = Backoff::default();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         let epoch = data.epoch();
@@ -127,6 +216,128 @@ pub fn echo(bus: &Bus, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
     drop(ports);
     Ok(())
 }
+
+/// Starts the [`DATAFLOW`] relays beside a running co-simulation (threads in-process,
+/// processes otherwise, on a Zenoh mesh of their own ports), measures `n` rounds and stops them.
+fn dataflow(
+    kind: BusKind,
+    master: &Bus,
+    mesh: &[String],
+    exe: &std::path::Path,
+    world: &[String],
+    n: usize,
+) -> Result<(Vec<f64>, u64)> {
+    let names: Vec<&str> = DATAFLOW.iter().map(|(name, _)| *name).collect();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut threads = Vec::new();
+    let mut children = Vec::new();
+    let mut ports = Vec::new();
+    let mut endpoints: Vec<String> = mesh.to_vec();
+    for (name, inputs) in DATAFLOW {
+        if kind == BusKind::InProcess {
+            let (b, s) = (master.fork(), stop.clone());
+            threads.push(std::thread::spawn(move || {
+                relay(&b, name, inputs, name, &s)
+            }));
+            continue;
+        }
+        let mut cmd = std::process::Command::new(exe);
+        cmd.args(["plugin", name, "--bus", kind.name(), "--sim", master.sim()]);
+        if kind == BusKind::Zenoh {
+            let port = crate::bus::zenoh_bus::reserve_port()?;
+            for e in &endpoints {
+                cmd.arg("--connect").arg(e);
+            }
+            cmd.arg("--listen").arg(port.endpoint()).arg("--no-gossip");
+            endpoints.push(port.endpoint());
+            ports.push(port);
+        }
+        children.push(cmd.args(world).spawn()?);
+    }
+    let measured = master
+        .wait_for(&names, false, Duration::from_secs(20))
+        .map_err(anyhow::Error::from)
+        .and_then(|()| {
+            master
+                .wait_seen(crate::peer::MASTER, &names, Duration::from_secs(20))
+                .map_err(anyhow::Error::from)
+        })
+        .and_then(|()| dataflow_rounds(master, n));
+
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for h in threads {
+        let _ = h.join();
+    }
+    for mut c in children {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+    drop(ports);
+    measured.context("raw data-flow rounds")
+}
+
+/// Rounds of the raw [`DATAFLOW`] against its relay peers; wall time per round in
+/// microseconds, and how many rounds were re-sent (see [`RelayPorts`]).
+fn dataflow_rounds(master: &Bus, n: usize) -> Result<(Vec<f64>, u64)> {
+    let t = master.transport();
+    let mut subs: Vec<Box<dyn RawSubscriber>> = DATAFLOW
+        .iter()
+        .map(|(out, _)| {
+            t.subscriber(
+                &master.key(&format!("bench/{out}")),
+                crate::bus::Qos::Lockstep,
+                master.signal(),
+            )
+        })
+        .collect::<Result<_, _>>()?;
+    let mut publ = t.publisher(&master.key("bench/df-m"), crate::bus::Qos::Lockstep)?;
+    let mut out = Vec::with_capacity(n);
+    let mut resends = 0;
+    for round in 1..=(n + 100) as u64 {
+        let mut payload = [0u8; 64];
+        payload[..8].copy_from_slice(&round.to_le_bytes());
+        let send = |publ: &mut Box<dyn RawPublisher>| {
+            if t.carries_values() {
+                publ.put_value(std::sync::Arc::new(payload))
+            } else {
+                publ.put_bytes(&payload)
+            }
+        };
+        let t0 = Instant::now();
+        send(&mut publ)?;
+        let mut resend_at = t0 + RESEND_AFTER;
+        let mut got = vec![false; subs.len()];
+        let mut idle = Backoff::default();
+        loop {
+            let epoch = master.epoch();
+            for (s, g) in subs.iter_mut().zip(got.iter_mut()) {
+                while let Some(p) = s.try_recv()? {
+                    *g |= round_of(&p) == round;
+                }
+            }
+            if got.iter().all(|&g| g) {
+                break;
+            }
+            let now = Instant::now();
+            if now - t0 > Duration::from_secs(5) {
+                anyhow::bail!("the data-flow relays did not answer round {round} within 5 s");
+            }
+            if now >= resend_at {
+                send(&mut publ)?;
+                resends += 1;
+                resend_at = now + RESEND_AFTER;
+            }
+            master.wait(epoch, Duration::from_millis(50), &mut idle);
+        }
+        if round > 100 {
+            out.push(t0.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    Ok((out, resends))
+}
+
+/// When an unanswered data-flow round is sent again.
+const RESEND_AFTER: Duration = Duration::from_millis(200);
 
 /// Raw ping-pong of 64 B over `t` against an echo peer; round trips in microseconds.
 fn round_trips(master: &Bus, n: usize) -> Result<Vec<f64>> {
@@ -266,7 +477,7 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
             }
         };
         let mut rows = Vec::new();
-        let (rtt, rtt_pinned, hosting) = {
+        let (rtt, flow, flow_resends, rtt_pinned, hosting) = {
             let mut cosim = Cosim::start(&config, o.clone())
                 .with_context(|| format!("starting peers over {}", kind.name()))?;
             let master = cosim.env.bus().clone();
@@ -309,6 +520,8 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
                 let _ = c.kill();
                 let _ = c.wait();
             }
+            let (flow, flow_resends) =
+                dataflow(kind, &master, &cosim.mesh, &exe, &world.to_args(), a.ticks)?;
             for (l, layout) in a.layouts.iter().enumerate() {
                 for &b in &a.batches {
                     drop(cosim);
@@ -327,6 +540,8 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
             }
             (
                 rtt,
+                flow,
+                flow_resends,
                 rtt_pinned,
                 if kind == BusKind::InProcess {
                     "threads"
@@ -338,11 +553,17 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
         let mut rs = rtt.clone();
         rs.sort_by(|x, y| x.total_cmp(y));
         let rtt50 = pct(&rs, 0.5);
+        let mut fs = flow.clone();
+        fs.sort_by(|x, y| x.total_cmp(y));
+        let flow50 = pct(&fs, 0.5);
         results.push(json!({
             "bus": kind.name(),
             "peers": hosting,
             "raw_round_trip_64B": summary_us(rtt),
             "raw_round_trip_pinned": rtt_pinned,
+            "raw_dataflow_64B": summary_us(flow),
+            "raw_dataflow_over_raw_rtt_p50": flow50 / rtt50,
+            "raw_dataflow_resent_rounds": flow_resends,
             "ticks": rows.iter().map(|(layout, b, s, sps, p50)| json!({
                 "layout": layout.spec,
                 "plugin_peers": layout.groups.len(),
@@ -350,6 +571,7 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
                 "tick": s,
                 "env_steps_per_s": sps,
                 "tick_p50_over_raw_rtt_p50": p50 / rtt50,
+                "tick_p50_over_raw_dataflow_p50": p50 / flow50,
             })).collect::<Vec<_>>(),
         }));
     }
@@ -373,4 +595,84 @@ pub fn run(a: BenchBusArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bus::inproc::InProcess;
+    use std::sync::atomic::AtomicBool;
+    use std::sync::Arc;
+
+    fn in_process(sim: &str) -> Bus {
+        Bus::new(Arc::new(InProcess::new()), sim).unwrap()
+    }
+
+    fn round_payload(round: u64) -> Arc<[u8; 64]> {
+        let mut p = [0u8; 64];
+        p[..8].copy_from_slice(&round.to_le_bytes());
+        Arc::new(p)
+    }
+
+    /// The rounds answered on `sub` within a short wait.
+    fn answers(sub: &mut Box<dyn RawSubscriber>) -> Vec<u64> {
+        let deadline = Instant::now() + Duration::from_millis(300);
+        let mut out = Vec::new();
+        while Instant::now() < deadline {
+            while let Some(p) = sub.try_recv().unwrap() {
+                out.push(round_of(&p));
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        out
+    }
+
+    #[test]
+    fn a_relay_answers_complete_rounds_and_repeats() {
+        let bus = in_process("relay-unit");
+        let stop = Arc::new(AtomicBool::new(false));
+        let (b, s) = (bus.fork(), stop.clone());
+        let h = std::thread::spawn(move || relay(&b, "df-test", &["a", "b"], "x", &s));
+        bus.wait_for(&["df-test"], false, Duration::from_secs(5))
+            .unwrap();
+        let t = bus.transport();
+        let mut a = t
+            .publisher(&bus.key("bench/a"), crate::bus::Qos::Lockstep)
+            .unwrap();
+        let mut bp = t
+            .publisher(&bus.key("bench/b"), crate::bus::Qos::Lockstep)
+            .unwrap();
+        let mut x = t
+            .subscriber(&bus.key("bench/x"), crate::bus::Qos::Lockstep, bus.signal())
+            .unwrap();
+        a.put_value(round_payload(1)).unwrap();
+        assert_eq!(answers(&mut x), Vec::<u64>::new(), "one input of two");
+        bp.put_value(round_payload(1)).unwrap();
+        assert_eq!(answers(&mut x), vec![1]);
+        // A repeat of the answered round (the master's re-send) is answered again.
+        a.put_value(round_payload(1)).unwrap();
+        assert_eq!(answers(&mut x), vec![1]);
+        a.put_value(round_payload(2)).unwrap();
+        bp.put_value(round_payload(2)).unwrap();
+        assert_eq!(answers(&mut x), vec![2]);
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        h.join().unwrap().unwrap();
+    }
+
+    #[test]
+    fn the_raw_data_flow_runs_in_process() {
+        let bus = in_process("dataflow-unit");
+        let (rounds, resends) = dataflow(
+            BusKind::InProcess,
+            &bus,
+            &[],
+            std::path::Path::new("unused"),
+            &[],
+            50,
+        )
+        .unwrap();
+        assert_eq!(rounds.len(), 50);
+        assert!(rounds.iter().all(|&us| us.is_finite() && us > 0.0));
+        assert_eq!(resends, 0, "nothing is lost in process");
+    }
 }

@@ -308,6 +308,8 @@ pub enum SonarSource {
 pub enum PeerRole {
     Plugins(PeerGroup),
     Echo,
+    /// A stage of `bench bus`'s raw data flow ([`crate::bench::DATAFLOW`]).
+    Relay(&'static str, &'static [&'static str]),
 }
 
 impl std::str::FromStr for PeerRole {
@@ -315,6 +317,8 @@ impl std::str::FromStr for PeerRole {
     fn from_str(s: &str) -> Result<Self, String> {
         if s == "echo" {
             Ok(PeerRole::Echo)
+        } else if let Some((name, inputs)) = crate::bench::DATAFLOW.iter().find(|(n, _)| *n == s) {
+            Ok(PeerRole::Relay(name, inputs))
         } else {
             s.parse().map(PeerRole::Plugins)
         }
@@ -326,6 +330,9 @@ pub fn plugin(a: PluginArgs) -> Result<()> {
     let bus = Bus::new(a.bus.open()?, &a.bus.sim)?;
     let group = match a.name {
         PeerRole::Echo => return crate::bench::echo(&bus, &AtomicBool::new(false)),
+        PeerRole::Relay(name, inputs) => {
+            return crate::bench::relay(&bus, name, inputs, name, &AtomicBool::new(false))
+        }
         PeerRole::Plugins(g) => g,
     };
     let mut opts = PeerOptions {
