@@ -280,7 +280,7 @@ impl BusArgs {
 pub struct PluginArgs {
     /// vehicle, obstacles, sonar, cpm, reward or observation; several joined by `+` run in
     /// one process (e.g. `vehicle+obstacles+sonar`); or `echo`, the raw round-trip peer of
-    /// `bench bus`.
+    /// `bench bus`, or `df-s`, `df-c`, `df-r`, `df-o`, its raw data-flow relays.
     pub name: PeerRole,
     #[command(flatten)]
     pub bus: BusArgs,
