@@ -191,15 +191,19 @@ fn learn(name: &str, args: &str, scene: &str) -> f64 {
 /// success at 40 steps (the minimum) for both, in about 5-11 s each.
 #[test]
 fn dqn_reaches_the_target_in_the_open_corridor() {
-    let scene = open_corridor(&tmp("open-dqn-scene"));
+    let dir = tmp("open-dqn-scene");
+    let scene = open_corridor(&dir);
     let s = learn("open-dqn", "--algo dqn --seed 0 --steps 40000", &scene);
+    let _ = std::fs::remove_dir_all(&dir);
     assert!(s >= 0.9, "success {s}");
 }
 
 #[test]
 fn trpo_reaches_the_target_in_the_open_corridor() {
-    let scene = open_corridor(&tmp("open-trpo-scene"));
+    let dir = tmp("open-trpo-scene");
+    let scene = open_corridor(&dir);
     let s = learn("open-trpo", "--algo trpo --seed 0 --steps 60000", &scene);
+    let _ = std::fs::remove_dir_all(&dir);
     assert!(s >= 0.9, "success {s}");
 }
 

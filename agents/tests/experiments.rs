@@ -370,6 +370,7 @@ fn a_missing_checkpoint_fails_before_anything_runs() {
         "{msg}"
     );
     assert!(std::fs::read_dir(&out).unwrap().next().is_none());
+    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]
@@ -406,7 +407,9 @@ fn a_reduced_budget_replaces_seeds_steps_and_episodes() {
         .unwrap()
         .with_budget(budget)
         .unwrap();
-    let steps = experiment::plan(&e, &opts(&tmp("budget"))).unwrap();
+    let out = tmp("budget");
+    let steps = experiment::plan(&e, &opts(&out)).unwrap();
+    let _ = std::fs::remove_dir_all(&out);
     let (mut trains, mut evals) = (0, 0);
     for s in &steps {
         match &s.kind {

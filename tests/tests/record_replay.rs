@@ -111,6 +111,12 @@ fn contracts(kind: BusKind) {
     let (want, got) = (actions(&a), actions(&c));
     assert!(want.len() > 10);
     assert_eq!(want, got, "replayed sonar frames gave other actions");
+    // Kept when an assertion above fails, for a look.
+    for f in [a, b, c] {
+        if let Some(dir) = f.parent() {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+    }
 }
 
 #[test]
