@@ -9,6 +9,8 @@ use crate::error::{AgentError, Result};
 use crate::model;
 use crate::ppo::Learner;
 use auv_bridge::env::{InProcessEnv, VecEnv};
+/// The shield-respecting greedy teacher lives beside the other scripted policies.
+pub use auv_bridge::eval::ShieldGreedy;
 use auv_bridge::eval::{LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy};
 use auv_bridge::SimConfig;
 use auv_plugins::oracle::Oracle;
@@ -445,53 +447,4 @@ pub fn dagger(
         report.push(r);
     }
     Ok(report)
-}
-
-/// A teacher that reads only what the learner's environment gives: the greedy move toward the
-/// target (largest lattice gain, then the axis with most distance left) among the moves the
-/// shield allows (`action_mask`). Used for behaviour cloning with `bc_teacher = "shield-greedy"`.
-pub struct ShieldGreedy {
-    target: [i32; 3],
-}
-
-impl ShieldGreedy {
-    pub fn new(sim: &SimConfig) -> Self {
-        Self {
-            target: sim.scene.target,
-        }
-    }
-
-    pub fn choose(&self, lattice: [i32; 3], mask: u8) -> u8 {
-        let mut best: Option<(i64, u8)> = None;
-        for a in auv_schemas::Action::ALL {
-            if mask >> a.index() & 1 == 0 {
-                continue;
-            }
-            let d = a.lattice_delta();
-            let gain: i32 = (0..3)
-                .map(|i| {
-                    (self.target[i] - lattice[i]).abs() - (self.target[i] - lattice[i] - d[i]).abs()
-                })
-                .sum();
-            let remaining: i32 = (0..3)
-                .filter(|&i| d[i] != 0)
-                .map(|i| (self.target[i] - lattice[i]).abs())
-                .sum();
-            let score = gain as i64 * 1_000_000 + remaining as i64;
-            if best.is_none_or(|(s, _)| score > s) {
-                best = Some((score, a.index()));
-            }
-        }
-        best.map(|b| b.1).unwrap_or(2)
-    }
-}
-
-impl Policy for ShieldGreedy {
-    fn begin(&mut self, _env: usize, _seed: u64) {}
-
-    fn act(&mut self, batch: &auv_bridge::env::StepBatch, actions: &mut [u8]) {
-        for (i, a) in actions.iter_mut().enumerate() {
-            *a = self.choose(batch.info[i].pose.lattice, batch.action_mask[i]);
-        }
-    }
 }

@@ -7,7 +7,7 @@ use crate::bus::zenoh_bus::{ZenohOptions, ZenohTransport};
 use crate::bus::{iox::Iceoryx2Transport, Bus, BusKind, Transport};
 use crate::cosim::{Cosim, CosimOptions, Hosting};
 use crate::episode::{record_episode, EpisodeRecord};
-use crate::eval::{LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy};
+use crate::eval::{LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy, ShieldGreedy};
 use crate::master::record_episode_on;
 use crate::peer::{run_group, PeerGroup, PeerOptions};
 use crate::sim::SimConfig;
@@ -568,7 +568,8 @@ pub fn run(a: RunArgs) -> Result<()> {
 /// `agent`: a policy as its own bus peer (see [`crate::agent`]).
 #[derive(Args, Clone, Debug)]
 pub struct AgentArgs {
-    /// Scripted policy: greedy, cpm-greedy, random, or oracle.
+    /// Scripted policy: greedy, cpm-greedy, random, cpm-lookahead, shield-greedy (greedy among
+    /// the moves the observation's shield allows: give the run `--shield`), or oracle.
     #[arg(long)]
     pub policy: Option<AgentPolicy>,
     #[command(flatten)]
@@ -594,6 +595,8 @@ pub enum AgentPolicy {
     Oracle,
     /// The receding-horizon planner on the CPM's predictions (`cpm-lookahead`).
     Lookahead,
+    /// Greedy among the moves the shield allows (`shield-greedy`; turns the shield on).
+    ShieldGreedy,
 }
 
 impl AgentPolicy {
@@ -602,6 +605,7 @@ impl AgentPolicy {
             Self::Scripted(k) => k.name(),
             Self::Oracle => "oracle",
             Self::Lookahead => "cpm-lookahead",
+            Self::ShieldGreedy => "shield-greedy",
         }
     }
 }
@@ -612,10 +616,11 @@ impl std::str::FromStr for AgentPolicy {
         match s {
             "oracle" => Ok(Self::Oracle),
             "cpm-lookahead" => Ok(Self::Lookahead),
+            "shield-greedy" => Ok(Self::ShieldGreedy),
             other => other
                 .parse()
                 .map(Self::Scripted)
-                .map_err(|e| format!("{e}, cpm-lookahead or oracle")),
+                .map_err(|e| format!("{e}, cpm-lookahead, shield-greedy or oracle")),
         }
     }
 }
@@ -636,7 +641,7 @@ impl AgentArgs {
     pub fn scripted(&self) -> Result<(SimConfig, Box<dyn Policy + Send>, bool)> {
         let Some(p) = self.policy else {
             bail!(
-                "give --policy (greedy, cpm-greedy, random, oracle) or, with `auv`, --checkpoint"
+                "give --policy (greedy, cpm-greedy, random, cpm-lookahead, shield-greedy, oracle) or, with `auv`, --checkpoint"
             );
         };
         let mut config = self.world.config()?;
@@ -656,6 +661,10 @@ impl AgentArgs {
                 LookaheadPolicy::prepare(&mut config);
                 let policy = LookaheadPolicy::new(&config).map_err(anyhow::Error::msg)?;
                 (config, Box::new(policy), true)
+            }
+            AgentPolicy::ShieldGreedy => {
+                ShieldGreedy::prepare(&mut config);
+                (config.clone(), Box::new(ShieldGreedy::new(&config)), true)
             }
         })
     }

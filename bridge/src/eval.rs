@@ -51,6 +51,63 @@ impl Policy for ScriptedPolicy {
     }
 }
 
+/// `shield-greedy`: the greedy move toward the target (largest lattice gain, then the axis with
+/// most distance left) among the moves the shield allows (`action_mask`). It reads only what a
+/// learner's environment gives. A yardstick for shield thresholds (`auv eval --policy
+/// shield-greedy --shield --shield-g G`) and a behaviour-cloning teacher
+/// (`bc_teacher = "shield-greedy"`).
+pub struct ShieldGreedy {
+    target: [i32; 3],
+}
+
+impl ShieldGreedy {
+    /// Turns on what it reads: the shield, and the action-conditioned CPM the shield masks by.
+    pub fn prepare(config: &mut SimConfig) {
+        config.obs.shield = true;
+        config.cpm.action_conditioned = true;
+    }
+
+    pub fn new(sim: &SimConfig) -> Self {
+        Self {
+            target: sim.scene.target,
+        }
+    }
+
+    pub fn choose(&self, lattice: [i32; 3], mask: u8) -> u8 {
+        let mut best: Option<(i64, u8)> = None;
+        for a in auv_schemas::Action::ALL {
+            if mask >> a.index() & 1 == 0 {
+                continue;
+            }
+            let d = a.lattice_delta();
+            let gain: i32 = (0..3)
+                .map(|i| {
+                    (self.target[i] - lattice[i]).abs() - (self.target[i] - lattice[i] - d[i]).abs()
+                })
+                .sum();
+            let remaining: i32 = (0..3)
+                .filter(|&i| d[i] != 0)
+                .map(|i| (self.target[i] - lattice[i]).abs())
+                .sum();
+            let score = gain as i64 * 1_000_000 + remaining as i64;
+            if best.is_none_or(|(s, _)| score > s) {
+                best = Some((score, a.index()));
+            }
+        }
+        best.map(|b| b.1).unwrap_or(2)
+    }
+}
+
+impl Policy for ShieldGreedy {
+    fn begin(&mut self, _env: usize, _seed: u64) {}
+
+    fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
+        for (i, a) in actions.iter_mut().enumerate() {
+            *a = self.choose(batch.info[i].pose.lattice, batch.action_mask[i]);
+        }
+    }
+}
+
 /// The ground-truth planner of [`auv_plugins::oracle`] as a policy: plans each episode from its
 /// seed at `begin`, then replays the plan. It reads the future, so it is a bound, not a rival.
 pub struct OraclePolicy {
@@ -319,6 +376,21 @@ pub fn run_episodes(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use auv_schemas::Action;
+
+    #[test]
+    fn shield_greedy_takes_the_best_allowed_move() {
+        let p = ShieldGreedy { target: [10, 4, 0] };
+        let all = 0b11_1111;
+        // +x and +y both gain one; +x has more distance left.
+        assert_eq!(p.choose([0, 0, 0], all), Action::PlusX.index());
+        assert_eq!(p.choose([0, 0, 0], all & !1), Action::PlusY.index());
+        // Nothing gains: back off along the axis with most distance left.
+        let no_progress = all & !(1 << Action::PlusX.index()) & !(1 << Action::PlusY.index());
+        assert_eq!(p.choose([0, 0, 0], no_progress), Action::MinusX.index());
+        // At the target's x, only y is left.
+        assert_eq!(p.choose([10, 0, 0], all), Action::PlusY.index());
+    }
 
     #[test]
     fn wilson_interval_matches_reference_values() {

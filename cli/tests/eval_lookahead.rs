@@ -39,3 +39,36 @@ fn lookahead_clears_the_corridor_on_shorter_paths_than_cpm_greedy() {
     assert!(eff(&look) < eff(&greedy), "{look} vs {greedy}");
     assert!(eff(&look) < 1.2, "{look}");
 }
+
+/// `--policy shield-greedy` turns the shield on: greedy moves among the allowed ones clear
+/// multi-dynamic, where plain greedy mostly collides (4.6 % of 1000 episodes, docs/STATUS.md).
+#[test]
+fn shield_greedy_is_greedy_behind_the_shield() {
+    let run = |policy: &str| {
+        let out = Command::new(AUV)
+            .args(["eval", "--policy", policy, "--scene", "multi-dynamic"])
+            .args([
+                "--shield-g",
+                "-0.7",
+                "--episodes",
+                "40",
+                "--seed",
+                "77",
+                "--json",
+            ])
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{policy}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    let shielded = run("shield-greedy");
+    let greedy = run("greedy");
+    assert!(shielded["success"].as_u64().unwrap() >= 36, "{shielded}");
+    assert_eq!(shielded["collision"], 0, "{shielded}");
+    assert!(greedy["collision"].as_u64().unwrap() >= 20, "{greedy}");
+}

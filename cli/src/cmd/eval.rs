@@ -3,7 +3,7 @@
 use super::common::{print_json, WorldArgs};
 use anyhow::{bail, Result};
 use auv_bridge::eval::{
-    run_episodes, EvalSummary, LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy,
+    run_episodes, EvalSummary, LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy, ShieldGreedy,
 };
 use auv_bridge::{InProcessEnv, VecEnv};
 use auv_plugins::policy::ScriptedKind;
@@ -15,7 +15,8 @@ pub struct EvalArgs {
     #[command(flatten)]
     pub world: WorldArgs,
     /// Scripted policy: greedy, cpm-greedy, random, cpm-lookahead (A* on the CPM's predictions),
-    /// or oracle (ground-truth A*, a bound).
+    /// shield-greedy (greedy among the moves the shield allows; turns --shield on), or oracle
+    /// (ground-truth A*, a bound).
     #[arg(long, default_value = "cpm-greedy")]
     pub policy: PolicyArg,
     /// Number of episodes; episode i uses a seed derived from --seed and i.
@@ -88,6 +89,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
     }
     let mut config = a.world.config()?;
     config.cpm.action_conditioned |= a.policy == PolicyArg::Scripted(ScriptedKind::CpmGreedy);
+    if a.policy == PolicyArg::ShieldGreedy {
+        ShieldGreedy::prepare(&mut config);
+    }
     if a.policy == PolicyArg::Lookahead {
         LookaheadPolicy::prepare(&mut config);
     }
@@ -98,6 +102,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
             ScriptedPolicy::new(kind, &config, env.num_envs()).map_err(anyhow::Error::msg)?,
         ),
         PolicyArg::Oracle => Box::new(OraclePolicy::new(&config, env.num_envs())),
+        PolicyArg::ShieldGreedy => Box::new(ShieldGreedy::new(&config)),
         PolicyArg::Lookahead => {
             Box::new(LookaheadPolicy::new(&config).map_err(anyhow::Error::msg)?)
         }
