@@ -81,6 +81,19 @@ pub struct TrainArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Step the environments over this bus (iceoryx2, zenoh or in-process): the plugins run as
+    /// peers (see `--peers`) and the learner is the lockstep master. The same seed trains the
+    /// same policy as without it. PPO only.
+    #[arg(long)]
+    pub bus: Option<auv_bridge::bus::BusKind>,
+    /// With --bus: the plugins' grouping into peers, `per-plugin`, `sim-group` or explicit
+    /// (`vehicle+obstacles+sonar,cpm,reward,observation`).
+    #[arg(long, default_value = "sim-group", value_parser = auv_bridge::cli::parse_peers, requires = "bus")]
+    pub peers: auv_bridge::cli::PeerLayout,
+    /// With --bus: host the peers as threads of this process, each with its own session or
+    /// node, instead of as processes (any configuration; processes need one their flags carry).
+    #[arg(long, requires = "bus")]
+    pub peer_threads: bool,
 }
 
 pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
@@ -97,8 +110,20 @@ pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
         resume: args.resume.is_some(),
         init: args.init.clone(),
         progress: !args.quiet,
+        bus: args.bus.map(|kind| train::TrainBus {
+            kind,
+            peers: args.peers.groups.clone(),
+            threads: args.peer_threads,
+            exe: None,
+        }),
     };
     let report = if crate::baseline::is_baseline_algo(&args.cfg.algo) {
+        if args.bus.is_some() {
+            return Err(AgentError::Other(format!(
+                "--bus trains PPO only; {} steps its environments in process",
+                args.cfg.algo
+            )));
+        }
         let c = &args.cfg;
         crate::baseline::train(&c.algo, c.config.as_deref(), &c.set, c.envs, &opts)?
     } else {
@@ -185,6 +210,7 @@ fn bench_baseline(args: &BenchTrainArgs) -> Result<train::BenchReport> {
         resume: false,
         init: None,
         progress: false,
+        bus: None,
     };
     let c = &args.cfg;
     let report = crate::baseline::train(&c.algo, c.config.as_deref(), &c.set, c.envs, &opts);

@@ -1323,6 +1323,7 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
                 resume,
                 init: init.clone(),
                 progress: opts.progress,
+                bus: None,
             };
             let report: TrainReport = if baseline::is_baseline_algo(algo) {
                 baseline::train(algo, None, sets, None, &topts)?

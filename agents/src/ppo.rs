@@ -16,7 +16,7 @@ use crate::error::Result;
 use crate::model::{self, Net, State};
 use crate::normalize::{RewardScaler, RunningMeanStd};
 use crate::optim::FlatAdam;
-use auv_bridge::env::{InProcessEnv, StepBatch, VecEnv};
+use auv_bridge::env::{StepBatch, VecEnv};
 use auv_plugins::seed::{episode_seed, mix};
 use auv_schemas::{Outcome, NUM_ACTIONS};
 use rand::seq::SliceRandom;
@@ -322,7 +322,8 @@ pub struct Learner {
     pub cfg: PpoConfig,
     pub agent: Agent,
     pub opt: FlatAdam,
-    pub env: InProcessEnv,
+    /// In process, or over a bus ([`auv_bridge::cosim::Cosim`]).
+    pub env: Box<dyn VecEnv>,
     pub seed: u64,
     state: State,
     pub reward_scaler: Option<RewardScaler>,
@@ -339,7 +340,13 @@ pub struct Learner {
 }
 
 impl Learner {
-    pub fn new(cfg: PpoConfig, agent: Agent, env: InProcessEnv, seed: u64) -> Result<Self> {
+    pub fn new(
+        cfg: PpoConfig,
+        agent: Agent,
+        env: impl VecEnv + 'static,
+        seed: u64,
+    ) -> Result<Self> {
+        let env: Box<dyn VecEnv> = Box::new(env);
         let opt = FlatAdam::new(&agent.vs, cfg.lr, 1e-5);
         let b = env.num_envs();
         let state = agent.net.zero_state(b as i64);
@@ -937,6 +944,7 @@ mod tests {
 #[cfg(test)]
 mod env_tests {
     use super::*;
+    use auv_bridge::env::InProcessEnv;
     use auv_plugins::scene::Scene;
 
     const OPEN: &str = r#"

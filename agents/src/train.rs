@@ -12,7 +12,12 @@ use crate::checkpoint::{self, Meta};
 use crate::config::PpoConfig;
 use crate::error::{AgentError, Result};
 use crate::ppo::{Agent, EpisodeLog, Learner, UpdateStats};
-use auv_bridge::env::InProcessEnv;
+use auv_bridge::bus::BusKind;
+use auv_bridge::cli::PeerWorld;
+use auv_bridge::cosim::{Cosim, CosimOptions, Hosting};
+use auv_bridge::env::{InProcessEnv, VecEnv};
+use auv_bridge::peer::PeerGroup;
+use auv_bridge::SimConfig;
 use auv_plugins::observation::OBS_LAYOUT_VERSION;
 use auv_plugins::scene::Scene;
 use auv_schemas::Outcome;
@@ -33,6 +38,48 @@ pub struct TrainOptions {
     /// Initialise the weights from this checkpoint (transfer learning).
     pub init: Option<PathBuf>,
     pub progress: bool,
+    /// Step the environments over a bus instead of in process (PPO only).
+    pub bus: Option<TrainBus>,
+}
+
+/// `auv train --bus`: the learner is the lockstep master, the plugins are bus peers.
+#[derive(Debug, Clone)]
+pub struct TrainBus {
+    pub kind: BusKind,
+    pub peers: Vec<PeerGroup>,
+    /// Peers as threads of this process (each with its own session or node), not processes.
+    pub threads: bool,
+    /// The executable that hosts peer processes (`plugin` subcommand); default: this one.
+    pub exe: Option<PathBuf>,
+}
+
+impl TrainBus {
+    /// Starts the peers of `sim` (built on scene `scene`) and its master for `envs` environments.
+    pub fn start(&self, sim: &SimConfig, scene: &str, envs: usize) -> Result<Cosim> {
+        let mut o = CosimOptions::new(self.kind, &format!("train-{}", std::process::id()), envs);
+        o.peers = self.peers.clone();
+        o.hosting = if self.threads || self.kind == BusKind::InProcess {
+            Hosting::Threads
+        } else {
+            let world = PeerWorld::for_sim(scene, sim).map_err(|e| {
+                AgentError::Other(format!("{e:#} (`auv train --peer-threads` does that)"))
+            })?;
+            let exe = match &self.exe {
+                Some(e) => e.clone(),
+                None => std::env::current_exe().map_err(|e| AgentError::Other(e.to_string()))?,
+            };
+            Hosting::Processes {
+                exe,
+                extra: world.to_args(),
+            }
+        };
+        Cosim::start(sim, o).map_err(|e| {
+            AgentError::Other(format!(
+                "starting the plugin peers over {}: {e}",
+                self.kind.name()
+            ))
+        })
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -174,7 +221,25 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     } else if let Some(init) = &opts.init {
         checkpoint::init_from(&mut agent, init)?;
     }
-    let env = InProcessEnv::new(sim.clone(), cfg.envs);
+    let env: Box<dyn VecEnv> = match &opts.bus {
+        None => Box::new(InProcessEnv::new(sim.clone(), cfg.envs)),
+        Some(bus) => {
+            if opts.progress {
+                eprintln!(
+                    "environments over {}: {} peer{} as {}",
+                    bus.kind.name(),
+                    bus.peers.len(),
+                    if bus.peers.len() == 1 { "" } else { "s" },
+                    if bus.threads || bus.kind == BusKind::InProcess {
+                        "threads"
+                    } else {
+                        "processes"
+                    }
+                );
+            }
+            Box::new(bus.start(&sim, &scene_name, cfg.envs)?)
+        }
+    };
     let mut learner = Learner::new(cfg.clone(), agent, env, seed)?;
     let mut prior_seconds = 0.0;
     let start = Instant::now();

@@ -29,6 +29,7 @@ fn opts(out: &PathBuf, steps: u64, seed: u64) -> TrainOptions {
         resume: false,
         init: None,
         progress: false,
+        bus: None,
     }
 }
 

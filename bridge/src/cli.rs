@@ -135,6 +135,42 @@ impl PeerWorld {
         Ok(c)
     }
 
+    /// The flags for `sim`, a configuration built on scene `scene` (a name or a file): what a
+    /// peer process needs to rebuild it. An error when the flags cannot say all of it (a
+    /// configuration field they do not cover); peers hosted as threads take any configuration.
+    pub fn for_sim(scene: &str, sim: &SimConfig) -> Result<Self> {
+        let realistic = sim.sonar == SonarConfig::realistic();
+        let w = Self {
+            scene: Some(scene.to_string()),
+            fixed_phase: sim.scene.fixed_phase,
+            obs: match sim.obs.mode {
+                ObsMode::Paper => ObsArg::Paper,
+                ObsMode::Rich => ObsArg::Rich,
+            },
+            shield: sim.obs.shield,
+            shield_g: sim.obs.shield_g,
+            distance: match sim.cpm.distance {
+                DistanceMode::Surface => DistanceArg::Surface,
+                DistanceMode::Centre => DistanceArg::Centre,
+            },
+            realistic_sonar: realistic,
+            sonar_range: (!realistic).then_some(sim.sonar.range),
+            sonar_noise: (!realistic).then_some(sim.sonar.noise_std),
+            sonar_pd: (!realistic).then_some(sim.sonar.detection_probability),
+            no_cpm_reward: !sim.reward.use_cpm,
+            r2_ratings: Some(sim.reward.rating.to_vec()),
+            action_conditioned: sim.cpm.action_conditioned,
+            cpm_tracker: Some(sim.cpm.tracker),
+        };
+        if w.config()? != *sim {
+            bail!(
+                "this configuration has settings the peers' command-line flags do not carry \
+                 (scene `{scene}`); host the peers as threads of this process instead"
+            );
+        }
+        Ok(w)
+    }
+
     /// The flags that reproduce this world in another process.
     pub fn to_args(&self) -> Vec<String> {
         let mut a = vec![
@@ -794,5 +830,34 @@ pub fn peer_main() -> std::process::ExitCode {
             eprintln!("error: {e:#}");
             std::process::ExitCode::from(1)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Parser)]
+    struct Flags {
+        #[command(flatten)]
+        world: PeerWorld,
+    }
+
+    #[test]
+    fn for_sim_gives_flags_that_rebuild_the_configuration() {
+        let mut sim = SimConfig::new(Scene::load("multi-dynamic").unwrap());
+        sim.obs.mode = ObsMode::Rich;
+        sim.obs.shield = true;
+        sim.obs.shield_g = Some(-0.7);
+        sim.cpm.action_conditioned = true;
+        sim.reward.rating = [0.2, 0.1, -1.0, -3.0];
+        sim.sonar.noise_std = 0.05;
+        let args = PeerWorld::for_sim("multi-dynamic", &sim).unwrap().to_args();
+        let parsed = Flags::parse_from(std::iter::once("peer".to_string()).chain(args));
+        assert!(parsed.world.config().unwrap() == sim);
+
+        sim.sonar.occlusion = !sim.sonar.occlusion;
+        let e = PeerWorld::for_sim("multi-dynamic", &sim).unwrap_err();
+        assert!(format!("{e:#}").contains("threads"), "{e:#}");
     }
 }

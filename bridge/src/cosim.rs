@@ -339,3 +339,30 @@ impl Drop for Cosim {
         }
     }
 }
+
+/// A running co-simulation is an environment: its master's, with the peers kept alive for as
+/// long as it lives (a learner can own it, `auv train --bus`).
+impl crate::env::VecEnv for Cosim {
+    fn num_envs(&self) -> usize {
+        self.env.num_envs()
+    }
+    fn obs_len(&self) -> usize {
+        self.env.obs_len()
+    }
+    fn reset(&mut self, seeds: &[u64]) -> Result<&crate::env::StepBatch, crate::env::EnvError> {
+        self.env.reset(seeds)
+    }
+    fn reset_one(
+        &mut self,
+        i: usize,
+        seed: u64,
+    ) -> Result<&crate::env::StepBatch, crate::env::EnvError> {
+        self.env.reset_one(i, seed)
+    }
+    fn step(&mut self, actions: &[u8]) -> Result<&crate::env::StepBatch, crate::env::EnvError> {
+        self.env.step(actions)
+    }
+    fn batch(&self) -> &crate::env::StepBatch {
+        self.env.batch()
+    }
+}

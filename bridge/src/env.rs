@@ -179,6 +179,27 @@ impl InProcessEnv {
     }
 }
 
+impl<E: VecEnv + ?Sized> VecEnv for Box<E> {
+    fn num_envs(&self) -> usize {
+        (**self).num_envs()
+    }
+    fn obs_len(&self) -> usize {
+        (**self).obs_len()
+    }
+    fn reset(&mut self, seeds: &[u64]) -> Result<&StepBatch, EnvError> {
+        (**self).reset(seeds)
+    }
+    fn reset_one(&mut self, i: usize, seed: u64) -> Result<&StepBatch, EnvError> {
+        (**self).reset_one(i, seed)
+    }
+    fn step(&mut self, actions: &[u8]) -> Result<&StepBatch, EnvError> {
+        (**self).step(actions)
+    }
+    fn batch(&self) -> &StepBatch {
+        (**self).batch()
+    }
+}
+
 impl VecEnv for InProcessEnv {
     fn num_envs(&self) -> usize {
         self.sims.len()

@@ -20,7 +20,7 @@ use auv_schemas::{
 };
 
 /// Everything that configures an environment. Each plugin takes its part.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct SimConfig {
     pub scene: Scene,
     pub obs: ObsConfig,
