@@ -1,24 +1,17 @@
 //! `auv eval --policy cpm-lookahead`: the receding-horizon planner on the CPM's predictions
-//! clears `corridor` and takes shorter paths than `cpm-greedy` on the same episodes.
+//! clears `corridor` and takes shorter paths than `cpm-greedy` on the same episodes; and
+//! `--policy shield-greedy` evaluates behind the shield.
 
 use std::process::{Command, Stdio};
 
 const AUV: &str = env!("CARGO_BIN_EXE_auv");
 
-fn eval(policy: &str) -> serde_json::Value {
+/// `auv eval --policy P --scene S --episodes 40 --seed 77 --json EXTRA...`.
+fn eval(policy: &str, scene: &str, extra: &[&str]) -> serde_json::Value {
     let out = Command::new(AUV)
-        .args([
-            "eval",
-            "--policy",
-            policy,
-            "--scene",
-            "corridor",
-            "--episodes",
-            "40",
-            "--seed",
-            "77",
-            "--json",
-        ])
+        .args(["eval", "--policy", policy, "--scene", scene])
+        .args(["--episodes", "40", "--seed", "77", "--json"])
+        .args(extra)
         .stdin(Stdio::null())
         .output()
         .unwrap();
@@ -32,8 +25,8 @@ fn eval(policy: &str) -> serde_json::Value {
 
 #[test]
 fn lookahead_clears_the_corridor_on_shorter_paths_than_cpm_greedy() {
-    let look = eval("cpm-lookahead");
-    let greedy = eval("cpm-greedy");
+    let look = eval("cpm-lookahead", "corridor", &[]);
+    let greedy = eval("cpm-greedy", "corridor", &[]);
     assert_eq!(look["success"], 40, "{look}");
     let eff = |v: &serde_json::Value| v["path_efficiency"].as_f64().unwrap();
     assert!(eff(&look) < eff(&greedy), "{look} vs {greedy}");
@@ -44,30 +37,8 @@ fn lookahead_clears_the_corridor_on_shorter_paths_than_cpm_greedy() {
 /// multi-dynamic, where plain greedy mostly collides (4.6 % of 1000 episodes, docs/STATUS.md).
 #[test]
 fn shield_greedy_is_greedy_behind_the_shield() {
-    let run = |policy: &str| {
-        let out = Command::new(AUV)
-            .args(["eval", "--policy", policy, "--scene", "multi-dynamic"])
-            .args([
-                "--shield-g",
-                "-0.7",
-                "--episodes",
-                "40",
-                "--seed",
-                "77",
-                "--json",
-            ])
-            .stdin(Stdio::null())
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{policy}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
-    };
-    let shielded = run("shield-greedy");
-    let greedy = run("greedy");
+    let shielded = eval("shield-greedy", "multi-dynamic", &["--shield-g", "-0.7"]);
+    let greedy = eval("greedy", "multi-dynamic", &["--shield-g", "-0.7"]);
     assert!(shielded["success"].as_u64().unwrap() >= 36, "{shielded}");
     assert_eq!(shielded["collision"], 0, "{shielded}");
     assert!(greedy["collision"].as_u64().unwrap() >= 20, "{greedy}");
