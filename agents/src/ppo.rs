@@ -346,7 +346,11 @@ impl Learner {
         env: impl VecEnv + 'static,
         seed: u64,
     ) -> Result<Self> {
-        let env: Box<dyn VecEnv> = Box::new(env);
+        Self::with_env(cfg, agent, Box::new(env), seed)
+    }
+
+    /// [`Learner::new`] for an environment chosen at run time (in process or over a bus).
+    pub fn with_env(cfg: PpoConfig, agent: Agent, env: Box<dyn VecEnv>, seed: u64) -> Result<Self> {
         let opt = FlatAdam::new(&agent.vs, cfg.lr, 1e-5);
         let b = env.num_envs();
         let state = agent.net.zero_state(b as i64);

@@ -54,11 +54,16 @@ pub struct TrainBus {
 }
 
 impl TrainBus {
+    /// Peers run as threads: when asked, and always on the in-process transport.
+    fn hosts_threads(&self) -> bool {
+        self.threads || self.kind == BusKind::InProcess
+    }
+
     /// Starts the peers of `sim` (built on scene `scene`) and its master for `envs` environments.
     pub fn start(&self, sim: &SimConfig, scene: &str, envs: usize) -> Result<Cosim> {
         let mut o = CosimOptions::new(self.kind, &format!("train-{}", std::process::id()), envs);
         o.peers = self.peers.clone();
-        o.hosting = if self.threads || self.kind == BusKind::InProcess {
+        o.hosting = if self.hosts_threads() {
             Hosting::Threads
         } else {
             let world = PeerWorld::for_sim(scene, sim).map_err(|e| {
@@ -230,7 +235,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
                     bus.kind.name(),
                     bus.peers.len(),
                     if bus.peers.len() == 1 { "" } else { "s" },
-                    if bus.threads || bus.kind == BusKind::InProcess {
+                    if bus.hosts_threads() {
                         "threads"
                     } else {
                         "processes"
@@ -240,7 +245,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
             Box::new(bus.start(&sim, &scene_name, cfg.envs)?)
         }
     };
-    let mut learner = Learner::new(cfg.clone(), agent, env, seed)?;
+    let mut learner = Learner::with_env(cfg.clone(), agent, env, seed)?;
     let mut prior_seconds = 0.0;
     let start = Instant::now();
     if meta.is_none() && opts.init.is_none() && cfg.bc_episodes > 0 {

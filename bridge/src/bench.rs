@@ -57,6 +57,13 @@ fn pct(sorted: &[f64], p: f64) -> f64 {
     sorted[i]
 }
 
+/// The median of unsorted samples.
+fn p50(xs: &[f64]) -> f64 {
+    let mut sorted = xs.to_vec();
+    sorted.sort_by(|a, b| a.total_cmp(b));
+    pct(&sorted, 0.5)
+}
+
 fn summary_us(mut xs: Vec<f64>) -> serde_json::Value {
     xs.sort_by(|a, b| a.total_cmp(b));
     json!({"p50_us": pct(&xs, 0.5), "p99_us": pct(&xs, 0.99), "n": xs.len()})
@@ -145,7 +152,7 @@ impl RelayPorts {
 
 /// Echoes every payload of `auv/<sim>/bench/ping` onto `auv/<sim>/bench/pong`.
 pub fn echo(bus: &Bus, stop: &std::sync::atomic::AtomicBool) -> Result<()> {
-    relay(bus, "echo", &["ping"], "pong", stop)
+    serve(bus, "echo", &["ping"], "pong", true, stop)
 }
 
 /// Publishes one payload on `auv/<sim>/bench/<output>` for each set of one payload per input
@@ -157,6 +164,18 @@ pub fn relay(
     name: &str,
     inputs: &[&str],
     output: &str,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<()> {
+    serve(bus, name, inputs, output, false, stop)
+}
+
+/// The echo (`echo`: answer every payload as it is) or a relay (see [`RelayPorts`]).
+fn serve(
+    bus: &Bus,
+    name: &str,
+    inputs: &[&str],
+    output: &str,
+    echo: bool,
     stop: &std::sync::atomic::AtomicBool,
 ) -> Result<()> {
     use std::sync::{Arc, Mutex};
@@ -193,7 +212,7 @@ pub fn relay(
         answered: 0,
         last: None,
         publ,
-        echo: output == "pong",
+        echo,
     });
     // Zenoh: tell the others which routes this relay sees ([`Bus::wait_seen`]).
     let _acks = bus.acknowledge(name)?;
@@ -533,9 +552,8 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
                         format!("starting peers {} over {}", layout.spec, kind.name())
                     })?;
                     let (lat, sps) = ticks(&mut cosim.env, a.ticks, b)?;
-                    let mut sorted = lat.clone();
-                    sorted.sort_by(|x, y| x.total_cmp(y));
-                    rows.push((layout, b, summary_us(lat), sps, pct(&sorted, 0.5)));
+                    let median = p50(&lat);
+                    rows.push((layout, b, summary_us(lat), sps, median));
                 }
             }
             (
@@ -550,12 +568,7 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
                 },
             )
         };
-        let mut rs = rtt.clone();
-        rs.sort_by(|x, y| x.total_cmp(y));
-        let rtt50 = pct(&rs, 0.5);
-        let mut fs = flow.clone();
-        fs.sort_by(|x, y| x.total_cmp(y));
-        let flow50 = pct(&fs, 0.5);
+        let (rtt50, flow50) = (p50(&rtt), p50(&flow));
         results.push(json!({
             "bus": kind.name(),
             "peers": hosting,
