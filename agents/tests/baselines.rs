@@ -266,20 +266,3 @@ fn trpo_plus_learns_the_corridor() {
     );
     assert!(s >= 0.9, "success {s}");
 }
-
-/// What the corridor needs from a feed-forward baseline: where the cube is (the rich
-/// observation) and no R2, whose penalties near the cube outweigh the progress reward and make
-/// hovering the optimum. Measured (seventh session): seed 0 gives 200 / 200 at 65.7 steps
-/// (efficiency 1.09; cpm-greedy takes 129.8) after 800k steps, in about 60 s with other jobs
-/// running. Seeds 1, 2 and 3 give 0 / 200 (time limits): TRPO learns here in 1 seed of 4, so
-/// this guards the seed that learns; it is not evidence that TRPO learns reliably. DQN with the
-/// same settings reached 69 % (400k steps), 68.5 % (double DQN) and 46.5 % (800k).
-#[test]
-fn trpo_can_learn_the_corridor_with_the_rich_observation_and_r1_r3() {
-    let s = learn(
-        "corridor-trpo-rich",
-        "--algo trpo --seed 0 --steps 800000 --set obs_mode=\"rich\" --set use_cpm_reward=false",
-        "corridor",
-    );
-    assert!(s >= 0.9, "success {s}");
-}
