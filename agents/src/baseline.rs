@@ -280,7 +280,8 @@ pub fn setup_run<C: Serialize>(
         )));
     }
     let sim = sim_of(load_scene(&opts.scene)?);
-    sim.validate().map_err(AgentError::Other)?;
+    sim.validate()
+        .map_err(|e| AgentError::Other(e.to_string()))?;
     let obs_len = sim.obs.len();
     let effective = serde_json::json!({
         "algo": algo, "scene": opts.scene, "seed": opts.seed, "total_steps": opts.total_steps,

@@ -89,7 +89,7 @@ pub struct TrainArgs {
     /// With --bus: the plugins' grouping into peers, `per-plugin`, `sim-group` or explicit
     /// (`vehicle+obstacles+sonar,cpm,reward,observation`).
     #[arg(long, default_value = "sim-group", value_parser = auv_bridge::cli::parse_peers, requires = "bus")]
-    pub peers: auv_bridge::cli::PeerLayout,
+    pub peers: auv_bridge::peer::Layout,
     /// With --bus: host the peers as threads of this process, each with its own session or
     /// node, instead of as processes (any configuration; processes need one their flags carry).
     #[arg(long, requires = "bus")]
@@ -112,7 +112,7 @@ pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
         progress: !args.quiet,
         bus: args.bus.map(|kind| train::TrainBus {
             kind,
-            peers: args.peers.groups.clone(),
+            peers: args.peers.clone(),
             threads: args.peer_threads,
             exe: None,
         }),

@@ -1383,7 +1383,8 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
             if let Some(t) = cpm_tracker {
                 sim.cpm.tracker = *t;
             }
-            sim.validate().map_err(AgentError::Other)?;
+            sim.validate()
+                .map_err(|e| AgentError::Other(e.to_string()))?;
             let min_steps = sim.scene.min_steps();
             let mut env = InProcessEnv::new(sim, *envs);
             let bar = if opts.progress {

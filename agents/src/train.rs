@@ -16,7 +16,7 @@ use auv_bridge::bus::BusKind;
 use auv_bridge::cli::PeerWorld;
 use auv_bridge::cosim::{Cosim, CosimOptions, Hosting};
 use auv_bridge::env::{InProcessEnv, VecEnv};
-use auv_bridge::peer::PeerGroup;
+use auv_bridge::peer::Layout;
 use auv_bridge::SimConfig;
 use auv_plugins::observation::OBS_LAYOUT_VERSION;
 use auv_plugins::scene::Scene;
@@ -46,7 +46,7 @@ pub struct TrainOptions {
 #[derive(Debug, Clone)]
 pub struct TrainBus {
     pub kind: BusKind,
-    pub peers: Vec<PeerGroup>,
+    pub peers: Layout,
     /// Peers as threads of this process (each with its own session or node), not processes.
     pub threads: bool,
     /// The executable that hosts peer processes (`plugin` subcommand); default: this one.
@@ -62,7 +62,7 @@ impl TrainBus {
     /// Starts the peers of `sim` (built on scene `scene`) and its master for `envs` environments.
     pub fn start(&self, sim: &SimConfig, scene: &str, envs: usize) -> Result<Cosim> {
         let mut o = CosimOptions::new(self.kind, &format!("train-{}", std::process::id()), envs);
-        o.peers = self.peers.clone();
+        o.layout = self.peers.clone();
         o.hosting = if self.hosts_threads() {
             Hosting::Threads
         } else {
@@ -215,7 +215,8 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     tch::set_num_threads(cfg.torch_threads as i32);
     let scene = load_scene(&scene_name)?;
     let sim = cfg.sim_config(scene);
-    sim.validate().map_err(AgentError::Other)?;
+    sim.validate()
+        .map_err(|e| AgentError::Other(e.to_string()))?;
     let obs_len = sim.obs.len();
     std::fs::create_dir_all(out).map_err(|e| AgentError::io(out, e))?;
 
@@ -231,10 +232,9 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         Some(bus) => {
             if opts.progress {
                 eprintln!(
-                    "environments over {}: {} peer{} as {}",
+                    "environments over {}: peers {} as {}",
                     bus.kind.name(),
-                    bus.peers.len(),
-                    if bus.peers.len() == 1 { "" } else { "s" },
+                    bus.peers,
                     if bus.hosts_threads() {
                         "threads"
                     } else {

@@ -147,9 +147,7 @@ fn tick(c: &mut Criterion) {
                 &sim(&format!("tick-{}-{layout}-{batch}", kind.name())),
                 batch,
             );
-            o.peers = auv_bridge::cli::parse_peers(layout)
-                .expect("a named layout")
-                .groups;
+            o.layout = auv_bridge::cli::parse_peers(layout).expect("a named layout");
             if kind != BusKind::InProcess {
                 o.hosting = Hosting::Processes {
                     exe: env!("CARGO_BIN_EXE_auv-peer").into(),
@@ -189,7 +187,7 @@ fn cbor_tick(c: &mut Criterion) {
         ticks
             .iter()
             .map(|t| Control {
-                stamp: t.pose.stamp,
+                stamp: t.pose().stamp,
                 kind: ControlKind::Step,
                 seed: 0,
             })
@@ -199,17 +197,17 @@ fn cbor_tick(c: &mut Criterion) {
         ticks
             .iter()
             .map(|t| ActionMsg {
-                stamp: t.pose.stamp,
+                stamp: t.pose().stamp,
                 action: 0,
             })
             .collect(),
     );
-    let pose = Batch::new(ticks.iter().map(|t| t.pose).collect());
-    let truth = Batch::new(ticks.iter().map(|t| t.truth.clone()).collect());
-    let frame = Batch::new(ticks.iter().map(|t| t.frame.clone()).collect());
-    let ratings = Batch::new(ticks.iter().map(|t| t.ratings.clone()).collect());
-    let reward = Batch::new(ticks.iter().filter_map(|t| t.reward).collect());
-    let obs = Batch::new(ticks.iter().map(|t| t.obs.clone()).collect());
+    let pose = Batch::new(ticks.iter().map(|t| *t.pose()).collect());
+    let truth = Batch::new(ticks.iter().filter_map(|t| t.truth().cloned()).collect());
+    let frame = Batch::new(ticks.iter().filter_map(|t| t.frame().cloned()).collect());
+    let ratings = Batch::new(ticks.iter().filter_map(|t| t.ratings().cloned()).collect());
+    let reward = Batch::new(ticks.iter().filter_map(|t| t.reward().copied()).collect());
+    let obs = Batch::new(ticks.iter().map(|t| t.obs().clone()).collect());
     fn round<T: Message>(b: &Batch<T>, fan_out: usize, buf: &mut Vec<u8>) -> usize {
         encode_into(b, buf);
         for _ in 0..fan_out {

@@ -32,7 +32,7 @@ pub struct BenchBusArgs {
         default_value = "per-plugin;sim-group",
         value_parser = crate::cli::parse_peers
     )]
-    pub layouts: Vec<crate::cli::PeerLayout>,
+    pub layouts: Vec<crate::peer::Layout>,
     /// Batch sizes (environments per tick).
     #[arg(long, value_delimiter = ',', default_value = "1,64")]
     pub batches: Vec<usize>,
@@ -547,13 +547,13 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
                     let mut ob = o.clone();
                     ob.num_envs = b;
                     ob.sim = format!("{sim}-l{l}-b{b}");
-                    ob.peers = layout.groups.clone();
-                    cosim = Cosim::start(&config, ob).with_context(|| {
-                        format!("starting peers {} over {}", layout.spec, kind.name())
-                    })?;
+                    ob.layout = layout.clone();
+                    cosim = Cosim::start(&config, ob)
+                        .with_context(|| format!("starting peers {layout} over {}", kind.name()))?;
                     let (lat, sps) = ticks(&mut cosim.env, a.ticks, b)?;
                     let median = p50(&lat);
-                    rows.push((layout, b, summary_us(lat), sps, median));
+                    let peers = layout.groups(cosim.env.graph())?.len();
+                    rows.push((layout, peers, b, summary_us(lat), sps, median));
                 }
             }
             (
@@ -577,9 +577,9 @@ pub fn bench_bus(a: &BenchBusArgs) -> Result<serde_json::Value> {
             "raw_dataflow_64B": summary_us(flow),
             "raw_dataflow_over_raw_rtt_p50": flow50 / rtt50,
             "raw_dataflow_resent_rounds": flow_resends,
-            "ticks": rows.iter().map(|(layout, b, s, sps, p50)| json!({
-                "layout": layout.spec,
-                "plugin_peers": layout.groups.len(),
+            "ticks": rows.iter().map(|(layout, peers, b, s, sps, p50)| json!({
+                "layout": layout.to_string(),
+                "plugin_peers": peers,
                 "batch": b,
                 "tick": s,
                 "env_steps_per_s": sps,

@@ -9,7 +9,7 @@ use crate::cosim::{Cosim, CosimOptions, Hosting};
 use crate::episode::{record_episode, EpisodeRecord};
 use crate::eval::{LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy, ShieldGreedy};
 use crate::master::record_episode_on;
-use crate::peer::{run_group, PeerGroup, PeerOptions};
+use crate::peer::{run_group, Layout, PeerGroup, PeerOptions};
 use crate::sim::SimConfig;
 use anyhow::{bail, Context, Result};
 use auv_plugins::cpm::DistanceMode;
@@ -264,27 +264,14 @@ pub struct BusArgs {
     /// publish them), so the tick has fewer hops. `per-plugin` (6 peers) or `sim-group`
     /// (`vehicle+obstacles+sonar,cpm,reward,observation`, 4 peers) name the two usual ones.
     #[arg(long, default_value = "per-plugin", value_parser = parse_peers)]
-    pub peers: PeerLayout,
+    pub peers: Layout,
 }
 
-/// A layout of plugin peers ([`crate::peer::parse_layout`]), as given on the command line.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct PeerLayout {
-    pub spec: String,
-    pub groups: Vec<PeerGroup>,
-}
-
-/// `per-plugin`, `sim-group`, or an explicit layout.
-pub fn parse_peers(s: &str) -> Result<PeerLayout, String> {
-    let spec = match s {
-        "per-plugin" => crate::peer::layouts::PER_PLUGIN,
-        "sim-group" => crate::peer::layouts::SIM_GROUP,
-        other => other,
-    };
-    Ok(PeerLayout {
-        spec: s.to_string(),
-        groups: crate::peer::parse_layout(spec)?,
-    })
+/// `per-plugin`, `sim-group`, or an explicit layout ([`Layout`]); checked against the world's
+/// graph when the peers start.
+pub fn parse_peers(s: &str) -> Result<Layout, String> {
+    s.parse()
+        .map_err(|e: crate::peer::LayoutError| e.to_string())
 }
 
 impl BusArgs {
@@ -342,7 +329,8 @@ pub enum SonarSource {
 /// What a `plugin` process hosts.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum PeerRole {
-    Plugins(PeerGroup),
+    /// Nodes of the world's graph, checked when the peer starts.
+    Plugins(Vec<String>),
     Echo,
     /// A stage of `bench bus`'s raw data flow ([`crate::bench::DATAFLOW`]).
     Relay(&'static str, &'static [&'static str]),
@@ -355,8 +343,12 @@ impl std::str::FromStr for PeerRole {
             Ok(PeerRole::Echo)
         } else if let Some((name, inputs)) = crate::bench::DATAFLOW.iter().find(|(n, _)| *n == s) {
             Ok(PeerRole::Relay(name, inputs))
+        } else if s.split('+').any(|m| m.trim().is_empty()) {
+            Err(format!("empty plugin name in `{s}`"))
         } else {
-            s.parse().map(PeerRole::Plugins)
+            Ok(PeerRole::Plugins(
+                s.split('+').map(|m| m.trim().to_string()).collect(),
+            ))
         }
     }
 }
@@ -369,22 +361,22 @@ pub fn plugin(a: PluginArgs) -> Result<()> {
         PeerRole::Relay(name, inputs) => {
             return crate::bench::relay(&bus, name, inputs, name, &AtomicBool::new(false))
         }
-        PeerRole::Plugins(g) => g,
+        PeerRole::Plugins(names) => names,
     };
+    let graph = crate::cosim::hosted_graph(&config, a.bus.sonar == SonarSource::External)?;
+    let names: Vec<&str> = group.iter().map(String::as_str).collect();
+    let group = PeerGroup::of(&names, &graph, &group.join("+"))?;
     let mut opts = PeerOptions {
         ready_timeout: Duration::from_secs_f64(a.ready_timeout),
         exit_without_master: !a.stay,
-        ..PeerOptions::default()
+        ..PeerOptions::new(&graph)
     };
     if !a.wait_for.is_empty() {
         opts.wait_for = a.wait_for.clone();
     }
-    if a.bus.sonar == SonarSource::External {
-        opts.sonar_channel = crate::bus::SONAR_LOCKSTEP.into();
-    }
     let stop = AtomicBool::new(false);
-    let report = run_group(&group, &bus, &config, &opts, &stop)
-        .with_context(|| format!("plugin {group}"))?;
+    let report =
+        run_group(&group, &bus, &graph, &opts, &stop).with_context(|| format!("plugin {group}"))?;
     eprintln!("{}", serde_json::to_string(&report)?);
     Ok(())
 }
@@ -512,7 +504,7 @@ pub fn record_over_bus_with(
     };
     let mut o = CosimOptions::new(bus.bus, &bus.sim, 1);
     o.hosting = hosting;
-    o.peers = bus.peers.groups.clone();
+    o.layout = bus.peers.clone();
     o.zenoh = bus.zenoh();
     o.master.tick_timeout = tick_timeout;
     if external {

@@ -6,8 +6,10 @@ use crate::bus::iox::Iceoryx2Transport;
 use crate::bus::zenoh_bus::{reserve_port, PortReservation, ZenohOptions, ZenohTransport};
 use crate::bus::{Bus, BusError, BusKind, Transport};
 use crate::master::{BusEnv, MasterError, MasterOptions};
-use crate::peer::{PeerGroup, PeerOptions, PeerThread, PluginKind};
+use crate::peer::{Layout, LayoutError, PeerGroup, PeerOptions, PeerThread};
 use crate::sim::SimConfig;
+use auv_plugins::graph::{self, Graph, GraphError};
+use auv_schemas::keys;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -35,12 +37,19 @@ pub struct CosimOptions {
     /// see [`PortReservation`]).
     pub zenoh: ZenohOptions,
     pub master: MasterOptions,
-    /// The plugin peers to host, each group in one process or thread (default: every plugin
-    /// alone, [`crate::peer::layouts::PER_PLUGIN`]; the sonar is left out with an external
-    /// sonar).
-    pub peers: Vec<PeerGroup>,
-    /// HIL: no sonar emulator; a relay takes external frames with this staleness bound.
+    /// Which nodes of the graph share a peer, each group in one process or thread (default:
+    /// every node alone). A node fed from outside is left out.
+    pub layout: Layout,
+    /// Nodes nobody hosts and the master does not wait for (fault tests: a peer that never
+    /// comes).
+    pub unhosted: Vec<String>,
+    /// HIL: the node publishing `sonar/frame` is not run; a relay takes external frames with
+    /// this staleness bound.
     pub external_sonar: Option<std::time::Duration>,
+    /// A graph of your own instead of the world's ([`hosted_graph`]): nodes added by a user
+    /// crate run as thread peers, or in any process that calls [`crate::peer::run_group`]
+    /// with the same graph (`auv plugin` builds the world's).
+    pub graph: Option<Arc<Graph>>,
 }
 
 impl CosimOptions {
@@ -52,8 +61,10 @@ impl CosimOptions {
             hosting: Hosting::Threads,
             zenoh: ZenohOptions::default(),
             master: MasterOptions::default(),
-            peers: PeerGroup::each(&PluginKind::ALL),
+            layout: Layout::PerPlugin,
+            unhosted: Vec::new(),
             external_sonar: None,
+            graph: None,
         }
     }
 }
@@ -143,6 +154,10 @@ pub enum CosimError {
     Bus(#[from] BusError),
     #[error(transparent)]
     Master(#[from] MasterError),
+    #[error(transparent)]
+    Layout(#[from] LayoutError),
+    #[error(transparent)]
+    Graph(#[from] GraphError),
     #[error("cannot spawn peer `{peer}` from {exe}: {source}")]
     Spawn {
         peer: String,
@@ -164,6 +179,26 @@ pub fn peer_transport(
         BusKind::Zenoh => Arc::new(ZenohTransport::open(zenoh)?),
         BusKind::Iceoryx2 => Arc::new(Iceoryx2Transport::open()?),
     })
+}
+
+/// The graph a co-simulation of `config` runs: the world's, with the node publishing
+/// `sonar/frame` rerouted to its relay's lockstep channel when the sonar is external. Master,
+/// thread peers and peer processes (`auv plugin ... --sonar external`) all build it here.
+pub fn hosted_graph(config: &SimConfig, external_sonar: bool) -> Result<Graph, GraphError> {
+    let g = graph::from_world(config);
+    if !external_sonar {
+        return Ok(g);
+    }
+    let node = external_node(&g)?;
+    g.rerouted(&node, &crate::bus::lockstep_channel(keys::SONAR))
+}
+
+/// The node an external sonar replaces: the one publishing `sonar/frame`.
+pub fn external_node(g: &Graph) -> Result<String, GraphError> {
+    g.producer(keys::SONAR)
+        .or_else(|| g.producer(&crate::bus::lockstep_channel(keys::SONAR)))
+        .map(|n| n.name.clone())
+        .ok_or_else(|| GraphError::UnknownNode(keys::SONAR.into(), g.names().join(", ")))
 }
 
 impl Cosim {
@@ -203,17 +238,23 @@ impl Cosim {
             BusKind::Iceoryx2 => Arc::new(Iceoryx2Transport::open()?),
         };
         let master_bus = Bus::new(master_t.clone(), &o.sim)?;
-        let mut peer_opts = PeerOptions::default();
-        let plugins: Vec<PluginKind> = o
-            .peers
-            .iter()
-            .flat_map(|g| g.kinds().iter().copied())
-            .collect();
-        peer_opts.wait_for = plugins
-            .iter()
-            .map(|k| k.name().to_string())
-            .chain([crate::peer::MASTER.to_string()])
-            .collect();
+        let graph = match &o.graph {
+            Some(g) if o.external_sonar.is_some() => {
+                let node = external_node(g)?;
+                Arc::new(g.rerouted(&node, &crate::bus::lockstep_channel(keys::SONAR))?)
+            }
+            Some(g) => g.clone(),
+            None => Arc::new(hosted_graph(config, o.external_sonar.is_some())?),
+        };
+        let mut groups = o.layout.groups(&graph)?;
+        let mut mo = o.master.clone();
+        for n in &o.unhosted {
+            graph.node(n)?;
+            groups = groups.iter().filter_map(|g| g.without(n)).collect();
+            mo.absent.push(n.clone());
+        }
+        let mut peer_opts = PeerOptions::new(&graph);
+        peer_opts.wait_for.retain(|n| !o.unhosted.contains(n));
         if o.master.external_agent {
             // The plugins publishing what the agent reads must know its subscribers.
             peer_opts.wait_for.push(crate::agent::AGENT.to_string());
@@ -222,20 +263,14 @@ impl Cosim {
         let mut spawner: Option<PeerSpawner> = None;
         let mut children = Vec::new();
         let mut relay = None;
-        let mut mo = o.master.clone();
-        mo.plugins = plugins;
         let mut hosting = o.hosting.clone();
         if let Some(staleness) = o.external_sonar {
-            peer_opts.sonar_channel = crate::bus::SONAR_LOCKSTEP.into();
-            mo.sonar_channel = crate::bus::SONAR_LOCKSTEP.into();
-            // The relay answers for `sonar` and runs in this process.
-            o.peers = o
-                .peers
-                .iter()
-                .filter_map(|g| g.without(PluginKind::Sonar))
-                .collect();
+            // The relay answers for the replaced node and runs in this process.
+            let node = external_node(&graph)?;
+            groups = groups.iter().filter_map(|g| g.without(&node)).collect();
             relay = Some(crate::hil::RelayThread::spawn(
                 master_bus.fork(),
+                node,
                 peer_opts.clone(),
                 staleness,
             ));
@@ -245,7 +280,7 @@ impl Cosim {
         }
         match &hosting {
             Hosting::Threads => {
-                for k in &o.peers {
+                for k in &groups {
                     let mut reserved = None;
                     let z = if o.kind == BusKind::Zenoh {
                         let p = port()?;
@@ -267,7 +302,7 @@ impl Cosim {
                     threads.push(PeerThread::spawn(
                         k.clone(),
                         Bus::new(t, &o.sim)?,
-                        config.clone(),
+                        graph.clone(),
                         peer_opts.clone(),
                     ));
                 }
@@ -278,7 +313,7 @@ impl Cosim {
                     kind: o.kind,
                     sim: o.sim.clone(),
                     mesh: mesh.clone(),
-                    wait_for: if mo.plugins.len() != PluginKind::ALL.len() || mo.external_agent {
+                    wait_for: if !o.unhosted.is_empty() || mo.external_agent {
                         peer_opts.wait_for.clone()
                     } else {
                         Vec::new()
@@ -288,14 +323,14 @@ impl Cosim {
                     ports: Vec::new(),
                 };
                 spawner = Some(sp);
-                for k in &o.peers {
+                for k in &groups {
                     let sp = spawner.as_mut().expect("set above");
                     children.push((k.clone(), sp.spawn(k)?));
                 }
             }
             Hosting::Join => {}
         }
-        let env = match BusEnv::connect(master_bus, config, o.num_envs, mo) {
+        let env = match BusEnv::connect(master_bus, config, graph, o.num_envs, mo) {
             Ok(e) => e,
             Err(e) => {
                 for (_, c) in children.iter_mut() {

@@ -82,10 +82,10 @@ impl StepBatch {
     pub(crate) fn write_row(&mut self, i: usize, tick: &Tick) {
         self.write_parts(
             i,
-            &tick.pose,
-            tick.ratings.action_g,
-            tick.reward.as_ref(),
-            &tick.obs,
+            tick.pose(),
+            tick.ratings().and_then(|r| r.action_g),
+            tick.reward(),
+            tick.obs(),
         );
     }
 
@@ -158,7 +158,13 @@ pub struct InProcessEnv {
 
 impl InProcessEnv {
     pub fn new(config: SimConfig, num_envs: usize) -> Self {
-        let sims = (0..num_envs).map(|i| Sim::new(&config, i as u32)).collect();
+        let graph = std::sync::Arc::new(auv_plugins::graph::from_world(&config));
+        let sims = (0..num_envs)
+            .map(|i| {
+                Sim::from_graph(graph.clone(), i as u32)
+                    .expect("the graph of a world serves the environment interface")
+            })
+            .collect();
         let batch = StepBatch::blank(&config, num_envs);
         Self {
             config,

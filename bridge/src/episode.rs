@@ -69,12 +69,11 @@ pub fn record_episode_on(
     };
     let push = |env: &dyn LastTick, record: &mut EpisodeRecord| {
         let tick = env.last_tick(0).expect("env was reset");
-        record.path.push(tick.pose.position);
+        record.path.push(tick.pose().position);
+        let truth = tick.truth().map(|t| t.obstacles.as_slice()).unwrap_or(&[]);
         if with_tracks {
             if record.obstacles.is_empty() {
-                record.obstacles = tick
-                    .truth
-                    .obstacles
+                record.obstacles = truth
                     .iter()
                     .map(|o| Track {
                         half_extents: o.half_extents,
@@ -82,7 +81,7 @@ pub fn record_episode_on(
                     })
                     .collect();
             }
-            for (t, o) in record.obstacles.iter_mut().zip(&tick.truth.obstacles) {
+            for (t, o) in record.obstacles.iter_mut().zip(truth) {
                 t.centers.push(o.center);
             }
         }

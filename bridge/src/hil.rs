@@ -2,13 +2,13 @@
 //!
 //! Any process that speaks `schemas/schema.cddl` publishes `SonarFrame` batches on
 //! `auv/<sim>/sonar/frame` (a real sonar driver, `examples/hil_sonar.py`, or `replay`). The
-//! relay below stands in the sonar's place in the lockstep (it announces itself as `sonar`):
-//! for each tick it takes the newest external frame, waiting at most `staleness` for one
-//! stamped with this tick, re-stamps it and passes it on to CPM and observation on
-//! [`SONAR_LOCKSTEP`]. A frame older than the bound, or no frame at all, is used or replaced by
+//! relay below stands in the replaced node's place in the lockstep (it announces itself under
+//! that node's name): for each tick it takes the newest external frame, waiting at most
+//! `staleness` for one stamped with this tick, re-stamps it and passes it on to the node's
+//! readers on `sonar/frame/lockstep` ([`crate::bus::lockstep_channel`]). A frame older than the bound, or no frame at all, is used or replaced by
 //! an empty one, counted and logged once: never a hang.
 
-use crate::bus::{Backoff, Bus, BusError, Qos, SONAR_LOCKSTEP};
+use crate::bus::{lockstep_channel, Backoff, Bus, BusError, Qos};
 use crate::peer::PeerOptions;
 use crate::stoppable::StoppableThread;
 use auv_schemas::{Batch, Control, ControlKind, SonarFrame};
@@ -28,21 +28,23 @@ pub struct RelayReport {
     pub missing: u64,
 }
 
-/// Runs the relay until `stop`. Announces `@alive/sonar` and `@ready/sonar`.
+/// Runs the relay for node `node` until `stop`. Announces `@alive/<node>` and `@ready/<node>`.
 pub fn run_sonar_relay(
     bus: &Bus,
+    node: &str,
     opts: &PeerOptions,
     staleness: Duration,
     stop: &AtomicBool,
 ) -> Result<RelayReport, BusError> {
     let mut control = bus.subscriber::<Control>()?;
     let mut external = bus.subscriber_with::<SonarFrame>(Qos::Newest)?;
-    let mut out = bus.publisher_on::<SonarFrame>(SONAR_LOCKSTEP, Qos::Reliable)?;
-    let _alive = bus.alive_token("sonar")?;
-    let _acks = bus.acknowledge("sonar")?;
+    let mut out =
+        bus.publisher_on::<SonarFrame>(&lockstep_channel(auv_schemas::keys::SONAR), Qos::Reliable)?;
+    let _alive = bus.alive_token(node)?;
+    let _acks = bus.acknowledge(node)?;
     let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
-    let _ready = bus.ready_token("sonar")?;
+    let _ready = bus.ready_token(node)?;
     let mut report = RelayReport::default();
     let mut latest: Option<SonarFrame> = None;
     let mut idle = Backoff::default();
@@ -123,10 +125,11 @@ pub fn run_sonar_relay(
 pub struct RelayThread(StoppableThread<Result<RelayReport, BusError>>);
 
 impl RelayThread {
-    pub fn spawn(bus: Bus, opts: PeerOptions, staleness: Duration) -> Self {
-        Self(StoppableThread::spawn("sonar-relay".into(), move |stop| {
-            run_sonar_relay(&bus, &opts, staleness, stop)
-        }))
+    pub fn spawn(bus: Bus, node: String, opts: PeerOptions, staleness: Duration) -> Self {
+        Self(StoppableThread::spawn(
+            format!("{node}-relay"),
+            move |stop| run_sonar_relay(&bus, &node, &opts, staleness, stop),
+        ))
     }
 
     pub fn stop(self) -> Result<RelayReport, BusError> {

@@ -1,26 +1,27 @@
 //! The lockstep co-simulation master and [`BusEnv`], the [`VecEnv`] whose plugins are bus peers.
 //!
 //! Per tick the master publishes the agent's `action` batch and a `control` batch (one item per
-//! environment being reset or stepped), then collects exactly one batch per plugin output with
-//! the same stamps. A missing output fails the tick after `tick_timeout` with an error naming
+//! environment being reset or stepped), then collects exactly one batch per node of the tick
+//! graph with the same stamps (a node silent at resets answers a reset with an empty batch). A missing output fails the tick after `tick_timeout` with an error naming
 //! the peer and key; a peer whose `@alive` token disappears aborts the tick at once
 //! ([`MasterError::PeerLost`]) and every running episode with it.
 
 use crate::bus::{
-    stamps, Backoff, Bus, BusError, DropCounts, DropLog, PresenceWatch, Publisher, Subscriber,
-    Token,
+    stamps, AnyBatch, AnySubscriber, Backoff, Bus, BusError, DropCounts, DropLog, PresenceWatch,
+    Publisher, Qos, Subscriber, Token,
 };
 use crate::env::{EnvError, StepBatch, VecEnv};
 pub use crate::episode::{record_episode_on, LastTick};
 use crate::eval::{EpisodeResult, Policy};
-use crate::peer::{PluginKind, MASTER};
+use crate::peer::MASTER;
 use crate::sim::{SimConfig, Tick};
+use auv_plugins::graph::Graph;
 use auv_plugins::seed::episode_seed;
 use auv_schemas::{
-    keys, Action, ActionMsg, Batch, Control, ControlKind, CpmRatings, Message, ObservationMsg,
-    ObstacleTruth, Pose, RewardMsg, SonarFrame, Stamp,
+    keys, Action, ActionMsg, AnyMessage, Batch, Control, ControlKind, Message, Stamp,
 };
 use std::collections::BTreeSet;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Why a tick failed.
@@ -53,30 +54,17 @@ impl From<MasterError> for EnvError {
 pub struct MasterOptions {
     pub tick_timeout: Duration,
     pub ready_timeout: Duration,
-    /// The plugin peers this master needs (all six, or five with an external sonar).
-    pub plugins: Vec<PluginKind>,
     /// How long a round waits before it reads presence, and how often after that (bounds the
     /// peer-loss detection delay). Peers that answer are alive, so a flowing run never reads
     /// it: on iceoryx2 a read lists every node on the host.
     pub presence_period: Duration,
-    /// Channel of the lockstep sonar frames ([`crate::bus::SONAR_LOCKSTEP`] with an external sonar).
-    pub sonar_channel: String,
     /// The actions come from an agent peer ([`crate::agent`]): the master waits for its
     /// `@ready/agent` token, does not publish `action` itself (the actions given to
     /// [`VecEnv::step`] are ignored), collects the agent's batch after each `control`, and
     /// aborts when the agent's token goes.
     pub external_agent: bool,
-}
-
-impl MasterOptions {
-    /// Every peer this master needs: the plugins, and the agent when it is external.
-    pub fn peers(&self) -> Vec<&str> {
-        let mut v: Vec<&str> = self.plugins.iter().map(|k| k.name()).collect();
-        if self.external_agent {
-            v.push(crate::agent::AGENT);
-        }
-        v
-    }
+    /// Nodes the master does not wait for at start-up (fault tests: a peer that never comes).
+    pub absent: Vec<String>,
 }
 
 impl Default for MasterOptions {
@@ -84,10 +72,9 @@ impl Default for MasterOptions {
         Self {
             tick_timeout: Duration::from_secs(5),
             ready_timeout: Duration::from_secs(30),
-            plugins: PluginKind::ALL.to_vec(),
             presence_period: Duration::from_millis(50),
-            sonar_channel: keys::SONAR.to_string(),
             external_agent: false,
+            absent: Vec::new(),
         }
     }
 }
@@ -102,12 +89,9 @@ pub struct BusEnv {
     act: Option<Publisher<ActionMsg>>,
     /// The external agent's actions, as the vehicle receives them.
     agent_act: Option<Subscriber<ActionMsg>>,
-    pose: Subscriber<Pose>,
-    truth: Subscriber<ObstacleTruth>,
-    frame: Subscriber<SonarFrame>,
-    ratings: Subscriber<CpmRatings>,
-    reward: Subscriber<RewardMsg>,
-    obs: Subscriber<ObservationMsg>,
+    graph: Arc<Graph>,
+    /// One per node of the graph, in its order.
+    outputs: Vec<AnySubscriber>,
     presence: PresenceWatch,
     _alive: Token,
     log: DropLog,
@@ -144,19 +128,24 @@ pub struct BusEnv {
 pub const RESEND_FIRST: Duration = Duration::from_millis(500);
 
 impl BusEnv {
-    /// Subscribes, announces `@alive/master` and waits until every plugin peer is ready.
+    /// Subscribes to every node of `graph` (the graph of `config`, possibly with nodes fed
+    /// from outside), announces `@alive/master` and waits until every peer is ready.
     pub fn connect(
         bus: Bus,
         config: &SimConfig,
+        graph: Arc<Graph>,
         num_envs: usize,
         opts: MasterOptions,
     ) -> Result<Self, MasterError> {
-        let pose = bus.subscriber()?;
-        let truth = bus.subscriber()?;
-        let frame = bus.subscriber_on(&opts.sonar_channel, crate::bus::Qos::Reliable)?;
-        let ratings = bus.subscriber()?;
-        let reward = bus.subscriber()?;
-        let obs = bus.subscriber()?;
+        crate::sim::check_graph(&graph).map_err(|e| BusError::Graph(e.to_string()))?;
+        let outputs = graph
+            .nodes()
+            .iter()
+            .map(|n| {
+                let c = &n.output.channel;
+                bus.any_subscriber(c, n.output.kind, Qos::for_channel(c))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         let ctl = bus.publisher()?;
         let (act, agent_act) = if opts.external_agent {
             (None, Some(bus.subscriber()?))
@@ -165,8 +154,9 @@ impl BusEnv {
         };
         let presence = bus.presence(false)?;
         let alive = bus.alive_token(MASTER)?;
-        bus.wait_for(&opts.peers(), true, opts.ready_timeout)?;
-        bus.wait_seen(MASTER, &opts.peers(), opts.ready_timeout)?;
+        let peers = peers(&graph, &opts);
+        bus.wait_for(&peers, true, opts.ready_timeout)?;
+        bus.wait_seen(MASTER, &peers, opts.ready_timeout)?;
         let ready_timeout = opts.ready_timeout;
         let mut env = Self {
             bus,
@@ -174,12 +164,8 @@ impl BusEnv {
             ctl,
             act,
             agent_act,
-            pose,
-            truth,
-            frame,
-            ratings,
-            reward,
-            obs,
+            graph,
+            outputs,
             presence,
             _alive: alive,
             log: DropLog::default(),
@@ -223,6 +209,23 @@ impl BusEnv {
         Ok(())
     }
 
+    /// Records a node's batch under the channel its data belongs to (a relay's lockstep
+    /// channel is recorded as the source's own, so a recording replays as that source).
+    fn record_any(&mut self, channel: &str, b: &AnyBatch) -> Result<(), MasterError> {
+        if let Some(r) = self.recorder.as_mut() {
+            let bytes = b.encode().map_err(|e| MasterError::Record(e.to_string()))?;
+            let channel = channel.strip_suffix("/lockstep").unwrap_or(channel);
+            r.record(channel, &bytes)
+                .map_err(|e| MasterError::Record(e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    /// The graph whose nodes this master collects.
+    pub fn graph(&self) -> &Arc<Graph> {
+        &self.graph
+    }
+
     /// All messages of environment `i`'s last tick.
     pub fn last_tick(&self, i: usize) -> Option<&Tick> {
         self.ticks.get(i).and_then(Option::as_ref)
@@ -236,15 +239,8 @@ impl BusEnv {
     /// Bad input the master dropped (decode failures, wrong stamps, duplicates).
     pub fn drops(&self) -> DropCounts {
         let mut d = self.log.counts;
-        for s in [
-            self.pose.drops(),
-            self.truth.drops(),
-            self.frame.drops(),
-            self.ratings.drops(),
-            self.reward.drops(),
-            self.obs.drops(),
-        ] {
-            d.add(&s);
+        for s in &self.outputs {
+            d.add(&s.drops());
         }
         if let Some(a) = &self.agent_act {
             d.add(&a.drops());
@@ -256,12 +252,10 @@ impl BusEnv {
     /// Zenoh until every peer routes to the new one's subscriptions ([`Bus::wait_seen`]).
     pub fn wait_ready(&mut self, timeout: Duration) -> Result<(), MasterError> {
         let start = Instant::now();
-        self.bus.wait_for(&self.opts.peers(), true, timeout)?;
-        self.bus.wait_seen(
-            MASTER,
-            &self.opts.peers(),
-            timeout.saturating_sub(start.elapsed()),
-        )?;
+        let peers = peers(&self.graph, &self.opts);
+        self.bus.wait_for(&peers, true, timeout)?;
+        self.bus
+            .wait_seen(MASTER, &peers, timeout.saturating_sub(start.elapsed()))?;
         self.snapshot(timeout)?;
         self.aborted = None;
         self.first_round = true;
@@ -273,9 +267,7 @@ impl BusEnv {
         let start = Instant::now();
         loop {
             let now = self.presence.incarnations()?;
-            let serving: Vec<(String, BTreeSet<String>)> = self
-                .opts
-                .peers()
+            let serving: Vec<(String, BTreeSet<String>)> = peers(&self.graph, &self.opts)
                 .into_iter()
                 .map(|name| {
                     (
@@ -438,32 +430,27 @@ impl BusEnv {
                 self.record(keys::CONTROL, &items)?;
             }
         }
-        // Every output as it arrives, so that decoding the early ones (pose, truth, frame)
-        // overlaps the later plugins' work.
+        // Every output as it arrives, so that decoding the early ones (the sources') overlaps
+        // the later nodes' work.
         let mut wait = RESEND_FIRST;
         let mut resend_at = (self.first_round && self.act.is_some()).then(|| Instant::now() + wait);
-        let (mut pose, mut truth, mut frame, mut ratings, mut obs, mut reward) =
-            (None, None, None, None, None, None);
+        let k = self.outputs.len();
+        let mut got: Vec<Option<AnyBatch>> = vec![None; k];
         let mut idle = Backoff::default();
         let mut next_check = Instant::now() + period;
         let start = Instant::now();
         loop {
             let epoch = self.bus.epoch();
             let log = &mut self.log;
-            let dups = count_duplicates;
-            take_into(&mut pose, &mut self.pose, &all, &done, dups, log)?;
-            take_into(&mut truth, &mut self.truth, &all, &done, dups, log)?;
-            take_into(&mut frame, &mut self.frame, &all, &done, dups, log)?;
-            take_into(&mut ratings, &mut self.ratings, &all, &done, dups, log)?;
-            take_into(&mut obs, &mut self.obs, &all, &done, dups, log)?;
-            take_into(&mut reward, &mut self.reward, &steps, &done, dups, log)?;
-            if pose.is_some()
-                && truth.is_some()
-                && frame.is_some()
-                && ratings.is_some()
-                && obs.is_some()
-                && reward.is_some()
+            for ((slot, sub), node) in got
+                .iter_mut()
+                .zip(&mut self.outputs)
+                .zip(self.graph.nodes())
             {
+                let want = if node.silent_at_reset { &steps } else { &all };
+                take_any(slot, sub, want, &done, count_duplicates, log)?;
+            }
+            if got.iter().all(Option::is_some) {
                 break;
             }
             let now = Instant::now();
@@ -472,23 +459,14 @@ impl BusEnv {
                 next_check = now + period;
             }
             if now >= tick_deadline {
-                // Name the first missing output in tick order.
-                let missing = [
-                    (pose.is_none(), self.pose.key()),
-                    (truth.is_none(), self.truth.key()),
-                    (frame.is_none(), self.frame.key()),
-                    (ratings.is_none(), self.ratings.key()),
-                    (obs.is_none(), self.obs.key()),
-                    (reward.is_none(), self.reward.key()),
-                ];
-                let key = missing
+                // Name the first missing output in graph order.
+                let i = got
                     .iter()
-                    .find(|(m, _)| *m)
-                    .map(|(_, k)| *k)
-                    .unwrap_or("");
+                    .position(Option::is_none)
+                    .expect("one is missing");
                 return Err(MasterError::Timeout {
-                    peer: peer_of(&self.bus, key),
-                    key: key.into(),
+                    peer: self.graph.nodes()[i].name.clone(),
+                    key: self.outputs[i].key().into(),
                     tick,
                     waited: now - start,
                 });
@@ -513,57 +491,85 @@ impl BusEnv {
                 &mut idle,
             );
         }
-        let (pose, truth, frame, ratings, obs, reward) = (
-            pose.expect("complete"),
-            truth.expect("complete"),
-            frame.expect("complete"),
-            ratings.expect("complete"),
-            obs.expect("complete"),
-            reward.expect("complete"),
-        );
+        let got: Vec<AnyBatch> = got.into_iter().map(|b| b.expect("complete")).collect();
         if self.recorder.is_some() {
-            self.record(keys::POSE, &pose)?;
-            self.record(keys::TRUTH, &truth)?;
-            self.record(keys::SONAR, &frame)?;
-            self.record(keys::CPM, &ratings)?;
-            self.record(keys::REWARD, &reward)?;
-            self.record(keys::OBS, &obs)?;
+            let channels: Vec<String> = self
+                .graph
+                .nodes()
+                .iter()
+                .map(|n| n.output.channel.clone())
+                .collect();
+            for (c, b) in channels.iter().zip(&got) {
+                self.record_any(c, b)?;
+            }
         }
-        self.last_done = all;
+        self.last_done = all.clone();
         self.aborted = None;
         self.first_round = false;
         self.rounds += 1;
-        let mut rewards = reward.items.into_iter();
-        let parts = pose
-            .items
-            .into_iter()
-            .zip(truth.items)
-            .zip(frame.items)
-            .zip(ratings.items)
-            .zip(obs.items);
-        for ((((pose, truth), frame), ratings), obs) in parts {
-            let i = pose.stamp.env as usize;
-            let reward = if pose.stamp.tick == 0 {
-                None
-            } else {
-                rewards.next()
-            };
-            let t = Tick {
-                pose,
-                truth,
-                frame,
-                ratings,
-                reward,
-                obs,
-            };
-            self.batch.write_row(i, &t);
-            if t.reward.is_none() {
-                self.batch.reward[i] = 0.0;
+        // One tick per environment of the round, one message per node.
+        let mut rows: Vec<Vec<Option<AnyMessage>>> = vec![vec![None; k]; all.len()];
+        for (i, b) in got.into_iter().enumerate() {
+            for m in b.items {
+                let env = m.stamp().env;
+                if let Some(r) = all.iter().position(|s| s.env == env) {
+                    rows[r][i] = Some(m);
+                }
             }
+        }
+        for (stamp, messages) in all.iter().zip(rows) {
+            let i = stamp.env as usize;
+            let t = Tick { messages };
+            self.batch.write_row(i, &t);
             self.ticks[i] = Some(t);
         }
         Ok(())
     }
+}
+
+/// As [`take_into`], for a subscriber of a graph node's channel.
+fn take_any(
+    slot: &mut Option<AnyBatch>,
+    sub: &mut AnySubscriber,
+    want: &[Stamp],
+    done: &[Stamp],
+    count_duplicates: bool,
+    log: &mut DropLog,
+) -> Result<(), MasterError> {
+    if slot.is_some() {
+        return Ok(());
+    }
+    while let Some(b) = sub.try_recv()? {
+        let s = b.stamps();
+        if s == want {
+            *slot = Some(b);
+            return Ok(());
+        }
+        if s == done {
+            if count_duplicates {
+                log.duplicate(sub.key());
+            }
+        } else {
+            log.wrong_stamp(
+                sub.key(),
+                &format!("{:?} while assembling {:?}", s.first(), want.first()),
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Every peer a master needs: the graph's nodes, and the agent when it is external.
+fn peers<'a>(graph: &'a Graph, opts: &MasterOptions) -> Vec<&'a str> {
+    let mut v: Vec<&str> = graph
+        .names()
+        .into_iter()
+        .filter(|n| !opts.absent.iter().any(|a| a == n))
+        .collect();
+    if opts.external_agent {
+        v.push(crate::agent::AGENT);
+    }
+    v
 }
 
 /// Moves the batch with stamps `want` from `sub` into `slot` once it is there; drops and
@@ -599,7 +605,7 @@ fn take_into<T: Message>(
     Ok(())
 }
 
-/// The peer that publishes on `key`, for error messages.
+/// The peer that publishes on `key` (the agent's actions), for error messages.
 fn peer_of(bus: &Bus, key: &str) -> String {
     let channel = key
         .rsplit_once(&format!("auv/{}/", bus.sim()))
@@ -608,9 +614,7 @@ fn peer_of(bus: &Bus, key: &str) -> String {
     if channel == keys::ACTION {
         crate::agent::AGENT.to_string()
     } else {
-        PluginKind::of_channel(&channel)
-            .map(|k| k.name().to_string())
-            .unwrap_or(channel)
+        channel
     }
 }
 
@@ -830,16 +834,4 @@ fn recover(
     env.wait_ready(resume_timeout)?;
     // Done envs keep their final row; the next reset overwrites it.
     Ok(())
-}
-
-/// The channel names a master collects, with their publishing peer, for docs and errors.
-pub fn outputs() -> [(&'static str, &'static str); 6] {
-    [
-        (keys::POSE, "vehicle"),
-        (keys::TRUTH, "obstacles"),
-        (keys::SONAR, "sonar"),
-        (keys::CPM, "cpm"),
-        (keys::REWARD, "reward"),
-        (keys::OBS, "observation"),
-    ]
 }

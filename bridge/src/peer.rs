@@ -1,164 +1,113 @@
-//! Plugin peers: pure plugins of [`auv_plugins`] hosted on the bus, unchanged.
+//! Plugin peers: the nodes of a tick graph ([`auv_plugins::graph`]) hosted on the bus,
+//! unchanged.
 //!
-//! A peer hosts one plugin, or a [`PeerGroup`] of them, for every environment of the batch.
-//! Per tick each plugin waits for its input batches carrying the same stamps, steps once per
-//! environment exactly as [`crate::sim::Sim`] does, and publishes one output batch.
-//! - The sources (vehicle, obstacles, sonar) take the tick from the master's `control` batch,
-//!   which carries the reset seeds. The others (CPM, reward, observation) take it from the
-//!   stamps of their inputs; a stamp at tick 0 is a reset. So `control` reaches only the
-//!   peers that need it, and those on the critical path get it sooner.
+//! A peer hosts one node, or a [`PeerGroup`] of them, for every environment of the batch.
+//! Per tick each node waits for its input batches carrying the same stamps, steps once per
+//! environment exactly as [`crate::sim::Sim`] does, and publishes one output batch. The peer
+//! reads its ports from the graph and names no plugin.
+//! - The sources (nodes that read `control`, [`auv_plugins::plugin::NodeSpec::reads_control`])
+//!   take the tick from the master's `control` batch, which carries the reset seeds. The others
+//!   take it from the stamps of their inputs; a stamp at tick 0 is a reset. So `control`
+//!   reaches only the peers that need it, and those on the critical path get it sooner.
 //! - Inputs with other stamps are held back (they may belong to the next tick) and dropped
 //!   once a newer tick supersedes them. Bad payloads are dropped by the subscribers.
-//! - Plugins of one group hand their batches to each other in memory and publish them for
-//!   everyone else, the next hop's inputs first. The group declares one token per plugin, so
+//! - Nodes of one group hand their batches to each other in memory and publish them for
+//!   everyone else, the next hop's inputs first. The group declares one token per node, so
 //!   the master and the other peers cannot tell a group from separate peers.
 //! - On Zenoh a peer steps on the Zenoh thread that delivered the input completing the tick
 //!   ([`run_group`]).
 //!
-//! The plugins run in parallel wherever the data flow allows: vehicle and obstacles on
-//! `control`, then sonar, then CPM, then reward and observation. Its critical path is 5 hops
-//! with one plugin per peer, 4 in the [`layouts::SIM_GROUP`] layout.
+//! The nodes run in parallel wherever the graph allows. In the graph of a world without a
+//! tracker the critical path is 5 hops with one node per peer, 4 in the [`Layout::SimGroup`]
+//! layout.
 
-use crate::bus::{stamps, Backoff, Bus, BusError, DropCounts, DropLog, Qos, Subscriber, Token};
-use crate::sim::SimConfig;
-use crate::stoppable::StoppableThread;
-use auv_plugins::cpm::Cpm;
-use auv_plugins::observation::Observer;
-use auv_plugins::obstacles::Obstacles;
-use auv_plugins::reward::Reward;
-use auv_plugins::sonar::Sonar;
-use auv_plugins::vehicle::Vehicle;
-use auv_schemas::{
-    Action, ActionMsg, Batch, Control, ControlKind, CpmRatings, Message, ObservationMsg,
-    ObstacleTruth, Pose, RewardMsg, SonarFrame, Stamp,
+use crate::bus::{
+    AnyBatch, AnyPublisher, AnySubscriber, Backoff, Bus, BusError, DropCounts, DropLog, Qos,
+    Subscriber, Token,
 };
+use crate::sim::MAX_INPUTS;
+use crate::stoppable::StoppableThread;
+use auv_plugins::graph::Graph;
+use auv_plugins::plugin::{Inputs, NodeSpec, Plugin, PluginError};
+use auv_schemas::{keys, AnyMessage, Batch, Control, ControlKind, Stamp};
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-/// The plugins that can run as peers, in tick order.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum PluginKind {
-    Vehicle,
-    Obstacles,
-    Sonar,
-    Cpm,
-    Reward,
-    Observation,
+/// Why a layout does not fit a graph.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum LayoutError {
+    #[error("empty plugin group in `{0}`")]
+    EmptyGroup(String),
+    #[error("plugin group `{0}` names a plugin twice")]
+    Repeated(String),
+    #[error("layout `{layout}`: no plugin `{name}` in this world (plugins: {known})")]
+    Unknown {
+        layout: String,
+        name: String,
+        known: String,
+    },
+    #[error("layout `{layout}` hosts no `{name}`")]
+    Missing { layout: String, name: String },
+    #[error("layout `{layout}` hosts `{name}` twice")]
+    Twice { layout: String, name: String },
 }
 
-impl PluginKind {
-    pub const ALL: [PluginKind; 6] = [
-        PluginKind::Vehicle,
-        PluginKind::Obstacles,
-        PluginKind::Sonar,
-        PluginKind::Cpm,
-        PluginKind::Reward,
-        PluginKind::Observation,
-    ];
-
-    /// Plugins that read `control` (for the seeds of resets and the action's tick). The others
-    /// (CPM, reward, observation) are driven by their inputs alone: a tick is a reset where its
-    /// stamp's tick is 0. So the master's control goes to fewer peers, and the ones on the
-    /// critical path get it sooner.
-    pub fn reads_control(self) -> bool {
-        matches!(
-            self,
-            PluginKind::Vehicle | PluginKind::Obstacles | PluginKind::Sonar
-        )
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            PluginKind::Vehicle => "vehicle",
-            PluginKind::Obstacles => "obstacles",
-            PluginKind::Sonar => "sonar",
-            PluginKind::Cpm => "cpm",
-            PluginKind::Reward => "reward",
-            PluginKind::Observation => "observation",
-        }
-    }
-
-    /// The channel this plugin publishes.
-    pub fn output(self) -> &'static str {
-        use auv_schemas::keys::*;
-        match self {
-            PluginKind::Vehicle => POSE,
-            PluginKind::Obstacles => TRUTH,
-            PluginKind::Sonar => SONAR,
-            PluginKind::Cpm => CPM,
-            PluginKind::Reward => REWARD,
-            PluginKind::Observation => OBS,
-        }
-    }
-
-    /// Who publishes `channel`, for error messages.
-    pub fn of_channel(channel: &str) -> Option<PluginKind> {
-        Self::ALL.into_iter().find(|k| k.output() == channel)
-    }
-}
-
-impl std::str::FromStr for PluginKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL
-            .into_iter()
-            .find(|k| k.name() == s)
-            .ok_or_else(|| {
-                format!(
-                    "unknown plugin `{s}` (vehicle, obstacles, sonar, cpm, reward, observation)"
-                )
-            })
-    }
-}
-
-/// Plugins hosted together by one peer: one process (or thread) steps them in turn, so a
-/// message between two of them never leaves the process, and the tick's critical path loses
-/// a hop for each co-hosted link on it. Every member still publishes its own channel and
-/// declares its own tokens, so the master and the other peers see no difference.
+/// Nodes hosted together by one peer: one process (or thread) steps them in turn, so a message
+/// between two of them never leaves the process, and the tick's critical path loses a hop for
+/// each co-hosted link on it. Every member still publishes its own channel and declares its
+/// own tokens, so the master and the other peers see no difference.
 ///
 /// Written `vehicle+obstacles+sonar`; a layout of groups is written
-/// `vehicle+obstacles+sonar,cpm,reward,observation` ([`parse_layout`]).
+/// `vehicle+obstacles+sonar,cpm,reward,observation` ([`Layout`]).
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct PeerGroup(Vec<PluginKind>);
+pub struct PeerGroup(Vec<String>);
 
 impl PeerGroup {
-    /// Members in tick order, without repeats; `None` when empty.
-    pub fn new(kinds: impl IntoIterator<Item = PluginKind>) -> Option<Self> {
-        let mut v: Vec<PluginKind> = kinds.into_iter().collect();
-        v.sort_by_key(|k| PluginKind::ALL.iter().position(|a| a == k));
+    /// One node alone.
+    pub fn single(name: &str) -> Self {
+        Self(vec![name.to_string()])
+    }
+
+    /// Members in `graph`'s order; unknown names are an error.
+    pub fn of(names: &[&str], graph: &Graph, layout: &str) -> Result<Self, LayoutError> {
+        let mut v = Vec::new();
+        for n in names {
+            let i = graph.index(n).ok_or_else(|| LayoutError::Unknown {
+                layout: layout.to_string(),
+                name: n.to_string(),
+                known: graph.names().join(", "),
+            })?;
+            v.push((i, n.to_string()));
+        }
+        v.sort();
         v.dedup();
-        (!v.is_empty()).then_some(Self(v))
+        if v.len() != names.len() {
+            return Err(LayoutError::Repeated(names.join("+")));
+        }
+        if v.is_empty() {
+            return Err(LayoutError::EmptyGroup(layout.to_string()));
+        }
+        Ok(Self(v.into_iter().map(|(_, n)| n).collect()))
     }
 
-    /// One plugin per peer: the layout where every plugin is its own process.
-    pub fn each(kinds: &[PluginKind]) -> Vec<PeerGroup> {
-        kinds.iter().map(|&k| PeerGroup::from(k)).collect()
-    }
-
-    pub fn kinds(&self) -> &[PluginKind] {
+    pub fn members(&self) -> &[String] {
         &self.0
     }
 
-    pub fn hosts(&self, k: PluginKind) -> bool {
-        self.0.contains(&k)
+    pub fn hosts(&self, name: &str) -> bool {
+        self.0.iter().any(|m| m == name)
     }
 
-    /// The group without `k`; `None` when nothing is left.
-    pub fn without(&self, k: PluginKind) -> Option<PeerGroup> {
-        PeerGroup::new(self.0.iter().copied().filter(|&m| m != k))
+    /// The group without `name`; `None` when nothing is left.
+    pub fn without(&self, name: &str) -> Option<PeerGroup> {
+        let v: Vec<String> = self.0.iter().filter(|m| *m != name).cloned().collect();
+        (!v.is_empty()).then_some(Self(v))
     }
 
     pub fn name(&self) -> String {
-        let names: Vec<&str> = self.0.iter().map(|k| k.name()).collect();
-        names.join("+")
-    }
-}
-
-impl From<PluginKind> for PeerGroup {
-    fn from(k: PluginKind) -> Self {
-        Self(vec![k])
+        self.0.join("+")
     }
 }
 
@@ -168,46 +117,97 @@ impl std::fmt::Display for PeerGroup {
     }
 }
 
-impl std::str::FromStr for PeerGroup {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        let kinds = s
-            .split('+')
-            .map(|m| m.trim().parse::<PluginKind>())
-            .collect::<Result<Vec<_>, _>>()?;
-        let n = kinds.len();
-        let g = PeerGroup::new(kinds).ok_or_else(|| format!("empty plugin group `{s}`"))?;
-        if g.0.len() != n {
-            return Err(format!("plugin group `{s}` names a plugin twice"));
-        }
-        Ok(g)
-    }
+/// Which nodes share a peer.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Layout {
+    /// Each node its own peer.
+    PerPlugin,
+    /// The sources (the nodes that read `control`: what a real vehicle provides) in one peer,
+    /// every other node alone.
+    SimGroup,
+    /// Groups written `a+b,c,...`: together they host every node of the graph once.
+    Groups(String),
 }
 
-/// Parses a layout such as `vehicle+obstacles+sonar,cpm,reward,observation`: comma-separated
-/// groups that together host each of the six plugins exactly once.
-pub fn parse_layout(s: &str) -> Result<Vec<PeerGroup>, String> {
-    let groups = s
-        .split(',')
-        .map(str::parse::<PeerGroup>)
-        .collect::<Result<Vec<_>, _>>()?;
-    for k in PluginKind::ALL {
-        match groups.iter().filter(|g| g.hosts(k)).count() {
-            1 => {}
-            0 => return Err(format!("layout `{s}` hosts no `{}`", k.name())),
-            _ => return Err(format!("layout `{s}` hosts `{}` twice", k.name())),
-        }
-    }
-    Ok(groups)
-}
-
-/// Named layouts of [`parse_layout`].
+/// Named layouts, as written on the command line.
 pub mod layouts {
-    /// Each plugin its own peer: 6 processes, a critical path of 5 hops.
-    pub const PER_PLUGIN: &str = "vehicle,obstacles,sonar,cpm,reward,observation";
-    /// What a real vehicle provides (pose, obstacles, sonar) in one peer: 4 processes, a
-    /// critical path of 4 hops (master, sim group, CPM, reward and observation in parallel).
-    pub const SIM_GROUP: &str = "vehicle+obstacles+sonar,cpm,reward,observation";
+    pub const PER_PLUGIN: &str = "per-plugin";
+    pub const SIM_GROUP: &str = "sim-group";
+}
+
+impl std::str::FromStr for Layout {
+    type Err = LayoutError;
+    fn from_str(s: &str) -> Result<Self, LayoutError> {
+        Ok(match s.trim() {
+            layouts::PER_PLUGIN => Layout::PerPlugin,
+            layouts::SIM_GROUP => Layout::SimGroup,
+            spec => {
+                for g in spec.split(',') {
+                    if g.split('+').any(|m| m.trim().is_empty()) {
+                        return Err(LayoutError::EmptyGroup(spec.to_string()));
+                    }
+                }
+                Layout::Groups(spec.to_string())
+            }
+        })
+    }
+}
+
+impl std::fmt::Display for Layout {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Layout::PerPlugin => f.write_str(layouts::PER_PLUGIN),
+            Layout::SimGroup => f.write_str(layouts::SIM_GROUP),
+            Layout::Groups(s) => f.write_str(s),
+        }
+    }
+}
+
+impl Layout {
+    /// The peer groups of `graph` under this layout.
+    pub fn groups(&self, graph: &Graph) -> Result<Vec<PeerGroup>, LayoutError> {
+        let names = graph.names();
+        let layout = self.to_string();
+        let groups: Vec<PeerGroup> = match self {
+            Layout::PerPlugin => names.iter().map(|n| PeerGroup::single(n)).collect(),
+            Layout::SimGroup => {
+                let sources = graph.sources();
+                let mut v = vec![PeerGroup::of(&sources, graph, &layout)?];
+                v.extend(
+                    names
+                        .iter()
+                        .filter(|n| !sources.contains(n))
+                        .map(|n| PeerGroup::single(n)),
+                );
+                v
+            }
+            Layout::Groups(spec) => spec
+                .split(',')
+                .map(|g| {
+                    let members: Vec<&str> = g.split('+').map(str::trim).collect();
+                    PeerGroup::of(&members, graph, &layout)
+                })
+                .collect::<Result<_, _>>()?,
+        };
+        for n in names {
+            match groups.iter().filter(|g| g.hosts(n)).count() {
+                1 => {}
+                0 => {
+                    return Err(LayoutError::Missing {
+                        layout,
+                        name: n.to_string(),
+                    })
+                }
+                _ => {
+                    return Err(LayoutError::Twice {
+                        layout,
+                        name: n.to_string(),
+                    })
+                }
+            }
+        }
+        Ok(groups)
+    }
 }
 
 /// The name under which the master announces itself.
@@ -218,48 +218,46 @@ pub const MASTER: &str = "master";
 const MASTER_CHECK: Duration = Duration::from_millis(500);
 
 /// Input batches of one channel waiting for their tick.
-struct Inbox<T: Message> {
-    /// `None` when a co-hosted plugin produces the channel: its batches are handed over in
+struct Inbox {
+    /// `None` when a co-hosted node produces the channel: its batches are handed over in
     /// memory ([`Core::feed`]), and the bus's copy is not subscribed to.
-    sub: Option<Subscriber<T>>,
+    sub: Option<AnySubscriber>,
+    channel: String,
     /// Drops of a co-hosted channel (a subscriber counts its own).
     log: DropLog,
-    pending: VecDeque<Batch<T>>,
+    pending: VecDeque<AnyBatch>,
 }
 
-impl<T: Message> Inbox<T> {
-    fn new(bus: &Bus) -> Result<Self, BusError> {
-        Ok(Self::of(Some(bus.subscriber::<T>()?)))
-    }
-
-    fn of(sub: Option<Subscriber<T>>) -> Self {
-        Self {
-            sub,
+impl Inbox {
+    /// Subscribed on `bus` unless `local` (a co-hosted node produces the channel).
+    fn on(bus: &Bus, port: &auv_plugins::plugin::Port, local: bool) -> Result<Self, BusError> {
+        Ok(Self {
+            sub: if local {
+                None
+            } else {
+                Some(bus.any_subscriber(
+                    &port.channel,
+                    port.kind,
+                    Qos::for_channel(&port.channel),
+                )?)
+            },
+            channel: port.channel.clone(),
             log: DropLog::default(),
             pending: VecDeque::new(),
-        }
-    }
-
-    /// Subscribed on `bus` unless `local` (a co-hosted plugin produces the channel).
-    fn on(bus: &Bus, channel: &str, local: bool) -> Result<Self, BusError> {
-        Ok(Self::of(if local {
-            None
-        } else {
-            Some(bus.subscriber_on::<T>(channel, Qos::for_channel(channel))?)
-        }))
+        })
     }
 
     fn note_duplicate(&mut self) {
         match self.sub.as_mut() {
             Some(s) => s.note_duplicate(),
-            None => self.log.duplicate(T::CHANNEL),
+            None => self.log.duplicate(&self.channel),
         }
     }
 
     fn note_wrong_stamp(&mut self, detail: &str) {
         match self.sub.as_mut() {
             Some(s) => s.note_wrong_stamp(detail),
-            None => self.log.wrong_stamp(T::CHANNEL, detail),
+            None => self.log.wrong_stamp(&self.channel, detail),
         }
     }
 
@@ -284,7 +282,7 @@ impl<T: Message> Inbox<T> {
     }
 
     /// Queues a batch for its tick; a backlog beyond 16 batches loses its oldest.
-    fn push(&mut self, b: Batch<T>) {
+    fn push(&mut self, b: AnyBatch) {
         self.pending.push_back(b);
         if self.pending.len() > 16 {
             self.pending.pop_front();
@@ -292,11 +290,15 @@ impl<T: Message> Inbox<T> {
         }
     }
 
+    fn holds(&self, s: &[Stamp]) -> bool {
+        self.pending.iter().any(|b| b.stamps() == s)
+    }
+
     /// Removes and returns the batch whose stamps are `want`; older mismatching ones are dropped.
-    fn take(&mut self, want: &[Stamp], done: &[Stamp]) -> Option<Batch<T>> {
-        let pos = self.pending.iter().position(|b| stamps(b) == want)?;
+    fn take(&mut self, want: &[Stamp], done: &[Stamp]) -> Option<AnyBatch> {
+        let pos = self.pending.iter().position(|b| b.stamps() == want)?;
         for b in self.pending.drain(..pos).collect::<Vec<_>>() {
-            let s = stamps(&b);
+            let s = b.stamps();
             if s == done {
                 self.note_duplicate();
             } else {
@@ -314,7 +316,7 @@ impl<T: Message> Inbox<T> {
     /// left is a duplicate or a stray.
     fn clear_after(&mut self, done: &[Stamp]) {
         for b in std::mem::take(&mut self.pending) {
-            if stamps(&b) == done {
+            if b.stamps() == done {
                 self.note_duplicate();
             } else {
                 self.note_wrong_stamp("batch matches no tick");
@@ -323,45 +325,11 @@ impl<T: Message> Inbox<T> {
     }
 }
 
-/// True when `inbox` is absent or holds a batch with exactly these stamps.
-fn holds<T: Message>(inbox: &Option<Inbox<T>>, s: &[Stamp]) -> bool {
-    inbox
-        .as_ref()
-        .is_none_or(|a| a.pending.iter().any(|b| stamps(b) == s))
-}
-
-/// Per-environment plugin state, created on the first reset of that environment.
-enum State {
-    Vehicle(Vehicle),
-    Obstacles(Obstacles),
-    Sonar(Sonar),
-    Cpm(Cpm),
-    Reward(Reward),
-    Observation(Observer),
-}
-
-fn new_state(kind: PluginKind, config: &SimConfig) -> State {
-    let scene = &config.scene;
-    match kind {
-        PluginKind::Vehicle => State::Vehicle(Vehicle::new(scene)),
-        PluginKind::Obstacles => State::Obstacles(Obstacles::new(scene)),
-        PluginKind::Sonar => State::Sonar(Sonar::new(config.sonar)),
-        PluginKind::Cpm => {
-            // As `Sim::new`: the action-conditioned CPM runs whenever something reads it.
-            let cpm = auv_plugins::cpm::CpmParams {
-                action_conditioned: config.action_conditioned_cpm(),
-                ..config.cpm.clone()
-            };
-            State::Cpm(Cpm::new(cpm))
-        }
-        PluginKind::Reward => State::Reward(Reward::new(scene, config.reward.clone())),
-        PluginKind::Observation => State::Observation(Observer::new(
-            scene,
-            config.obs,
-            config.sonar.range,
-            config.cpm.clone(),
-        )),
-    }
+/// The control batches of a node that reads them, handed out by the host.
+#[derive(Default)]
+struct ControlInbox {
+    log: DropLog,
+    pending: VecDeque<Batch<Control>>,
 }
 
 /// What a peer saw while it ran.
@@ -390,94 +358,89 @@ pub struct PeerOptions {
     pub ready_timeout: Duration,
     /// Exit when the master's `@alive` token goes (peer processes: no orphans).
     pub exit_without_master: bool,
-    /// Channel of the lockstep sonar frames ([`crate::bus::SONAR_LOCKSTEP`] with an external sonar).
-    pub sonar_channel: String,
 }
 
-impl Default for PeerOptions {
-    fn default() -> Self {
-        let mut wait_for: Vec<String> = PluginKind::ALL
-            .iter()
-            .map(|k| k.name().to_string())
-            .collect();
+impl PeerOptions {
+    /// Waits for every node of `graph` and the master.
+    pub fn new(graph: &Graph) -> Self {
+        let mut wait_for: Vec<String> = graph.names().iter().map(|n| n.to_string()).collect();
         wait_for.push(MASTER.into());
         Self {
             wait_for,
             ready_timeout: Duration::from_secs(30),
             exit_without_master: false,
-            sonar_channel: auv_schemas::keys::SONAR.to_string(),
         }
     }
 }
 
-/// The inputs, state and output of one plugin peer: everything but the waiting.
+/// Why a node rejected a tick.
+#[derive(Debug, thiserror::Error)]
+enum Rejected {
+    #[error("{0}")]
+    Control(String),
+    #[error(transparent)]
+    Plugin(#[from] PluginError),
+}
+
+/// The inputs, state and output of one node: everything but the waiting.
 struct Core {
-    kind: PluginKind,
-    config: SimConfig,
-    /// `None` for plugins driven by their inputs ([`PluginKind::reads_control`]).
-    control: Option<Inbox<Control>>,
-    action: Option<Inbox<ActionMsg>>,
-    pose: Option<Inbox<Pose>>,
-    truth: Option<Inbox<ObstacleTruth>>,
-    frame: Option<Inbox<SonarFrame>>,
-    ratings: Option<Inbox<CpmRatings>>,
-    out: Outputs,
-    states: HashMap<u32, (State, Stamp)>,
+    node: NodeSpec,
+    /// `None` for nodes driven by their inputs ([`NodeSpec::reads_control`]).
+    control: Option<ControlInbox>,
+    /// One per input port, in port order.
+    inputs: Vec<Inbox>,
+    out: AnyPublisher,
+    built: Vec<AnyMessage>,
+    /// Publication order within a pass ([`pass`]).
+    rank: (usize, std::cmp::Reverse<usize>),
+    states: HashMap<u32, (Box<dyn Plugin>, Stamp)>,
     report: PeerReport,
     current: Option<Batch<Control>>,
     done: Vec<Stamp>,
     /// The outputs of `done` were published (not rejected).
     answered: bool,
-    /// The output of the tick just stepped, for the host to hand to co-hosted plugins and
+    /// The output of the tick just stepped, for the host to hand to co-hosted nodes and
     /// publish ([`pass`]).
-    staged: Option<Produced>,
-    /// An input arrived since the last look (by bus or from a co-hosted plugin).
+    staged: Option<AnyBatch>,
+    /// An input arrived since the last look (by bus or from a co-hosted node).
     fresh: bool,
 }
 
 impl Core {
-    /// `kind`'s core; inputs produced by a plugin in `co_hosted` come in memory, not by bus.
-    fn new(
-        kind: PluginKind,
-        bus: &Bus,
-        config: &SimConfig,
-        opts: &PeerOptions,
-        co_hosted: &[PluginKind],
-    ) -> Result<Self, BusError> {
-        use auv_schemas::keys;
-        let local = |producer: PluginKind| co_hosted.contains(&producer);
-        // Filled by the host from its one subscription ([`Shared::control`]).
-        let control = kind.reads_control().then(|| Inbox::of(None));
-        let action = (kind == PluginKind::Vehicle)
-            .then(|| Inbox::<ActionMsg>::new(bus))
-            .transpose()?;
-        let needs_pose = matches!(
-            kind,
-            PluginKind::Sonar | PluginKind::Cpm | PluginKind::Reward | PluginKind::Observation
-        );
-        let pose = needs_pose
-            .then(|| Inbox::<Pose>::on(bus, keys::POSE, local(PluginKind::Vehicle)))
-            .transpose()?;
-        let truth = matches!(kind, PluginKind::Sonar | PluginKind::Reward)
-            .then(|| Inbox::<ObstacleTruth>::on(bus, keys::TRUTH, local(PluginKind::Obstacles)))
-            .transpose()?;
-        let frame = matches!(kind, PluginKind::Cpm | PluginKind::Observation)
-            .then(|| Inbox::<SonarFrame>::on(bus, &opts.sonar_channel, local(PluginKind::Sonar)))
-            .transpose()?;
-        let ratings = matches!(kind, PluginKind::Reward | PluginKind::Observation)
-            .then(|| Inbox::<CpmRatings>::on(bus, keys::CPM, local(PluginKind::Cpm)))
-            .transpose()?;
-        let out = Outputs::new(kind, bus, &opts.sonar_channel)?;
+    /// Node `index` of `graph`; inputs produced by a node in `co_hosted` come in memory.
+    fn new(graph: &Graph, index: usize, bus: &Bus, co_hosted: &[String]) -> Result<Self, BusError> {
+        let node = graph.nodes()[index].clone();
+        let local = |channel: &str| {
+            graph
+                .producer(channel)
+                .is_some_and(|p| co_hosted.contains(&p.name))
+        };
+        let inputs = node
+            .inputs
+            .iter()
+            .map(|p| Inbox::on(bus, p, local(&p.channel)))
+            .collect::<Result<Vec<_>, _>>()?;
+        let out = bus.any_publisher(
+            &node.output.channel,
+            node.output.kind,
+            Qos::for_channel(&node.output.channel),
+        )?;
+        // What the next hop outside this peer waits for goes first; on a tie, the later
+        // node's output (the one its reader waited on longest).
+        let first_reader = graph
+            .nodes()
+            .iter()
+            .enumerate()
+            .filter(|(_, n)| !co_hosted.contains(&n.name))
+            .find(|(_, n)| n.inputs.iter().any(|p| p.channel == node.output.channel))
+            .map_or(usize::MAX, |(i, _)| i);
         Ok(Self {
-            kind,
-            config: config.clone(),
-            control,
-            action,
-            pose,
-            truth,
-            frame,
-            ratings,
+            control: node.reads_control.then(ControlInbox::default),
+            inputs,
             out,
+            built: Vec::new(),
+            rank: (first_reader, std::cmp::Reverse(index)),
+            node,
             states: HashMap::new(),
             report: PeerReport::default(),
             current: None,
@@ -498,39 +461,41 @@ impl Core {
         Ok(progressed)
     }
 
-    fn pump_once(&mut self) -> Result<bool, BusError> {
-        let kind = self.kind;
-        fn poll<T: Message>(inbox: &mut Option<Inbox<T>>) -> Result<bool, BusError> {
-            inbox.as_mut().map_or(Ok(false), Inbox::poll)
+    /// The stamps an input must carry at a tick of `all` stamps, `steps` of them steps.
+    fn wanted<'a>(port_steps_only: bool, all: &'a [Stamp], steps: &'a [Stamp]) -> &'a [Stamp] {
+        if port_steps_only {
+            steps
+        } else {
+            all
         }
-        self.fresh |= poll(&mut self.control)?;
-        self.fresh |= poll(&mut self.action)?;
-        self.fresh |= poll(&mut self.pose)?;
-        self.fresh |= poll(&mut self.truth)?;
-        self.fresh |= poll(&mut self.frame)?;
-        self.fresh |= poll(&mut self.ratings)?;
+    }
+
+    fn pump_once(&mut self) -> Result<bool, BusError> {
+        for inbox in &mut self.inputs {
+            self.fresh |= inbox.poll()?;
+        }
         match self.control.as_mut() {
             Some(control) => {
                 // The master sends tick t+1 only after all outputs of t: a newer control means
                 // the older one was abandoned (peer loss), so only the newest counts.
                 while let Some(c) = control.pending.pop_front() {
-                    let s = stamps(&c);
+                    let s = crate::bus::stamps(&c);
                     if s == self.done {
                         // The master re-sends a control whose outputs it lacks (the first tick
                         // after readiness, see `crate::master`): answer with the same outputs.
-                        control.note_duplicate();
+                        control.log.duplicate(keys::CONTROL);
                         if self.answered {
                             self.out.republish()?;
                         }
                         continue;
                     }
                     if let Err(why) = check_control(&self.states, &c) {
-                        control.note_wrong_stamp(&why);
+                        control.log.wrong_stamp(keys::CONTROL, &why);
                         continue;
                     }
                     if self.current.is_some() {
                         tracing::debug!(
-                            plugin = kind.name(),
+                            plugin = self.node.name,
                             "tick superseded before its inputs were complete"
                         );
                     }
@@ -544,42 +509,37 @@ impl Core {
         let Some(c) = self.current.as_ref() else {
             return Ok(false);
         };
-        let all = stamps(c);
+        let all = crate::bus::stamps(c);
         let steps: Vec<Stamp> = c
             .items
             .iter()
             .filter(|i| i.kind == ControlKind::Step)
             .map(|i| i.stamp)
             .collect();
-        let ready = holds(&self.action, &steps)
-            && holds(&self.pose, &all)
-            && holds(&self.truth, &all)
-            && holds(&self.frame, &all)
-            && holds(&self.ratings, &all);
+        let ready = self
+            .node
+            .inputs
+            .iter()
+            .zip(&self.inputs)
+            .all(|(p, ib)| ib.holds(Self::wanted(p.steps_only, &all, &steps)));
         if !ready {
             return Ok(false);
         }
         let c = self.current.take().expect("checked above");
         let done = &self.done;
-        let acts = self.action.as_mut().and_then(|a| a.take(&steps, done));
-        let poses = self.pose.as_mut().and_then(|a| a.take(&all, done));
-        let truths = self.truth.as_mut().and_then(|a| a.take(&all, done));
-        let frames = self.frame.as_mut().and_then(|a| a.take(&all, done));
-        let rates = self.ratings.as_mut().and_then(|a| a.take(&all, done));
-        match step_plugin(
-            kind,
-            &self.config,
-            &mut self.states,
-            &c,
-            acts.as_ref(),
-            poses.as_ref(),
-            truths.as_ref(),
-            frames.as_ref(),
-            rates.as_ref(),
-            &mut self.out,
-        ) {
+        let batches: Vec<Option<AnyBatch>> = self
+            .node
+            .inputs
+            .iter()
+            .zip(&mut self.inputs)
+            .map(|(p, ib)| ib.take(Self::wanted(p.steps_only, &all, &steps), done))
+            .collect();
+        match step_node(&self.node, &mut self.states, &c, &batches, &mut self.built) {
             Ok(()) => {
-                self.staged = Some(self.out.take());
+                self.staged = Some(AnyBatch::new(
+                    self.node.output.kind,
+                    std::mem::take(&mut self.built),
+                ));
                 self.report.ticks += 1;
                 self.answered = true;
             }
@@ -587,94 +547,77 @@ impl Core {
                 self.report.bad_control += 1;
                 if self.report.bad_control == 1 {
                     tracing::warn!(
-                        plugin = kind.name(),
+                        plugin = self.node.name,
                         "rejected a control batch: {why} (further rejections are only counted)"
                     );
                 }
-                self.out.clear();
+                self.built.clear();
                 self.answered = false;
             }
         }
         self.done = all;
-        let done = &self.done;
-        if let Some(a) = self.action.as_mut() {
-            a.clear_after(&steps);
-        }
-        if let Some(x) = self.pose.as_mut() {
-            x.clear_after(done);
-        }
-        if let Some(x) = self.truth.as_mut() {
-            x.clear_after(done);
-        }
-        if let Some(x) = self.frame.as_mut() {
-            x.clear_after(done);
-        }
-        if let Some(x) = self.ratings.as_mut() {
-            x.clear_after(done);
+        for (p, ib) in self.node.inputs.iter().zip(&mut self.inputs) {
+            ib.clear_after(Self::wanted(p.steps_only, &self.done, &steps));
         }
         Ok(true)
     }
 
-    /// A control batch from the host's subscription, if this plugin reads control.
+    /// A control batch from the host's subscription, if this node reads control.
     fn feed_control(&mut self, b: &Batch<Control>) {
         if let Some(i) = self.control.as_mut() {
+            i.pending.push_back(b.clone());
+            self.fresh = true;
+        }
+    }
+
+    /// Hands a co-hosted node's output on `channel` to the inboxes waiting for it in memory.
+    fn feed(&mut self, channel: &str, b: &AnyBatch) {
+        for i in self
+            .inputs
+            .iter_mut()
+            .filter(|i| i.sub.is_none() && i.channel == channel)
+        {
             i.push(b.clone());
             self.fresh = true;
         }
     }
 
-    /// Hands a co-hosted plugin's output to the inbox waiting for it in memory, if any.
-    fn feed(&mut self, p: &Produced) {
-        fn give<T: Message>(inbox: &mut Option<Inbox<T>>, b: &Batch<T>) -> bool {
-            match inbox.as_mut().filter(|i| i.sub.is_none()) {
-                Some(i) => {
-                    i.push(b.clone());
-                    true
-                }
-                None => false,
-            }
-        }
-        self.fresh |= match p {
-            Produced::Pose(b) => give(&mut self.pose, b),
-            Produced::Truth(b) => give(&mut self.truth, b),
-            Produced::Frame(b) => give(&mut self.frame, b),
-            Produced::Ratings(b) => give(&mut self.ratings, b),
-            Produced::Reward(_) | Produced::Obs(_) => false,
-        };
-    }
-
-    /// The tick of a plugin driven by its inputs: the newest pose batch whose stamps every other
-    /// input has too. Repeats of the last tick are answered again (the master re-sends the
-    /// first round after readiness, and the sources repeat their outputs); batches out of
-    /// sequence are dropped.
+    /// The tick of a node driven by its inputs: the newest batch of its driving input whose
+    /// stamps every other input has too. Repeats of the last tick are answered again (the
+    /// master re-sends the first round after readiness, and the sources repeat their outputs);
+    /// batches out of sequence are dropped.
     fn derive_control(&mut self) -> Result<(), BusError> {
-        let pose = self
-            .pose
-            .as_mut()
-            .expect("every input-driven plugin reads the pose");
+        let Some(d) = self.node.driving_input() else {
+            return Ok(());
+        };
         let mut i = 0;
-        while i < pose.pending.len() {
-            let s = stamps(&pose.pending[i]);
+        while i < self.inputs[d].pending.len() {
+            let s = self.inputs[d].pending[i].stamps();
             if s == self.done {
-                pose.pending.remove(i);
-                pose.note_duplicate();
+                self.inputs[d].pending.remove(i);
+                self.inputs[d].note_duplicate();
                 if self.answered {
                     self.out.republish()?;
                 }
                 continue;
             }
             if let Err(why) = check_control(&self.states, &control_of(&s)) {
-                pose.pending.remove(i);
-                pose.note_wrong_stamp(&why);
+                self.inputs[d].pending.remove(i);
+                self.inputs[d].note_wrong_stamp(&why);
                 continue;
             }
             i += 1;
         }
         self.current = None;
-        for b in pose.pending.iter().rev() {
-            let s = stamps(b);
-            let complete =
-                holds(&self.truth, &s) && holds(&self.frame, &s) && holds(&self.ratings, &s);
+        for b in self.inputs[d].pending.iter().rev() {
+            let s = b.stamps();
+            let complete = self
+                .node
+                .inputs
+                .iter()
+                .zip(&self.inputs)
+                .enumerate()
+                .all(|(j, (p, ib))| j == d || p.steps_only || ib.holds(&s));
             if complete {
                 self.current = Some(control_of(&s));
                 break;
@@ -686,18 +629,11 @@ impl Core {
     fn finish(self) -> PeerReport {
         let mut report = self.report;
         let mut drops = DropCounts::default();
-        for d in [
-            self.control.map(|a| a.drops()),
-            self.action.map(|a| a.drops()),
-            self.pose.map(|a| a.drops()),
-            self.truth.map(|a| a.drops()),
-            self.frame.map(|a| a.drops()),
-            self.ratings.map(|a| a.drops()),
-        ]
-        .into_iter()
-        .flatten()
-        {
-            drops.add(&d);
+        if let Some(c) = &self.control {
+            drops.add(&c.log.counts);
+        }
+        for i in &self.inputs {
+            drops.add(&i.drops());
         }
         report.drops = drops;
         report
@@ -766,9 +702,9 @@ impl Host {
     }
 }
 
-/// One pass over a peer's plugins: hands out the arrived control batches, steps every plugin
+/// One pass over a peer's nodes: hands out the arrived control batches, steps every node
 /// whose inputs are complete, gives each output to the other members and publishes it.
-/// True when a plugin stepped.
+/// True when a node stepped.
 fn pass(cores: &mut [Core], control: &mut Option<Subscriber<Control>>) -> Result<bool, BusError> {
     if let Some(sub) = control.as_mut() {
         while let Some(b) = sub.try_recv()? {
@@ -776,27 +712,28 @@ fn pass(cores: &mut [Core], control: &mut Option<Subscriber<Control>>) -> Result
         }
     }
     let mut stepped = false;
-    let mut out: Vec<(usize, Produced)> = Vec::new();
+    let mut out: Vec<(usize, AnyBatch)> = Vec::new();
     for i in 0..cores.len() {
         stepped |= cores[i].pump()?;
         if let Some(p) = cores[i].staged.take() {
+            let channel = cores[i].node.output.channel.clone();
             for (j, c) in cores.iter_mut().enumerate() {
                 if j != i {
-                    c.feed(&p);
+                    c.feed(&channel, &p);
                 }
             }
             out.push((i, p));
         }
     }
-    // The next hop's inputs first: the sonar frame and the pose feed the CPM.
-    out.sort_by_key(|(_, p)| p.rank());
+    // The next hop's inputs first (see `Core::rank`).
+    out.sort_by_key(|(i, _)| cores[*i].rank);
     for (i, p) in out {
         cores[i].out.publish(p)?;
     }
     Ok(stepped)
 }
 
-/// Runs the plugins of `group` on `bus` until `stop` is set. Declares `@alive/<name>` for each
+/// Runs the nodes of `group` (nodes of `graph`) on `bus` until `stop` is set. Declares `@alive/<name>` for each
 /// once subscribed, `@ready/<name>` once everyone in `opts.wait_for` is alive.
 ///
 /// On transports that notify from their I/O threads (Zenoh), the plugins step and publish
@@ -806,10 +743,11 @@ fn pass(cores: &mut [Core], control: &mut Option<Subscriber<Control>>) -> Result
 pub fn run_group(
     group: &PeerGroup,
     bus: &Bus,
-    config: &SimConfig,
+    graph: &Graph,
     opts: &PeerOptions,
     stop: &AtomicBool,
 ) -> Result<PeerReport, BusError> {
+    crate::sim::check_graph(graph).map_err(|e| BusError::Graph(e.to_string()))?;
     let host: Arc<Host> = Arc::default();
     let weak = Arc::downgrade(&host);
     let inline = bus.with_hook(move || {
@@ -819,14 +757,21 @@ pub fn run_group(
     });
     let data_bus = inline.as_ref().unwrap_or(bus);
     let cores = group
-        .kinds()
+        .members()
         .iter()
-        .map(|&k| Core::new(k, data_bus, config, opts, group.kinds()))
+        .map(|name| {
+            let i = graph.index(name).ok_or_else(|| {
+                BusError::Graph(format!(
+                    "no node `{name}` (nodes: {})",
+                    graph.names().join(", ")
+                ))
+            })?;
+            Core::new(graph, i, data_bus, group.members())
+        })
         .collect::<Result<Vec<_>, _>>()?;
-    let control = group
-        .kinds()
+    let control = cores
         .iter()
-        .any(|k| k.reads_control())
+        .any(|c| c.node.reads_control)
         .then(|| data_bus.subscriber::<Control>())
         .transpose()?;
     {
@@ -842,14 +787,14 @@ pub fn run_group(
         .transpose()?;
     let mut tokens: Vec<Token> = Vec::new();
     let mut acks = Vec::new();
-    for k in group.kinds() {
-        tokens.push(bus.alive_token(k.name())?);
-        acks.push(bus.acknowledge(k.name())?);
+    for k in group.members() {
+        tokens.push(bus.alive_token(k)?);
+        acks.push(bus.acknowledge(k)?);
     }
     let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
-    for k in group.kinds() {
-        tokens.push(bus.ready_token(k.name())?);
+    for k in group.members() {
+        tokens.push(bus.ready_token(k)?);
     }
     tracing::info!(
         plugins = name,
@@ -914,104 +859,6 @@ pub fn run_group(
     Ok(report)
 }
 
-/// One output batch of a plugin, on its way to co-hosted plugins and the bus.
-enum Produced {
-    Pose(Batch<Pose>),
-    Truth(Batch<ObstacleTruth>),
-    Frame(Batch<SonarFrame>),
-    Ratings(Batch<CpmRatings>),
-    Reward(Batch<RewardMsg>),
-    Obs(Batch<ObservationMsg>),
-}
-
-impl Produced {
-    /// Publication order within a pass: what the next hop (the CPM) waits for goes first.
-    fn rank(&self) -> u8 {
-        match self {
-            Produced::Frame(_) => 0,
-            Produced::Pose(_) => 1,
-            Produced::Ratings(_) => 2,
-            Produced::Truth(_) => 3,
-            Produced::Reward(_) => 4,
-            Produced::Obs(_) => 5,
-        }
-    }
-}
-
-/// The one output channel of a peer, with its batch under construction.
-enum Outputs {
-    Pose(crate::bus::Publisher<Pose>, Vec<Pose>),
-    Truth(crate::bus::Publisher<ObstacleTruth>, Vec<ObstacleTruth>),
-    Frame(crate::bus::Publisher<SonarFrame>, Vec<SonarFrame>),
-    Ratings(crate::bus::Publisher<CpmRatings>, Vec<CpmRatings>),
-    Reward(crate::bus::Publisher<RewardMsg>, Vec<RewardMsg>),
-    Obs(crate::bus::Publisher<ObservationMsg>, Vec<ObservationMsg>),
-}
-
-impl Outputs {
-    fn new(kind: PluginKind, bus: &Bus, sonar_channel: &str) -> Result<Self, BusError> {
-        Ok(match kind {
-            PluginKind::Vehicle => Outputs::Pose(bus.publisher()?, Vec::new()),
-            PluginKind::Obstacles => Outputs::Truth(bus.publisher()?, Vec::new()),
-            PluginKind::Sonar => {
-                Outputs::Frame(bus.publisher_on(sonar_channel, Qos::Reliable)?, Vec::new())
-            }
-            PluginKind::Cpm => Outputs::Ratings(bus.publisher()?, Vec::new()),
-            PluginKind::Reward => Outputs::Reward(bus.publisher()?, Vec::new()),
-            PluginKind::Observation => Outputs::Obs(bus.publisher()?, Vec::new()),
-        })
-    }
-
-    /// The batch of the tick just stepped.
-    fn take(&mut self) -> Produced {
-        fn batch<T: Message>(v: &mut Vec<T>) -> Batch<T> {
-            Batch::new(std::mem::take(v))
-        }
-        match self {
-            Outputs::Pose(_, v) => Produced::Pose(batch(v)),
-            Outputs::Truth(_, v) => Produced::Truth(batch(v)),
-            Outputs::Frame(_, v) => Produced::Frame(batch(v)),
-            Outputs::Ratings(_, v) => Produced::Ratings(batch(v)),
-            Outputs::Reward(_, v) => Produced::Reward(batch(v)),
-            Outputs::Obs(_, v) => Produced::Obs(batch(v)),
-        }
-    }
-
-    fn publish(&mut self, p: Produced) -> Result<(), BusError> {
-        match (self, p) {
-            (Outputs::Pose(p, _), Produced::Pose(b)) => p.publish(b),
-            (Outputs::Truth(p, _), Produced::Truth(b)) => p.publish(b),
-            (Outputs::Frame(p, _), Produced::Frame(b)) => p.publish(b),
-            (Outputs::Ratings(p, _), Produced::Ratings(b)) => p.publish(b),
-            (Outputs::Reward(p, _), Produced::Reward(b)) => p.publish(b),
-            (Outputs::Obs(p, _), Produced::Obs(b)) => p.publish(b),
-            _ => unreachable!("a plugin publishes only what it produces"),
-        }
-    }
-
-    fn republish(&mut self) -> Result<(), BusError> {
-        match self {
-            Outputs::Pose(p, _) => p.republish(),
-            Outputs::Truth(p, _) => p.republish(),
-            Outputs::Frame(p, _) => p.republish(),
-            Outputs::Ratings(p, _) => p.republish(),
-            Outputs::Reward(p, _) => p.republish(),
-            Outputs::Obs(p, _) => p.republish(),
-        }
-    }
-
-    fn clear(&mut self) {
-        match self {
-            Outputs::Pose(_, v) => v.clear(),
-            Outputs::Truth(_, v) => v.clear(),
-            Outputs::Frame(_, v) => v.clear(),
-            Outputs::Ratings(_, v) => v.clear(),
-            Outputs::Reward(_, v) => v.clear(),
-            Outputs::Obs(_, v) => v.clear(),
-        }
-    }
-}
-
 /// The control an input-driven plugin infers from its inputs' stamps: a reset at tick 0.
 fn control_of(stamps: &[Stamp]) -> Batch<Control> {
     Batch::new(
@@ -1033,7 +880,10 @@ fn control_of(stamps: &[Stamp]) -> Batch<Control> {
 /// A control batch fits the plugin's state: steps follow the last tick of the same episode,
 /// resets start a later episode at tick 0. Checked on arrival, so a stray control never
 /// displaces the master's.
-fn check_control(states: &HashMap<u32, (State, Stamp)>, c: &Batch<Control>) -> Result<(), String> {
+fn check_control(
+    states: &HashMap<u32, (Box<dyn Plugin>, Stamp)>,
+    c: &Batch<Control>,
+) -> Result<(), String> {
     for item in &c.items {
         let s = item.stamp;
         let last = states.get(&s.env).map(|(_, l)| *l);
@@ -1061,22 +911,18 @@ fn check_control(states: &HashMap<u32, (State, Stamp)>, c: &Batch<Control>) -> R
     Ok(())
 }
 
-/// Steps the plugin for every item of control batch `c`, mirroring [`crate::sim::Sim`].
-#[allow(clippy::too_many_arguments)]
-fn step_plugin(
-    kind: PluginKind,
-    config: &SimConfig,
-    states: &mut HashMap<u32, (State, Stamp)>,
+/// Steps the node for every item of control batch `c`, mirroring [`crate::sim::Sim`];
+/// `batches` holds one batch per input port.
+fn step_node(
+    node: &NodeSpec,
+    states: &mut HashMap<u32, (Box<dyn Plugin>, Stamp)>,
     c: &Batch<Control>,
-    acts: Option<&Batch<ActionMsg>>,
-    poses: Option<&Batch<Pose>>,
-    truths: Option<&Batch<ObstacleTruth>>,
-    frames: Option<&Batch<SonarFrame>>,
-    rates: Option<&Batch<CpmRatings>>,
-    out: &mut Outputs,
-) -> Result<(), String> {
-    check_control(states, c)?;
-    let mut a_iter = acts.map(|b| b.items.iter());
+    batches: &[Option<AnyBatch>],
+    out: &mut Vec<AnyMessage>,
+) -> Result<(), Rejected> {
+    check_control(states, c).map_err(Rejected::Control)?;
+    // Inputs present on steps only hold the stepped environments, in order.
+    let mut cursor = vec![0usize; batches.len()];
     for (k, item) in c.items.iter().enumerate() {
         let s = item.stamp;
         if item.kind == ControlKind::Close {
@@ -1086,58 +932,27 @@ fn step_plugin(
         let reset = item.kind == ControlKind::Reset;
         let entry = states
             .entry(s.env)
-            .or_insert_with(|| (new_state(kind, config), s));
+            .or_insert_with(|| (node.instantiate(), s));
         entry.1 = s;
-        let pose = poses.map(|b| &b.items[k]);
-        let truth = truths.map(|b| &b.items[k]);
-        let frame = frames.map(|b| &b.items[k]);
-        let rating = rates.map(|b| &b.items[k]);
-        match (&mut entry.0, &mut *out) {
-            (State::Vehicle(v), Outputs::Pose(_, o)) => {
-                if reset {
-                    o.push(v.reset(s));
-                } else {
-                    let a = a_iter
-                        .as_mut()
-                        .and_then(|i| i.next())
-                        .ok_or("missing action")?;
-                    o.push(v.step(s, Action::from_index(a.action).ok_or("bad action")?));
+        let mut buf: [Option<&AnyMessage>; MAX_INPUTS] = [None; MAX_INPUTS];
+        for (j, (p, b)) in node.inputs.iter().zip(batches).enumerate() {
+            buf[j] = match b {
+                None => None,
+                Some(_) if p.steps_only && reset => None,
+                Some(b) if p.steps_only => {
+                    cursor[j] += 1;
+                    b.items.get(cursor[j] - 1)
                 }
+                Some(b) => b.items.get(k),
+            };
+        }
+        let inputs = Inputs::new(&node.inputs, &buf[..node.inputs.len()]);
+        if reset {
+            if let Some(m) = entry.0.reset(s, item.seed, &inputs)? {
+                out.push(m);
             }
-            (State::Obstacles(ob), Outputs::Truth(_, o)) => o.push(if reset {
-                ob.reset(s, item.seed)
-            } else {
-                ob.step(s)
-            }),
-            (State::Sonar(so), Outputs::Frame(_, o)) => {
-                if reset {
-                    so.reset(item.seed);
-                }
-                o.push(so.step(pose.ok_or("no pose")?, truth.ok_or("no truth")?));
-            }
-            (State::Cpm(cp), Outputs::Ratings(_, o)) => {
-                if reset {
-                    cp.reset();
-                }
-                o.push(cp.step(pose.ok_or("no pose")?, frame.ok_or("no frame")?));
-            }
-            (State::Reward(r), Outputs::Reward(_, o)) => {
-                if reset {
-                    r.reset(pose.ok_or("no pose")?);
-                } else {
-                    o.push(r.step(
-                        pose.ok_or("no pose")?,
-                        truth.ok_or("no truth")?,
-                        rating.ok_or("no ratings")?,
-                    ));
-                }
-            }
-            (State::Observation(ob), Outputs::Obs(_, o)) => o.push(ob.step(
-                pose.ok_or("no pose")?,
-                frame.ok_or("no frame")?,
-                rating.ok_or("no ratings")?,
-            )),
-            _ => unreachable!("state and output are made for the same plugin"),
+        } else {
+            out.push(entry.0.step(s, &inputs)?);
         }
     }
     Ok(())
@@ -1150,10 +965,10 @@ pub struct PeerThread {
 }
 
 impl PeerThread {
-    pub fn spawn(group: PeerGroup, bus: Bus, config: SimConfig, opts: PeerOptions) -> Self {
+    pub fn spawn(group: PeerGroup, bus: Bus, graph: Arc<Graph>, opts: PeerOptions) -> Self {
         let g = group.clone();
         let thread = StoppableThread::spawn(format!("peer-{}", group.name()), move |stop| {
-            run_group(&g, &bus, &config, &opts, stop)
+            run_group(&g, &bus, &graph, &opts, stop)
         });
         Self { group, thread }
     }

@@ -1,117 +1,188 @@
-//! One environment: the plugins composed in tick order (ARCHITECTURE.md, "One tick").
+//! One environment: the nodes of a tick graph ([`auv_plugins::graph`]) stepped in order, in
+//! this process.
 //!
-//! ```text
-//! action ─▶ vehicle ─pose─▶ obstacles ─truth─▶ sonar ─frame─▶ cpm ─ratings─▶ reward ─▶ observation
-//! ```
-//!
-//! [`Tick`] holds every message of one tick, so that a recorder or a transport can sit between
-//! any two plugins without a plugin changing.
+//! [`Tick`] holds every message of one tick, one per node, so that a recorder or a transport
+//! can sit between any two plugins without a plugin changing. The bridge names no plugin: it
+//! reads the messages the environment interface needs by their type.
 
-use auv_plugins::cpm::{Cpm, CpmParams};
-use auv_plugins::observation::{ObsConfig, Observer};
-use auv_plugins::obstacles::Obstacles;
-use auv_plugins::reward::{Reward, RewardParams};
-use auv_plugins::scene::Scene;
-use auv_plugins::sonar::{Sonar, SonarConfig};
-use auv_plugins::vehicle::Vehicle;
+use auv_plugins::graph::{self, Graph};
+use auv_plugins::plugin::{Inputs, Plugin, PluginError};
+pub use auv_plugins::world::{WorldConfig, WorldError};
 use auv_schemas::{
-    Action, CpmRatings, ObsMode, ObservationMsg, ObstacleTruth, Outcome, Pose, RewardMsg,
-    SonarFrame, Stamp,
+    keys, Action, ActionMsg, AnyMessage, Control, ControlKind, CpmRatings, Message, ObservationMsg,
+    ObstacleTruth, Outcome, Pose, RewardMsg, SonarFrame, Stamp,
 };
+use std::sync::Arc;
 
-/// Everything that configures an environment. Each plugin takes its part.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SimConfig {
-    pub scene: Scene,
-    pub obs: ObsConfig,
-    pub sonar: SonarConfig,
-    pub cpm: CpmParams,
-    pub reward: RewardParams,
+/// The world configuration under the name the bridge's API used first.
+pub type SimConfig = WorldConfig;
+
+/// The most inputs a node may declare (inputs are gathered on the stack).
+pub const MAX_INPUTS: usize = 8;
+
+/// Why a graph cannot serve as an environment, or a tick failed.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error("node `{node}` declares {n} inputs; at most {MAX_INPUTS} are supported")]
+    TooManyInputs { node: String, n: usize },
+    #[error("the graph publishes no {0}, which the environment interface reads")]
+    Missing(&'static str),
+    #[error("node `{node}`: {source}")]
+    Plugin { node: String, source: PluginError },
 }
 
-impl SimConfig {
-    /// Paper defaults on `scene`; `cpm.auv_radius` follows the scene.
-    pub fn new(scene: Scene) -> Self {
-        let cpm = CpmParams {
-            auv_radius: scene.auv_radius,
-            ..CpmParams::default()
-        };
-        Self {
-            scene,
-            obs: ObsConfig::default(),
-            sonar: SonarConfig::default(),
-            cpm,
-            reward: RewardParams::default(),
-        }
-    }
-
-    /// The action-conditioned CPM runs when asked for, or when the rich observation or the
-    /// shield reads it.
-    pub fn action_conditioned_cpm(&self) -> bool {
-        self.cpm.action_conditioned || self.obs.mode == ObsMode::Rich || self.obs.shield
-    }
-
-    pub fn validate(&self) -> Result<(), String> {
-        self.sonar.validate()?;
-        self.cpm.validate()?;
-        if self.obs.k > 64 {
-            return Err(format!("{} detection slots is more than 64", self.obs.k));
-        }
-        Ok(())
-    }
-}
-
-/// All messages of one tick. `reward` is `None` on the reset tick.
+/// All messages of one tick, one per node of the graph in its order; `None` for a node that
+/// published nothing (the reward at a reset).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Tick {
-    pub pose: Pose,
-    pub truth: ObstacleTruth,
-    pub frame: SonarFrame,
-    pub ratings: CpmRatings,
-    pub reward: Option<RewardMsg>,
-    pub obs: ObservationMsg,
+    pub messages: Vec<Option<AnyMessage>>,
 }
 
 impl Tick {
+    /// The first message of type `T`.
+    pub fn get<T: Message>(&self) -> Option<&T> {
+        self.messages.iter().flatten().find_map(T::from_any)
+    }
+
+    /// The message published on `channel` of `graph`.
+    pub fn on<T: Message>(&self, graph: &Graph, channel: &str) -> Option<&T> {
+        let i = graph
+            .nodes()
+            .iter()
+            .position(|n| n.output.channel == channel)?;
+        self.messages.get(i)?.as_ref().and_then(T::from_any)
+    }
+
+    pub fn pose(&self) -> &Pose {
+        self.get()
+            .expect("checked by `check_graph`: every tick has a pose")
+    }
+
+    pub fn obs(&self) -> &ObservationMsg {
+        self.get()
+            .expect("checked by `check_graph`: every tick has an observation")
+    }
+
+    /// `None` at a reset.
+    pub fn reward(&self) -> Option<&RewardMsg> {
+        self.get()
+    }
+
+    pub fn truth(&self) -> Option<&ObstacleTruth> {
+        self.get()
+    }
+
+    pub fn frame(&self) -> Option<&SonarFrame> {
+        self.get()
+    }
+
+    pub fn ratings(&self) -> Option<&CpmRatings> {
+        self.get()
+    }
+
     pub fn outcome(&self) -> Outcome {
-        self.reward.map(|r| r.outcome).unwrap_or(Outcome::Running)
+        self.reward().map(|r| r.outcome).unwrap_or(Outcome::Running)
     }
 }
 
+/// The graph serves the environment interface: a pose, an observation and a reward.
+pub fn check_graph(graph: &Graph) -> Result<(), SimError> {
+    let has = |k| graph.nodes().iter().any(|n| n.output.kind == k);
+    for (kind, what) in [
+        (Pose::KIND, "pose"),
+        (ObservationMsg::KIND, "observation"),
+        (RewardMsg::KIND, "reward"),
+    ] {
+        if !has(kind) {
+            return Err(SimError::Missing(what));
+        }
+    }
+    for n in graph.nodes() {
+        if n.inputs.len() > MAX_INPUTS {
+            return Err(SimError::TooManyInputs {
+                node: n.name.clone(),
+                n: n.inputs.len(),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Where a node's input comes from.
+#[derive(Debug, Clone, Copy)]
+enum Source {
+    Node(usize),
+    Action,
+    Control,
+}
+
 /// The plugins of one environment, stepped in lockstep.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct Sim {
     env: u32,
     episode: u64,
     tick: u32,
-    vehicle: Vehicle,
-    obstacles: Obstacles,
-    sonar: Sonar,
-    cpm: Cpm,
-    reward: Reward,
-    observer: Observer,
+    graph: Arc<Graph>,
+    wiring: Arc<Vec<Vec<Source>>>,
+    plugins: Vec<Box<dyn Plugin>>,
+    master: [AnyMessage; 2],
     pub(crate) last: Option<Tick>,
 }
 
 impl Sim {
-    pub fn new(config: &SimConfig, env: u32) -> Self {
-        let scene = &config.scene;
-        let cpm = CpmParams {
-            action_conditioned: config.action_conditioned_cpm(),
-            ..config.cpm.clone()
-        };
-        Self {
+    /// The environment of `config`'s graph ([`graph::from_world`]).
+    pub fn new(config: &WorldConfig, env: u32) -> Self {
+        Self::from_graph(Arc::new(graph::from_world(config)), env)
+            .expect("the graph of a world serves the environment interface")
+    }
+
+    pub fn from_graph(graph: Arc<Graph>, env: u32) -> Result<Self, SimError> {
+        check_graph(&graph)?;
+        let nodes = graph.nodes();
+        let wiring = nodes
+            .iter()
+            .map(|n| {
+                n.inputs
+                    .iter()
+                    .map(|p| match p.channel.as_str() {
+                        c if c == keys::ACTION => Source::Action,
+                        c if c == keys::CONTROL => Source::Control,
+                        c => Source::Node(
+                            nodes
+                                .iter()
+                                .position(|m| m.output.channel == c)
+                                .expect("a graph's inputs have producers"),
+                        ),
+                    })
+                    .collect()
+            })
+            .collect();
+        Ok(Self {
             env,
             episode: 0,
             tick: 0,
-            vehicle: Vehicle::new(scene),
-            obstacles: Obstacles::new(scene),
-            sonar: Sonar::new(config.sonar),
-            cpm: Cpm::new(cpm),
-            reward: Reward::new(scene, config.reward.clone()),
-            observer: Observer::new(scene, config.obs, config.sonar.range, config.cpm.clone()),
+            plugins: nodes.iter().map(|n| n.instantiate()).collect(),
+            wiring: Arc::new(wiring),
+            graph,
+            master: [
+                ActionMsg {
+                    stamp: Stamp::default(),
+                    action: 0,
+                }
+                .into_any(),
+                Control {
+                    stamp: Stamp::default(),
+                    kind: ControlKind::Reset,
+                    seed: 0,
+                }
+                .into_any(),
+            ],
             last: None,
-        }
+        })
+    }
+
+    pub fn graph(&self) -> &Arc<Graph> {
+        &self.graph
     }
 
     pub fn stamp(&self) -> Stamp {
@@ -122,46 +193,82 @@ impl Sim {
     pub fn reset(&mut self, episode: u64, seed: u64) -> &Tick {
         self.episode = episode;
         self.tick = 0;
-        let stamp = self.stamp();
-        let pose = self.vehicle.reset(stamp);
-        let truth = self.obstacles.reset(stamp, seed);
-        self.sonar.reset(seed);
-        let frame = self.sonar.step(&pose, &truth);
-        self.cpm.reset();
-        let ratings = self.cpm.step(&pose, &frame);
-        self.reward.reset(&pose);
-        let obs = self.observer.step(&pose, &frame, &ratings);
-        self.last.insert(Tick {
-            pose,
-            truth,
-            frame,
-            ratings,
-            reward: None,
-            obs,
-        })
+        self.master[1] = Control {
+            stamp: self.stamp(),
+            kind: ControlKind::Reset,
+            seed,
+        }
+        .into_any();
+        self.run(Some(seed))
+            .unwrap_or_else(|e| panic!("a built-in plugin failed at a reset: {e}"))
     }
 
     /// One tick with `action`.
     pub fn step(&mut self, action: Action) -> &Tick {
         self.tick += 1;
         let stamp = self.stamp();
-        let pose = self.vehicle.step(stamp, action);
-        let truth = self.obstacles.step(stamp);
-        let frame = self.sonar.step(&pose, &truth);
-        let ratings = self.cpm.step(&pose, &frame);
-        let reward = self.reward.step(&pose, &truth, &ratings);
-        let obs = self.observer.step(&pose, &frame, &ratings);
-        self.last.insert(Tick {
-            pose,
-            truth,
-            frame,
-            ratings,
-            reward: Some(reward),
-            obs,
-        })
+        self.master = [
+            ActionMsg {
+                stamp,
+                action: action.index(),
+            }
+            .into_any(),
+            Control {
+                stamp,
+                kind: ControlKind::Step,
+                seed: 0,
+            }
+            .into_any(),
+        ];
+        self.run(None)
+            .unwrap_or_else(|e| panic!("a built-in plugin failed at a step: {e}"))
+    }
+
+    /// Steps every node in graph order; `seed` for a reset.
+    fn run(&mut self, seed: Option<u64>) -> Result<&Tick, SimError> {
+        let stamp = self.stamp();
+        let n = self.plugins.len();
+        let mut tick = self.last.take().unwrap_or_else(|| Tick {
+            messages: vec![None; n],
+        });
+        let nodes = self.graph.nodes();
+        for i in 0..n {
+            let (done, rest) = tick.messages.split_at_mut(i);
+            let wiring = &self.wiring[i];
+            let mut buf: [Option<&AnyMessage>; MAX_INPUTS] = [None; MAX_INPUTS];
+            for (slot, src) in buf.iter_mut().zip(wiring) {
+                *slot = match *src {
+                    Source::Node(j) => done[j].as_ref(),
+                    Source::Action if seed.is_some() => None,
+                    Source::Action => Some(&self.master[0]),
+                    Source::Control => Some(&self.master[1]),
+                };
+            }
+            let inputs = Inputs::new(&nodes[i].inputs, &buf[..wiring.len()]);
+            let plugin = &mut self.plugins[i];
+            let out = match seed {
+                Some(seed) => plugin.reset(stamp, seed, &inputs),
+                None => plugin.step(stamp, &inputs).map(Some),
+            };
+            rest[0] = out.map_err(|source| SimError::Plugin {
+                node: nodes[i].name.clone(),
+                source,
+            })?;
+        }
+        Ok(self.last.insert(tick))
     }
 
     pub fn last(&self) -> Option<&Tick> {
         self.last.as_ref()
+    }
+}
+
+impl std::fmt::Debug for Sim {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Sim")
+            .field("env", &self.env)
+            .field("stamp", &self.stamp())
+            .field("nodes", &self.graph.names())
+            .finish()
     }
 }

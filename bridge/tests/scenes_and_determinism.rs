@@ -6,7 +6,7 @@ use auv_bridge::{InProcessEnv, SimConfig, Tick, VecEnv};
 use auv_plugins::oracle::shortest_path;
 use auv_plugins::policy::ScriptedKind;
 use auv_plugins::scene::Scene;
-use auv_schemas::{encode, Batch, Outcome};
+use auv_schemas::Outcome;
 
 fn config(scene: &str) -> SimConfig {
     let mut c = SimConfig::new(Scene::load(scene).unwrap());
@@ -14,16 +14,11 @@ fn config(scene: &str) -> SimConfig {
     c
 }
 
-/// Every message of a tick, CBOR-encoded in tick order.
+/// Every message of a tick, CBOR-encoded in graph order.
 fn encode_tick(t: &Tick, out: &mut Vec<Vec<u8>>) {
-    out.push(encode(&Batch::new(vec![t.pose])));
-    out.push(encode(&Batch::new(vec![t.truth.clone()])));
-    out.push(encode(&Batch::new(vec![t.frame.clone()])));
-    out.push(encode(&Batch::new(vec![t.ratings.clone()])));
-    if let Some(r) = t.reward {
-        out.push(encode(&Batch::new(vec![r])));
+    for m in t.messages.iter().flatten() {
+        out.push(auv_schemas::encode_any(m.kind(), std::slice::from_ref(m)).unwrap());
     }
-    out.push(encode(&Batch::new(vec![t.obs.clone()])));
 }
 
 /// Runs one episode with `policy` (or the given actions) and returns (actions, CBOR stream).

@@ -6,8 +6,9 @@
 //! rated A (safe) to D (collision predicted), with thresholds kept as fractions of the maximum.
 
 use crate::geometry::{v3, LATTICE_M, V3};
+use crate::tracker::{AlphaBetaParams, AlphaBetaTracker};
 use auv_schemas::{
-    Action, CpmRatings, Detection, Pose, Rating, SonarFrame, TrackRating, NUM_ACTIONS,
+    Action, CpmRatings, Pose, Rating, SonarFrame, Stamp, TrackRating, Tracks, NUM_ACTIONS,
 };
 use serde::{Deserialize, Serialize};
 
@@ -425,23 +426,24 @@ impl Predictor {
     }
 }
 
-/// Obstacle memory across frames, for the velocity estimate.
+/// Obstacle memory across frames, for the paper's two-frame velocity estimate.
 #[derive(Debug, Clone, Copy)]
 struct Track {
     id: u32,
-    /// The last centre (two-frame) or the filtered one (alpha-beta).
     center: V3,
-    /// Alpha-beta only; `None` until the track has two centres.
-    velocity: Option<V3>,
     tick: u32,
 }
 
-/// The CPM plugin: sonar frames in, ratings out.
+/// The CPM plugin: sonar frames (or a tracker's tracks) in, ratings out.
 #[derive(Debug, Clone)]
 pub struct Cpm {
     predictor: Predictor,
     tracks: Vec<Track>,
     scratch: Vec<Track>,
+    /// The alpha-beta tracker run on frames fed to [`Cpm::step`] when the parameters ask for
+    /// one; in the tick graph the tracker is a plugin of its own and the CPM reads its tracks.
+    filter: Option<AlphaBetaTracker>,
+    estimates: Vec<Estimate>,
 }
 
 /// One detection with its estimated velocity.
@@ -453,12 +455,38 @@ pub struct Estimate {
     pub half_extents: V3,
 }
 
+impl Tracker {
+    /// The alpha-beta parameters, unless this is the paper's two-frame estimate.
+    pub fn alpha_beta(&self) -> Option<AlphaBetaParams> {
+        match *self {
+            Tracker::TwoFrame => None,
+            Tracker::AlphaBeta {
+                alpha,
+                beta,
+                gate,
+                coast,
+            } => Some(AlphaBetaParams {
+                alpha,
+                beta,
+                gate,
+                coast,
+            }),
+        }
+    }
+}
+
 impl Cpm {
     pub fn new(params: CpmParams) -> Self {
+        let filter = params
+            .tracker
+            .alpha_beta()
+            .map(|p| AlphaBetaTracker::new(p, 0.0));
         Self {
             predictor: Predictor::new(params),
             tracks: Vec::new(),
             scratch: Vec::new(),
+            filter,
+            estimates: Vec::new(),
         }
     }
 
@@ -468,23 +496,81 @@ impl Cpm {
 
     pub fn reset(&mut self) {
         self.tracks.clear();
+        if let Some(f) = self.filter.as_mut() {
+            f.reset();
+        }
     }
 
     /// Rates the frame's detections for the action that produced `pose` (held still after a
     /// reset), and every action for the action-conditioned CPM.
     pub fn step(&mut self, pose: &Pose, frame: &SonarFrame) -> CpmRatings {
+        if let Some(f) = self.filter.as_mut() {
+            let tracks = f.step(frame);
+            return self.step_tracks(pose, &tracks);
+        }
         let tick = frame.stamp.tick;
+        let mut estimates = std::mem::take(&mut self.estimates);
+        estimates.clear();
+        self.scratch.clear();
+        for d in &frame.detections {
+            let z = v3(d.center);
+            let velocity = match self
+                .tracks
+                .iter()
+                .find(|t| t.id == d.track && tick > t.tick)
+            {
+                None => V3::zeros(),
+                Some(t) => (z - t.center) / (tick - t.tick) as f64,
+            };
+            self.scratch.push(Track {
+                id: d.track,
+                center: z,
+                tick,
+            });
+            estimates.push(Estimate {
+                track: d.track,
+                center: z,
+                velocity,
+                half_extents: v3(d.half_extents),
+            });
+        }
+        std::mem::swap(&mut self.tracks, &mut self.scratch);
+        let r = self.rate(pose, frame.stamp, &estimates);
+        self.estimates = estimates;
+        r
+    }
+
+    /// Rates the tracks detected in this tick's frame (`frames_since_seen == 0`), in their
+    /// order, with the tracker's centres and velocities.
+    pub fn step_tracks(&mut self, pose: &Pose, tracks: &Tracks) -> CpmRatings {
+        let mut estimates = std::mem::take(&mut self.estimates);
+        estimates.clear();
+        estimates.extend(
+            tracks
+                .tracks
+                .iter()
+                .filter(|t| t.frames_since_seen == 0)
+                .map(|t| Estimate {
+                    track: t.id,
+                    center: v3(t.position),
+                    velocity: v3(t.velocity),
+                    half_extents: v3(t.half_extents),
+                }),
+        );
+        let r = self.rate(pose, tracks.stamp, &estimates);
+        self.estimates = estimates;
+        r
+    }
+
+    fn rate(&self, pose: &Pose, stamp: Stamp, estimates: &[Estimate]) -> CpmRatings {
         let auv = v3(pose.position);
         let taken_action = pose.last_action.and_then(Action::from_index);
         let taken = auv_step(taken_action);
         let steps: [V3; NUM_ACTIONS] = Action::ALL.map(|a| auv_step(Some(a)));
         let conditioned = self.predictor.params.action_conditioned;
         let mut action_g = [self.predictor.g_max; NUM_ACTIONS];
-        let mut ratings = Vec::with_capacity(frame.detections.len());
-        self.scratch.clear();
-        for d in &frame.detections {
-            let (e, track) = self.estimate(d, tick);
-            self.scratch.push(track);
+        let mut ratings = Vec::with_capacity(estimates.len());
+        for e in estimates {
             let mut per_action = [0.0; NUM_ACTIONS];
             if conditioned {
                 for ((slot, worst), step) in
@@ -503,78 +589,17 @@ impl Cpm {
                     .g(&auv, &taken, &e.center, &e.velocity, &e.half_extents),
             };
             ratings.push(TrackRating {
-                track: d.track,
+                track: e.track,
                 g,
                 rating: self.predictor.rating(g),
                 velocity: [e.velocity.x, e.velocity.y, e.velocity.z],
             });
         }
-        if let Tracker::AlphaBeta { coast, .. } = self.predictor.params.tracker {
-            // Tracks missed by this frame live on for `coast` frames.
-            let seen = self.scratch.len();
-            for t in &self.tracks {
-                if tick.saturating_sub(t.tick) <= coast
-                    && !self.scratch[..seen].iter().any(|s| s.id == t.id)
-                {
-                    self.scratch.push(*t);
-                }
-            }
-        }
-        std::mem::swap(&mut self.tracks, &mut self.scratch);
         CpmRatings {
-            stamp: frame.stamp,
+            stamp,
             ratings,
             action_g: conditioned.then_some(action_g),
         }
-    }
-
-    /// The detection's estimate, and its track after this frame.
-    fn estimate(&self, d: &Detection, tick: u32) -> (Estimate, Track) {
-        let z = v3(d.center);
-        let prev = self
-            .tracks
-            .iter()
-            .find(|t| t.id == d.track && tick > t.tick);
-        let tracker = self.predictor.params.tracker;
-        let (center, velocity) = match (tracker, prev) {
-            (_, None) => (z, V3::zeros()),
-            (Tracker::TwoFrame, Some(t)) => (z, (z - t.center) / (tick - t.tick) as f64),
-            (
-                Tracker::AlphaBeta {
-                    alpha, beta, gate, ..
-                },
-                Some(t),
-            ) => {
-                let dt = (tick - t.tick) as f64;
-                let restart = (z, (z - t.center) / dt);
-                let (x, v) = match t.velocity {
-                    None => restart,
-                    Some(v) => {
-                        let predicted = t.center + v * dt;
-                        let r = z - predicted;
-                        if r.norm() > gate {
-                            restart
-                        } else {
-                            (predicted + r * alpha, v + r * (beta / dt))
-                        }
-                    }
-                };
-                (x, v)
-            }
-        };
-        let track = Track {
-            id: d.track,
-            center,
-            velocity: (prev.is_some() && !tracker.is_paper()).then_some(velocity),
-            tick,
-        };
-        let e = Estimate {
-            track: d.track,
-            center,
-            velocity,
-            half_extents: v3(d.half_extents),
-        };
-        (e, track)
     }
 }
 
@@ -604,10 +629,66 @@ pub fn evaluate(
         .collect()
 }
 
+/// The CPM node: pose and the frame in (or the tracker's tracks, with `tracks`), ratings out.
+pub fn node(params: CpmParams, tracks: bool) -> crate::plugin::NodeSpec {
+    use crate::plugin::{NodeSpec, Port};
+    let seen = if tracks {
+        Port::of::<Tracks>()
+    } else {
+        Port::of::<SonarFrame>()
+    };
+    NodeSpec::new(
+        "cpm",
+        vec![Port::of::<Pose>(), seen],
+        Port::of::<CpmRatings>(),
+        move || {
+            let mut params = params.clone();
+            if tracks {
+                // The tracker node filters; the CPM rates what it publishes.
+                params.tracker = Tracker::TwoFrame;
+            }
+            Box::new(Cpm::new(params))
+        },
+    )
+}
+
+impl crate::plugin::Plugin for Cpm {
+    fn reset(
+        &mut self,
+        stamp: Stamp,
+        _seed: u64,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        Cpm::reset(self);
+        crate::plugin::Plugin::step(self, stamp, inputs).map(Some)
+    }
+
+    fn step(
+        &mut self,
+        _stamp: Stamp,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        use auv_schemas::Message;
+        let pose = inputs.get::<Pose>(0)?;
+        let r = match inputs.get::<Tracks>(1) {
+            Ok(t) => self.step_tracks(pose, t),
+            Err(crate::plugin::PluginError::WrongType { .. }) => {
+                Cpm::step(self, pose, inputs.get::<SonarFrame>(1)?)
+            }
+            Err(e) => return Err(e),
+        };
+        Ok(r.into_any())
+    }
+
+    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
+        Box::new(self.clone())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use auv_schemas::Stamp;
+    use auv_schemas::Detection;
 
     use proptest::prelude::*;
 

@@ -10,22 +10,31 @@
 //! | vehicle | [`vehicle`] | action | pose |
 //! | obstacles | [`obstacles`] | tick | obstacle truth |
 //! | sonar | [`sonar`] | pose, truth | sonar frame |
-//! | CPM | [`cpm`] | pose, sonar frame | ratings |
+//! | tracker (optional) | [`tracker`] | sonar frame | tracks |
+//! | CPM | [`cpm`] | pose, sonar frame (or tracks) | ratings |
 //! | reward | [`reward`] | pose, truth, ratings | reward, outcome |
 //! | observation | [`observation`] | pose, frame, ratings | observation, action mask |
+//!
+//! Every plugin implements the contract of [`plugin`] and declares its ports in a node;
+//! [`graph`] assembles the nodes of a [`world::WorldConfig`] into the tick graph that every host
+//! walks.
 //!
 //! [`scene`] loads scenes from data files, [`policy`] holds the scripted yardsticks, [`seed`]
 //! derives every random stream from an explicit seed.
 
 pub mod cpm;
 pub mod geometry;
+pub mod graph;
 pub mod lookahead;
 pub mod observation;
 pub mod obstacles;
 pub mod oracle;
+pub mod plugin;
 pub mod policy;
 pub mod reward;
 pub mod scene;
 pub mod seed;
 pub mod sonar;
+pub mod tracker;
 pub mod vehicle;
+pub mod world;

@@ -229,6 +229,57 @@ impl Observer {
     }
 }
 
+/// The observation node: pose, frame and ratings in, the agent's observation out.
+pub fn node(
+    scene: &Scene,
+    config: ObsConfig,
+    sonar_range: f64,
+    cpm: crate::cpm::CpmParams,
+) -> crate::plugin::NodeSpec {
+    use crate::plugin::{NodeSpec, Port};
+    let scene = scene.clone();
+    NodeSpec::new(
+        "observation",
+        vec![
+            Port::of::<Pose>(),
+            Port::of::<SonarFrame>(),
+            Port::of::<CpmRatings>(),
+        ],
+        Port::of::<ObservationMsg>(),
+        move || Box::new(Observer::new(&scene, config, sonar_range, cpm.clone())),
+    )
+}
+
+impl crate::plugin::Plugin for Observer {
+    fn reset(
+        &mut self,
+        stamp: auv_schemas::Stamp,
+        _seed: u64,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        crate::plugin::Plugin::step(self, stamp, inputs).map(Some)
+    }
+
+    fn step(
+        &mut self,
+        _stamp: auv_schemas::Stamp,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        use auv_schemas::Message;
+        let o = Observer::step(
+            self,
+            inputs.get::<Pose>(0)?,
+            inputs.get::<SonarFrame>(1)?,
+            inputs.get::<CpmRatings>(2)?,
+        );
+        Ok(o.into_any())
+    }
+
+    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
+        Box::new(self.clone())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -209,6 +209,44 @@ fn random_unit(rng: &mut impl Rng) -> V3 {
     V3::new(r * phi.cos(), r * phi.sin(), z)
 }
 
+/// The obstacle-motion node: seeded by the master's control, the true obstacles out.
+pub fn node(scene: &Scene) -> crate::plugin::NodeSpec {
+    use crate::plugin::{NodeSpec, Port};
+    let scene = scene.clone();
+    NodeSpec::new(
+        "obstacles",
+        vec![],
+        Port::of::<ObstacleTruth>(),
+        move || Box::new(Obstacles::new(&scene)),
+    )
+    .seeded()
+}
+
+impl crate::plugin::Plugin for Obstacles {
+    fn reset(
+        &mut self,
+        stamp: Stamp,
+        seed: u64,
+        _inputs: &crate::plugin::Inputs,
+    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        use auv_schemas::Message;
+        Ok(Some(Obstacles::reset(self, stamp, seed).into_any()))
+    }
+
+    fn step(
+        &mut self,
+        stamp: Stamp,
+        _inputs: &crate::plugin::Inputs,
+    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        use auv_schemas::Message;
+        Ok(Obstacles::step(self, stamp).into_any())
+    }
+
+    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
+        Box::new(self.clone())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

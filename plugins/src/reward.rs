@@ -133,6 +133,54 @@ impl Reward {
     }
 }
 
+/// The reward node: pose, truth and ratings in, the reward out (nothing at a reset).
+pub fn node(scene: &Scene, params: RewardParams) -> crate::plugin::NodeSpec {
+    use crate::plugin::{NodeSpec, Port};
+    let scene = scene.clone();
+    NodeSpec::new(
+        "reward",
+        vec![
+            Port::of::<Pose>(),
+            Port::of::<ObstacleTruth>(),
+            Port::of::<CpmRatings>(),
+        ],
+        Port::of::<RewardMsg>(),
+        move || Box::new(Reward::new(&scene, params.clone())),
+    )
+    .silent_at_reset()
+}
+
+impl crate::plugin::Plugin for Reward {
+    fn reset(
+        &mut self,
+        _stamp: auv_schemas::Stamp,
+        _seed: u64,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        Reward::reset(self, inputs.get::<Pose>(0)?);
+        Ok(None)
+    }
+
+    fn step(
+        &mut self,
+        _stamp: auv_schemas::Stamp,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        use auv_schemas::Message;
+        let r = Reward::step(
+            self,
+            inputs.get::<Pose>(0)?,
+            inputs.get::<ObstacleTruth>(1)?,
+            inputs.get::<CpmRatings>(2)?,
+        );
+        Ok(r.into_any())
+    }
+
+    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
+        Box::new(self.clone())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -159,6 +159,48 @@ impl Sonar {
     }
 }
 
+/// The sonar node: pose and truth in, the frame out; seeded for its noise.
+pub fn node(config: SonarConfig) -> crate::plugin::NodeSpec {
+    use crate::plugin::{NodeSpec, Port};
+    NodeSpec::new(
+        "sonar",
+        vec![Port::of::<Pose>(), Port::of::<ObstacleTruth>()],
+        Port::of::<SonarFrame>(),
+        move || Box::new(Sonar::new(config)),
+    )
+    .seeded()
+}
+
+impl crate::plugin::Plugin for Sonar {
+    fn reset(
+        &mut self,
+        stamp: auv_schemas::Stamp,
+        seed: u64,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        Sonar::reset(self, seed);
+        crate::plugin::Plugin::step(self, stamp, inputs).map(Some)
+    }
+
+    fn step(
+        &mut self,
+        _stamp: auv_schemas::Stamp,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        use auv_schemas::Message;
+        let frame = Sonar::step(
+            self,
+            inputs.get::<Pose>(0)?,
+            inputs.get::<ObstacleTruth>(1)?,
+        );
+        Ok(frame.into_any())
+    }
+
+    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
+        Box::new(self.clone())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -3,7 +3,7 @@
 
 use crate::geometry::{arr, metres_from_lattice};
 use crate::scene::Scene;
-use auv_schemas::{Action, Pose, Stamp};
+use auv_schemas::{Action, Message, Pose, Stamp};
 
 #[derive(Debug, Clone)]
 pub struct Vehicle {
@@ -39,6 +39,43 @@ impl Vehicle {
             position: arr(&metres_from_lattice(self.lattice)),
             last_action,
         }
+    }
+}
+
+/// The vehicle node: the agent's action in (steps only), the pose out.
+pub fn node(scene: &Scene) -> crate::plugin::NodeSpec {
+    use crate::plugin::{NodeSpec, Port};
+    let scene = scene.clone();
+    NodeSpec::new(
+        "vehicle",
+        vec![Port::of::<auv_schemas::ActionMsg>().steps_only()],
+        Port::of::<Pose>(),
+        move || Box::new(Vehicle::new(&scene)),
+    )
+}
+
+impl crate::plugin::Plugin for Vehicle {
+    fn reset(
+        &mut self,
+        stamp: Stamp,
+        _seed: u64,
+        _inputs: &crate::plugin::Inputs,
+    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        Ok(Some(Pose::into_any(Vehicle::reset(self, stamp))))
+    }
+
+    fn step(
+        &mut self,
+        stamp: Stamp,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        let a = inputs.get::<auv_schemas::ActionMsg>(0)?.action;
+        let action = Action::from_index(a).ok_or(crate::plugin::PluginError::BadAction(a))?;
+        Ok(Vehicle::step(self, stamp, action).into_any())
+    }
+
+    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
+        Box::new(self.clone())
     }
 }
 

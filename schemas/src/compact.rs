@@ -272,6 +272,44 @@ impl Compact for SonarFrame {
     }
 }
 
+impl Compact for TrackEstimate {
+    const MIN_LEN: usize = 4 + 72 + 16 + 4;
+    fn put(&self, w: &mut Vec<u8>) {
+        w.extend_from_slice(&self.id.to_le_bytes());
+        put_vec3(w, &self.position);
+        put_vec3(w, &self.velocity);
+        put_vec3(w, &self.half_extents);
+        w.extend_from_slice(&self.position_var.to_le_bytes());
+        w.extend_from_slice(&self.velocity_var.to_le_bytes());
+        w.extend_from_slice(&self.frames_since_seen.to_le_bytes());
+    }
+    fn get(r: &mut Reader<'_>) -> Result<Self, DecodeError> {
+        Ok(TrackEstimate {
+            id: r.u32("tracks.id")?,
+            position: r.vec3("tracks.position")?,
+            velocity: r.vec3("tracks.velocity")?,
+            half_extents: r.vec3("tracks.half_extents")?,
+            position_var: r.f64("tracks.position_var")?,
+            velocity_var: r.f64("tracks.velocity_var")?,
+            frames_since_seen: r.u32("tracks.frames_since_seen")?,
+        })
+    }
+}
+
+impl Compact for Tracks {
+    const MIN_LEN: usize = 16 + 4;
+    fn put(&self, w: &mut Vec<u8>) {
+        self.stamp.put(w);
+        put_list(w, &self.tracks);
+    }
+    fn get(r: &mut Reader<'_>) -> Result<Self, DecodeError> {
+        Ok(Tracks {
+            stamp: Stamp::get(r)?,
+            tracks: r.list("tracks")?,
+        })
+    }
+}
+
 impl Compact for TrackRating {
     const MIN_LEN: usize = 4 + 8 + 1 + 24;
     fn put(&self, w: &mut Vec<u8>) {

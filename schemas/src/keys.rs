@@ -11,6 +11,7 @@
 //! | vehicle pose     | `auv/<sim>/vehicle/pose`    | [`crate::Pose`]            |
 //! | obstacle truth   | `auv/<sim>/obstacles/truth` | [`crate::ObstacleTruth`]   |
 //! | sonar frame      | `auv/<sim>/sonar/frame`     | [`crate::SonarFrame`]      |
+//! | tracks           | `auv/<sim>/tracker/tracks`  | [`crate::Tracks`]          |
 //! | CPM ratings      | `auv/<sim>/cpm/ratings`     | [`crate::CpmRatings`]      |
 //! | reward           | `auv/<sim>/reward`          | [`crate::RewardMsg`]       |
 //! | observation      | `auv/<sim>/obs`             | [`crate::ObservationMsg`]  |
@@ -20,12 +21,15 @@ pub const ACTION: &str = "action";
 pub const POSE: &str = "vehicle/pose";
 pub const TRUTH: &str = "obstacles/truth";
 pub const SONAR: &str = "sonar/frame";
+pub const TRACKS: &str = "tracker/tracks";
 pub const CPM: &str = "cpm/ratings";
 pub const REWARD: &str = "reward";
 pub const OBS: &str = "obs";
 
 /// All data channels, in tick order.
-pub const CHANNELS: [&str; 8] = [CONTROL, POSE, TRUTH, SONAR, CPM, REWARD, OBS, ACTION];
+pub const CHANNELS: [&str; 9] = [
+    CONTROL, POSE, TRUTH, SONAR, TRACKS, CPM, REWARD, OBS, ACTION,
+];
 
 /// `auv/<sim>/<channel>`.
 pub fn key(sim: &str, channel: &str) -> String {

@@ -9,8 +9,15 @@
 //! ## One tick
 //!
 //! ```text
-//! control ─▶ vehicle ─pose─▶ obstacles ─truth─▶ sonar ─frame─▶ cpm ─ratings─▶ reward ─▶ observation ─▶ agent ─action─▶
+//! master ─action─▶ vehicle ─pose─────────┬──────────────────────────────┬─────────────┐
+//! master ─control▶ obstacles ─truth─┬─▶ sonar ─frame─▶ [tracker ─tracks─▶] cpm ─ratings─┴▶ reward ─▶ master
+//!                                   └───────────────────────────────────────────────────┘  observation ─▶ master
 //! ```
+//!
+//! Vehicle and obstacles step on the master's `control` and `action`; the sonar reads pose and
+//! truth; the CPM reads pose and the frame (or the tracker's tracks, when the world has one);
+//! reward reads pose, truth and ratings; observation reads pose, frame and ratings. The plugins
+//! and their channels are data (`auv_plugins::graph`), so this picture is one graph of many.
 //!
 //! Each message is stamped with a [`Stamp`] `(env, episode, tick)` and travels inside a
 //! [`Batch`], so that one message carries many environments and per-message cost is amortised.
@@ -198,6 +205,33 @@ pub struct SonarFrame {
     #[serde(deserialize_with = "lenient::vec3")]
     pub origin: [f64; 3],
     pub detections: Vec<Detection>,
+}
+
+/// One track of a tracker: a filtered obstacle estimate with its uncertainty.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrackEstimate {
+    /// The sonar's track id (stable over time).
+    pub id: u32,
+    /// Filtered centre, metres.
+    pub position: [f64; 3],
+    /// Estimated velocity, metres per step.
+    pub velocity: [f64; 3],
+    /// The size of the last detection, metres.
+    pub half_extents: [f64; 3],
+    /// Variance of each coordinate of `position`, m².
+    pub position_var: f64,
+    /// Variance of each coordinate of `velocity`, (m/step)².
+    pub velocity_var: f64,
+    /// 0 when the track was detected in this tick's frame; n when it coasts on its last n frames.
+    pub frames_since_seen: u32,
+}
+
+/// A tracker's output for one tick: the tracks detected in the frame (in the frame's order),
+/// then the coasting ones.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Tracks {
+    pub stamp: Stamp,
+    pub tracks: Vec<TrackEstimate>,
 }
 
 /// The CPM's risk class (SPEC §5, eq 15): A is safest, D is a predicted collision.
@@ -408,6 +442,19 @@ impl Validate for SonarFrame {
     }
 }
 
+impl Validate for Tracks {
+    fn validate(&self) -> Result<(), DecodeError> {
+        for t in &self.tracks {
+            finite("tracks.position", &t.position)?;
+            finite("tracks.velocity", &t.velocity)?;
+            non_negative("tracks.half_extents", &t.half_extents)?;
+            non_negative("tracks.position_var", &[t.position_var])?;
+            non_negative("tracks.velocity_var", &[t.velocity_var])?;
+        }
+        Ok(())
+    }
+}
+
 impl Validate for CpmRatings {
     fn validate(&self) -> Result<(), DecodeError> {
         if let Some(g) = &self.action_g {
@@ -445,32 +492,159 @@ impl Validate for ObservationMsg {
 
 /// A type that travels on the bus.
 pub trait Message:
-    Serialize + DeserializeOwned + Compact + Validate + Clone + Send + Sync + 'static
+    Serialize
+    + DeserializeOwned
+    + Compact
+    + Validate
+    + Clone
+    + PartialEq
+    + std::fmt::Debug
+    + Send
+    + Sync
+    + 'static
 {
     /// Short channel name, also the last part of the key expression (see [`keys`]).
     const CHANNEL: &'static str;
+    /// Which of the [`MessageKind`]s this is.
+    const KIND: MessageKind;
     fn stamp(&self) -> Stamp;
+    /// The same message re-stamped (relays that stand in for a source).
+    fn with_stamp(self, stamp: Stamp) -> Self;
+    fn into_any(self) -> AnyMessage;
+    /// The message inside `m`, when `m` holds this type.
+    fn from_any(m: &AnyMessage) -> Option<&Self>;
+    fn from_any_owned(m: AnyMessage) -> Result<Self, AnyMessage>;
 }
 
-macro_rules! message {
-    ($t:ty, $channel:expr) => {
-        impl Message for $t {
+/// Runs code generic over one message type chosen at run time ([`MessageKind::visit`]): how a
+/// host that reads its channels from a graph opens typed publishers and subscribers.
+pub trait MessageVisitor {
+    type Output;
+    fn visit<T: Message>(self) -> Self::Output;
+}
+
+/// Declares every message type once: its channel, its [`MessageKind`] and its variant of
+/// [`AnyMessage`]. A new message is one more line here (and its CDDL rule).
+macro_rules! messages {
+    ($($variant:ident($t:ty) = $channel:expr),* $(,)?) => {
+        /// The message types, as values: what a graph's channel carries.
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+        pub enum MessageKind { $($variant),* }
+
+        impl MessageKind {
+            pub const ALL: &'static [MessageKind] = &[$(MessageKind::$variant),*];
+
+            /// Calls `v` with the Rust type of this kind.
+            pub fn visit<V: MessageVisitor>(self, v: V) -> V::Output {
+                match self { $(MessageKind::$variant => v.visit::<$t>()),* }
+            }
+
+            /// The channel this type travels on unless a graph says otherwise.
+            pub fn default_channel(self) -> &'static str {
+                match self { $(MessageKind::$variant => $channel),* }
+            }
+
+            pub fn type_name(self) -> &'static str {
+                match self { $(MessageKind::$variant => stringify!($t)),* }
+            }
+        }
+
+        /// One message of any type: a graph host stores and hands over messages as these.
+        #[derive(Clone, Debug, PartialEq)]
+        pub enum AnyMessage { $($variant($t)),* }
+
+        impl AnyMessage {
+            pub fn kind(&self) -> MessageKind {
+                match self { $(AnyMessage::$variant(_) => MessageKind::$variant),* }
+            }
+            pub fn stamp(&self) -> Stamp {
+                match self { $(AnyMessage::$variant(m) => m.stamp),* }
+            }
+        }
+
+        $(impl Message for $t {
             const CHANNEL: &'static str = $channel;
+            const KIND: MessageKind = MessageKind::$variant;
             fn stamp(&self) -> Stamp {
                 self.stamp
             }
-        }
+            fn with_stamp(self, stamp: Stamp) -> Self {
+                Self { stamp, ..self }
+            }
+            fn into_any(self) -> AnyMessage {
+                AnyMessage::$variant(self)
+            }
+            fn from_any(m: &AnyMessage) -> Option<&Self> {
+                match m {
+                    AnyMessage::$variant(x) => Some(x),
+                    #[allow(unreachable_patterns)]
+                    _ => None,
+                }
+            }
+            fn from_any_owned(m: AnyMessage) -> Result<Self, AnyMessage> {
+                match m {
+                    AnyMessage::$variant(x) => Ok(x),
+                    #[allow(unreachable_patterns)]
+                    other => Err(other),
+                }
+            }
+        })*
     };
 }
 
-message!(Control, keys::CONTROL);
-message!(ActionMsg, keys::ACTION);
-message!(Pose, keys::POSE);
-message!(ObstacleTruth, keys::TRUTH);
-message!(SonarFrame, keys::SONAR);
-message!(CpmRatings, keys::CPM);
-message!(RewardMsg, keys::REWARD);
-message!(ObservationMsg, keys::OBS);
+messages! {
+    Control(Control) = keys::CONTROL,
+    Action(ActionMsg) = keys::ACTION,
+    Pose(Pose) = keys::POSE,
+    Truth(ObstacleTruth) = keys::TRUTH,
+    Frame(SonarFrame) = keys::SONAR,
+    Tracks(Tracks) = keys::TRACKS,
+    Ratings(CpmRatings) = keys::CPM,
+    Reward(RewardMsg) = keys::REWARD,
+    Observation(ObservationMsg) = keys::OBS,
+}
+
+/// Encodes items of one type, held as [`AnyMessage`]s, as a CBOR batch of `kind` (recorders
+/// of a graph's channels). Items of another type are an error.
+pub fn encode_any(kind: MessageKind, items: &[AnyMessage]) -> Result<Vec<u8>, DecodeError> {
+    struct Enc<'a>(&'a [AnyMessage]);
+    impl MessageVisitor for Enc<'_> {
+        type Output = Result<Vec<u8>, DecodeError>;
+        fn visit<T: Message>(self) -> Self::Output {
+            let items = self
+                .0
+                .iter()
+                .map(|m| {
+                    T::from_any(m).cloned().ok_or_else(|| {
+                        DecodeError::Malformed(format!(
+                            "a {:?} message in a batch of {}",
+                            m.kind(),
+                            std::any::type_name::<T>()
+                        ))
+                    })
+                })
+                .collect::<Result<Vec<T>, _>>()?;
+            Ok(encode(&Batch::new(items)))
+        }
+    }
+    kind.visit(Enc(items))
+}
+
+/// Decodes a batch of `kind` into [`AnyMessage`]s (replay of a graph's channels).
+pub fn decode_any(kind: MessageKind, bytes: &[u8]) -> Result<Vec<AnyMessage>, DecodeError> {
+    struct Dec<'a>(&'a [u8]);
+    impl MessageVisitor for Dec<'_> {
+        type Output = Result<Vec<AnyMessage>, DecodeError>;
+        fn visit<T: Message>(self) -> Self::Output {
+            Ok(decode::<T>(self.0)?
+                .items
+                .into_iter()
+                .map(Message::into_any)
+                .collect())
+        }
+    }
+    kind.visit(Dec(bytes))
+}
 
 /// Encodes a batch as CBOR. Infallible for these types: they hold no maps with non-string keys.
 pub fn encode<T: Message>(batch: &Batch<T>) -> Vec<u8> {

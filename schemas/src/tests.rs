@@ -65,6 +65,21 @@ fn every_message_encoded() -> Vec<(&'static str, Vec<u8>)> {
         ),
         ("sonar-batch", encode(&Batch::new(vec![sonar()]))),
         (
+            "tracks-batch",
+            encode(&Batch::new(vec![Tracks {
+                stamp: stamp(),
+                tracks: vec![TrackEstimate {
+                    id: 4,
+                    position: [1.0, 8.5, 6.0],
+                    velocity: [0.0, -0.1, 0.0],
+                    half_extents: [0.5; 3],
+                    position_var: 0.004,
+                    velocity_var: 0.0003,
+                    frames_since_seen: 2,
+                }],
+            }])),
+        ),
+        (
             "cpm-batch",
             encode(&Batch::new(vec![CpmRatings {
                 stamp: stamp(),
@@ -196,6 +211,7 @@ fn every_message_round_trips() {
             "pose-batch" => decode::<Pose>(&bytes).is_ok(),
             "truth-batch" => decode::<ObstacleTruth>(&bytes).is_ok(),
             "sonar-batch" => decode::<SonarFrame>(&bytes).is_ok(),
+            "tracks-batch" => decode::<Tracks>(&bytes).is_ok(),
             "cpm-batch" => decode::<CpmRatings>(&bytes).is_ok(),
             "reward-batch" => decode::<RewardMsg>(&bytes).is_ok(),
             "obs-batch" => decode::<ObservationMsg>(&bytes).is_ok(),
@@ -296,6 +312,38 @@ fn non_finite_and_out_of_range_fields_are_rejected() {
     );
 }
 
+#[test]
+fn every_kind_is_one_type_on_its_channel_and_any_batches_round_trip() {
+    let mut channels: Vec<&str> = MessageKind::ALL
+        .iter()
+        .map(|k| k.default_channel())
+        .collect();
+    channels.sort_unstable();
+    let mut all = keys::CHANNELS.to_vec();
+    all.sort_unstable();
+    assert_eq!(channels, all, "one kind per documented channel");
+    let frames = vec![sonar().into_any(), sonar().into_any()];
+    let bytes = encode_any(MessageKind::Frame, &frames).unwrap();
+    assert_eq!(bytes, encode(&Batch::new(vec![sonar(), sonar()])));
+    assert_eq!(decode_any(MessageKind::Frame, &bytes).unwrap(), frames);
+    // A message of another type in the batch is an error, not a silent drop.
+    let mixed = vec![
+        sonar().into_any(),
+        ActionMsg {
+            stamp: stamp(),
+            action: 1,
+        }
+        .into_any(),
+    ];
+    assert!(encode_any(MessageKind::Frame, &mixed).is_err());
+    assert!(decode_any(MessageKind::Pose, &bytes).is_err());
+    assert_eq!(SonarFrame::from_any(&frames[0]), Some(&sonar()));
+    assert_eq!(Pose::from_any(&frames[0]), None);
+    let moved = sonar().with_stamp(Stamp::new(1, 2, 3));
+    assert_eq!(moved.stamp, Stamp::new(1, 2, 3));
+    assert_eq!(moved.detections, sonar().detections);
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 20_000, ..ProptestConfig::default() })]
 
@@ -347,6 +395,7 @@ fn every_message_compact() -> Vec<(&'static str, Vec<u8>)> {
                 "pose-batch" => compact_round_trip::<Pose>(&bytes),
                 "truth-batch" => compact_round_trip::<ObstacleTruth>(&bytes),
                 "sonar-batch" => compact_round_trip::<SonarFrame>(&bytes),
+                "tracks-batch" => compact_round_trip::<Tracks>(&bytes),
                 "cpm-batch" => compact_round_trip::<CpmRatings>(&bytes),
                 "reward-batch" => compact_round_trip::<RewardMsg>(&bytes),
                 "obs-batch" => compact_round_trip::<ObservationMsg>(&bytes),
@@ -359,7 +408,7 @@ fn every_message_compact() -> Vec<(&'static str, Vec<u8>)> {
 
 #[test]
 fn every_message_round_trips_compactly() {
-    assert_eq!(every_message_compact().len(), 8);
+    assert_eq!(every_message_compact().len(), 9);
     // Floats keep every bit, including the sign of zero and subnormals.
     let mut f = sonar();
     f.origin = [-0.0, f64::MIN_POSITIVE / 4.0, 1e300];
@@ -380,6 +429,7 @@ fn compact_truncated_wrong_version_bad_fields_and_trailing_bytes_are_rejected() 
                 "pose-batch" => decode::<Pose>(&c[..cut]).err(),
                 "truth-batch" => decode::<ObstacleTruth>(&c[..cut]).err(),
                 "sonar-batch" => decode::<SonarFrame>(&c[..cut]).err(),
+                "tracks-batch" => decode::<Tracks>(&c[..cut]).err(),
                 "cpm-batch" => decode::<CpmRatings>(&c[..cut]).err(),
                 "reward-batch" => decode::<RewardMsg>(&c[..cut]).err(),
                 "obs-batch" => decode::<ObservationMsg>(&c[..cut]).err(),

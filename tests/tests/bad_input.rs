@@ -62,35 +62,35 @@ fn inject(
     for (ch, p) in pubs.iter_mut() {
         let payloads = match *ch {
             keys::POSE => bad_payloads(
-                tick.pose,
+                *tick.pose(),
                 |m| m.position[1] = f64::NAN,
                 |m, s| m.stamp = s,
                 compact,
             ),
             keys::TRUTH => bad_payloads(
-                tick.truth.clone(),
+                tick.truth().unwrap().clone(),
                 |m| m.obstacles[0].center[0] = f64::NAN,
                 |m, s| m.stamp = s,
                 compact,
             ),
             keys::SONAR => bad_payloads(
-                tick.frame.clone(),
+                tick.frame().unwrap().clone(),
                 |m| m.origin[2] = f64::INFINITY,
                 |m, s| m.stamp = s,
                 compact,
             ),
             keys::CPM => bad_payloads(
-                tick.ratings.clone(),
+                tick.ratings().unwrap().clone(),
                 |m| m.action_g = Some([f64::NAN; 6]),
                 |m, s| m.stamp = s,
                 compact,
             ),
-            keys::REWARD => match tick.reward {
-                Some(r) => bad_payloads(r, |m| m.total = f64::NAN, |m, s| m.stamp = s, compact),
+            keys::REWARD => match tick.reward() {
+                Some(r) => bad_payloads(*r, |m| m.total = f64::NAN, |m, s| m.stamp = s, compact),
                 None => continue,
             },
             keys::OBS => bad_payloads(
-                tick.obs.clone(),
+                tick.obs().clone(),
                 |m| m.values[0] = f32::NAN,
                 |m, s| m.stamp = s,
                 compact,
@@ -100,8 +100,8 @@ fn inject(
             }
             keys::CONTROL => bad_payloads(
                 Control {
-                    stamp: tick.pose.stamp,
-                    kind: if tick.pose.stamp.tick == 0 {
+                    stamp: tick.pose().stamp,
+                    kind: if tick.pose().stamp.tick == 0 {
                         ControlKind::Reset
                     } else {
                         ControlKind::Step
@@ -167,7 +167,7 @@ fn every_key(kind: BusKind) {
         cosim.env.step(&b).unwrap();
         assert_eq!(reference.last_tick(0), cosim.env.last_tick(0), "tick {t}");
         prev = ActionMsg {
-            stamp: cosim.env.last_tick(0).unwrap().pose.stamp,
+            stamp: cosim.env.last_tick(0).unwrap().pose().stamp,
             action: b[0],
         };
         if reference.batch().done(0) {

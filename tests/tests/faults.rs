@@ -4,7 +4,7 @@ use auv_bridge::bus::{BusKind, Token};
 use auv_bridge::cosim::{Cosim, CosimOptions, Hosting};
 use auv_bridge::eval::{run_episodes, Policy, ScriptedPolicy};
 use auv_bridge::master::run_episodes_resilient;
-use auv_bridge::peer::{layouts, parse_layout, PeerGroup, PluginKind};
+use auv_bridge::peer::{layouts, PeerGroup};
 use auv_bridge::{InProcessEnv, SimConfig, StepBatch, VecEnv};
 use auv_plugins::policy::ScriptedKind;
 use auv_plugins::scene::Scene;
@@ -19,7 +19,7 @@ fn config() -> SimConfig {
 
 fn processes(kind: BusKind, num_envs: usize, layout: &str) -> Cosim {
     let mut o = CosimOptions::new(kind, &unique_sim("kill"), num_envs);
-    o.peers = parse_layout(layout).unwrap();
+    o.layout = layout.parse().unwrap();
     o.hosting = Hosting::Processes {
         exe: env!("CARGO_BIN_EXE_auv-test-peer").into(),
         extra: vec![
@@ -33,7 +33,7 @@ fn processes(kind: BusKind, num_envs: usize, layout: &str) -> Cosim {
 
 /// The peer process hosting the sonar (alone or with others).
 fn hosts_sonar(g: &PeerGroup) -> bool {
-    g.hosts(PluginKind::Sonar)
+    g.hosts("sonar")
 }
 
 /// Kills the sonar's peer with SIGKILL after `after` actions, then starts a new one.
@@ -83,7 +83,7 @@ fn kill_a_peer(kind: BusKind, layout: &str) {
         .position(|(g, _)| hosts_sonar(g))
         .unwrap();
     let (victim, mut sonar) = cosim.children.remove(i);
-    let named = |s: &str| victim.kinds().iter().any(|k| s.contains(k.name()));
+    let named = |s: &str| victim.members().iter().any(|k| s.contains(k.as_str()));
     sonar.kill().unwrap();
     let t0 = Instant::now();
     let err = loop {
@@ -196,13 +196,7 @@ fn tick_timeout_names_the_missing_peer() {
     let cfg = config();
     let mut o = CosimOptions::new(BusKind::InProcess, &unique_sim("mute"), 1);
     o.master.tick_timeout = Duration::from_millis(300);
-    o.peers = PeerGroup::each(&[
-        PluginKind::Vehicle,
-        PluginKind::Obstacles,
-        PluginKind::Cpm,
-        PluginKind::Reward,
-        PluginKind::Observation,
-    ]);
+    o.unhosted = vec!["sonar".into()];
     let mut cosim = Cosim::start(&cfg, o).unwrap();
     let err = cosim.env.reset(&[1]).unwrap_err().to_string();
     assert!(

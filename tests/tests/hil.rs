@@ -9,7 +9,7 @@ use auv_bridge::bus::BusKind;
 use auv_bridge::cosim::{Cosim, CosimOptions};
 use auv_bridge::eval::ScriptedPolicy;
 use auv_bridge::master::record_episode_on;
-use auv_bridge::peer::{layouts, parse_layout};
+use auv_bridge::peer::layouts;
 use auv_bridge::SimConfig;
 use auv_plugins::policy::ScriptedKind;
 use auv_plugins::scene::Scene;
@@ -96,7 +96,7 @@ fn hil(layout: &str) {
     let sim = unique_sim("hil");
     let mut o = CosimOptions::new(BusKind::Zenoh, &sim, 1);
     o.external_sonar = Some(Duration::from_millis(500));
-    o.peers = parse_layout(layout).unwrap();
+    o.layout = layout.parse().unwrap();
     let mut cosim = Cosim::start(&cfg, o).unwrap();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/hil_sonar.py");
     let mut cmd = Command::new("python3");

@@ -5,15 +5,25 @@ use auv_bridge::cosim::{Cosim, CosimOptions};
 use auv_bridge::episode::record_episode;
 use auv_bridge::eval::{run_episodes, ScriptedPolicy};
 use auv_bridge::master::record_episode_on;
-use auv_bridge::peer::{layouts, parse_layout};
+use auv_bridge::peer::layouts;
 use auv_bridge::{InProcessEnv, SimConfig, VecEnv};
 use auv_plugins::policy::ScriptedKind;
 use auv_plugins::scene::Scene;
 use auv_tests::unique_sim;
 
+/// `scene`; a scene name ending in `+tracker` adds the realistic sonar and the alpha-beta
+/// tracker, which joins the graph as a seventh node between sonar and CPM.
 fn config(scene: &str) -> SimConfig {
-    let mut c = SimConfig::new(Scene::load(scene).unwrap());
+    let (name, tracker) = match scene.strip_suffix("+tracker") {
+        Some(n) => (n, true),
+        None => (scene, false),
+    };
+    let mut c = SimConfig::new(Scene::load(name).unwrap());
     c.cpm.action_conditioned = true;
+    if tracker {
+        c.sonar = auv_plugins::sonar::SonarConfig::realistic();
+        c.cpm.tracker = auv_plugins::cpm::Tracker::FILTERED;
+    }
     c
 }
 
@@ -23,7 +33,7 @@ fn bits(p: &[[f64; 3]]) -> Vec<[u64; 3]> {
 
 fn options(kind: BusKind, name: &str, n: usize, layout: &str) -> CosimOptions {
     let mut o = CosimOptions::new(kind, &unique_sim(name), n);
-    o.peers = parse_layout(layout).unwrap();
+    o.layout = layout.parse().unwrap();
     o
 }
 
@@ -102,7 +112,12 @@ fn identical(kind: BusKind, scene: &str, layout: &str) {
         rb.iter().map(key).collect::<Vec<_>>()
     );
     assert_eq!(cosim.env.drops().total(), 0, "{:?}", cosim.env.drops());
-    for (k, r) in cosim.stop_threads() {
+    let nodes = cosim.env.graph().names().len();
+    assert_eq!(nodes, if scene.ends_with("+tracker") { 7 } else { 6 });
+    let reports = cosim.stop_threads();
+    let hosted: usize = reports.iter().map(|(g, _)| g.members().len()).sum();
+    assert_eq!(hosted, nodes, "every node of the graph ran as a peer");
+    for (k, r) in reports {
         let r = r.unwrap();
         assert_eq!(r.drops.total(), 0, "{k:?} {r:?}");
         assert_eq!(r.bad_control, 0, "{k:?}");
@@ -154,4 +169,26 @@ fn zenoh_random_all_plugins_in_one_peer() {
         "random",
         "vehicle+obstacles+sonar+cpm+reward+observation",
     );
+}
+
+// The graph with the tracker as a seventh plugin, on its own key (`tracker/tracks`).
+#[test]
+fn in_process_random_with_the_tracker() {
+    identical(BusKind::InProcess, "random+tracker", layouts::PER_PLUGIN);
+}
+#[test]
+fn zenoh_random_with_the_tracker() {
+    identical(BusKind::Zenoh, "random+tracker", layouts::PER_PLUGIN);
+}
+#[test]
+fn iceoryx2_multi_dynamic_with_the_tracker() {
+    identical(
+        BusKind::Iceoryx2,
+        "multi-dynamic+tracker",
+        layouts::PER_PLUGIN,
+    );
+}
+#[test]
+fn zenoh_multi_dynamic_sim_group_with_the_tracker() {
+    identical(BusKind::Zenoh, "multi-dynamic+tracker", layouts::SIM_GROUP);
 }

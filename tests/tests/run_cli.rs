@@ -71,7 +71,7 @@ fn bad_layouts_are_clear_errors() {
         ),
         (
             "vehicle+sonr,obstacles,cpm,reward,observation",
-            "unknown plugin `sonr`",
+            "no plugin `sonr` in this world",
         ),
         (
             "vehicle+vehicle,obstacles,sonar,cpm,reward,observation",

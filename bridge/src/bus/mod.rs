@@ -42,7 +42,7 @@
 //! (`vehicle+obstacles+sonar,cpm,reward,observation`) gives four peers and 4 hops, and the
 //! group is what a real vehicle replaces (with `--sonar external` it keeps vehicle and
 //! obstacles). Any grouping that hosts each plugin once is accepted
-//! ([`crate::peer::parse_layout`]); the trajectories are the same bit for bit.
+//! ([`crate::peer::Layout`]); the trajectories are the same bit for bit.
 //!
 //! **Bad input** on any key (truncated or garbage CBOR, wrong schema version, NaN or
 //! out-of-range fields, stamps of another tick or episode, duplicates) is dropped, counted in
@@ -79,10 +79,12 @@
 //! token, so the first round after readiness also re-sends its inputs while outputs are missing
 //! ([`crate::master::RESEND_FIRST`]); peers answer a repeated control with the same outputs.
 
+pub mod any;
 pub mod inproc;
 pub mod iox;
 pub mod zenoh_bus;
 
+pub use any::{AnyBatch, AnyPublisher, AnySubscriber};
 use auv_schemas::{decode, encode_compact_into, encode_into, Batch, DecodeError, Message, Stamp};
 use serde::Serialize;
 use std::any::Any;
@@ -167,6 +169,8 @@ pub enum BusError {
     BadSimName(String),
     #[error("timed out after {waited:?} waiting for {what}")]
     Timeout { what: String, waited: Duration },
+    #[error("the tick graph cannot be hosted: {0}")]
+    Graph(String),
 }
 
 /// A received payload: bytes from a wire transport, or the value itself in-process.
@@ -701,9 +705,11 @@ impl Drop for Acknowledger {
     }
 }
 
-/// In HIL mode (`--sonar external`) the frames of the lockstep travel here, re-stamped by the
-/// sonar relay; `auv/<sim>/sonar/frame` is then the input from the external source.
-pub const SONAR_LOCKSTEP: &str = "sonar/frame/lockstep";
+/// A node fed from outside (HIL) publishes on `<channel>/lockstep` through its relay; its
+/// own channel is then the input from the external source ([`crate::hil`]).
+pub fn lockstep_channel(channel: &str) -> String {
+    format!("{channel}/lockstep")
+}
 
 pub fn ready_key(sim: &str, name: &str) -> String {
     format!("auv/{sim}/@ready/{name}")

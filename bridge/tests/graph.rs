@@ -1,0 +1,106 @@
+//! The tick graph as data: the tracker joins it as a seventh node and changes no result; a
+//! graph drives every host the same way.
+
+use auv_bridge::eval::{Policy, ScriptedPolicy};
+use auv_bridge::{InProcessEnv, Sim, SimConfig, VecEnv};
+use auv_plugins::cpm::Tracker;
+use auv_plugins::graph::{from_world, Graph};
+use auv_plugins::policy::ScriptedKind;
+use auv_plugins::scene::Scene;
+use auv_plugins::sonar::SonarConfig;
+use auv_schemas::{Action, CpmRatings, ObservationMsg, RewardMsg, Tracks};
+use std::sync::Arc;
+
+fn filtered(scene: &str) -> SimConfig {
+    let mut c = SimConfig::new(Scene::load(scene).unwrap());
+    c.sonar = SonarConfig::realistic();
+    c.cpm.tracker = Tracker::FILTERED;
+    c.cpm.action_conditioned = true;
+    c
+}
+
+/// The world's graph with the CPM filtering its own frames (no tracker node): how the
+/// alpha-beta CPM ran before the tracker became a plugin.
+fn cpm_filters_its_frames(world: &SimConfig) -> Graph {
+    let g = from_world(world);
+    let nodes = g
+        .nodes()
+        .iter()
+        .filter(|n| n.name != "tracker")
+        .map(|n| {
+            if n.name == "cpm" {
+                auv_plugins::cpm::node(world.cpm_as_run(), false)
+            } else {
+                n.clone()
+            }
+        })
+        .collect();
+    Graph::new(nodes).unwrap()
+}
+
+#[test]
+fn the_tracker_plugin_gives_the_ratings_rewards_and_observations_of_the_filtering_cpm() {
+    for scene in ["dense", "random"] {
+        let world = filtered(scene);
+        let with = Arc::new(from_world(&world));
+        let without = Arc::new(cpm_filters_its_frames(&world));
+        assert_eq!(with.nodes().len(), 7);
+        assert_eq!(without.nodes().len(), 6);
+        let mut a = Sim::from_graph(with.clone(), 0).unwrap();
+        let mut b = Sim::from_graph(without, 0).unwrap();
+        let mut policy = ScriptedPolicy::new(ScriptedKind::CpmGreedy, &world, 1).unwrap();
+        let mut env = InProcessEnv::new(world.clone(), 1);
+        let mut compared = 0;
+        let mut coasting = 0;
+        for (episode, seed) in [3u64, 4].into_iter().enumerate() {
+            env.reset_one(0, seed).unwrap();
+            policy.begin(0, seed);
+            a.reset(episode as u64, seed);
+            b.reset(episode as u64, seed);
+            let mut act = [0u8];
+            for _ in 0..400 {
+                policy.act(env.batch(), &mut act);
+                env.step(&act).unwrap();
+                let action = Action::from_index(act[0]).unwrap();
+                let (ta, tb) = (a.step(action).clone(), b.step(action).clone());
+                assert_eq!(ta.get::<CpmRatings>(), tb.get::<CpmRatings>());
+                assert_eq!(ta.get::<RewardMsg>(), tb.get::<RewardMsg>());
+                assert_eq!(ta.get::<ObservationMsg>(), tb.get::<ObservationMsg>());
+                // The in-process env walks the same graph as `a`.
+                assert_eq!(env.last_tick(0), Some(&ta));
+                let tracks = ta
+                    .get::<Tracks>()
+                    .expect("the tracker publishes every tick");
+                coasting += tracks
+                    .tracks
+                    .iter()
+                    .filter(|t| t.frames_since_seen > 0)
+                    .count();
+                compared += 1;
+                if env.batch().done(0) {
+                    break;
+                }
+            }
+        }
+        assert!(compared > 100, "{scene}: {compared} ticks");
+        // The realistic sonar misses detections: some tracks coast, and the CPM skips them.
+        assert!(coasting > 0, "{scene}: no track ever coasted");
+    }
+}
+
+#[test]
+fn a_world_without_a_tracker_has_the_six_plugins_of_the_paper() {
+    let world = SimConfig::new(Scene::load("multi-dynamic").unwrap());
+    let sim = Sim::new(&world, 0);
+    assert_eq!(
+        sim.graph().names(),
+        [
+            "vehicle",
+            "obstacles",
+            "sonar",
+            "cpm",
+            "reward",
+            "observation"
+        ]
+    );
+}

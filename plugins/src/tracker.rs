@@ -1,0 +1,289 @@
+//! The tracker plugin: sonar frames in, filtered tracks out (`tracker/tracks`).
+//!
+//! Per track id, an alpha-beta filter: `x += v dt + alpha r`, `v += beta r / dt`, with `r` the
+//! residual of the new centre against the prediction. A residual beyond `gate` metres (a
+//! bounce, or a track re-acquired far off) restarts the track from its last two centres. A
+//! track unseen for up to `coast` frames keeps its state and is published as coasting.
+//!
+//! Each track carries a variance per coordinate. For a filter in steady state with white
+//! measurement noise σ² (the sonar's `noise_std`), the noise-only variance reduction ratios of
+//! the alpha-beta filter give `position_var = σ² (2α² + 2β − 3αβ) / (α (4 − 2α − β))` and
+//! `velocity_var = σ² 2β² / (α (4 − 2α − β)) / dt²`. A track seen once has `position_var = σ²`
+//! and the prior [`VELOCITY_PRIOR_VAR`]; a restarted one the variance of a two-point
+//! difference, `2σ² / dt²`. Coasting adds `k² velocity_var` to the position after k frames.
+
+use crate::geometry::{v3, V3};
+use auv_schemas::{SonarFrame, TrackEstimate, Tracks};
+
+/// Velocity variance of a track seen once, (m/step)²: its velocity is unknown, and 1 m/step
+/// is several times any obstacle speed of the scenes.
+pub const VELOCITY_PRIOR_VAR: f64 = 1.0;
+
+/// The filter's gains and limits (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AlphaBetaParams {
+    pub alpha: f64,
+    pub beta: f64,
+    pub gate: f64,
+    pub coast: u32,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Track {
+    id: u32,
+    center: V3,
+    /// `None` until the track has two centres.
+    velocity: Option<V3>,
+    half_extents: V3,
+    tick: u32,
+    position_var: f64,
+    velocity_var: f64,
+}
+
+/// Alpha-beta tracks of one environment.
+#[derive(Debug, Clone)]
+pub struct AlphaBetaTracker {
+    params: AlphaBetaParams,
+    /// Measurement noise variance per coordinate, m².
+    noise_var: f64,
+    tracks: Vec<Track>,
+    scratch: Vec<Track>,
+}
+
+impl AlphaBetaTracker {
+    pub fn new(params: AlphaBetaParams, noise_std: f64) -> Self {
+        Self {
+            params,
+            noise_var: noise_std * noise_std,
+            tracks: Vec::new(),
+            scratch: Vec::new(),
+        }
+    }
+
+    pub fn reset(&mut self) {
+        self.tracks.clear();
+    }
+
+    /// Steady-state variances (position, velocity at dt = 1) of the filter.
+    fn steady(&self) -> (f64, f64) {
+        let AlphaBetaParams {
+            alpha: a, beta: b, ..
+        } = self.params;
+        let d = a * (4.0 - 2.0 * a - b);
+        if d <= 0.0 {
+            return (self.noise_var, 2.0 * self.noise_var);
+        }
+        (
+            self.noise_var * (2.0 * a * a + 2.0 * b - 3.0 * a * b) / d,
+            self.noise_var * 2.0 * b * b / d,
+        )
+    }
+
+    /// Filters the frame's detections: their tracks in the frame's order, then the coasting ones.
+    pub fn step(&mut self, frame: &SonarFrame) -> Tracks {
+        let tick = frame.stamp.tick;
+        let AlphaBetaParams {
+            alpha,
+            beta,
+            gate,
+            coast,
+        } = self.params;
+        let (steady_pos, steady_vel) = self.steady();
+        let mut out = Vec::with_capacity(frame.detections.len());
+        self.scratch.clear();
+        for d in &frame.detections {
+            let z = v3(d.center);
+            let prev = self
+                .tracks
+                .iter()
+                .find(|t| t.id == d.track && tick > t.tick);
+            let track = match prev {
+                None => Track {
+                    id: d.track,
+                    center: z,
+                    velocity: None,
+                    half_extents: v3(d.half_extents),
+                    tick,
+                    position_var: self.noise_var,
+                    velocity_var: VELOCITY_PRIOR_VAR,
+                },
+                Some(t) => {
+                    let dt = (tick - t.tick) as f64;
+                    let restart = (
+                        z,
+                        (z - t.center) / dt,
+                        self.noise_var,
+                        2.0 * self.noise_var / (dt * dt),
+                    );
+                    let (x, v, pv, vv) = match t.velocity {
+                        None => restart,
+                        Some(v) => {
+                            let predicted = t.center + v * dt;
+                            let r = z - predicted;
+                            if r.norm() > gate {
+                                restart
+                            } else {
+                                (
+                                    predicted + r * alpha,
+                                    v + r * (beta / dt),
+                                    steady_pos,
+                                    steady_vel / (dt * dt),
+                                )
+                            }
+                        }
+                    };
+                    Track {
+                        id: d.track,
+                        center: x,
+                        velocity: Some(v),
+                        half_extents: v3(d.half_extents),
+                        tick,
+                        position_var: pv,
+                        velocity_var: vv,
+                    }
+                }
+            };
+            out.push(estimate(&track, 0));
+            self.scratch.push(track);
+        }
+        // Tracks missed by this frame live on for `coast` frames.
+        let seen = self.scratch.len();
+        for t in &self.tracks {
+            let age = tick.saturating_sub(t.tick);
+            if age <= coast && !self.scratch[..seen].iter().any(|s| s.id == t.id) {
+                self.scratch.push(*t);
+                out.push(estimate(t, age));
+            }
+        }
+        std::mem::swap(&mut self.tracks, &mut self.scratch);
+        Tracks {
+            stamp: frame.stamp,
+            tracks: out,
+        }
+    }
+}
+
+/// The published estimate of `t`, `age` frames after it was last seen.
+fn estimate(t: &Track, age: u32) -> TrackEstimate {
+    let v = t.velocity.unwrap_or_else(V3::zeros);
+    let k = age as f64;
+    // A detected track publishes its filtered centre exactly.
+    let p = if age == 0 { t.center } else { t.center + v * k };
+    TrackEstimate {
+        id: t.id,
+        position: [p.x, p.y, p.z],
+        velocity: [v.x, v.y, v.z],
+        half_extents: [t.half_extents.x, t.half_extents.y, t.half_extents.z],
+        position_var: t.position_var + k * k * t.velocity_var,
+        velocity_var: t.velocity_var,
+        frames_since_seen: age,
+    }
+}
+
+/// The tracker node: the sonar frame in, tracks out on `tracker/tracks`.
+pub fn node(params: AlphaBetaParams, noise_std: f64) -> crate::plugin::NodeSpec {
+    use crate::plugin::{NodeSpec, Port};
+    NodeSpec::new(
+        "tracker",
+        vec![Port::of::<SonarFrame>()],
+        Port::of::<Tracks>(),
+        move || Box::new(AlphaBetaTracker::new(params, noise_std)),
+    )
+}
+
+impl crate::plugin::Plugin for AlphaBetaTracker {
+    fn reset(
+        &mut self,
+        stamp: auv_schemas::Stamp,
+        _seed: u64,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        AlphaBetaTracker::reset(self);
+        crate::plugin::Plugin::step(self, stamp, inputs).map(Some)
+    }
+
+    fn step(
+        &mut self,
+        _stamp: auv_schemas::Stamp,
+        inputs: &crate::plugin::Inputs,
+    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        use auv_schemas::Message;
+        Ok(AlphaBetaTracker::step(self, inputs.get::<SonarFrame>(0)?).into_any())
+    }
+
+    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
+        Box::new(self.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use auv_schemas::{Detection, Stamp};
+
+    fn frame(tick: u32, ys: &[(u32, f64)]) -> SonarFrame {
+        SonarFrame {
+            stamp: Stamp::new(0, 0, tick),
+            origin: [0.0; 3],
+            detections: ys
+                .iter()
+                .map(|&(id, y)| Detection {
+                    track: id,
+                    center: [0.0, y, 6.0],
+                    half_extents: [0.5; 3],
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn tracks_follow_the_frame_order_then_coast_with_growing_variance() {
+        let p = AlphaBetaParams {
+            alpha: 0.5,
+            beta: 0.2,
+            gate: 1.0,
+            coast: 2,
+        };
+        let mut t = AlphaBetaTracker::new(p, 0.1);
+        let a = t.step(&frame(0, &[(2, 10.0), (1, 5.0)]));
+        assert_eq!(a.tracks.iter().map(|e| e.id).collect::<Vec<_>>(), [2, 1]);
+        assert_eq!(a.tracks[0].velocity, [0.0; 3]);
+        assert_eq!(a.tracks[0].velocity_var, VELOCITY_PRIOR_VAR);
+        let b = t.step(&frame(1, &[(1, 5.1), (2, 9.9)]));
+        assert!(
+            (b.tracks[1].velocity[1] + 0.1).abs() < 1e-12,
+            "{:?}",
+            b.tracks[1]
+        );
+        assert!((b.tracks[1].velocity_var - 0.02).abs() < 1e-12);
+        // Track 1 missed twice: it coasts, its variance grows, then it is dropped.
+        let c = t.step(&frame(2, &[(2, 9.8)]));
+        assert_eq!(c.tracks.len(), 2);
+        assert_eq!(c.tracks[1].id, 1);
+        assert_eq!(c.tracks[1].frames_since_seen, 1);
+        assert!(c.tracks[1].position_var > b.tracks[0].position_var);
+        assert!((c.tracks[1].position[1] - 5.2).abs() < 1e-12);
+        t.step(&frame(3, &[(2, 9.7)]));
+        let e = t.step(&frame(4, &[(2, 9.6)]));
+        assert_eq!(e.tracks.len(), 1, "coasted beyond 2 frames");
+        // Steady state: below the measurement's own variance.
+        assert!(e.tracks[0].position_var < 0.01 && e.tracks[0].position_var > 0.0);
+        t.reset();
+        assert_eq!(t.step(&frame(5, &[(2, 9.5)])).tracks[0].velocity, [0.0; 3]);
+    }
+
+    #[test]
+    fn an_ideal_sonar_gives_zero_variance_once_a_track_has_two_frames() {
+        let p = AlphaBetaParams {
+            alpha: 0.5,
+            beta: 0.2,
+            gate: 1.0,
+            coast: 0,
+        };
+        let mut t = AlphaBetaTracker::new(p, 0.0);
+        t.step(&frame(0, &[(1, 5.0)]));
+        let b = t.step(&frame(1, &[(1, 5.2)]));
+        assert_eq!(b.tracks[0].position_var, 0.0);
+        assert_eq!(b.tracks[0].velocity_var, 0.0);
+    }
+}
