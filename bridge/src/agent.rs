@@ -62,7 +62,8 @@ pub enum AgentError {
 pub struct AgentOptions {
     /// Environments of the master's batch (the policy is built for this many).
     pub num_envs: usize,
-    /// Peers to see (`@alive`) before declaring ready.
+    /// Peers to see (`@alive`) before declaring ready; empty: the master and the nodes of
+    /// the world's graph that read `action`.
     pub wait_for: Vec<String>,
     pub ready_timeout: Duration,
     /// Exit when the master's `@alive` token goes (default; no orphaned agents).
@@ -75,7 +76,7 @@ impl Default for AgentOptions {
     fn default() -> Self {
         Self {
             num_envs: 1,
-            wait_for: vec![MASTER.into(), "vehicle".into()],
+            wait_for: Vec::new(),
             ready_timeout: Duration::from_secs(30),
             exit_without_master: true,
             needs_action_g: false,
@@ -121,7 +122,18 @@ pub fn run_agent(
     let mut presence = bus.presence(false)?;
     let _alive: Token = bus.alive_token(AGENT)?;
     let _acks = bus.acknowledge(AGENT)?;
-    let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
+    let mut names: Vec<String> = opts.wait_for.clone();
+    if names.is_empty() {
+        names.push(MASTER.into());
+        names.extend(
+            auv_plugins::graph::from_world(config)
+                .nodes()
+                .iter()
+                .filter(|n| n.inputs.iter().any(|p| p.channel == auv_schemas::keys::ACTION))
+                .map(|n| n.name.clone()),
+        );
+    }
+    let names: Vec<&str> = names.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
     let _ready: Token = bus.ready_token(AGENT)?;
     tracing::info!(bus = bus.kind().name(), sim = bus.sim(), "agent ready");

@@ -88,13 +88,9 @@ impl Tick {
 /// The graph serves the environment interface: a pose, an observation and a reward.
 pub fn check_graph(graph: &Graph) -> Result<(), SimError> {
     let has = |k| graph.nodes().iter().any(|n| n.output.kind == k);
-    for (kind, what) in [
-        (Pose::KIND, "pose"),
-        (ObservationMsg::KIND, "observation"),
-        (RewardMsg::KIND, "reward"),
-    ] {
+    for kind in [Pose::KIND, ObservationMsg::KIND, RewardMsg::KIND] {
         if !has(kind) {
-            return Err(SimError::Missing(what));
+            return Err(SimError::Missing(kind.type_name()));
         }
     }
     for n in graph.nodes() {
