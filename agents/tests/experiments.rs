@@ -451,3 +451,48 @@ fn a_reduced_budget_replaces_seeds_steps_and_episodes() {
         .to_string();
     assert!(err.contains("seed list is empty"), "{err}");
 }
+
+/// Experiment caches key on the step hashes: refactoring how configurations are resolved or
+/// serialised must not move them. One FNV-1a digest per shipped file and budget over every
+/// step's `id hash`, pinned from the planner before the experiment module was split.
+#[test]
+fn shipped_plans_keep_their_step_hashes() {
+    let pinned = [
+        ("baselines-plus", false, "1b106e5bfddda21f"),
+        ("baselines-plus", true, "7a09d341c0aa4a76"),
+        ("dense-realistic", false, "c783eec142fcdc3f"),
+        ("dense-realistic", true, "2066d5ee41761817"),
+        ("exp1-basic", false, "d00b19e01ccd1a10"),
+        ("exp1-basic", true, "07f3dccb228b14e8"),
+        ("exp2-multi-dynamic", false, "362614c06ea13cf1"),
+        ("exp2-multi-dynamic", true, "ac0fe2c745f407bb"),
+        ("exp3-random", false, "d0e0aaa07be6eeb7"),
+        ("exp3-random", true, "164fe58a3dc219fc"),
+        ("hard-dense-sonar", false, "d3e6a3094cdb1d99"),
+        ("hard-dense-sonar", true, "8fb73bf1fa5fab00"),
+    ];
+    let out = tmp("pinned-hashes");
+    let mut got = Vec::new();
+    for f in shipped() {
+        let e = Experiment::load(&f).unwrap();
+        for smoke in [false, true] {
+            let o = Options {
+                smoke,
+                ..opts(&out)
+            };
+            let steps = experiment::plan(&e, &o).unwrap();
+            let listing: Vec<String> = steps
+                .iter()
+                .map(|s| format!("{} {}", s.id, s.hash))
+                .collect();
+            let digest = experiment::config_hash(&serde_json::Value::String(listing.join("\n")));
+            got.push((e.name.clone(), smoke, digest));
+        }
+    }
+    let _ = std::fs::remove_dir_all(&out);
+    let got: Vec<(&str, bool, &str)> = got
+        .iter()
+        .map(|(n, s, d)| (n.as_str(), *s, d.as_str()))
+        .collect();
+    assert_eq!(got, pinned);
+}
