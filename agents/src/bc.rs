@@ -46,13 +46,7 @@ impl Demo {
 
     /// The discounted return from every step, of rewards multiplied by `scale`.
     pub fn returns(&self, scale: f64, gamma: f64) -> Vec<f32> {
-        let mut ret = vec![0f32; self.rewards.len()];
-        let mut g = 0.0;
-        for t in (0..ret.len()).rev() {
-            g = self.rewards[t] * scale + gamma * g;
-            ret[t] = g as f32;
-        }
-        ret
+        crate::advantage::discounted_returns(&self.rewards, scale, gamma)
     }
 }
 
@@ -246,7 +240,7 @@ pub fn pretrain(
             let loss = &ce + cfg.vf_coef * vl;
             learner.opt.zero_grad();
             loss.backward();
-            learner.opt.clip_grad_norm(cfg.max_grad_norm);
+            learner.opt.clip_grad_norm(cfg.max_grad_norm)?;
             learner.opt.step();
             let acc = tch::no_grad(|| {
                 (logp
@@ -257,8 +251,8 @@ pub fn pretrain(
                     .sum(Kind::Float)
                     / &cnt
             });
-            sl += f64::try_from(&ce).unwrap_or(f64::NAN);
-            sa += f64::try_from(&acc).unwrap_or(f64::NAN);
+            sl += f64::try_from(&ce)?;
+            sa += f64::try_from(&acc)?;
             nb += 1.0;
         }
         last_loss = sl / nb;
@@ -357,7 +351,7 @@ pub fn dagger(
         while finished < episodes {
             let obs = learner.agent.prepare_obs(env.batch(), clip);
             let mask = env.batch().action_mask.clone();
-            let (p, _, s) = learner.agent.step(&obs, &mask, &state);
+            let (p, _, s) = learner.agent.step(&obs, &mask, &state)?;
             state = s;
             if let Some(t) = closed_loop.as_mut() {
                 t.act(env.batch(), &mut labels);

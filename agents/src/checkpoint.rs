@@ -1,8 +1,10 @@
-//! Checkpoints: a directory with `model.safetensors` (weights), `meta.json` (configuration,
-//! normaliser state, counters) and, from training, `optimizer.safetensors` (Adam's state); and
-//! the evaluation policy built from one.
+//! Checkpoints of every algorithm: a directory with `model.safetensors` (weights) and
+//! `meta.json` (format, configuration, counters). PPO's `meta.json` also holds the normaliser
+//! state, and training adds `optimizer.safetensors` (Adam's state). A baseline's `meta.json` has
+//! `format = "auv-agents-baseline"` and names the algorithm, so a loader can tell the two apart
+//! before parsing either ([`kind`]). Also the evaluation policy of a PPO checkpoint.
 
-use crate::config::PpoConfig;
+use crate::config::{is_baseline_algo, PpoConfig};
 use crate::error::{AgentError, Result};
 use crate::model;
 use crate::normalize::{RewardScaler, RunningMeanStd};
@@ -17,15 +19,20 @@ use auv_plugins::seed::{self, Stream};
 use auv_schemas::NUM_ACTIONS;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use tch::Tensor;
+use tch::{nn, Tensor};
 
 pub const FORMAT: &str = "auv-agents-checkpoint";
 pub const FORMAT_VERSION: u32 = 1;
+pub const BASELINE_FORMAT: &str = "auv-agents-baseline";
+pub const BASELINE_FORMAT_VERSION: u32 = 1;
 pub const WEIGHTS: &str = "model.safetensors";
 pub const META: &str = "meta.json";
 
+/// `meta.json` of a PPO checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Meta {
     pub format: String,
@@ -46,6 +53,31 @@ pub struct Meta {
     pub episodes_done: u64,
     /// Wall-clock seconds of training up to this checkpoint (summed over resumes).
     pub train_seconds: f64,
+}
+
+/// `meta.json` of a DQN or TRPO checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct BaselineMeta {
+    pub format: String,
+    pub version: u32,
+    pub algo: String,
+    pub obs_layout_version: u32,
+    pub obs_len: usize,
+    pub scene: String,
+    pub seed: u64,
+    /// The algorithm's configuration (`DqnConfig` or `TrpoConfig`).
+    pub config: serde_json::Value,
+    pub global_step: u64,
+    pub updates: u64,
+    pub episodes_done: u64,
+    pub train_seconds: f64,
+}
+
+/// Which learner wrote a checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    Ppo,
+    Baseline,
 }
 
 /// Finds the checkpoint directory: `path` itself, or a run directory's `final/`, or its newest
@@ -72,56 +104,119 @@ pub fn latest(run: &Path) -> Result<Option<PathBuf>> {
     if !dir.is_dir() {
         return Ok(None);
     }
-    let mut found: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .map_err(|e| AgentError::io(&dir, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.join(META).is_file())
-        .collect();
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir(&dir).map_err(|e| AgentError::io(&dir, e))? {
+        let p = entry.map_err(|e| AgentError::io(&dir, e))?.path();
+        if p.join(META).is_file() {
+            found.push(p);
+        }
+    }
     found.sort();
     Ok(found.pop())
+}
+
+/// The learner that wrote the checkpoint at `path` (a checkpoint or run directory), from the
+/// `format` of its `meta.json`.
+pub fn kind(path: &Path) -> Result<Kind> {
+    #[derive(Deserialize)]
+    struct Format {
+        format: String,
+    }
+    let (p, f): (_, Format) = read_json(&resolve(path)?)?;
+    match f.format.as_str() {
+        FORMAT => Ok(Kind::Ppo),
+        BASELINE_FORMAT => Ok(Kind::Baseline),
+        other => Err(AgentError::ckpt(p, format!("unknown format `{other}`"))),
+    }
+}
+
+/// Writes a checkpoint into a temporary sibling of `dir` (`write_weights` fills it), then
+/// renames it over `dir`, so an interrupted save never leaves a half checkpoint under `dir`.
+pub fn save_dir(
+    dir: &Path,
+    meta: &impl Serialize,
+    write_weights: impl FnOnce(&Path) -> Result<()>,
+) -> Result<()> {
+    let tmp = dir.with_extension("tmp");
+    remove_dir_if_present(&tmp)?;
+    std::fs::create_dir_all(&tmp).map_err(|e| AgentError::io(&tmp, e))?;
+    write_weights(&tmp)?;
+    let meta_path = tmp.join(META);
+    let json = serde_json::to_string_pretty(meta).map_err(|e| AgentError::json(&meta_path, e))?;
+    std::fs::write(&meta_path, json).map_err(|e| AgentError::io(&meta_path, e))?;
+    remove_dir_if_present(dir)?;
+    std::fs::rename(&tmp, dir).map_err(|e| AgentError::io(dir, e))
+}
+
+fn remove_dir_if_present(dir: &Path) -> Result<()> {
+    match std::fs::remove_dir_all(dir) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(AgentError::io(dir, e)),
+        _ => Ok(()),
+    }
 }
 
 /// Writes weights, meta and (when training) the optimiser state, so `--resume` continues with
 /// Adam's moments instead of restarting them.
 pub fn save(dir: &Path, agent: &Agent, opt: Option<&FlatAdam>, meta: &Meta) -> Result<()> {
-    let tmp = dir.with_extension("tmp");
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|e| AgentError::io(&tmp, e))?;
-    agent.vs.save(tmp.join(WEIGHTS))?;
-    if let Some(opt) = opt {
-        opt.save(&tmp.join(OPTIMIZER_FILE))?;
+    save_dir(dir, meta, |tmp| {
+        agent.vs.save(tmp.join(WEIGHTS))?;
+        match opt {
+            Some(opt) => opt.save(&tmp.join(OPTIMIZER_FILE)),
+            None => Ok(()),
+        }
+    })
+}
+
+/// Saves the variables of `stores` (their names are already prefixed by their roots) and
+/// `meta`: a DQN or TRPO checkpoint.
+pub fn save_baseline(dir: &Path, stores: &[&nn::VarStore], meta: &BaselineMeta) -> Result<()> {
+    save_dir(dir, meta, |tmp| {
+        let mut named: Vec<(String, Tensor)> = stores.iter().flat_map(|s| s.variables()).collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(Tensor::write_safetensors(&named, tmp.join(WEIGHTS))?)
+    })
+}
+
+fn read_json<T: DeserializeOwned>(dir: &Path) -> Result<(PathBuf, T)> {
+    let p = dir.join(META);
+    let text = std::fs::read_to_string(&p).map_err(|e| AgentError::io(&p, e))?;
+    let v = serde_json::from_str(&text)
+        .map_err(|e| AgentError::ckpt(&p, format!("bad meta.json: {e}")))?;
+    Ok((p, v))
+}
+
+/// The format, version and observation layout a meta.json must name to be read by this build.
+fn check_header(
+    p: &Path,
+    (format, version): (&str, u32),
+    (want_format, want_version): (&str, u32),
+    obs_layout_version: u32,
+) -> Result<()> {
+    if format != want_format || version != want_version {
+        return Err(AgentError::ckpt(
+            p,
+            format!("format {format} v{version} is not {want_format} v{want_version}"),
+        ));
     }
-    let json = serde_json::to_string_pretty(meta).map_err(|e| AgentError::Other(e.to_string()))?;
-    std::fs::write(tmp.join(META), json).map_err(|e| AgentError::io(tmp.join(META), e))?;
-    // Replace atomically-ish so an interrupted save never leaves a half checkpoint under `dir`.
-    let _ = std::fs::remove_dir_all(dir);
-    std::fs::rename(&tmp, dir).map_err(|e| AgentError::io(dir, e))?;
+    if obs_layout_version != OBS_LAYOUT_VERSION {
+        return Err(AgentError::ckpt(
+            p,
+            format!(
+                "observation layout v{obs_layout_version} (this build has v{OBS_LAYOUT_VERSION})"
+            ),
+        ));
+    }
     Ok(())
 }
 
 pub fn read_meta(dir: &Path) -> Result<Meta> {
-    let p = dir.join(META);
-    let text = std::fs::read_to_string(&p).map_err(|e| AgentError::io(&p, e))?;
-    let meta: Meta = serde_json::from_str(&text)
-        .map_err(|e| AgentError::ckpt(&p, format!("bad meta.json: {e}")))?;
-    if meta.format != FORMAT || meta.version != FORMAT_VERSION {
-        return Err(AgentError::ckpt(
-            &p,
-            format!(
-                "format {} v{} is not {FORMAT} v{FORMAT_VERSION}",
-                meta.format, meta.version
-            ),
-        ));
-    }
-    if meta.obs_layout_version != OBS_LAYOUT_VERSION {
-        return Err(AgentError::ckpt(
-            &p,
-            format!(
-                "observation layout v{} (this build has v{OBS_LAYOUT_VERSION})",
-                meta.obs_layout_version
-            ),
-        ));
-    }
+    let (p, meta): (_, Meta) = read_json(dir)?;
+    check_header(
+        &p,
+        (&meta.format, meta.version),
+        (FORMAT, FORMAT_VERSION),
+        meta.obs_layout_version,
+    )?;
     meta.config.validate()?;
     if meta.obs_len != meta.config.obs_config().len() {
         return Err(AgentError::ckpt(
@@ -143,36 +238,60 @@ pub fn read_meta(dir: &Path) -> Result<Meta> {
     Ok(meta)
 }
 
-/// Loads weights into `agent`, checking every tensor's name and shape first.
-pub fn load_weights(dir: &Path, agent: &mut Agent) -> Result<()> {
+pub fn read_baseline_meta(dir: &Path) -> Result<BaselineMeta> {
+    let (p, meta): (_, BaselineMeta) = read_json(dir)?;
+    check_header(
+        &p,
+        (&meta.format, meta.version),
+        (BASELINE_FORMAT, BASELINE_FORMAT_VERSION),
+        meta.obs_layout_version,
+    )?;
+    if !is_baseline_algo(&meta.algo) {
+        return Err(AgentError::ckpt(
+            &p,
+            format!("unknown algorithm `{}`", meta.algo),
+        ));
+    }
+    Ok(meta)
+}
+
+/// Copies the stored weights into every variable of `vs`, checking every tensor's name, shape
+/// and kind first.
+pub fn load_weights(dir: &Path, vs: &mut nn::VarStore) -> Result<()> {
     let p = dir.join(WEIGHTS);
     if !p.is_file() {
         return Err(AgentError::ckpt(&p, "missing"));
     }
-    let stored: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(&p)
+    let stored: HashMap<String, Tensor> = Tensor::read_safetensors(&p)
         .map_err(|e| AgentError::ckpt(&p, format!("unreadable weights: {e}")))?
         .into_iter()
         .collect();
-    for (name, var) in agent.vs.variables() {
-        match stored.get(&name) {
+    let vars = vs.variables();
+    for (name, var) in &vars {
+        match stored.get(name) {
             None => return Err(AgentError::ckpt(&p, format!("tensor `{name}` is missing"))),
-            Some(t) if t.size() != var.size() => {
+            Some(t) if t.size() != var.size() || t.kind() != var.kind() => {
                 return Err(AgentError::ckpt(
                     &p,
                     format!(
-                        "tensor `{name}` has shape {:?}, expected {:?}",
+                        "tensor `{name}` has shape {:?} ({:?}), expected shape {:?} ({:?})",
                         t.size(),
-                        var.size()
+                        t.kind(),
+                        var.size(),
+                        var.kind()
                     ),
                 ))
             }
             Some(_) => {}
         }
     }
-    agent
-        .vs
-        .load(&p)
-        .map_err(|e| AgentError::ckpt(&p, e.to_string()))
+    tch::no_grad(|| {
+        vars.iter().try_for_each(|(name, var)| {
+            let mut v = var.shallow_clone();
+            v.f_copy_(&stored[name])
+                .map_err(|e| AgentError::ckpt(&p, format!("tensor `{name}`: {e}")))
+        })
+    })
 }
 
 /// A loaded checkpoint.
@@ -189,7 +308,7 @@ impl Checkpoint {
         // Tiny per-step ops: more intra-op threads only add contention.
         tch::set_num_threads(meta.config.torch_threads.max(1) as i32);
         let mut agent = Agent::new(&meta.config, meta.obs_len, 0);
-        load_weights(&dir, &mut agent)?;
+        load_weights(&dir, &mut agent.vs)?;
         agent.obs_norm = meta.obs_norm.clone();
         Ok(Self { dir, meta, agent })
     }
@@ -256,11 +375,15 @@ impl Policy for CheckpointPolicy {
         self.state = model::reset_state(&self.state, &Tensor::from_slice(&self.starts));
         self.starts.iter_mut().for_each(|s| *s = 0.0);
         let obs = self.agent.prepare_obs(batch, self.obs_clip);
-        let (p, _, state) = self.agent.step(
-            &obs[..n * self.agent.obs_len],
-            &batch.action_mask[..n],
-            &self.state,
-        );
+        // `Policy::act` has no error path, and the network's CPU float outputs always convert.
+        let (p, _, state) = self
+            .agent
+            .step(
+                &obs[..n * self.agent.obs_len],
+                &batch.action_mask[..n],
+                &self.state,
+            )
+            .expect("the policy network's outputs convert to f32");
         self.state = state;
         for i in 0..n {
             let pi = &p[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS];
@@ -288,7 +411,7 @@ pub fn init_from(dst: &mut Agent, src: &Path) -> Result<Meta> {
             ),
         ));
     }
-    load_weights(&dir, dst)?;
+    load_weights(&dir, &mut dst.vs)?;
     if let (Some(n), true) = (&meta.obs_norm, dst.obs_norm.is_some()) {
         dst.obs_norm = Some(n.clone());
     }

@@ -1,20 +1,25 @@
 //! The agents' part of the `auv` command line: clap argument structs and their entry points,
 //! so the binary only dispatches.
 
-use crate::checkpoint::{Checkpoint, CheckpointPolicy};
-use crate::config::PpoConfig;
+use crate::algo::{self, AlgoConfig};
 use crate::error::{AgentError, Result};
-use crate::plot::{self, RecordFile};
-use crate::train::{self, load_scene, TrainOptions};
+use crate::plot::{self, PathSource};
+use crate::run::{load_scene, TrainOptions};
+use crate::train;
 use auv_bridge::env::InProcessEnv;
-use auv_bridge::episode::record_episode;
-use auv_bridge::eval::{run_episodes, EpisodeResult, EvalSummary, Policy, ScriptedPolicy};
+use auv_bridge::eval::{run_episodes, EvalSummary, Policy, ScriptedPolicy};
 use auv_bridge::SimConfig;
 use auv_plugins::policy::ScriptedKind;
-use auv_plugins::seed::episode_seed;
 use clap::{Args, Subcommand};
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
+
+/// Prints `v` as pretty JSON (`--json`).
+fn write_stdout_json(v: &impl Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(v).map_err(|e| AgentError::json("stdout", e))?;
+    println!("{text}");
+    Ok(())
+}
 
 /// Hyper-parameter overrides shared by `train` and `bench train`.
 #[derive(Debug, Clone, Args)]
@@ -35,21 +40,8 @@ pub struct ConfigArgs {
 }
 
 impl ConfigArgs {
-    pub fn resolve(&self) -> Result<PpoConfig> {
-        let mut cfg = PpoConfig::preset(&self.algo)?;
-        if let Some(p) = &self.config {
-            let text = std::fs::read_to_string(p).map_err(|e| AgentError::io(p, e))?;
-            cfg = cfg.merge_toml(&text, &p.display().to_string())?;
-        }
-        for kv in &self.set {
-            cfg = cfg.set(kv)?;
-        }
-        if let Some(e) = self.envs {
-            cfg.envs = e;
-        }
-        cfg.algo = self.algo.clone();
-        cfg.validate()?;
-        Ok(cfg)
+    pub fn resolve(&self) -> Result<AlgoConfig> {
+        AlgoConfig::resolve(&self.algo, self.config.as_deref(), &self.set, self.envs)
     }
 }
 
@@ -117,23 +109,9 @@ pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
             exe: None,
         }),
     };
-    let report = if crate::baseline::is_baseline_algo(&args.cfg.algo) {
-        if args.bus.is_some() {
-            return Err(AgentError::Other(format!(
-                "--bus trains PPO only; {} steps its environments in process",
-                args.cfg.algo
-            )));
-        }
-        let c = &args.cfg;
-        crate::baseline::train(&c.algo, c.config.as_deref(), &c.set, c.envs, &opts)?
-    } else {
-        train::train(args.cfg.resolve()?, &opts)?
-    };
+    let report = args.cfg.resolve()?.train(&opts)?;
     if args.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&report).unwrap_or_default()
-        );
+        write_stdout_json(&report)?;
     } else {
         println!(
             "trained {} steps ({} updates, {} episodes) in {:.1} s, {:.0} env-steps/s; checkpoint {}",
@@ -169,13 +147,12 @@ pub struct BenchTrainArgs {
 }
 
 pub fn bench_train(args: &BenchTrainArgs) -> Result<train::BenchReport> {
-    let r = if crate::baseline::is_baseline_algo(&args.cfg.algo) {
-        bench_baseline(args)?
-    } else {
-        train::bench(args.cfg.resolve()?, &args.scene, args.seed, args.updates)?
+    let r = match args.cfg.resolve()? {
+        AlgoConfig::Ppo(cfg) => train::bench(cfg, &args.scene, args.seed, args.updates)?,
+        baseline => bench_baseline(&baseline, args)?,
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&r).unwrap_or_default());
+        write_stdout_json(&r)?;
     } else {
         println!(
             "{}: {:.0} env-steps/s ({} steps in {:.2} s; rollout {:.2} s = {:.0} %, update {:.2} s)",
@@ -192,15 +169,15 @@ pub fn bench_train(args: &BenchTrainArgs) -> Result<train::BenchReport> {
 }
 
 /// A baseline's throughput: a short real training run, timed by the trainer itself.
-fn bench_baseline(args: &BenchTrainArgs) -> Result<train::BenchReport> {
+fn bench_baseline(cfg: &AlgoConfig, args: &BenchTrainArgs) -> Result<train::BenchReport> {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_err(|e| AgentError::Other(format!("system clock before 1970: {e}")))?
+        .subsec_nanos();
     let out = std::env::temp_dir().join(format!(
-        "auv-bench-{}-{}-{}",
+        "auv-bench-{}-{}-{nanos}",
         args.cfg.algo,
         std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.subsec_nanos())
-            .unwrap_or(0)
     ));
     let opts = TrainOptions {
         scene: args.scene.clone(),
@@ -212,19 +189,17 @@ fn bench_baseline(args: &BenchTrainArgs) -> Result<train::BenchReport> {
         progress: false,
         bus: None,
     };
-    let c = &args.cfg;
-    let report = crate::baseline::train(&c.algo, c.config.as_deref(), &c.set, c.envs, &opts);
-    let config = std::fs::read_to_string(out.join("config.json")).unwrap_or_default();
-    let _ = std::fs::remove_dir_all(&out);
+    let report = cfg.train(&opts);
+    // The run directory is scratch; a failed run's error is the one to report.
+    let cleanup = std::fs::remove_dir_all(&out).map_err(|e| AgentError::io(&out, e));
     let r = report?;
-    let config: serde_json::Value = serde_json::from_str(&config).unwrap_or_default();
-    let field = |k: &str| config["config"][k].as_u64();
+    cleanup?;
     let (rs, us) = (r.rollout_s, r.update_s);
     Ok(train::BenchReport {
         algo: r.algo,
         scene: r.scene,
-        envs: field("envs").unwrap_or(0) as usize,
-        rollout_steps: field("rollout_steps").map(|n| n as usize),
+        envs: cfg.envs(),
+        rollout_steps: cfg.rollout_steps(),
         minibatch: None,
         epochs: None,
         updates: r.updates as usize,
@@ -235,53 +210,11 @@ fn bench_baseline(args: &BenchTrainArgs) -> Result<train::BenchReport> {
         update_s: us,
         rollout_fraction: rs / (rs + us).max(1e-12),
         rollout_env_steps_per_s: r.global_step as f64 / rs.max(1e-12),
-        torch_threads: field("torch_threads").unwrap_or(1) as usize,
+        torch_threads: cfg.torch_threads(),
     })
 }
 
-/// The environment and policy `auv eval --checkpoint` runs: the checkpoint's own observation,
-/// shield and reward settings on `scene` (default: the scene it was trained on).
-pub fn checkpoint_eval_setup(
-    checkpoint: &Path,
-    scene: Option<&str>,
-    envs: usize,
-    stochastic: bool,
-) -> Result<(SimConfig, CheckpointPolicy)> {
-    let ck = Checkpoint::load(checkpoint)?;
-    let scene = load_scene(scene.unwrap_or(&ck.meta.scene))?;
-    let sim = ck.sim_config(scene);
-    Ok((sim, ck.into_policy(envs.max(1), stochastic)))
-}
-
-/// Evaluates a checkpoint over `episodes` episodes with seeds `episode_seed(seed, j)`.
-pub fn eval_checkpoint(
-    checkpoint: &Path,
-    scene: Option<&str>,
-    episodes: u64,
-    seed: u64,
-    envs: usize,
-    stochastic: bool,
-    fixed_phase: bool,
-) -> Result<(EvalSummary, Vec<EpisodeResult>)> {
-    if crate::baseline::is_checkpoint(checkpoint) {
-        let (s, r, _, _) = crate::baseline::eval_checkpoint(
-            checkpoint,
-            scene,
-            episodes,
-            seed,
-            envs,
-            stochastic,
-            fixed_phase,
-        )?;
-        return Ok((s, r));
-    }
-    let (mut sim, mut policy) = checkpoint_eval_setup(checkpoint, scene, envs, stochastic)?;
-    sim.scene.fixed_phase |= fixed_phase;
-    let min_steps = sim.scene.min_steps();
-    let mut env = InProcessEnv::new(sim, envs.max(1));
-    let results = run_episodes(&mut env, &mut policy, episodes, seed, |_| {})?;
-    Ok((EvalSummary::from_results(&results, min_steps), results))
-}
+pub use crate::algo::eval_checkpoint;
 
 /// Arguments of an evaluation of a checkpoint (for `auv eval --checkpoint`).
 #[derive(Debug, Clone, Args)]
@@ -325,39 +258,16 @@ pub struct EvalReport {
 
 pub fn eval(args: &EvalCheckpointArgs) -> Result<EvalReport> {
     let t = std::time::Instant::now();
-    let baseline_ck = args
-        .checkpoint
-        .as_ref()
-        .filter(|c| crate::baseline::is_checkpoint(c));
-    let (summary, policy, scene) = if let Some(ck) = baseline_ck {
-        let (s, _, algo, scene) = crate::baseline::eval_checkpoint(
-            ck,
-            args.scene.as_deref(),
-            args.episodes,
-            args.seed,
-            args.envs,
-            args.stochastic,
-            args.fixed_phase,
-        )?;
+    let (summary, policy, scene) = if let Some(ck) = &args.checkpoint {
+        let setup = algo::eval_setup(ck, args.scene.as_deref(), args.envs, args.stochastic)?;
+        let (algo, scene) = (setup.algo.clone(), setup.scene.clone());
+        let (s, _) = algo::evaluate(setup, args.episodes, args.seed, args.envs, args.fixed_phase)?;
         (s, algo, scene)
-    } else if let Some(ck) = &args.checkpoint {
-        let meta = crate::checkpoint::read_meta(&crate::checkpoint::resolve(ck)?)?;
-        let (summary, _) = eval_checkpoint(
-            ck,
-            args.scene.as_deref(),
-            args.episodes,
-            args.seed,
-            args.envs,
-            args.stochastic,
-            args.fixed_phase,
-        )?;
-        (
-            summary,
-            meta.config.algo.clone(),
-            args.scene.clone().unwrap_or(meta.scene),
-        )
     } else {
-        let name = args.policy.clone().unwrap_or_default();
+        let name = args
+            .policy
+            .clone()
+            .ok_or_else(|| AgentError::Other("give --checkpoint or --policy".into()))?;
         let scene_name = args
             .scene
             .clone()
@@ -392,10 +302,7 @@ pub fn eval(args: &EvalCheckpointArgs) -> Result<EvalReport> {
         summary,
     };
     if args.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&report).unwrap_or_default()
-        );
+        write_stdout_json(&report)?;
     } else {
         let s = &report.summary;
         println!(
@@ -476,53 +383,23 @@ pub fn plot(args: &PlotArgs) -> Result<Vec<PathBuf>> {
 }
 
 fn plot_path(a: &PlotPathArgs) -> Result<Vec<PathBuf>> {
-    let seed = episode_seed(a.seed, a.episode);
-    let (rec, world, label) = if let Some(path) = &a.record {
-        let scene = load_scene(
-            a.scene
-                .as_deref()
-                .ok_or_else(|| AgentError::Other("--record needs --scene".into()))?,
-        )?;
-        let text = std::fs::read_to_string(path).map_err(|e| AgentError::io(path, e))?;
-        let rec: RecordFile = serde_json::from_str(&text)
-            .map_err(|e| AgentError::Other(format!("{}: {e}", path.display())))?;
-        (rec, scene.world, path.display().to_string())
-    } else {
-        let (sim, mut policy, label): (SimConfig, Box<dyn Policy>, String) = if let Some(ck) = a
-            .checkpoint
-            .as_ref()
-            .filter(|c| crate::baseline::is_checkpoint(c))
-        {
-            let (sim, pol, _, _) =
-                crate::baseline::eval_setup(ck, a.scene.as_deref(), a.stochastic)?;
-            (sim, Box::new(pol), ck.display().to_string())
-        } else if let Some(ck) = &a.checkpoint {
-            let (sim, pol) = checkpoint_eval_setup(ck, a.scene.as_deref(), 1, a.stochastic)?;
-            (sim, Box::new(pol), ck.display().to_string())
-        } else {
-            let name = a.policy.as_deref().ok_or_else(|| {
-                AgentError::Other("give --checkpoint, --policy or --record".into())
-            })?;
-            let kind: ScriptedKind = name.parse().map_err(AgentError::Other)?;
-            let scene = load_scene(
-                a.scene
-                    .as_deref()
-                    .ok_or_else(|| AgentError::Other("--policy needs --scene".into()))?,
-            )?;
-            let mut sim = SimConfig::new(scene);
-            sim.cpm.action_conditioned = true;
-            let pol = ScriptedPolicy::new(kind, &sim, 1).map_err(AgentError::Other)?;
-            (sim, Box::new(pol), name.to_string())
-        };
-        let r = record_episode(&sim, seed, policy.as_mut(), true)?;
-        let rec: RecordFile = serde_json::from_value(
-            serde_json::to_value(&r).map_err(|e| AgentError::Other(e.to_string()))?,
-        )
-        .map_err(|e| AgentError::Other(e.to_string()))?;
-        (rec, sim.scene.world, label)
+    let source = match (&a.checkpoint, &a.policy, &a.record) {
+        (Some(ck), _, _) => PathSource::Checkpoint(ck),
+        (_, Some(p), _) => PathSource::Policy(p),
+        (_, _, Some(r)) => PathSource::Record(r),
+        _ => {
+            return Err(AgentError::Other(
+                "give --checkpoint, --policy or --record".into(),
+            ))
+        }
     };
-    let w = (world.min, world.max);
-    let w = ([w.0[0], w.0[1], w.0[2]], [w.1[0], w.1[1], w.1[2]]);
-    let title = format!("{label}: {} in {} steps", rec.outcome, rec.steps);
-    plot::plot_path(&rec, w, &a.out, &a.name, &title)
+    plot::plot_episode_path(&plot::PathFigure {
+        source,
+        scene: a.scene.as_deref(),
+        seed: a.seed,
+        episode: a.episode,
+        stochastic: a.stochastic,
+        out: &a.out,
+        name: &a.name,
+    })
 }

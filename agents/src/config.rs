@@ -7,22 +7,94 @@ use auv_plugins::cpm::Tracker;
 use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
 use auv_schemas::ObsMode;
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
+use std::path::Path;
 
 fn legacy_heads() -> Heads {
     Heads::Separate
 }
 
-/// Keys that a serialised configuration leaves out when they are unset or off.
-const OMITTED_WHEN_UNSET: [&str; 5] = [
-    "target_kl",
-    "realistic_sonar",
-    "r2_ratings",
-    "shield_g",
-    "cpm_tracker",
-];
-
+/// The PPO presets.
 pub const ALGOS: [&str; 3] = ["cpm-lstm-ppo", "lstm-ppo", "cpm-lstm-ppo+"];
+/// The paper's feed-forward baselines, and ours (`+`): the same learners with what
+/// `cpm-lstm-ppo+` adds to PPO (the rich observation, the shield, a warm start from
+/// `cpm-greedy`'s episodes).
+pub const BASELINE_ALGOS: [&str; 4] = ["dqn", "trpo", "dqn+", "trpo+"];
+
+pub fn is_baseline_algo(algo: &str) -> bool {
+    BASELINE_ALGOS.contains(&algo)
+}
+
+/// Applies a TOML file and then `key=value` overrides (TOML value syntax, bare words as
+/// strings) on top of any configuration `base`. Tables merge key by key, so `demos.episodes`
+/// and `demos.teacher` given apart both apply; unknown keys are errors through the
+/// configuration's `deny_unknown_fields`.
+pub fn apply_overrides<T: Serialize + DeserializeOwned>(
+    base: &T,
+    file: Option<&Path>,
+    sets: &[String],
+) -> Result<T, ConfigError> {
+    let mut layers = Vec::with_capacity(sets.len() + 1);
+    if let Some(p) = file {
+        let origin = p.display().to_string();
+        let text = std::fs::read_to_string(p).map_err(|e| ConfigError::File {
+            path: origin.clone(),
+            msg: e.to_string(),
+        })?;
+        layers.push((origin, text));
+    }
+    for kv in sets {
+        layers.push(("--set".to_string(), set_line(kv)?));
+    }
+    merge_layers(base, &layers)
+}
+
+/// `key=value` as a TOML line: the value as written when it is TOML, else quoted.
+fn set_line(kv: &str) -> Result<String, ConfigError> {
+    let (k, v) = kv
+        .split_once('=')
+        .ok_or_else(|| ConfigError::Invalid(format!("`{kv}` is not key=value")))?;
+    let (k, v) = (k.trim(), v.trim());
+    let is_toml = v.parse::<toml::Value>().is_ok()
+        || toml::from_str::<toml::Table>(&format!("x = {v}")).is_ok();
+    Ok(if is_toml {
+        format!("{k} = {v}")
+    } else {
+        format!("{k} = \"{v}\"")
+    })
+}
+
+/// Merges each `(origin, TOML text)` layer into `base` in order.
+fn merge_layers<T: Serialize + DeserializeOwned>(
+    base: &T,
+    layers: &[(String, String)],
+) -> Result<T, ConfigError> {
+    let err = |origin: &str, msg: String| ConfigError::File {
+        path: origin.to_string(),
+        msg,
+    };
+    let last = layers.last().map_or("configuration", |(o, _)| o.as_str());
+    let mut table = toml::Table::try_from(base).map_err(|e| err(last, e.to_string()))?;
+    for (origin, text) in layers {
+        let top: toml::Table = toml::from_str(text).map_err(|e| err(origin, e.to_string()))?;
+        merge_tables(&mut table, top);
+    }
+    toml::Value::Table(table)
+        .try_into()
+        .map_err(|e: toml::de::Error| err(last, e.to_string()))
+}
+
+fn merge_tables(base: &mut toml::Table, top: toml::Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => merge_tables(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -162,6 +234,20 @@ impl Default for PpoConfig {
     }
 }
 
+/// Transitions each of `envs` environments contributes to a rollout of `rollout_steps`.
+pub fn steps_per_env(rollout_steps: usize, envs: usize) -> usize {
+    rollout_steps.div_ceil(envs)
+}
+
+/// The environment every algorithm's configuration starts from: `scene` with the observation
+/// `obs`, and the CPM reward term R2 on or off.
+pub fn sim_config_for(scene: Scene, obs: ObsConfig, use_cpm_reward: bool) -> SimConfig {
+    let mut sim = SimConfig::new(scene);
+    sim.obs = obs;
+    sim.reward.use_cpm = use_cpm_reward;
+    sim
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("unknown algorithm `{0}` (expected one of cpm-lstm-ppo, lstm-ppo, cpm-lstm-ppo+, dqn, trpo, dqn+, trpo+)")]
@@ -220,39 +306,31 @@ impl PpoConfig {
         }
     }
 
-    /// Applies `key = value` pairs of a TOML table on top of `self`.
+    /// Applies the `key = value` pairs of a TOML table on top of `self`.
     pub fn merge_toml(&self, text: &str, path: &str) -> Result<Self, ConfigError> {
-        let err = |msg: String| ConfigError::File {
-            path: path.to_string(),
-            msg,
-        };
-        let overrides: toml::Table = toml::from_str(text).map_err(|e| err(e.to_string()))?;
-        let mut me = toml::Table::try_from(self).map_err(|e| err(e.to_string()))?;
-        for (k, v) in overrides {
-            if !me.contains_key(&k) && !OMITTED_WHEN_UNSET.contains(&k.as_str()) {
-                return Err(err(format!("unknown key `{k}`")));
-            }
-            me.insert(k, v);
-        }
-        toml::Value::Table(me)
-            .try_into()
-            .map_err(|e: toml::de::Error| err(e.to_string()))
+        merge_layers(self, &[(path.to_string(), text.to_string())])
     }
 
     /// Applies one `key=value` override (the `--set` flag), value in TOML syntax.
     pub fn set(&self, kv: &str) -> Result<Self, ConfigError> {
-        let (k, v) = kv
-            .split_once('=')
-            .ok_or_else(|| ConfigError::Invalid(format!("`{kv}` is not key=value")))?;
-        let (k, v) = (k.trim(), v.trim());
-        let quoted = if v.parse::<toml::Value>().is_ok()
-            || toml::from_str::<toml::Table>(&format!("x = {v}")).is_ok()
-        {
-            v.to_string()
-        } else {
-            format!("\"{v}\"")
-        };
-        self.merge_toml(&format!("{k} = {quoted}"), "--set")
+        apply_overrides(self, None, &[kv.to_string()])
+    }
+
+    /// The preset `algo` with a TOML file, `--set` overrides and an environment count on top;
+    /// validated. The preset's name stays the algorithm whatever the overrides say.
+    pub fn resolve(
+        algo: &str,
+        file: Option<&Path>,
+        sets: &[String],
+        envs: Option<usize>,
+    ) -> Result<Self, ConfigError> {
+        let mut cfg = apply_overrides(&Self::preset(algo)?, file, sets)?;
+        if let Some(e) = envs {
+            cfg.envs = e;
+        }
+        cfg.algo = algo.to_string();
+        cfg.validate()?;
+        Ok(cfg)
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -285,7 +363,7 @@ impl PpoConfig {
     }
 
     pub fn steps_per_env(&self) -> usize {
-        self.rollout_steps.div_ceil(self.envs)
+        steps_per_env(self.rollout_steps, self.envs)
     }
 
     pub fn obs_config(&self) -> ObsConfig {
@@ -299,9 +377,7 @@ impl PpoConfig {
 
     /// The environment this configuration trains on, for `scene`.
     pub fn sim_config(&self, scene: Scene) -> SimConfig {
-        let mut sim = SimConfig::new(scene);
-        sim.obs = self.obs_config();
-        sim.reward.use_cpm = self.use_cpm_reward;
+        let mut sim = sim_config_for(scene, self.obs_config(), self.use_cpm_reward);
         if self.realistic_sonar {
             sim.sonar = auv_plugins::sonar::SonarConfig::realistic();
         }

@@ -14,13 +14,14 @@
 //!    successful episodes for the whole run, part of every minibatch comes from it, and
 //!    [`margin_loss`] on those rows ranks the demonstrated action first.
 
-use crate::baseline::{self, masked, random_allowed, rows_tensor, DemoConfig, Meta, UpdateLine};
+use crate::baseline::{self, masked, random_allowed, rows_tensor, DemoConfig, Progress};
+use crate::config::sim_config_for;
 use crate::error::{AgentError, Result};
 use crate::ppo::argmax;
-use crate::train::{TrainOptions, TrainReport};
+use crate::run::{self, TrainOptions, TrainReport, UpdateLine};
 use auv_bridge::env::VecEnv;
 use auv_bridge::SimConfig;
-use auv_plugins::observation::{ObsConfig, OBS_LAYOUT_VERSION};
+use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
 use auv_plugins::seed::mix;
 use auv_schemas::{ObsMode, Outcome, NUM_ACTIONS};
@@ -116,6 +117,11 @@ impl Default for DqnConfig {
 }
 
 impl DqnConfig {
+    /// `dqn` (the paper's comparison) or `dqn+`.
+    pub fn preset(algo: &str) -> Result<Self> {
+        baseline::plus_preset(Self::default(), algo)
+    }
+
     pub fn validate(&self) -> Result<()> {
         let bad = |m: &str| Err(crate::config::ConfigError::Invalid(format!("dqn: {m}")).into());
         if self.envs == 0 || self.batch_size == 0 || self.train_freq == 0 || self.log_every == 0 {
@@ -146,19 +152,11 @@ impl DqnConfig {
     }
 
     pub fn obs_config(&self) -> ObsConfig {
-        ObsConfig {
-            mode: self.obs_mode,
-            shield: self.shield,
-            shield_g: self.shield_g,
-            ..ObsConfig::default()
-        }
+        baseline::obs_config(self.obs_mode, self.shield, self.shield_g)
     }
 
     pub fn sim_config(&self, scene: Scene) -> SimConfig {
-        let mut sim = SimConfig::new(scene);
-        sim.obs = self.obs_config();
-        sim.reward.use_cpm = self.use_cpm_reward;
-        sim
+        sim_config_for(scene, self.obs_config(), self.use_cpm_reward)
     }
 
     /// ε after `step` of `total` transitions: linear from `eps_start` to `eps_end`.
@@ -428,7 +426,7 @@ impl Dqn {
     /// `demo_mask` (bool `[rows, 6]`, their observations' masks) is given: TD loss on all rows,
     /// plus the margin loss on the demonstrated ones. Returns (TD loss, mean Q of the taken
     /// actions).
-    pub fn learn(&mut self, s: &Sample, demo_mask: Option<&Tensor>) -> (f64, f64) {
+    pub fn learn(&mut self, s: &Sample, demo_mask: Option<&Tensor>) -> Result<(f64, f64)> {
         let y = tch::no_grad(|| {
             let qt = self.target.forward(&s.next_obs);
             let qo = self.cfg.double.then(|| self.q.forward(&s.next_obs));
@@ -466,8 +464,8 @@ impl Dqn {
         {
             self.sync_target();
         }
-        let f = |t: &Tensor| f64::try_from(t.detach().mean(Kind::Float)).unwrap_or(f64::NAN);
-        (f(&loss), f(&q))
+        let mean = |t: &Tensor| f64::try_from(t.detach().mean(Kind::Float));
+        Ok((mean(&loss)?, mean(&q)?))
     }
 
     /// `target <- tau * online + (1 - tau) * target`.
@@ -485,22 +483,21 @@ impl Dqn {
     }
 
     /// ε-greedy actions over the allowed actions of every env's row.
-    pub fn act(&self, obs: &[f32], masks: &[u8], eps: f64, rng: &mut impl Rng) -> Vec<u8> {
+    pub fn act(&self, obs: &[f32], masks: &[u8], eps: f64, rng: &mut impl Rng) -> Result<Vec<u8>> {
         let n = masks.len();
         let q: Vec<f32> = tch::no_grad(|| {
             let q = masked(&self.q.forward(&rows_tensor(obs, obs.len() / n)), masks);
-            Vec::<f32>::try_from(q.view([-1])).unwrap_or_default()
-        });
-        (0..n)
+            Vec::<f32>::try_from(q.view([-1]))
+        })?;
+        Ok((0..n)
             .map(|i| {
-                let greedy = q.len() == n * NUM_ACTIONS;
-                if !greedy || rng.random::<f64>() < eps {
+                if rng.random::<f64>() < eps {
                     random_allowed(masks[i], rng) as u8
                 } else {
                     argmax(&q[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]) as u8
                 }
             })
-            .collect()
+            .collect())
     }
 }
 
@@ -531,7 +528,7 @@ pub fn train_as(algo: &str, cfg: &DqnConfig, opts: &TrainOptions) -> Result<Trai
             }
             for _ in 0..d.pretrain {
                 let (ds, dm) = dr.sample(cfg.batch_size, &mut rng);
-                dqn.learn(&ds, Some(&dm));
+                dqn.learn(&ds, Some(&dm))?;
             }
             Some(dr)
         }
@@ -542,25 +539,11 @@ pub fn train_as(algo: &str, cfg: &DqnConfig, opts: &TrainOptions) -> Result<Trai
     let (mut since_log, mut loss_sum, mut q_sum, mut n_learn) = (0usize, 0.0, 0.0, 0u64);
     let mut interval = Instant::now();
     let (mut int_act, mut int_learn) = (0.0, 0.0);
-    let meta = |dqn: &Dqn, global_step: u64, updates: u64, episodes_done: u64, secs: f64| Meta {
-        format: baseline::FORMAT.into(),
-        version: baseline::FORMAT_VERSION,
-        algo: algo.into(),
-        obs_layout_version: OBS_LAYOUT_VERSION,
-        obs_len: l,
-        scene: opts.scene.clone(),
-        seed: opts.seed,
-        config: serde_json::to_value(&dqn.cfg).unwrap_or_default(),
-        global_step,
-        updates,
-        episodes_done,
-        train_seconds: secs,
-    };
     while global_step < opts.total_steps {
         let t0 = Instant::now();
         let eps = cfg.epsilon(global_step, opts.total_steps);
         let obs = run.env.batch().obs.clone();
-        let actions = dqn.act(&obs, &run.env.batch().action_mask, eps, &mut rng);
+        let actions = dqn.act(&obs, &run.env.batch().action_mask, eps, &mut rng)?;
         let batch = run.env.step(&actions)?.clone();
         global_step += b as u64;
         for i in 0..b {
@@ -573,9 +556,9 @@ pub fn train_as(algo: &str, cfg: &DqnConfig, opts: &TrainOptions) -> Result<Trai
                 batch.action_mask[i],
             );
         }
-        let files = &mut run.files;
+        let logs = &mut run.logs;
         run.episodes
-            .finish_step(&mut run.env, &batch, global_step, &mut |e| files.episode(e))?;
+            .finish_step(&mut run.env, &batch, global_step, &mut |e| logs.episode(e))?;
         let t1 = Instant::now();
         pending += b;
         if replay.len() >= cfg.learning_starts.max(cfg.batch_size) {
@@ -589,9 +572,9 @@ pub fn train_as(algo: &str, cfg: &DqnConfig, opts: &TrainOptions) -> Result<Trai
                     Some(dr) if k > 0 => {
                         let (ds, dm) = dr.sample(k, &mut rng);
                         let s = ds.cat(&replay.sample(cfg.batch_size - k, &mut rng));
-                        dqn.learn(&s, Some(&dm))
+                        dqn.learn(&s, Some(&dm))?
                     }
-                    _ => dqn.learn(&replay.sample(cfg.batch_size, &mut rng), None),
+                    _ => dqn.learn(&replay.sample(cfg.batch_size, &mut rng), None)?,
                 };
                 loss_sum += loss;
                 q_sum += q;
@@ -609,9 +592,9 @@ pub fn train_as(algo: &str, cfg: &DqnConfig, opts: &TrainOptions) -> Result<Trai
         since_log += b;
         if since_log >= cfg.log_every || global_step >= opts.total_steps {
             updates += 1;
-            let (sr, mr, ml) = run.files.recent();
+            let (sr, mr, ml) = run.logs.recent();
             let n = n_learn.max(1) as f64;
-            run.files.update(&UpdateLine {
+            run.logs.update(&UpdateLine {
                 update: updates,
                 global_step,
                 episodes: run.episodes.done,
@@ -634,35 +617,29 @@ pub fn train_as(algo: &str, cfg: &DqnConfig, opts: &TrainOptions) -> Result<Trai
             (int_act, int_learn) = (0.0, 0.0);
             interval = Instant::now();
             if cfg.checkpoint_every > 0 && updates % cfg.checkpoint_every as u64 == 0 {
-                let dir = opts
-                    .out
-                    .join("checkpoints")
-                    .join(format!("update-{updates:06}"));
-                let m = meta(
-                    &dqn,
+                let progress = Progress {
                     global_step,
                     updates,
-                    run.episodes.done,
-                    start.elapsed().as_secs_f64(),
-                );
-                baseline::save(&dir, &[&dqn.vs], &m)?;
+                    episodes_done: run.episodes.done,
+                    train_seconds: start.elapsed().as_secs_f64(),
+                };
+                run.save(
+                    &run::checkpoint_dir(&opts.out, updates),
+                    opts,
+                    &[&dqn.vs],
+                    progress,
+                )?;
             }
         }
     }
-    let wall = start.elapsed().as_secs_f64();
-    let m = meta(&dqn, global_step, updates, run.episodes.done, wall);
-    baseline::save(&opts.out.join("final"), &[&dqn.vs], &m)?;
-    Ok(baseline::report(
-        opts,
-        algo,
-        &run.files,
+    let progress = Progress {
         global_step,
         updates,
-        run.episodes.done,
-        wall,
-        act_s,
-        learn_s,
-    ))
+        episodes_done: run.episodes.done,
+        train_seconds: start.elapsed().as_secs_f64(),
+    };
+    run.save(&opts.out.join("final"), opts, &[&dqn.vs], progress)?;
+    Ok(run.report(opts, progress, act_s, learn_s))
 }
 
 #[cfg(test)]

@@ -15,6 +15,12 @@ pub enum AgentError {
         path: String,
         source: std::io::Error,
     },
+    /// Serialising or parsing JSON; `what` is the file or the value.
+    #[error("{what}: {source}")]
+    Json {
+        what: String,
+        source: serde_json::Error,
+    },
     #[error("checkpoint {path}: {msg}")]
     Checkpoint { path: String, msg: String },
     #[error("{0}")]
@@ -25,6 +31,13 @@ impl AgentError {
     pub fn io(path: impl AsRef<std::path::Path>, source: std::io::Error) -> Self {
         AgentError::Io {
             path: path.as_ref().display().to_string(),
+            source,
+        }
+    }
+
+    pub fn json(what: impl AsRef<std::path::Path>, source: serde_json::Error) -> Self {
+        AgentError::Json {
+            what: what.as_ref().display().to_string(),
             source,
         }
     }

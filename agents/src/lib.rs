@@ -3,16 +3,22 @@
 //! - [`config`]: the named presets (`cpm-lstm-ppo`, `lstm-ppo`, `cpm-lstm-ppo+`) and every
 //!   hyper-parameter.
 //! - [`model`]: the LSTM actor-critic and masked categorical distribution.
-//! - [`ppo`]: GAE, the clipped loss, rollout collection and the update, in one file.
+//! - [`ppo`]: the clipped loss, rollout collection and the update, in one file.
+//! - [`advantage`]: GAE and discounted returns (PPO, TRPO, demonstrations).
 //! - [`optim`]: Adam over one flat parameter buffer (few kernels per step; state checkpointed).
 //! - [`normalize`]: observation and reward normalisers (saved with checkpoints).
-//! - [`train`]: a training run's logs, checkpoints, resume and transfer; throughput bench.
-//! - [`checkpoint`]: the checkpoint format and the evaluation policy.
+//! - [`run`]: a training run's directory and logs, the same for every algorithm.
+//! - [`train`]: a PPO run's checkpoints, resume and transfer; throughput bench.
+//! - [`checkpoint`]: every algorithm's checkpoint format; PPO's evaluation policy.
+//! - [`algo`]: the algorithms by name: configuration, training, checkpoint evaluation.
 //! - [`plot`]: figures from run logs and recorded episodes.
 //! - [`dqn`], [`trpo`]: the paper's feed-forward baselines; [`baseline`]: what they share
-//!   (run files, checkpoints, evaluation policy).
+//!   (run setup, evaluation policy, demonstrations).
+//! - [`experiment`]: experiment files, planned, cached, run and reported.
 //! - [`cli`]: clap argument structs and entry points for the `auv` binary.
 
+pub mod advantage;
+pub mod algo;
 pub mod baseline;
 pub mod bc;
 pub mod checkpoint;
@@ -26,6 +32,7 @@ pub mod normalize;
 pub mod optim;
 pub mod plot;
 pub mod ppo;
+pub mod run;
 pub mod train;
 pub mod trpo;
 

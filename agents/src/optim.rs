@@ -90,13 +90,13 @@ impl FlatAdam {
     }
 
     /// Scales the gradient to a total 2-norm of at most `max`; returns the norm before clipping.
-    pub fn clip_grad_norm(&mut self, max: f64) -> f64 {
-        let norm = tch::no_grad(|| f64::try_from(self.grads.norm()).unwrap_or(f64::NAN));
+    pub fn clip_grad_norm(&mut self, max: f64) -> Result<f64> {
+        let norm = tch::no_grad(|| f64::try_from(self.grads.norm()))?;
         let coef = max / (norm + 1e-6);
         if coef < 1.0 {
             let _ = self.grads.g_mul_scalar_(coef);
         }
-        norm
+        Ok(norm)
     }
 
     /// One Adam step (PyTorch's formulation, no weight decay).
@@ -129,9 +129,10 @@ impl FlatAdam {
         let step = Tensor::from_slice(&[self.step as i64]);
         Tensor::write_safetensors(&[("m", &self.m), ("v", &self.v), ("step", &step)], path)
             .map_err(|e| AgentError::ckpt(path, format!("cannot write optimizer state: {e}")))?;
-        let layout = serde_json::to_string(&self.layout).unwrap_or_default();
-        std::fs::write(path.with_extension("layout.json"), layout)
-            .map_err(|e| AgentError::io(path.with_extension("layout.json"), e))
+        let layout_path = path.with_extension("layout.json");
+        let layout =
+            serde_json::to_string(&self.layout).map_err(|e| AgentError::json(&layout_path, e))?;
+        std::fs::write(&layout_path, layout).map_err(|e| AgentError::io(&layout_path, e))
     }
 
     /// Restores `m`, `v` and the step count saved by [`FlatAdam::save`] for the same network.
@@ -212,7 +213,7 @@ mod tests {
             reference.step();
             flat.zero_grad();
             nb.forward(&x).square().sum(Kind::Float).backward();
-            flat.clip_grad_norm(0.5);
+            flat.clip_grad_norm(0.5).unwrap();
             flat.step();
         }
         assert!(flat.is_flat(), "a variable left the flat buffer");

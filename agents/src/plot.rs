@@ -3,6 +3,12 @@
 //! episode with the obstacles' tracks.
 
 use crate::error::{AgentError, Result};
+use crate::run::load_scene;
+use auv_bridge::episode::record_episode;
+use auv_bridge::eval::{Policy, ScriptedPolicy};
+use auv_bridge::SimConfig;
+use auv_plugins::policy::ScriptedKind;
+use auv_plugins::seed::episode_seed;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde::Deserialize;
@@ -40,10 +46,16 @@ pub fn read_run(dir: &Path) -> Result<RunLog> {
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| dir.display().to_string());
-    let algo = std::fs::read_to_string(dir.join("config.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v.get("algo").and_then(|a| a.as_str()).map(str::to_string));
+    let cfg_path = dir.join("config.json");
+    let algo = match std::fs::read_to_string(&cfg_path) {
+        Ok(t) => {
+            let v: serde_json::Value =
+                serde_json::from_str(&t).map_err(|e| AgentError::json(&cfg_path, e))?;
+            v.get("algo").and_then(|a| a.as_str()).map(str::to_string)
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => return Err(AgentError::io(&cfg_path, e)),
+    };
     let label = match algo {
         Some(a) if a != name => format!("{name} ({a})"),
         _ => name,
@@ -317,6 +329,76 @@ pub fn plot_path(
     Ok(render!(out, stem, 900, 800, |root| path_chart(
         root, rec, world, title
     )))
+}
+
+/// Where the episode of a path diagram comes from.
+#[derive(Debug, Clone, Copy)]
+pub enum PathSource<'a> {
+    /// A checkpoint's policy (any algorithm; a checkpoint or run directory).
+    Checkpoint(&'a Path),
+    /// A scripted policy (greedy, cpm-greedy, random).
+    Policy(&'a str),
+    /// An episode recorded as JSON (`EpisodeRecord`).
+    Record(&'a Path),
+}
+
+/// A path diagram to draw: one episode of `source` on `scene`.
+#[derive(Debug, Clone, Copy)]
+pub struct PathFigure<'a> {
+    pub source: PathSource<'a>,
+    /// Default: the checkpoint's own; required for a scripted policy or a record.
+    pub scene: Option<&'a str>,
+    /// Base seed and episode index: the episode seed is `episode_seed(seed, episode)`.
+    pub seed: u64,
+    pub episode: u64,
+    pub stochastic: bool,
+    pub out: &'a Path,
+    /// File stem of the figure.
+    pub name: &'a str,
+}
+
+/// Records (or reads) the episode of `fig` and draws its 3D path diagram.
+pub fn plot_episode_path(fig: &PathFigure) -> Result<Vec<PathBuf>> {
+    let scene_for = |what: &str| {
+        let name = fig
+            .scene
+            .ok_or_else(|| AgentError::Other(format!("{what} needs a scene (--scene)")))?;
+        load_scene(name)
+    };
+    let (rec, world, label) = match fig.source {
+        PathSource::Record(path) => {
+            let scene = scene_for("a recorded episode")?;
+            let text = std::fs::read_to_string(path).map_err(|e| AgentError::io(path, e))?;
+            let rec: RecordFile =
+                serde_json::from_str(&text).map_err(|e| AgentError::json(path, e))?;
+            (rec, scene.world, path.display().to_string())
+        }
+        PathSource::Checkpoint(ck) => {
+            let mut setup = crate::algo::eval_setup(ck, fig.scene, 1, fig.stochastic)?;
+            let rec = record(&setup.sim, fig, setup.policy.as_mut())?;
+            (rec, setup.sim.scene.world, ck.display().to_string())
+        }
+        PathSource::Policy(name) => {
+            let kind: ScriptedKind = name.parse().map_err(AgentError::Other)?;
+            let mut sim = SimConfig::new(scene_for("a scripted policy")?);
+            sim.cpm.action_conditioned = true;
+            let mut policy = ScriptedPolicy::new(kind, &sim, 1).map_err(AgentError::Other)?;
+            let rec = record(&sim, fig, &mut policy)?;
+            (rec, sim.scene.world, name.to_string())
+        }
+    };
+    let w = (world.min, world.max);
+    let w = ([w.0[0], w.0[1], w.0[2]], [w.1[0], w.1[1], w.1[2]]);
+    let title = format!("{label}: {} in {} steps", rec.outcome, rec.steps);
+    plot_path(&rec, w, fig.out, fig.name, &title)
+}
+
+/// Records the episode of `fig` with `policy`, in the shape of a recorded file.
+fn record(sim: &SimConfig, fig: &PathFigure, policy: &mut dyn Policy) -> Result<RecordFile> {
+    let seed = episode_seed(fig.seed, fig.episode);
+    let r = record_episode(sim, seed, policy, true)?;
+    let v = serde_json::to_value(&r).map_err(|e| AgentError::json("recorded episode", e))?;
+    serde_json::from_value(v).map_err(|e| AgentError::json("recorded episode", e))
 }
 
 #[cfg(test)]

@@ -1,8 +1,8 @@
 //! Recurrent PPO, CleanRL-style: collect a rollout, compute GAE, then run the clipped update
 //! over minibatches of whole sequences. Read top to bottom:
 //!
-//! 1. [`gae`]: advantages with termination (no bootstrap) vs truncation (bootstrap the value of
-//!    the final observation).
+//! 1. [`gae`] (in [`crate::advantage`]): advantages with termination (no bootstrap) vs
+//!    truncation (bootstrap the value of the final observation).
 //! 2. [`ppo_loss`]: clipped surrogate, value loss, entropy, approx KL and clip fraction, as
 //!    masked means over the valid steps of padded sequences.
 //! 3. [`Learner::collect`]: steps the batched env, resetting each env's LSTM state when an
@@ -11,62 +11,22 @@
 //!    (so none crosses an episode boundary), at most `seq_len` long; each minibatch goes through
 //!    the LSTM in one call from the recorded state at its sequences' first steps.
 
+pub use crate::advantage::gae;
+use crate::advantage::Transitions;
 use crate::config::PpoConfig;
 use crate::error::Result;
 use crate::model::{self, Net, State};
 use crate::normalize::{RewardScaler, RunningMeanStd};
 use crate::optim::FlatAdam;
+pub use crate::run::{train_episode_seed, EpisodeLog};
 use auv_bridge::env::{StepBatch, VecEnv};
-use auv_plugins::seed::{episode_seed, mix};
+use auv_plugins::seed::mix;
 use auv_schemas::{Outcome, NUM_ACTIONS};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::nn;
 use tch::{Device, Kind, Tensor};
-
-/// GAE(λ) over one environment's trajectory of `T` steps.
-///
-/// Step t ends an episode if `terminated[t]` (no bootstrap) or `truncated[t]` (bootstrap with
-/// `trunc_value[t]`, the value of the final observation). `last_value` is the value of the
-/// observation after the last step (used when step `T-1` does not end an episode).
-/// Returns (advantages, returns = advantages + values).
-#[allow(clippy::too_many_arguments)]
-pub fn gae(
-    rewards: &[f32],
-    values: &[f32],
-    terminated: &[bool],
-    truncated: &[bool],
-    trunc_value: &[f32],
-    last_value: f32,
-    gamma: f32,
-    lambda: f32,
-) -> (Vec<f32>, Vec<f32>) {
-    let t_len = rewards.len();
-    let mut adv = vec![0.0; t_len];
-    let mut next_adv = 0.0;
-    for t in (0..t_len).rev() {
-        let next_value = if t + 1 < t_len {
-            values[t + 1]
-        } else {
-            last_value
-        };
-        let (delta, carry) = if terminated[t] {
-            (rewards[t] - values[t], 0.0)
-        } else if truncated[t] {
-            (rewards[t] + gamma * trunc_value[t] - values[t], 0.0)
-        } else {
-            (
-                rewards[t] + gamma * next_value - values[t],
-                gamma * lambda * next_adv,
-            )
-        };
-        adv[t] = delta + carry;
-        next_adv = adv[t];
-    }
-    let ret = adv.iter().zip(values).map(|(a, v)| a + v).collect();
-    (adv, ret)
-}
 
 /// Scalars of one minibatch's loss.
 pub struct LossParts {
@@ -127,10 +87,10 @@ pub fn ppo_loss(
     entropy_t: Option<&Tensor>,
     x: &LossInputs,
     cfg: &PpoConfig,
-) -> LossParts {
+) -> Result<LossParts> {
     let n = x.valid.iter().sum::<f32>().max(1.0) as f64;
-    let new_lp = Vec::<f32>::try_from(new_logp.detach()).unwrap_or_default();
-    let value = Vec::<f32>::try_from(new_value.detach()).unwrap_or_default();
+    let new_lp = Vec::<f32>::try_from(new_logp.detach())?;
+    let value = Vec::<f32>::try_from(new_value.detach())?;
     let m = x.valid.len();
     let (mut pg, mut vf, mut ent, mut kl, mut clipped) = (0.0, 0.0, 0.0, 0.0, 0.0);
     let mut w_pg = vec![0.0f32; m];
@@ -166,14 +126,14 @@ pub fn ppo_loss(
             .collect();
         loss -= e.dot(&Tensor::from_slice(&w));
     }
-    LossParts {
+    Ok(LossParts {
         loss,
         policy: pg / n,
         value: vf / n,
         entropy: ent / n,
         approx_kl: kl / n,
         clip_frac: clipped / n,
-    }
+    })
 }
 
 /// One step of every env in the rollout, row `t * B + b`.
@@ -186,31 +146,13 @@ pub struct Rollout {
     pub mask: Vec<u8>,
     pub actions: Vec<i64>,
     pub logp: Vec<f32>,
-    pub values: Vec<f32>,
-    /// Rewards as learned from (scaled).
-    pub rewards: Vec<f32>,
-    pub terminated: Vec<bool>,
-    pub truncated: Vec<bool>,
-    pub trunc_value: Vec<f32>,
+    /// Values, rewards and episode ends, as GAE reads them.
+    pub transitions: Transitions,
     /// Step t is the first of an episode.
     pub starts: Vec<bool>,
     /// LSTM state before each step, `[layers, B, H]` per step.
     pub h: Vec<Tensor>,
     pub c: Vec<Tensor>,
-    /// Value of the observation after the last step, per env.
-    pub last_value: Vec<f32>,
-}
-
-/// A finished training episode (raw return).
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct EpisodeLog {
-    pub episode: u64,
-    pub global_step: u64,
-    #[serde(rename = "return")]
-    pub ret: f64,
-    pub length: u32,
-    pub outcome: Outcome,
-    pub seed: u64,
 }
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -249,12 +191,6 @@ pub fn argmax(p: &[f32]) -> usize {
     p.iter()
         .enumerate()
         .fold(0, |b, (i, &x)| if x > p[b] { i } else { b })
-}
-
-/// Seed of training episode `n` of a run with `seed` (disjoint in practice from evaluation
-/// seeds, which use `episode_seed(eval_seed, j)` directly).
-pub fn train_episode_seed(seed: u64, n: u64) -> u64 {
-    episode_seed(mix(seed ^ 0x7472_6169_6e5f_7365), n)
 }
 
 /// The network, its optimiser and normalisers: what a checkpoint holds.
@@ -303,16 +239,16 @@ impl Agent {
         obs: &[f32],
         mask_bits: &[u8],
         state: &State,
-    ) -> (Vec<f32>, Vec<f32>, State) {
+    ) -> Result<(Vec<f32>, Vec<f32>, State)> {
         let n = mask_bits.len() as i64;
         tch::no_grad(|| {
             let x = Tensor::from_slice(obs).view([n, 1, self.obs_len as i64]);
             let (logits, value, state) = self.net.forward_seq(&x, state);
             let logp =
                 model::masked_log_softmax(&logits.view([n, 6]), &model::mask_tensor(mask_bits));
-            let p = Vec::<f32>::try_from(logp.exp().view([-1])).unwrap_or_default();
-            let v = Vec::<f32>::try_from(value.view([-1])).unwrap_or_default();
-            (p, v, state)
+            let p = Vec::<f32>::try_from(logp.exp().view([-1]))?;
+            let v = Vec::<f32>::try_from(value.view([-1]))?;
+            Ok((p, v, state))
         })
     }
 }
@@ -393,7 +329,10 @@ impl Learner {
     }
 
     /// Collects `steps_per_env` steps from every env.
-    pub fn collect(&mut self, on_episode: &mut dyn FnMut(&EpisodeLog)) -> Result<Rollout> {
+    pub fn collect(
+        &mut self,
+        on_episode: &mut dyn FnMut(&EpisodeLog) -> Result<()>,
+    ) -> Result<Rollout> {
         let b = self.env.num_envs();
         let t_len = self.cfg.steps_per_env();
         let l = self.agent.obs_len;
@@ -406,15 +345,10 @@ impl Learner {
             mask: Vec::with_capacity(t_len * b),
             actions: Vec::with_capacity(t_len * b),
             logp: Vec::with_capacity(t_len * b),
-            values: Vec::with_capacity(t_len * b),
-            rewards: Vec::with_capacity(t_len * b),
-            terminated: Vec::with_capacity(t_len * b),
-            truncated: Vec::with_capacity(t_len * b),
-            trunc_value: vec![0.0; t_len * b],
+            transitions: Transitions::with_capacity(t_len, b),
             starts: Vec::with_capacity(t_len * b),
             h: Vec::with_capacity(t_len),
             c: Vec::with_capacity(t_len),
-            last_value: vec![0.0; b],
         };
         let mut actions = vec![0u8; b];
         for t in 0..t_len {
@@ -425,7 +359,7 @@ impl Learner {
             let mask = self.env.batch().action_mask.clone();
             ro.h.push(self.state.0 .0.shallow_clone());
             ro.c.push(self.state.0 .1.shallow_clone());
-            let (p, v, state) = self.agent.step(&obs, &mask, &self.state);
+            let (p, v, state) = self.agent.step(&obs, &mask, &self.state)?;
             for i in 0..b {
                 let pi = &p[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS];
                 let a = sample(pi, rng.random::<f32>());
@@ -435,7 +369,7 @@ impl Learner {
             }
             ro.obs.extend_from_slice(&obs);
             ro.mask.extend_from_slice(&mask);
-            ro.values.extend_from_slice(&v);
+            ro.transitions.values.extend_from_slice(&v);
             ro.starts.extend_from_slice(&self.starts);
             self.state = state;
 
@@ -448,9 +382,11 @@ impl Learner {
                 None => raw.clone(),
             };
             for i in 0..b {
-                ro.rewards.push((learn_r[i] * self.cfg.reward_scale) as f32);
-                ro.terminated.push(batch.terminated[i]);
-                ro.truncated.push(batch.truncated[i]);
+                ro.transitions
+                    .rewards
+                    .push((learn_r[i] * self.cfg.reward_scale) as f32);
+                ro.transitions.terminated.push(batch.terminated[i]);
+                ro.transitions.truncated.push(batch.truncated[i]);
                 self.ep_return[i] += raw[i];
             }
             // Time limit: bootstrap from the value of the final observation, before the reset.
@@ -467,9 +403,9 @@ impl Learner {
                     self.state.0 .0.index_select(1, &idx),
                     self.state.0 .1.index_select(1, &idx),
                 ));
-                let (_, fv, _) = self.agent.step(&fobs, &fmask, &s);
+                let (_, fv, _) = self.agent.step(&fobs, &fmask, &s)?;
                 for (k, &i) in trunc.iter().enumerate() {
-                    ro.trunc_value[t * b + i] = fv[k];
+                    ro.transitions.trunc_value[t * b + i] = fv[k];
                 }
             }
             let outcomes: Vec<(Outcome, u32)> = (0..b)
@@ -486,7 +422,7 @@ impl Learner {
                         length: outcomes[i].1,
                         outcome: outcomes[i].0,
                         seed: self.ep_seed[i],
-                    });
+                    })?;
                     let seed = train_episode_seed(self.seed, self.episodes_started);
                     self.episodes_started += 1;
                     self.env.reset_one(i, seed)?;
@@ -505,10 +441,10 @@ impl Learner {
             self.state = model::reset_state(&self.state, &starts_t);
         }
         let obs = self.agent.prepare_obs(self.env.batch(), self.cfg.obs_clip);
-        let (_, v, _) = self
-            .agent
-            .step(&obs, &self.env.batch().action_mask.clone(), &self.state);
-        ro.last_value = v;
+        let (_, v, _) =
+            self.agent
+                .step(&obs, &self.env.batch().action_mask.clone(), &self.state)?;
+        ro.transitions.last_value = v;
         Ok(ro)
     }
 
@@ -519,27 +455,7 @@ impl Learner {
         let cfg = self.cfg.clone();
         self.opt.set_lr(lr);
 
-        // GAE per env; rows stay in `t * B + b` order.
-        let mut adv = vec![0.0f32; n_rows];
-        let mut ret = vec![0.0f32; n_rows];
-        for e in 0..b {
-            let col = |v: &[f32]| (0..t_len).map(|t| v[t * b + e]).collect::<Vec<_>>();
-            let colb = |v: &[bool]| (0..t_len).map(|t| v[t * b + e]).collect::<Vec<_>>();
-            let (a, r) = gae(
-                &col(&ro.rewards),
-                &col(&ro.values),
-                &colb(&ro.terminated),
-                &colb(&ro.truncated),
-                &col(&ro.trunc_value),
-                ro.last_value[e],
-                cfg.gamma as f32,
-                cfg.gae_lambda as f32,
-            );
-            for t in 0..t_len {
-                adv[t * b + e] = a[t];
-                ret[t * b + e] = r[t];
-            }
-        }
+        let (adv, ret) = ro.transitions.gae(cfg.gamma as f32, cfg.gae_lambda as f32);
 
         let seq = cfg.seq_len;
         let chunks = sequences(&ro.starts, t_len, b, seq);
@@ -657,10 +573,10 @@ impl Learner {
                         valid: &d.valid,
                     },
                     &cfg,
-                );
+                )?;
                 self.opt.zero_grad();
                 parts.loss.backward();
-                self.opt.clip_grad_norm(cfg.max_grad_norm);
+                self.opt.clip_grad_norm(cfg.max_grad_norm)?;
                 self.opt.step();
                 for (s, v) in sums.iter_mut().zip([
                     parts.policy,
@@ -684,7 +600,7 @@ impl Learner {
         stats.approx_kl = sums[3] / c;
         stats.clip_fraction = sums[4] / c;
         stats.minibatches = count;
-        stats.explained_variance = explained_variance(&ro.values, &ret);
+        stats.explained_variance = explained_variance(&ro.transitions.values, &ret);
         self.updates += 1;
         Ok(stats)
     }
@@ -764,52 +680,6 @@ pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
 mod tests {
     use super::*;
 
-    #[test]
-    fn gae_bootstraps_truncation_but_not_termination() {
-        let (g, l) = (0.9f32, 0.5f32);
-        let r = [1.0, 2.0, 3.0];
-        let v = [0.5, 1.0, 1.5];
-        // Terminated at t=1: t=1 has no bootstrap, t=2 is a new episode bootstrapping last_value.
-        let (a, ret) = gae(
-            &r,
-            &v,
-            &[false, true, false],
-            &[false; 3],
-            &[0.0; 3],
-            4.0,
-            g,
-            l,
-        );
-        let a2 = 3.0 + 0.9 * 4.0 - 1.5;
-        let a1 = 2.0 - 1.0;
-        let a0 = (1.0 + 0.9 * 1.0 - 0.5) + 0.9 * 0.5 * a1;
-        for (x, y) in a.iter().zip([a0, a1, a2]) {
-            assert!((x - y).abs() < 1e-6, "{a:?}");
-        }
-        assert!((ret[1] - 2.0).abs() < 1e-6);
-        // Truncated at t=1 with final-observation value 10: bootstrapped, still not carried over.
-        let (a, _) = gae(
-            &r,
-            &v,
-            &[false; 3],
-            &[false, true, false],
-            &[0.0, 10.0, 0.0],
-            4.0,
-            g,
-            l,
-        );
-        let a1t = 2.0 + 0.9 * 10.0 - 1.0;
-        let a0t = (1.0 + 0.9 * 1.0 - 0.5) + 0.9 * 0.5 * a1t;
-        assert!(
-            (a[1] - a1t).abs() < 1e-5 && (a[0] - a0t).abs() < 1e-5 && (a[2] - a2).abs() < 1e-6,
-            "{a:?}"
-        );
-        // No episode end: plain GAE through to last_value.
-        let (a, _) = gae(&r, &v, &[false; 3], &[false; 3], &[0.0; 3], 4.0, g, l);
-        let b1 = 2.0 + 0.9 * 1.5 - 1.0 + 0.45 * a2;
-        assert!((a[1] - b1).abs() < 1e-5);
-    }
-
     fn cfg_loss() -> PpoConfig {
         PpoConfig {
             norm_adv: false,
@@ -833,7 +703,7 @@ mod tests {
             entropy: &[1.0, 1.0, 1.0, 9.0],
             valid: &[1.0, 1.0, 1.0, 0.0],
         };
-        let p = ppo_loss(&new, &value, None, &x, &cfg);
+        let p = ppo_loss(&new, &value, None, &x, &cfg).unwrap();
         // pg per step: max(-A r, -A clip(r)) = max(-3, -2.4) = -2.4; max(0.5, 0.8) = 0.8; -1.1.
         let pg = (-2.4 + 0.8 - 1.1) / 3.0;
         assert!((p.policy - pg).abs() < 1e-5, "{}", p.policy);
@@ -877,7 +747,7 @@ mod tests {
             entropy: &ent_h,
             valid: &valid_h,
         };
-        let ours = ppo_loss(&new_a, &val_a, Some(&ent_a), &x, &cfg);
+        let ours = ppo_loss(&new_a, &val_a, Some(&ent_a), &x, &cfg).unwrap();
         ours.loss.backward();
 
         // Textbook: masked means of max(-A r, -A clip(r)), (v - R)^2 and the entropy.
@@ -977,7 +847,7 @@ step_limit = 200
         let agent = Agent::new(&cfg, sim.obs.len(), 5);
         let mut l = Learner::new(cfg, agent, InProcessEnv::new(sim, 4), 5).unwrap();
         l.reset_envs().unwrap();
-        let ro = l.collect(&mut |_| {}).unwrap();
+        let ro = l.collect(&mut |_| Ok(())).unwrap();
         assert!(
             ro.mask.iter().any(|&m| m != 0b11_1111),
             "the shield should mask some moves"
@@ -1007,7 +877,7 @@ step_limit = 200
             l.obs_norm_frozen = frozen;
             l.reset_envs().unwrap();
             let before = l.agent.obs_norm.clone().unwrap();
-            l.collect(&mut |_| {}).unwrap();
+            l.collect(&mut |_| Ok(())).unwrap();
             (before, l.agent.obs_norm.clone().unwrap())
         };
         let (before, after) = stats_after_rollout(true);
@@ -1035,14 +905,14 @@ step_limit = 200
         let agent = Agent::new(&cfg, sim.obs.len(), 3);
         let mut l = Learner::new(cfg, agent, InProcessEnv::new(sim, 2), 3).unwrap();
         l.reset_envs().unwrap();
-        let ro = l.collect(&mut |_| {}).unwrap();
+        let ro = l.collect(&mut |_| Ok(())).unwrap();
         let mut checked = 0;
         for row in 0..ro.steps * ro.envs {
-            if ro.terminated[row] || ro.truncated[row] {
+            if ro.transitions.terminated[row] || ro.transitions.truncated[row] {
                 continue;
             }
             // In the open box, +y (action 2) always gets closer from the start line y = 0.
-            let (a, r) = (ro.actions[row], ro.rewards[row]);
+            let (a, r) = (ro.actions[row], ro.transitions.rewards[row]);
             let y_obs = ro.obs[row * ro.obs_len + 1];
             if a == 2 && y_obs < 0.0 {
                 assert_eq!(r, 3.0, "row {row}");

@@ -1,189 +1,19 @@
-//! A training run: directory layout, logs, checkpoints, resume and transfer.
-//!
-//! ```text
-//! OUT/config.json        effective configuration (+ scene, seed, step budget)
-//! OUT/episodes.jsonl     one line per finished training episode
-//! OUT/updates.jsonl      one line per PPO update
-//! OUT/checkpoints/update-NNNNNN/{model.safetensors,meta.json}
-//! OUT/final/{model.safetensors,meta.json}
-//! ```
+//! A PPO training run: behaviour cloning, checkpoints, resume and transfer, in the run
+//! directory of [`crate::run`]; and PPO's throughput bench.
 
 use crate::checkpoint::{self, Meta};
 use crate::config::PpoConfig;
 use crate::error::{AgentError, Result};
-use crate::ppo::{Agent, EpisodeLog, Learner, UpdateStats};
-use auv_bridge::bus::BusKind;
-use auv_bridge::cli::PeerWorld;
-use auv_bridge::cosim::{Cosim, CosimOptions, Hosting};
+use crate::ppo::{Agent, Learner, UpdateStats};
+use crate::run::{self, RunLogs, UpdateLine};
+pub use crate::run::{load_scene, TrainBus, TrainOptions, TrainReport};
 use auv_bridge::env::{InProcessEnv, VecEnv};
-use auv_bridge::peer::PeerGroup;
-use auv_bridge::SimConfig;
 use auv_plugins::observation::OBS_LAYOUT_VERSION;
-use auv_plugins::scene::Scene;
-use auv_schemas::Outcome;
 use serde::Serialize;
-use std::collections::VecDeque;
-use std::io::Write;
-use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-#[derive(Debug, Clone)]
-pub struct TrainOptions {
-    pub scene: String,
-    pub seed: u64,
-    pub out: PathBuf,
-    pub total_steps: u64,
-    /// Continue the run in `out` from its newest checkpoint.
-    pub resume: bool,
-    /// Initialise the weights from this checkpoint (transfer learning).
-    pub init: Option<PathBuf>,
-    pub progress: bool,
-    /// Step the environments over a bus instead of in process (PPO only).
-    pub bus: Option<TrainBus>,
-}
-
-/// `auv train --bus`: the learner is the lockstep master, the plugins are bus peers.
-#[derive(Debug, Clone)]
-pub struct TrainBus {
-    pub kind: BusKind,
-    pub peers: Vec<PeerGroup>,
-    /// Peers as threads of this process (each with its own session or node), not processes.
-    pub threads: bool,
-    /// The executable that hosts peer processes (`plugin` subcommand); default: this one.
-    pub exe: Option<PathBuf>,
-}
-
-impl TrainBus {
-    /// Peers run as threads: when asked, and always on the in-process transport.
-    fn hosts_threads(&self) -> bool {
-        self.threads || self.kind == BusKind::InProcess
-    }
-
-    /// Starts the peers of `sim` (built on scene `scene`) and its master for `envs` environments.
-    pub fn start(&self, sim: &SimConfig, scene: &str, envs: usize) -> Result<Cosim> {
-        let mut o = CosimOptions::new(self.kind, &format!("train-{}", std::process::id()), envs);
-        o.peers = self.peers.clone();
-        o.hosting = if self.hosts_threads() {
-            Hosting::Threads
-        } else {
-            let world = PeerWorld::for_sim(scene, sim).map_err(|e| {
-                AgentError::Other(format!("{e:#} (`auv train --peer-threads` does that)"))
-            })?;
-            let exe = match &self.exe {
-                Some(e) => e.clone(),
-                None => std::env::current_exe().map_err(|e| AgentError::Other(e.to_string()))?,
-            };
-            Hosting::Processes {
-                exe,
-                extra: world.to_args(),
-            }
-        };
-        Cosim::start(sim, o).map_err(|e| {
-            AgentError::Other(format!(
-                "starting the plugin peers over {}: {e}",
-                self.kind.name()
-            ))
-        })
-    }
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct UpdateLog {
-    pub update: u64,
-    pub global_step: u64,
-    pub episodes: u64,
-    pub lr: f64,
-    #[serde(flatten)]
-    pub stats: UpdateStats,
-    pub env_steps_per_s: f64,
-    pub rollout_s: f64,
-    pub update_s: f64,
-    /// Over the last 100 training episodes.
-    pub recent_success_rate: Option<f64>,
-    pub recent_mean_return: Option<f64>,
-    pub recent_mean_length: Option<f64>,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct TrainReport {
-    pub out: PathBuf,
-    pub algo: String,
-    pub scene: String,
-    pub seed: u64,
-    pub global_step: u64,
-    pub updates: u64,
-    pub episodes: u64,
-    pub wall_s: f64,
-    pub env_steps_per_s: f64,
-    pub rollout_s: f64,
-    pub update_s: f64,
-    pub final_checkpoint: PathBuf,
-    pub recent_success_rate: Option<f64>,
-    pub recent_mean_return: Option<f64>,
-}
-
-pub fn load_scene(name: &str) -> Result<Scene> {
-    Scene::load(name).map_err(|e| AgentError::Scene(e.to_string()))
-}
-
-fn open_log(
-    path: &Path,
-    keep_until_step: Option<u64>,
-) -> Result<std::io::BufWriter<std::fs::File>> {
-    // On resume, drop log lines written after the checkpoint we continue from.
-    if let Some(limit) = keep_until_step {
-        if let Ok(text) = std::fs::read_to_string(path) {
-            let kept: String = text
-                .lines()
-                .filter(|l| {
-                    serde_json::from_str::<serde_json::Value>(l)
-                        .ok()
-                        .and_then(|v| v.get("global_step").and_then(|g| g.as_u64()))
-                        .is_some_and(|g| g <= limit)
-                })
-                .map(|l| format!("{l}\n"))
-                .collect();
-            std::fs::write(path, kept).map_err(|e| AgentError::io(path, e))?;
-        }
-    }
-    let f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(keep_until_step.is_some())
-        .write(true)
-        .truncate(keep_until_step.is_none())
-        .open(path)
-        .map_err(|e| AgentError::io(path, e))?;
-    Ok(std::io::BufWriter::new(f))
-}
-
-fn write_line<T: Serialize>(w: &mut impl Write, v: &T, path: &Path) -> Result<()> {
-    let line = serde_json::to_string(v).map_err(|e| AgentError::Other(e.to_string()))?;
-    writeln!(w, "{line}").map_err(|e| AgentError::io(path, e))
-}
-
-struct Recent {
-    window: VecDeque<(bool, f64, u32)>,
-}
-
-impl Recent {
-    fn push(&mut self, e: &EpisodeLog) {
-        if self.window.len() == 100 {
-            self.window.pop_front();
-        }
-        self.window
-            .push_back((e.outcome == Outcome::Success, e.ret, e.length));
-    }
-    fn stats(&self) -> (Option<f64>, Option<f64>, Option<f64>) {
-        if self.window.is_empty() {
-            return (None, None, None);
-        }
-        let n = self.window.len() as f64;
-        let s = self.window.iter().filter(|w| w.0).count() as f64 / n;
-        let r = self.window.iter().map(|w| w.1).sum::<f64>() / n;
-        let l = self.window.iter().map(|w| w.2 as f64).sum::<f64>() / n;
-        (Some(s), Some(r), Some(l))
-    }
-}
+/// One line of a PPO run's `updates.jsonl`.
+pub type UpdateLog = UpdateLine<UpdateStats>;
 
 /// Trains `cfg` (ignored on resume, where the run's own configuration is used).
 pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
@@ -202,12 +32,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
             (m.config.clone(), m.scene.clone(), m.seed, Some(m))
         }
         None => {
-            if out.join("episodes.jsonl").exists() {
-                return Err(AgentError::Other(format!(
-                    "{} already holds a run; use --resume to continue it or choose another --out",
-                    out.display()
-                )));
-            }
+            run::refuse_existing_run(out, true)?;
             (cfg, opts.scene.clone(), opts.seed, None)
         }
     };
@@ -221,7 +46,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
 
     let mut agent = Agent::new(&cfg, obs_len, seed);
     if let (Some(dir), Some(m)) = (&resume_from, &meta) {
-        checkpoint::load_weights(dir, &mut agent)?;
+        checkpoint::load_weights(dir, &mut agent.vs)?;
         agent.obs_norm = m.obs_norm.clone();
     } else if let Some(init) = &opts.init {
         checkpoint::init_from(&mut agent, init)?;
@@ -287,10 +112,19 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         } else {
             Vec::new()
         };
+        #[derive(Serialize)]
+        struct BcFile<'a> {
+            clone: &'a crate::bc::BcReport,
+            dagger: &'a [crate::bc::DaggerRound],
+        }
         let p = out.join("bc.json");
-        let json = serde_json::json!({ "clone": report, "dagger": rounds });
-        std::fs::write(&p, serde_json::to_string_pretty(&json).unwrap_or_default())
-            .map_err(|e| AgentError::io(&p, e))?;
+        // As a JSON value: its maps are sorted, as bc.json always was.
+        let bc = serde_json::to_value(BcFile {
+            clone: &report,
+            dagger: &rounds,
+        })
+        .map_err(|e| AgentError::json(&p, e))?;
+        run::write_json(&p, &bc)?;
     }
     // A fitted policy keeps the statistics it was fitted to (cloning fits them on the demos).
     learner.obs_norm_frozen = match &meta {
@@ -315,21 +149,16 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     }
     learner.reset_envs()?;
 
-    let effective = serde_json::json!({
-        "algo": cfg.algo, "scene": scene_name, "seed": seed, "total_steps": opts.total_steps,
-        "init": opts.init, "config": cfg, "obs_len": obs_len, "obs_layout_version": OBS_LAYOUT_VERSION,
-    });
-    let cfg_path = out.join("config.json");
-    std::fs::write(
-        &cfg_path,
-        serde_json::to_string_pretty(&effective).unwrap_or_default(),
-    )
-    .map_err(|e| AgentError::io(&cfg_path, e))?;
-    let keep = meta.as_ref().map(|m| m.global_step);
-    let ep_path = out.join("episodes.jsonl");
-    let up_path = out.join("updates.jsonl");
-    let mut ep_log = open_log(&ep_path, keep)?;
-    let mut up_log = open_log(&up_path, keep)?;
+    let effective = run::effective_config(
+        &cfg.algo,
+        &scene_name,
+        seed,
+        opts.total_steps,
+        opts.init.as_deref(),
+        &cfg,
+        obs_len,
+    )?;
+    let mut logs = RunLogs::open(out, &effective, meta.as_ref().map(|m| m.global_step))?;
 
     let bar = if opts.progress {
         let b = indicatif::ProgressBar::new(opts.total_steps);
@@ -345,9 +174,6 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         indicatif::ProgressBar::hidden()
     };
 
-    let mut recent = Recent {
-        window: VecDeque::new(),
-    };
     let (mut rollout_total, mut update_total) = (0.0, 0.0);
     let steps_at_start = learner.global_step;
     let meta_of = |l: &Learner, secs: f64| Meta {
@@ -367,7 +193,6 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         episodes_done: l.episodes_done,
         train_seconds: secs,
     };
-    let mut io_err: Option<AgentError> = None;
     while learner.global_step < opts.total_steps {
         let frac = learner.global_step as f64 / opts.total_steps.max(1) as f64;
         let lr = if cfg.anneal_lr {
@@ -376,22 +201,14 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
             cfg.lr
         };
         let t0 = Instant::now();
-        let ro = learner.collect(&mut |e| {
-            recent.push(e);
-            if let Err(err) = write_line(&mut ep_log, e, &ep_path) {
-                io_err.get_or_insert(err);
-            }
-        })?;
-        if let Some(e) = io_err.take() {
-            return Err(e);
-        }
+        let ro = learner.collect(&mut |e| logs.episode(e))?;
         let t1 = Instant::now();
         let stats = learner.update(&ro, lr)?;
         let t2 = Instant::now();
         let (rs, us) = ((t1 - t0).as_secs_f64(), (t2 - t1).as_secs_f64());
         rollout_total += rs;
         update_total += us;
-        let (sr, mr, ml) = recent.stats();
+        let (sr, mr, ml) = logs.recent();
         let log = UpdateLog {
             update: learner.updates,
             global_step: learner.global_step,
@@ -405,9 +222,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
             recent_mean_return: mr,
             recent_mean_length: ml,
         };
-        write_line(&mut up_log, &log, &up_path)?;
-        ep_log.flush().map_err(|e| AgentError::io(&ep_path, e))?;
-        up_log.flush().map_err(|e| AgentError::io(&up_path, e))?;
+        logs.update(&log)?;
         bar.set_position(learner.global_step.min(opts.total_steps));
         bar.set_message(format!(
             "{:.0} steps/s, {} episodes, success {:.1} %, return {:.0}, len {:.0}",
@@ -418,11 +233,8 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
             ml.unwrap_or(0.0)
         ));
         if cfg.checkpoint_every > 0 && learner.updates % cfg.checkpoint_every as u64 == 0 {
-            let dir = out
-                .join("checkpoints")
-                .join(format!("update-{:06}", learner.updates));
             checkpoint::save(
-                &dir,
+                &run::checkpoint_dir(out, learner.updates),
                 &learner.agent,
                 Some(&learner.opt),
                 &meta_of(&learner, prior_seconds + start.elapsed().as_secs_f64()),
@@ -438,7 +250,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         Some(&learner.opt),
         &meta_of(&learner, prior_seconds + wall),
     )?;
-    let (sr, mr, _) = recent.stats();
+    let (sr, mr, _) = logs.recent();
     Ok(TrainReport {
         out: out.clone(),
         algo: cfg.algo.clone(),
@@ -495,7 +307,7 @@ pub fn bench(cfg: PpoConfig, scene_name: &str, seed: u64, updates: usize) -> Res
     let start = Instant::now();
     for _ in 0..updates.max(1) {
         let t0 = Instant::now();
-        let ro = learner.collect(&mut |_| {})?;
+        let ro = learner.collect(&mut |_| Ok(()))?;
         let t1 = Instant::now();
         learner.update(&ro, cfg.lr)?;
         rs += (t1 - t0).as_secs_f64();

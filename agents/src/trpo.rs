@@ -10,18 +10,20 @@
 //!    as the Hessian of the mean KL by double back-propagation, CG, step scaling to the KL
 //!    bound, line search), then a few Adam epochs on the value function.
 //! 4. [`train`]: rollouts on a [`VecEnv`] like PPO's (truncation bootstraps the value of the
-//!    final observation; termination does not), GAE from [`crate::ppo::gae`].
+//!    final observation; termination does not), GAE from [`crate::advantage`].
 //! 5. With `demos` (the `trpo+` preset, beyond the paper), [`Trpo::warm_start`] clones a
 //!    planner's episodes into the policy before the first rollout.
 
-use crate::baseline::{self, rows_tensor, DemoConfig, Meta, UpdateLine};
+use crate::advantage::Transitions;
+use crate::baseline::{self, rows_tensor, DemoConfig, Progress};
+use crate::config::{self, sim_config_for};
 use crate::error::{AgentError, Result};
 use crate::model::{self, mask_tensor, masked_log_softmax};
-use crate::ppo::{explained_variance, gae, sample};
-use crate::train::{TrainOptions, TrainReport};
+use crate::ppo::{explained_variance, sample};
+use crate::run::{self, TrainOptions, TrainReport, UpdateLine};
 use auv_bridge::env::VecEnv;
 use auv_bridge::SimConfig;
-use auv_plugins::observation::{ObsConfig, OBS_LAYOUT_VERSION};
+use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
 use auv_plugins::seed::mix;
 use auv_schemas::{ObsMode, Outcome, NUM_ACTIONS};
@@ -107,6 +109,11 @@ impl Default for TrpoConfig {
 }
 
 impl TrpoConfig {
+    /// `trpo` (the paper's comparison) or `trpo+`.
+    pub fn preset(algo: &str) -> Result<Self> {
+        baseline::plus_preset(Self::default(), algo)
+    }
+
     pub fn validate(&self) -> Result<()> {
         let bad = |m: &str| Err(crate::config::ConfigError::Invalid(format!("trpo: {m}")).into());
         if self.envs == 0 || self.rollout_steps < self.envs || self.fc_hidden == 0 {
@@ -135,23 +142,15 @@ impl TrpoConfig {
     }
 
     pub fn steps_per_env(&self) -> usize {
-        self.rollout_steps.div_ceil(self.envs)
+        config::steps_per_env(self.rollout_steps, self.envs)
     }
 
     pub fn obs_config(&self) -> ObsConfig {
-        ObsConfig {
-            mode: self.obs_mode,
-            shield: self.shield,
-            shield_g: self.shield_g,
-            ..ObsConfig::default()
-        }
+        baseline::obs_config(self.obs_mode, self.shield, self.shield_g)
     }
 
     pub fn sim_config(&self, scene: Scene) -> SimConfig {
-        let mut sim = SimConfig::new(scene);
-        sim.obs = self.obs_config();
-        sim.reward.use_cpm = self.use_cpm_reward;
-        sim
+        sim_config_for(scene, self.obs_config(), self.use_cpm_reward)
     }
 }
 
@@ -183,8 +182,8 @@ fn set_flat(params: &[Tensor], x: &Tensor) {
     });
 }
 
-fn dot(a: &Tensor, b: &Tensor) -> f64 {
-    f64::try_from(a.dot(b)).unwrap_or(f64::NAN)
+fn dot(a: &Tensor, b: &Tensor) -> Result<f64> {
+    Ok(f64::try_from(a.dot(b))?)
 }
 
 /// Conjugate gradient for `A x = b` with `A` symmetric positive definite, given only
@@ -199,13 +198,13 @@ pub fn conjugate_gradient(
     let mut x = b.zeros_like();
     let mut r = b.copy();
     let mut p = b.copy();
-    let mut rr = dot(&r, &r);
+    let mut rr = dot(&r, &r)?;
     for _ in 0..iters {
         if rr < tol {
             break;
         }
         let ap = avp(&p)?;
-        let pap = dot(&p, &ap);
+        let pap = dot(&p, &ap)?;
         if pap.is_nan() || pap <= 0.0 {
             // Not positive definite along p (or NaN): keep what we have.
             break;
@@ -213,7 +212,7 @@ pub fn conjugate_gradient(
         let alpha = rr / pap;
         x += &p * alpha;
         r -= &ap * alpha;
-        let rr_new = dot(&r, &r);
+        let rr_new = dot(&r, &r)?;
         p = &r + &p * (rr_new / rr);
         rr = rr_new;
     }
@@ -293,12 +292,8 @@ pub struct Rollout {
     pub obs: Vec<f32>,
     pub mask: Vec<u8>,
     pub actions: Vec<i64>,
-    pub values: Vec<f32>,
-    pub rewards: Vec<f32>,
-    pub terminated: Vec<bool>,
-    pub truncated: Vec<bool>,
-    pub trunc_value: Vec<f32>,
-    pub last_value: Vec<f32>,
+    /// Values, rewards and episode ends, as GAE reads them.
+    pub transitions: Transitions,
 }
 
 pub struct Trpo {
@@ -350,13 +345,19 @@ impl Trpo {
             ret.extend(demo.returns(self.cfg.reward_scale, self.cfg.gamma));
         }
         let x = rows_tensor(&obs, self.obs_len);
-        self.fit_value(&x, &Tensor::from_slice(&ret), d.pretrain, rng);
+        self.fit_value(&x, &Tensor::from_slice(&ret), d.pretrain, rng)?;
         Ok((loss, acc))
     }
 
     /// `epochs` of Adam on the value function's squared error to `ret` `[rows]`, in
     /// minibatches of `vf_minibatch`; returns the mean loss.
-    fn fit_value(&mut self, obs: &Tensor, ret: &Tensor, epochs: usize, rng: &mut impl Rng) -> f64 {
+    fn fit_value(
+        &mut self,
+        obs: &Tensor,
+        ret: &Tensor,
+        epochs: usize,
+        rng: &mut impl Rng,
+    ) -> Result<f64> {
         let mut order: Vec<i64> = (0..ret.size()[0]).collect();
         let (mut sum, mut n) = (0.0, 0);
         for _ in 0..epochs {
@@ -368,56 +369,35 @@ impl Trpo {
                 self.vf_opt.zero_grad();
                 loss.backward();
                 self.vf_opt.step();
-                sum += f64::try_from(loss.detach()).unwrap_or(f64::NAN);
+                sum += f64::try_from(loss.detach())?;
                 n += 1;
             }
         }
-        sum / n.max(1) as f64
+        Ok(sum / n.max(1) as f64)
     }
 
     /// Probabilities `[n * 6]` and values `[n]` of a batch of observations.
-    pub fn step(&self, obs: &[f32], masks: &[u8]) -> (Vec<f32>, Vec<f32>) {
+    pub fn step(&self, obs: &[f32], masks: &[u8]) -> Result<(Vec<f32>, Vec<f32>)> {
         tch::no_grad(|| {
             let x = rows_tensor(obs, self.obs_len);
             let logp = masked_log_softmax(&self.pi.forward(&x), &mask_tensor(masks));
-            let p = Vec::<f32>::try_from(logp.exp().view([-1])).unwrap_or_default();
-            let v = Vec::<f32>::try_from(self.vf.forward(&x).view([-1])).unwrap_or_default();
-            (p, v)
+            let p = Vec::<f32>::try_from(logp.exp().view([-1]))?;
+            let v = Vec::<f32>::try_from(self.vf.forward(&x).view([-1]))?;
+            Ok((p, v))
         })
     }
 
-    fn values(&self, obs: &[f32]) -> Vec<f32> {
+    fn values(&self, obs: &[f32]) -> Result<Vec<f32>> {
         tch::no_grad(|| {
             let v = self.vf.forward(&rows_tensor(obs, self.obs_len));
-            Vec::<f32>::try_from(v.view([-1])).unwrap_or_default()
+            Ok(Vec::<f32>::try_from(v.view([-1]))?)
         })
     }
 
     /// The natural-gradient policy step and the value fit on one rollout.
     pub fn update(&mut self, ro: &Rollout, rng: &mut ChaCha8Rng) -> Result<TrpoStats> {
         let cfg = self.cfg.clone();
-        let (t_len, b) = (ro.steps, ro.envs);
-        let n_rows = t_len * b;
-        let mut adv = vec![0.0f32; n_rows];
-        let mut ret = vec![0.0f32; n_rows];
-        for e in 0..b {
-            let col = |v: &[f32]| (0..t_len).map(|t| v[t * b + e]).collect::<Vec<_>>();
-            let colb = |v: &[bool]| (0..t_len).map(|t| v[t * b + e]).collect::<Vec<_>>();
-            let (a, r) = gae(
-                &col(&ro.rewards),
-                &col(&ro.values),
-                &colb(&ro.terminated),
-                &colb(&ro.truncated),
-                &col(&ro.trunc_value),
-                ro.last_value[e],
-                cfg.gamma as f32,
-                cfg.gae_lambda as f32,
-            );
-            for t in 0..t_len {
-                adv[t * b + e] = a[t];
-                ret[t * b + e] = r[t];
-            }
-        }
+        let (adv, ret) = ro.transitions.gae(cfg.gamma as f32, cfg.gae_lambda as f32);
         let obs = rows_tensor(&ro.obs, self.obs_len);
         let mask = mask_tensor(&ro.mask);
         let act = Tensor::from_slice(&ro.actions).unsqueeze(-1);
@@ -444,7 +424,7 @@ impl Trpo {
         let logp_all = logp_of(&self.pi);
         let surr0 = surrogate(&logp_all);
         let g = flat(&Tensor::f_run_backward(&[&surr0], &params, true, false)?);
-        let surr0 = f64::try_from(surr0.detach()).unwrap_or(f64::NAN);
+        let surr0 = f64::try_from(surr0.detach())?;
         let kl = mean_kl(&logp_all);
         let grad_kl = flat(&Tensor::f_run_backward(&[&kl], &params, true, true)?);
         let damping = cfg.cg_damping;
@@ -455,7 +435,7 @@ impl Trpo {
         };
         let step_dir = conjugate_gradient(&fvp, &g, cfg.cg_iters, 1e-10)?;
         // Scale to the KL bound of the quadratic model: 0.5 s^T F s = max_kl.
-        let shs = 0.5 * dot(&step_dir, &fvp(&step_dir)?);
+        let shs = 0.5 * dot(&step_dir, &fvp(&step_dir)?)?;
         let x0 = flat(&params).detach();
         let mut ls = LineSearch {
             accepted: false,
@@ -467,7 +447,7 @@ impl Trpo {
         let mut expected = f64::NAN;
         if shs.is_finite() && shs > 0.0 {
             let full_step = &step_dir * (cfg.max_kl / shs).sqrt();
-            expected = dot(&g, &full_step);
+            expected = dot(&g, &full_step)?;
             let pi = &self.pi;
             ls = line_search(
                 |frac| {
@@ -489,22 +469,22 @@ impl Trpo {
         if !ls.accepted {
             set_flat(&params, &x0);
         }
-        let (policy_loss, entropy) = tch::no_grad(|| {
+        let (policy_loss, entropy) = tch::no_grad(|| -> Result<(f64, f64)> {
             let la = logp_of(&self.pi);
-            let s = f64::try_from(surrogate(&la)).unwrap_or(f64::NAN);
-            let ent = f64::try_from(model::entropy(&la).mean(Kind::Float)).unwrap_or(f64::NAN);
-            (-s, ent)
-        });
+            let s = f64::try_from(surrogate(&la))?;
+            let ent = f64::try_from(model::entropy(&la).mean(Kind::Float))?;
+            Ok((-s, ent))
+        })?;
 
         // Value function: a few epochs of Adam on the squared error to the GAE returns.
-        let value_loss = self.fit_value(&obs, &Tensor::from_slice(&ret), cfg.vf_epochs, rng);
+        let value_loss = self.fit_value(&obs, &Tensor::from_slice(&ret), cfg.vf_epochs, rng)?;
         self.updates += 1;
         Ok(TrpoStats {
             policy_loss,
             value_loss,
             entropy,
             approx_kl: if ls.accepted { ls.kl } else { 0.0 },
-            explained_variance: explained_variance(&ro.values, &ret),
+            explained_variance: explained_variance(&ro.transitions.values, &ret),
             expected_improve: expected,
             step_fraction: ls.fraction,
             line_search_steps: ls.steps,
@@ -528,18 +508,13 @@ fn collect(
         obs: Vec::with_capacity(t_len * b * l),
         mask: Vec::with_capacity(t_len * b),
         actions: Vec::with_capacity(t_len * b),
-        values: Vec::with_capacity(t_len * b),
-        rewards: Vec::with_capacity(t_len * b),
-        terminated: Vec::with_capacity(t_len * b),
-        truncated: Vec::with_capacity(t_len * b),
-        trunc_value: vec![0.0; t_len * b],
-        last_value: vec![0.0; b],
+        transitions: Transitions::with_capacity(t_len, b),
     };
     let mut actions = vec![0u8; b];
     for t in 0..t_len {
         let obs = run.env.batch().obs.clone();
         let mask = run.env.batch().action_mask.clone();
-        let (p, v) = trpo.step(&obs, &mask);
+        let (p, v) = trpo.step(&obs, &mask)?;
         for i in 0..b {
             let a = sample(
                 &p[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS],
@@ -550,13 +525,15 @@ fn collect(
         }
         ro.obs.extend_from_slice(&obs);
         ro.mask.extend_from_slice(&mask);
-        ro.values.extend_from_slice(&v);
+        ro.transitions.values.extend_from_slice(&v);
         let batch = run.env.step(&actions)?.clone();
         *global_step += b as u64;
         for i in 0..b {
-            ro.rewards.push((batch.reward[i] * cfg.reward_scale) as f32);
-            ro.terminated.push(batch.terminated[i]);
-            ro.truncated.push(batch.truncated[i]);
+            ro.transitions
+                .rewards
+                .push((batch.reward[i] * cfg.reward_scale) as f32);
+            ro.transitions.terminated.push(batch.terminated[i]);
+            ro.transitions.truncated.push(batch.truncated[i]);
         }
         // Time limit: bootstrap from the value of the final observation, before the reset.
         let trunc: Vec<usize> = (0..b).filter(|&i| batch.truncated[i]).collect();
@@ -565,17 +542,15 @@ fn collect(
                 .iter()
                 .flat_map(|&i| batch.obs_row(i).to_vec())
                 .collect();
-            for (k, v) in trpo.values(&fobs).into_iter().enumerate() {
-                ro.trunc_value[t * b + trunc[k]] = v;
+            for (k, v) in trpo.values(&fobs)?.into_iter().enumerate() {
+                ro.transitions.trunc_value[t * b + trunc[k]] = v;
             }
         }
-        let files = &mut run.files;
+        let logs = &mut run.logs;
         run.episodes
-            .finish_step(&mut run.env, &batch, *global_step, &mut |e| {
-                files.episode(e)
-            })?;
+            .finish_step(&mut run.env, &batch, *global_step, &mut |e| logs.episode(e))?;
     }
-    ro.last_value = trpo.values(&run.env.batch().obs);
+    ro.transitions.last_value = trpo.values(&run.env.batch().obs)?;
     Ok(ro)
 }
 
@@ -603,20 +578,6 @@ pub fn train_as(algo: &str, cfg: &TrpoConfig, opts: &TrainOptions) -> Result<Tra
     }
     let start = Instant::now();
     let (mut rollout_total, mut update_total, mut global_step) = (0.0, 0.0, 0u64);
-    let meta = |t: &Trpo, global_step: u64, episodes_done: u64, secs: f64| Meta {
-        format: baseline::FORMAT.into(),
-        version: baseline::FORMAT_VERSION,
-        algo: algo.into(),
-        obs_layout_version: OBS_LAYOUT_VERSION,
-        obs_len: t.obs_len,
-        scene: opts.scene.clone(),
-        seed: opts.seed,
-        config: serde_json::to_value(&t.cfg).unwrap_or_default(),
-        global_step,
-        updates: t.updates,
-        episodes_done,
-        train_seconds: secs,
-    };
     while global_step < opts.total_steps {
         let t0 = Instant::now();
         let ro = collect(&trpo, &mut run, &mut rng, &mut global_step)?;
@@ -625,8 +586,8 @@ pub fn train_as(algo: &str, cfg: &TrpoConfig, opts: &TrainOptions) -> Result<Tra
         let (rs, us) = ((t1 - t0).as_secs_f64(), t1.elapsed().as_secs_f64());
         rollout_total += rs;
         update_total += us;
-        let (sr, mr, ml) = run.files.recent();
-        run.files.update(&UpdateLine {
+        let (sr, mr, ml) = run.logs.recent();
+        run.logs.update(&UpdateLine {
             update: trpo.updates,
             global_step,
             episodes: run.episodes.done,
@@ -640,33 +601,25 @@ pub fn train_as(algo: &str, cfg: &TrpoConfig, opts: &TrainOptions) -> Result<Tra
             recent_mean_length: ml,
         })?;
         if cfg.checkpoint_every > 0 && trpo.updates % cfg.checkpoint_every as u64 == 0 {
-            let dir = opts
-                .out
-                .join("checkpoints")
-                .join(format!("update-{:06}", trpo.updates));
-            let m = meta(
-                &trpo,
+            let progress = Progress {
                 global_step,
-                run.episodes.done,
-                start.elapsed().as_secs_f64(),
-            );
-            baseline::save(&dir, &[&trpo.pi_vs, &trpo.vf_vs], &m)?;
+                updates: trpo.updates,
+                episodes_done: run.episodes.done,
+                train_seconds: start.elapsed().as_secs_f64(),
+            };
+            let dir = run::checkpoint_dir(&opts.out, trpo.updates);
+            run.save(&dir, opts, &[&trpo.pi_vs, &trpo.vf_vs], progress)?;
         }
     }
-    let wall = start.elapsed().as_secs_f64();
-    let m = meta(&trpo, global_step, run.episodes.done, wall);
-    baseline::save(&opts.out.join("final"), &[&trpo.pi_vs, &trpo.vf_vs], &m)?;
-    Ok(baseline::report(
-        opts,
-        algo,
-        &run.files,
+    let progress = Progress {
         global_step,
-        trpo.updates,
-        run.episodes.done,
-        wall,
-        rollout_total,
-        update_total,
-    ))
+        updates: trpo.updates,
+        episodes_done: run.episodes.done,
+        train_seconds: start.elapsed().as_secs_f64(),
+    };
+    let stores = [&trpo.pi_vs, &trpo.vf_vs];
+    run.save(&opts.out.join("final"), opts, &stores, progress)?;
+    Ok(run.report(opts, progress, rollout_total, update_total))
 }
 
 #[cfg(test)]
@@ -754,7 +707,7 @@ mod tests {
             .collect();
         // Reward action 2 only; action 5 is masked everywhere.
         let mask = vec![0b01_1111u8; n];
-        let (p, _) = t.step(&obs, &mask);
+        let (p, _) = t.step(&obs, &mask).unwrap();
         let actions: Vec<i64> = (0..n)
             .map(|i| sample(&p[i * 6..(i + 1) * 6], rng.random::<f32>()) as i64)
             .collect();
@@ -765,16 +718,18 @@ mod tests {
             obs: obs.clone(),
             mask: mask.clone(),
             actions: actions.clone(),
-            values: vec![0.0; n],
-            rewards,
-            terminated: vec![true; n],
-            truncated: vec![false; n],
-            trunc_value: vec![0.0; n],
-            last_value: vec![0.0; 2],
+            transitions: Transitions {
+                values: vec![0.0; n],
+                rewards,
+                terminated: vec![true; n],
+                truncated: vec![false; n],
+                trunc_value: vec![0.0; n],
+                last_value: vec![0.0; 2],
+            },
         };
         let before = p.clone();
         let stats = t.update(&ro, &mut rng).unwrap();
-        let (after, _) = t.step(&obs, &mask);
+        let (after, _) = t.step(&obs, &mask).unwrap();
         let mut kl = 0.0;
         for i in 0..n {
             for a in 0..6 {

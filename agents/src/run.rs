@@ -1,0 +1,374 @@
+//! A training run's directory and bookkeeping, the same for every algorithm, so `auv plot`
+//! overlays any runs:
+//!
+//! ```text
+//! OUT/config.json        effective configuration (+ scene, seed, step budget)
+//! OUT/episodes.jsonl     one line per finished training episode
+//! OUT/updates.jsonl      one line per update (PPO, TRPO) or log interval (DQN)
+//! OUT/checkpoints/update-NNNNNN/{model.safetensors,meta.json}
+//! OUT/final/{model.safetensors,meta.json}
+//! ```
+//!
+//! Also what a run is asked to do ([`TrainOptions`]) and what it reports ([`TrainReport`]), and
+//! the training episodes' seeds and returns over a batched env ([`Episodes`]).
+
+use crate::error::{AgentError, Result};
+use auv_bridge::bus::BusKind;
+use auv_bridge::cli::PeerWorld;
+use auv_bridge::cosim::{Cosim, CosimOptions, Hosting};
+use auv_bridge::env::{StepBatch, VecEnv};
+use auv_bridge::peer::PeerGroup;
+use auv_bridge::SimConfig;
+use auv_plugins::observation::OBS_LAYOUT_VERSION;
+use auv_plugins::scene::Scene;
+use auv_plugins::seed::{episode_seed, mix};
+use auv_schemas::Outcome;
+use serde::Serialize;
+use std::collections::VecDeque;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+const EPISODES_FILE: &str = "episodes.jsonl";
+const UPDATES_FILE: &str = "updates.jsonl";
+const CONFIG_FILE: &str = "config.json";
+/// Training episodes the `recent_*` statistics average over.
+const RECENT_EPISODES: usize = 100;
+
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    pub scene: String,
+    pub seed: u64,
+    pub out: PathBuf,
+    pub total_steps: u64,
+    /// Continue the run in `out` from its newest checkpoint.
+    pub resume: bool,
+    /// Initialise the weights from this checkpoint (transfer learning).
+    pub init: Option<PathBuf>,
+    pub progress: bool,
+    /// Step the environments over a bus instead of in process (PPO only).
+    pub bus: Option<TrainBus>,
+}
+
+/// `auv train --bus`: the learner is the lockstep master, the plugins are bus peers.
+#[derive(Debug, Clone)]
+pub struct TrainBus {
+    pub kind: BusKind,
+    pub peers: Vec<PeerGroup>,
+    /// Peers as threads of this process (each with its own session or node), not processes.
+    pub threads: bool,
+    /// The executable that hosts peer processes (`plugin` subcommand); default: this one.
+    pub exe: Option<PathBuf>,
+}
+
+impl TrainBus {
+    /// Peers run as threads: when asked, and always on the in-process transport.
+    pub fn hosts_threads(&self) -> bool {
+        self.threads || self.kind == BusKind::InProcess
+    }
+
+    /// Starts the peers of `sim` (built on scene `scene`) and its master for `envs` environments.
+    pub fn start(&self, sim: &SimConfig, scene: &str, envs: usize) -> Result<Cosim> {
+        let mut o = CosimOptions::new(self.kind, &format!("train-{}", std::process::id()), envs);
+        o.peers = self.peers.clone();
+        o.hosting = if self.hosts_threads() {
+            Hosting::Threads
+        } else {
+            let world = PeerWorld::for_sim(scene, sim).map_err(|e| {
+                AgentError::Other(format!("{e:#} (`auv train --peer-threads` does that)"))
+            })?;
+            let exe = match &self.exe {
+                Some(e) => e.clone(),
+                None => {
+                    std::env::current_exe().map_err(|e| AgentError::io("current executable", e))?
+                }
+            };
+            Hosting::Processes {
+                exe,
+                extra: world.to_args(),
+            }
+        };
+        Cosim::start(sim, o).map_err(|e| {
+            AgentError::Other(format!(
+                "starting the plugin peers over {}: {e}",
+                self.kind.name()
+            ))
+        })
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainReport {
+    pub out: PathBuf,
+    pub algo: String,
+    pub scene: String,
+    pub seed: u64,
+    pub global_step: u64,
+    pub updates: u64,
+    pub episodes: u64,
+    pub wall_s: f64,
+    pub env_steps_per_s: f64,
+    pub rollout_s: f64,
+    pub update_s: f64,
+    pub final_checkpoint: PathBuf,
+    pub recent_success_rate: Option<f64>,
+    pub recent_mean_return: Option<f64>,
+}
+
+pub fn load_scene(name: &str) -> Result<Scene> {
+    Scene::load(name).map_err(|e| AgentError::Scene(e.to_string()))
+}
+
+/// Seed of training episode `n` of a run with `seed` (disjoint in practice from evaluation
+/// seeds, which use `episode_seed(eval_seed, j)` directly).
+pub fn train_episode_seed(seed: u64, n: u64) -> u64 {
+    episode_seed(mix(seed ^ 0x7472_6169_6e5f_7365), n)
+}
+
+/// A finished training episode (raw return): one line of `episodes.jsonl`.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeLog {
+    pub episode: u64,
+    pub global_step: u64,
+    #[serde(rename = "return")]
+    pub ret: f64,
+    pub length: u32,
+    pub outcome: Outcome,
+    pub seed: u64,
+}
+
+/// One line of `updates.jsonl`: the fields every algorithm shares around its own `stats`.
+#[derive(Debug, Clone, Serialize)]
+pub struct UpdateLine<S: Serialize> {
+    pub update: u64,
+    pub global_step: u64,
+    pub episodes: u64,
+    pub lr: f64,
+    #[serde(flatten)]
+    pub stats: S,
+    pub env_steps_per_s: f64,
+    pub rollout_s: f64,
+    pub update_s: f64,
+    /// Over the last 100 training episodes.
+    pub recent_success_rate: Option<f64>,
+    pub recent_mean_return: Option<f64>,
+    pub recent_mean_length: Option<f64>,
+}
+
+/// The directory of the periodic checkpoint after `update`.
+pub fn checkpoint_dir(out: &Path, update: u64) -> PathBuf {
+    out.join("checkpoints").join(format!("update-{update:06}"))
+}
+
+/// Refuses a directory that already holds a run; `resumable`: the message points at `--resume`.
+pub fn refuse_existing_run(out: &Path, resumable: bool) -> Result<()> {
+    if !out.join(EPISODES_FILE).exists() {
+        return Ok(());
+    }
+    let hint = if resumable {
+        "use --resume to continue it or choose another --out"
+    } else {
+        "choose another --out"
+    };
+    Err(AgentError::Other(format!(
+        "{} already holds a run; {hint}",
+        out.display()
+    )))
+}
+
+/// What `config.json` records: the algorithm, its configuration and what the run was asked.
+pub fn effective_config(
+    algo: &str,
+    scene: &str,
+    seed: u64,
+    total_steps: u64,
+    init: Option<&Path>,
+    config: &impl Serialize,
+    obs_len: usize,
+) -> Result<serde_json::Value> {
+    let config = serde_json::to_value(config).map_err(|e| AgentError::json("config", e))?;
+    let init = serde_json::to_value(init).map_err(|e| AgentError::json("init", e))?;
+    Ok(serde_json::json!({
+        "algo": algo, "scene": scene, "seed": seed, "total_steps": total_steps,
+        "init": init, "config": config, "obs_len": obs_len,
+        "obs_layout_version": OBS_LAYOUT_VERSION,
+    }))
+}
+
+/// Writes `value` as pretty JSON.
+pub fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| AgentError::json(path, e))?;
+    std::fs::write(path, text).map_err(|e| AgentError::io(path, e))
+}
+
+/// The open logs of a run and the window of its recent episodes.
+pub struct RunLogs {
+    pub out: PathBuf,
+    episodes: JsonLines,
+    updates: JsonLines,
+    recent: VecDeque<(bool, f64, u32)>,
+}
+
+impl RunLogs {
+    /// Creates `out`, writes `config.json` and opens the logs: fresh, or with `resume_at` kept
+    /// up to that global step (lines written after the checkpoint resumed from are dropped).
+    pub fn open(out: &Path, effective: &serde_json::Value, resume_at: Option<u64>) -> Result<Self> {
+        std::fs::create_dir_all(out).map_err(|e| AgentError::io(out, e))?;
+        write_json(&out.join(CONFIG_FILE), effective)?;
+        Ok(Self {
+            out: out.to_path_buf(),
+            episodes: JsonLines::open(out.join(EPISODES_FILE), resume_at)?,
+            updates: JsonLines::open(out.join(UPDATES_FILE), resume_at)?,
+            recent: VecDeque::new(),
+        })
+    }
+
+    pub fn episode(&mut self, e: &EpisodeLog) -> Result<()> {
+        if self.recent.len() == RECENT_EPISODES {
+            self.recent.pop_front();
+        }
+        self.recent
+            .push_back((e.outcome == Outcome::Success, e.ret, e.length));
+        self.episodes.write(e)
+    }
+
+    /// Writes the update's line and flushes both logs.
+    pub fn update<S: Serialize>(&mut self, u: &UpdateLine<S>) -> Result<()> {
+        self.updates.write(u)?;
+        self.episodes.flush()?;
+        self.updates.flush()
+    }
+
+    /// Success rate, mean return and mean length over the last 100 episodes.
+    pub fn recent(&self) -> (Option<f64>, Option<f64>, Option<f64>) {
+        if self.recent.is_empty() {
+            return (None, None, None);
+        }
+        let n = self.recent.len() as f64;
+        let s = self.recent.iter().filter(|w| w.0).count() as f64 / n;
+        let r = self.recent.iter().map(|w| w.1).sum::<f64>() / n;
+        let l = self.recent.iter().map(|w| w.2 as f64).sum::<f64>() / n;
+        (Some(s), Some(r), Some(l))
+    }
+}
+
+struct JsonLines {
+    path: PathBuf,
+    w: std::io::BufWriter<std::fs::File>,
+}
+
+impl JsonLines {
+    fn open(path: PathBuf, keep_until_step: Option<u64>) -> Result<Self> {
+        if let Some(limit) = keep_until_step {
+            keep_lines_until(&path, limit)?;
+        }
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(keep_until_step.is_some())
+            .write(true)
+            .truncate(keep_until_step.is_none())
+            .open(&path)
+            .map_err(|e| AgentError::io(&path, e))?;
+        Ok(Self {
+            path,
+            w: std::io::BufWriter::new(f),
+        })
+    }
+
+    fn write<T: Serialize>(&mut self, v: &T) -> Result<()> {
+        let line = serde_json::to_string(v).map_err(|e| AgentError::json(&self.path, e))?;
+        writeln!(self.w, "{line}").map_err(|e| AgentError::io(&self.path, e))
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        self.w.flush().map_err(|e| AgentError::io(&self.path, e))
+    }
+}
+
+/// Drops the lines of a log whose `global_step` is past `limit` (a missing log stays missing).
+fn keep_lines_until(path: &Path, limit: u64) -> Result<()> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(AgentError::io(path, e)),
+    };
+    let lines: Vec<&str> = text.lines().collect();
+    let mut kept = String::with_capacity(text.len());
+    for (i, l) in lines.iter().enumerate() {
+        let v: serde_json::Value = match serde_json::from_str(l) {
+            Ok(v) => v,
+            // A run killed mid-write leaves its last line cut short: that line is dropped.
+            Err(_) if i + 1 == lines.len() => break,
+            Err(e) => return Err(AgentError::json(path, e)),
+        };
+        if v.get("global_step")
+            .and_then(|g| g.as_u64())
+            .is_some_and(|g| g <= limit)
+        {
+            kept.push_str(l);
+            kept.push('\n');
+        }
+    }
+    std::fs::write(path, kept).map_err(|e| AgentError::io(path, e))
+}
+
+/// Episode bookkeeping over a batched env: training seeds ([`train_episode_seed`]), raw
+/// returns, and restarting finished envs.
+pub struct Episodes {
+    pub seed: u64,
+    pub started: u64,
+    pub done: u64,
+    ret: Vec<f64>,
+    ep_seed: Vec<u64>,
+}
+
+impl Episodes {
+    pub fn new(seed: u64, envs: usize) -> Self {
+        Self {
+            seed,
+            started: 0,
+            done: 0,
+            ret: vec![0.0; envs],
+            ep_seed: vec![0; envs],
+        }
+    }
+
+    pub fn start(&mut self, env: &mut dyn VecEnv, i: usize) -> Result<()> {
+        let s = train_episode_seed(self.seed, self.started);
+        self.started += 1;
+        env.reset_one(i, s)?;
+        self.ep_seed[i] = s;
+        self.ret[i] = 0.0;
+        Ok(())
+    }
+
+    pub fn start_all(&mut self, env: &mut dyn VecEnv) -> Result<()> {
+        (0..env.num_envs()).try_for_each(|i| self.start(env, i))
+    }
+
+    /// After `env.step`: accumulates returns, logs and restarts the envs whose episode ended.
+    /// `batch` is a copy of the step's batch (the final observations, before any reset).
+    pub fn finish_step(
+        &mut self,
+        env: &mut dyn VecEnv,
+        batch: &StepBatch,
+        global_step: u64,
+        on_episode: &mut dyn FnMut(&EpisodeLog) -> Result<()>,
+    ) -> Result<()> {
+        for i in 0..batch.reward.len() {
+            self.ret[i] += batch.reward[i];
+            if batch.done(i) {
+                self.done += 1;
+                on_episode(&EpisodeLog {
+                    episode: self.done - 1,
+                    global_step,
+                    ret: self.ret[i],
+                    length: batch.info[i].tick,
+                    outcome: batch.info[i].outcome,
+                    seed: self.ep_seed[i],
+                })?;
+                self.start(env, i)?;
+            }
+        }
+        Ok(())
+    }
+}
