@@ -18,10 +18,11 @@ use crate::error::Result;
 use crate::model::{self, Net, State};
 use crate::normalize::{RewardScaler, RunningMeanStd};
 use crate::optim::FlatAdam;
+use crate::run::Episodes;
 pub use crate::run::{train_episode_seed, EpisodeLog};
 use auv_bridge::env::{StepBatch, VecEnv};
 use auv_plugins::seed::mix;
-use auv_schemas::{Outcome, NUM_ACTIONS};
+use auv_schemas::NUM_ACTIONS;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -265,13 +266,10 @@ pub struct Learner {
     pub reward_scaler: Option<RewardScaler>,
     /// The rollout no longer updates the observation statistics.
     pub obs_norm_frozen: bool,
-    /// Training episodes started so far (the next episode's seed index).
-    pub episodes_started: u64,
-    pub episodes_done: u64,
+    /// Training episodes started (the next episode's seed index) and finished, their returns.
+    pub episodes: Episodes,
     pub global_step: u64,
     pub updates: u64,
-    ep_return: Vec<f64>,
-    ep_seed: Vec<u64>,
     starts: Vec<bool>,
 }
 
@@ -300,26 +298,17 @@ impl Learner {
             state,
             reward_scaler,
             obs_norm_frozen: false,
-            episodes_started: 0,
-            episodes_done: 0,
+            episodes: Episodes::new(seed, b),
             global_step: 0,
             updates: 0,
-            ep_return: vec![0.0; b],
-            ep_seed: vec![0; b],
             starts: vec![true; b],
         })
     }
 
     /// Starts fresh episodes in every env (also after a resume).
     pub fn reset_envs(&mut self) -> Result<()> {
-        for i in 0..self.env.num_envs() {
-            let seed = train_episode_seed(self.seed, self.episodes_started);
-            self.episodes_started += 1;
-            self.env.reset_one(i, seed)?;
-            self.ep_seed[i] = seed;
-            self.ep_return[i] = 0.0;
-            self.starts[i] = true;
-        }
+        self.episodes.start_all(self.env.as_mut())?;
+        self.starts.fill(true);
         self.state = self.agent.net.zero_state(self.env.num_envs() as i64);
         Ok(())
     }
@@ -387,7 +376,6 @@ impl Learner {
                     .push((learn_r[i] * self.cfg.reward_scale) as f32);
                 ro.transitions.terminated.push(batch.terminated[i]);
                 ro.transitions.truncated.push(batch.truncated[i]);
-                self.ep_return[i] += raw[i];
             }
             // Time limit: bootstrap from the value of the final observation, before the reset.
             let trunc: Vec<usize> = (0..b).filter(|&i| batch.truncated[i]).collect();
@@ -408,28 +396,9 @@ impl Learner {
                     ro.transitions.trunc_value[t * b + i] = fv[k];
                 }
             }
-            let outcomes: Vec<(Outcome, u32)> = (0..b)
-                .map(|i| (batch.info[i].outcome, batch.info[i].tick))
-                .collect();
-            for i in 0..b {
-                self.starts[i] = done[i];
-                if done[i] {
-                    self.episodes_done += 1;
-                    on_episode(&EpisodeLog {
-                        episode: self.episodes_done - 1,
-                        global_step: self.global_step,
-                        ret: self.ep_return[i],
-                        length: outcomes[i].1,
-                        outcome: outcomes[i].0,
-                        seed: self.ep_seed[i],
-                    })?;
-                    let seed = train_episode_seed(self.seed, self.episodes_started);
-                    self.episodes_started += 1;
-                    self.env.reset_one(i, seed)?;
-                    self.ep_seed[i] = seed;
-                    self.ep_return[i] = 0.0;
-                }
-            }
+            let ended = self.episodes.record(batch, self.global_step, on_episode)?;
+            self.starts.copy_from_slice(&done);
+            self.episodes.restart(self.env.as_mut(), &ended)?;
             // A new episode starts from a zero LSTM state.
             let starts_t = Tensor::from_slice(
                 &self

@@ -345,15 +345,16 @@ impl Episodes {
         (0..env.num_envs()).try_for_each(|i| self.start(env, i))
     }
 
-    /// After `env.step`: accumulates returns, logs and restarts the envs whose episode ended.
-    /// `batch` is a copy of the step's batch (the final observations, before any reset).
-    pub fn finish_step(
+    /// After `env.step`: accumulates the returns of `batch` and logs the episodes it ends;
+    /// returns the envs to [`Episodes::restart`] once `batch` (the final observations, before
+    /// any reset) is no longer needed.
+    pub fn record(
         &mut self,
-        env: &mut dyn VecEnv,
         batch: &StepBatch,
         global_step: u64,
         on_episode: &mut dyn FnMut(&EpisodeLog) -> Result<()>,
-    ) -> Result<()> {
+    ) -> Result<Vec<usize>> {
+        let mut ended = Vec::new();
         for i in 0..batch.reward.len() {
             self.ret[i] += batch.reward[i];
             if batch.done(i) {
@@ -366,9 +367,26 @@ impl Episodes {
                     outcome: batch.info[i].outcome,
                     seed: self.ep_seed[i],
                 })?;
-                self.start(env, i)?;
+                ended.push(i);
             }
         }
-        Ok(())
+        Ok(ended)
+    }
+
+    /// Starts the next training episode in each of the `ended` envs, in order.
+    pub fn restart(&mut self, env: &mut dyn VecEnv, ended: &[usize]) -> Result<()> {
+        ended.iter().try_for_each(|&i| self.start(env, i))
+    }
+
+    /// [`Episodes::record`], then [`Episodes::restart`]: `batch` is a copy of the step's batch.
+    pub fn finish_step(
+        &mut self,
+        env: &mut dyn VecEnv,
+        batch: &StepBatch,
+        global_step: u64,
+        on_episode: &mut dyn FnMut(&EpisodeLog) -> Result<()>,
+    ) -> Result<()> {
+        let ended = self.record(batch, global_step, on_episode)?;
+        self.restart(env, &ended)
     }
 }

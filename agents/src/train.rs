@@ -134,8 +134,8 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     if let Some(m) = &meta {
         learner.global_step = m.global_step;
         learner.updates = m.updates;
-        learner.episodes_started = m.episodes_started;
-        learner.episodes_done = m.episodes_done;
+        learner.episodes.started = m.episodes_started;
+        learner.episodes.done = m.episodes_done;
         learner.reward_scaler = m.reward_scaler.clone();
         prior_seconds = m.train_seconds;
         // Checkpoints from before the optimiser state was saved resume with fresh moments.
@@ -189,8 +189,8 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         reward_scaler: l.reward_scaler.clone(),
         global_step: l.global_step,
         updates: l.updates,
-        episodes_started: l.episodes_started,
-        episodes_done: l.episodes_done,
+        episodes_started: l.episodes.started,
+        episodes_done: l.episodes.done,
         train_seconds: secs,
     };
     while learner.global_step < opts.total_steps {
@@ -212,7 +212,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         let log = UpdateLog {
             update: learner.updates,
             global_step: learner.global_step,
-            episodes: learner.episodes_done,
+            episodes: learner.episodes.done,
             lr,
             stats,
             env_steps_per_s: (ro.steps * ro.envs) as f64 / (rs + us),
@@ -227,7 +227,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         bar.set_message(format!(
             "{:.0} steps/s, {} episodes, success {:.1} %, return {:.0}, len {:.0}",
             log.env_steps_per_s,
-            learner.episodes_done,
+            learner.episodes.done,
             100.0 * sr.unwrap_or(0.0),
             mr.unwrap_or(0.0),
             ml.unwrap_or(0.0)
@@ -258,7 +258,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         seed,
         global_step: learner.global_step,
         updates: learner.updates,
-        episodes: learner.episodes_done,
+        episodes: learner.episodes.done,
         wall_s: wall,
         env_steps_per_s: (learner.global_step - steps_at_start) as f64 / wall.max(1e-9),
         rollout_s: rollout_total,
