@@ -14,7 +14,6 @@
 
 use crate::error::{AgentError, Result};
 use auv_bridge::bus::BusKind;
-use auv_bridge::cli::PeerWorld;
 use auv_bridge::cosim::{Cosim, CosimOptions, Hosting};
 use auv_bridge::env::{StepBatch, VecEnv};
 use auv_bridge::peer::Layout;
@@ -66,16 +65,14 @@ impl TrainBus {
         self.threads || self.kind == BusKind::InProcess
     }
 
-    /// Starts the peers of `sim` (built on scene `scene`) and its master for `envs` environments.
-    pub fn start(&self, sim: &SimConfig, scene: &str, envs: usize) -> Result<Cosim> {
+    /// Starts the peers of `sim` and its master for `envs` environments. Peer processes get
+    /// the world as one value (`--world-json`), so any configuration runs over processes.
+    pub fn start(&self, sim: &SimConfig, envs: usize) -> Result<Cosim> {
         let mut o = CosimOptions::new(self.kind, &format!("train-{}", std::process::id()), envs);
         o.layout = self.peers.clone();
         o.hosting = if self.hosts_threads() {
             Hosting::Threads
         } else {
-            let world = PeerWorld::for_sim(scene, sim).map_err(|e| {
-                AgentError::Other(format!("{e:#} (`auv train --peer-threads` does that)"))
-            })?;
             let exe = match &self.exe {
                 Some(e) => e.clone(),
                 None => {
@@ -84,7 +81,7 @@ impl TrainBus {
             };
             Hosting::Processes {
                 exe,
-                extra: world.to_args(),
+                extra: Vec::new(),
             }
         };
         Cosim::start(sim, o).map_err(|e| {

@@ -67,7 +67,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
                     }
                 );
             }
-            Box::new(bus.start(&sim, &scene_name, cfg.envs)?)
+            Box::new(bus.start(&sim, cfg.envs)?)
         }
     };
     let mut learner = Learner::with_env(cfg.clone(), agent, env, seed)?;

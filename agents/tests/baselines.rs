@@ -216,11 +216,11 @@ fn trpo_reaches_the_target_in_the_open_corridor() {
 /// the cube: the paper observation does not show the obstacle, R2 punishes every move towards
 /// it far more than R1 rewards progress, and undirected exploration never reaches the target
 /// 12 m away, so the +30000 of R3 is never seen (TRPO with R1+R3 only, 200k steps: also 0 %).
-/// The rich observation alone does not help (seventh session: DQN 0 % at 200k and 600k steps,
-/// TRPO 0 % at 400k); with it and R1+R3, TRPO learns in 1 seed of 4 (the test below) and DQN
-/// reaches 69 %. With the paper observation, the shield alone gives 0 % in 4 seeds each, and
-/// the shield with 64 cpm-greedy demonstrations 0 % for DQN (2 seeds) and 48 % / 100 % for
-/// TRPO (eighth session). What does learn is `dqn+` and `trpo+` (the tests below).
+/// The rich observation alone does not help (DQN 0 % at 200k and 600k steps, TRPO 0 % at
+/// 400k); with it and R1+R3, TRPO learns in 1 seed of 4 and DQN reaches 69 %. With the paper
+/// observation, the shield alone gives 0 % in 4 seeds each, and the shield with 64 cpm-greedy
+/// demonstrations 0 % for DQN (2 seeds) and 48 % / 100 % for TRPO. What learns in every seed
+/// measured is `dqn+` and `trpo+` (the tests below).
 #[test]
 #[ignore = "fails: 0 % success for DQN (200k steps) on the corridor; see the comment"]
 fn dqn_learns_the_corridor() {

@@ -129,7 +129,11 @@ pub fn run_agent(
             auv_plugins::graph::from_world(config)
                 .nodes()
                 .iter()
-                .filter(|n| n.inputs.iter().any(|p| p.channel == auv_schemas::keys::ACTION))
+                .filter(|n| {
+                    n.inputs
+                        .iter()
+                        .any(|p| p.channel == auv_schemas::keys::ACTION)
+                })
                 .map(|n| n.name.clone()),
         );
     }

@@ -135,42 +135,6 @@ impl PeerWorld {
         Ok(c)
     }
 
-    /// The flags for `sim`, a configuration built on scene `scene` (a name or a file): what a
-    /// peer process needs to rebuild it. An error when the flags cannot say all of it (a
-    /// configuration field they do not cover); peers hosted as threads take any configuration.
-    pub fn for_sim(scene: &str, sim: &SimConfig) -> Result<Self> {
-        let realistic = sim.sonar == SonarConfig::realistic();
-        let w = Self {
-            scene: Some(scene.to_string()),
-            fixed_phase: sim.scene.fixed_phase,
-            obs: match sim.obs.mode {
-                ObsMode::Paper => ObsArg::Paper,
-                ObsMode::Rich => ObsArg::Rich,
-            },
-            shield: sim.obs.shield,
-            shield_g: sim.obs.shield_g,
-            distance: match sim.cpm.distance {
-                DistanceMode::Surface => DistanceArg::Surface,
-                DistanceMode::Centre => DistanceArg::Centre,
-            },
-            realistic_sonar: realistic,
-            sonar_range: (!realistic).then_some(sim.sonar.range),
-            sonar_noise: (!realistic).then_some(sim.sonar.noise_std),
-            sonar_pd: (!realistic).then_some(sim.sonar.detection_probability),
-            no_cpm_reward: !sim.reward.use_cpm,
-            r2_ratings: Some(sim.reward.rating.to_vec()),
-            action_conditioned: sim.cpm.action_conditioned,
-            cpm_tracker: Some(sim.cpm.tracker),
-        };
-        if w.config()? != *sim {
-            bail!(
-                "this configuration has settings the peers' command-line flags do not carry \
-                 (scene `{scene}`); host the peers as threads of this process instead"
-            );
-        }
-        Ok(w)
-    }
-
     /// The flags that reproduce this world in another process.
     pub fn to_args(&self) -> Vec<String> {
         let mut a = vec![
@@ -309,7 +273,12 @@ pub struct PluginArgs {
     pub bus: BusArgs,
     #[command(flatten)]
     pub world: PeerWorld,
-    /// Peers to see before declaring ready (default: all six plugins and the master).
+    /// The whole world as one JSON value (`WorldConfig::to_json`), instead of the world flags:
+    /// how a master hands its exact configuration to the peers it spawns.
+    #[arg(long, value_name = "JSON")]
+    pub world_json: Option<String>,
+    /// Peers to see before declaring ready (default: every node of the world's graph and the
+    /// master).
     #[arg(long)]
     pub wait_for: Vec<String>,
     /// Seconds to wait for the others at start-up.
@@ -354,7 +323,10 @@ impl std::str::FromStr for PeerRole {
 }
 
 pub fn plugin(a: PluginArgs) -> Result<()> {
-    let config = a.world.config()?;
+    let config = match &a.world_json {
+        Some(j) => SimConfig::from_json(j)?,
+        None => a.world.config()?,
+    };
     let bus = Bus::new(a.bus.open()?, &a.bus.sim)?;
     let group = match a.name {
         PeerRole::Echo => return crate::bench::echo(&bus, &AtomicBool::new(false)),
@@ -833,23 +805,25 @@ mod tests {
     struct Flags {
         #[command(flatten)]
         world: PeerWorld,
+        #[arg(long)]
+        world_json: Option<String>,
     }
 
+    /// A world the flags cannot say (an occluding sonar with its other settings at the
+    /// defaults) reaches a peer whole as `--world-json`.
     #[test]
-    fn for_sim_gives_flags_that_rebuild_the_configuration() {
+    fn a_peer_rebuilds_the_masters_world_from_one_json_value() {
         let mut sim = SimConfig::new(Scene::load("multi-dynamic").unwrap());
-        sim.obs.mode = ObsMode::Rich;
-        sim.obs.shield = true;
-        sim.obs.shield_g = Some(-0.7);
-        sim.cpm.action_conditioned = true;
-        sim.reward.rating = [0.2, 0.1, -1.0, -3.0];
-        sim.sonar.noise_std = 0.05;
-        let args = PeerWorld::for_sim("multi-dynamic", &sim).unwrap().to_args();
-        let parsed = Flags::parse_from(std::iter::once("peer".to_string()).chain(args));
-        assert!(parsed.world.config().unwrap() == sim);
-
-        sim.sonar.occlusion = !sim.sonar.occlusion;
-        let e = PeerWorld::for_sim("multi-dynamic", &sim).unwrap_err();
-        assert!(format!("{e:#}").contains("threads"), "{e:#}");
+        sim.sonar.occlusion = true;
+        sim.cpm.tracker = auv_plugins::cpm::Tracker::FILTERED;
+        let args = ["peer".to_string(), "--world-json".into(), sim.to_json()];
+        let parsed = Flags::parse_from(args);
+        let back = SimConfig::from_json(parsed.world_json.as_deref().unwrap()).unwrap();
+        assert_eq!(back, sim);
+        assert_ne!(
+            parsed.world.config().unwrap(),
+            sim,
+            "the flags alone cannot say it"
+        );
     }
 }

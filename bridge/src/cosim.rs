@@ -96,6 +96,8 @@ pub struct PeerSpawner {
     /// Endpoints a new Zenoh peer connects to.
     pub mesh: Vec<String>,
     pub wait_for: Vec<String>,
+    /// The master's world ([`SimConfig::to_json`]), handed to every peer as `--world-json`.
+    pub world: String,
     pub extra: Vec<String>,
     /// The listen endpoint of each spawned peer (dropped from `mesh` when it is re-spawned).
     pub own: Vec<(PeerGroup, String)>,
@@ -135,7 +137,10 @@ impl PeerSpawner {
         for w in &self.wait_for {
             cmd.arg("--wait-for").arg(w);
         }
-        cmd.args(&self.extra).stdin(Stdio::null());
+        cmd.args(&self.extra)
+            .arg("--world-json")
+            .arg(&self.world)
+            .stdin(Stdio::null());
         if std::env::var_os("AUV_LOG").is_none() {
             // zenoh warns about every gossip-less mesh link; keep the peers' stderr readable.
             cmd.env("AUV_LOG", "warn,zenoh=error");
@@ -318,6 +323,7 @@ impl Cosim {
                     } else {
                         Vec::new()
                     },
+                    world: config.to_json(),
                     extra: extra.clone(),
                     own: Vec::new(),
                     ports: Vec::new(),

@@ -44,10 +44,8 @@
 //!     bias: f64,
 //! }
 //!
+//! // `reset` (tick 0) defaults to a step: this plugin keeps no episode state.
 //! impl Plugin for Depth {
-//!     fn reset(&mut self, stamp: Stamp, _seed: u64, i: &Inputs) -> Result<Option<AnyMessage>, PluginError> {
-//!         self.step(stamp, i).map(Some)
-//!     }
 //!     fn step(&mut self, stamp: Stamp, i: &Inputs) -> Result<AnyMessage, PluginError> {
 //!         let mut p = *i.get::<Pose>(0)?;
 //!         p.position[2] += self.bias;

@@ -7,8 +7,8 @@
 //! ([`MasterError::PeerLost`]) and every running episode with it.
 
 use crate::bus::{
-    stamps, AnyBatch, AnySubscriber, Backoff, Bus, BusError, DropCounts, DropLog, PresenceWatch,
-    Publisher, Qos, Subscriber, Token,
+    AnyBatch, AnySubscriber, Backoff, Bus, BusError, DropCounts, DropLog, PresenceWatch, Publisher,
+    Qos, Token,
 };
 use crate::env::{EnvError, StepBatch, VecEnv};
 pub use crate::episode::{record_episode_on, LastTick};
@@ -88,7 +88,7 @@ pub struct BusEnv {
     /// `None` with an external agent, which publishes the actions itself.
     act: Option<Publisher<ActionMsg>>,
     /// The external agent's actions, as the vehicle receives them.
-    agent_act: Option<Subscriber<ActionMsg>>,
+    agent_act: Option<AnySubscriber>,
     graph: Arc<Graph>,
     /// One per node of the graph, in its order.
     outputs: Vec<AnySubscriber>,
@@ -148,7 +148,14 @@ impl BusEnv {
             .collect::<Result<Vec<_>, _>>()?;
         let ctl = bus.publisher()?;
         let (act, agent_act) = if opts.external_agent {
-            (None, Some(bus.subscriber()?))
+            (
+                None,
+                Some(bus.any_subscriber(
+                    keys::ACTION,
+                    ActionMsg::KIND,
+                    Qos::for_channel(keys::ACTION),
+                )?),
+            )
         } else {
             (Some(bus.publisher()?), None)
         };
@@ -310,9 +317,9 @@ impl BusEnv {
         Ok(())
     }
 
-    fn collect<T: Message>(
+    fn collect(
         bus: &Bus,
-        sub: &mut Subscriber<T>,
+        sub: &mut AnySubscriber,
         log: &mut DropLog,
         want: &[Stamp],
         done: &[Stamp],
@@ -321,14 +328,14 @@ impl BusEnv {
         tick: u32,
         mut presence: impl FnMut() -> Result<(), MasterError>,
         period: Duration,
-    ) -> Result<Batch<T>, MasterError> {
+    ) -> Result<AnyBatch, MasterError> {
         let start = Instant::now();
         let mut idle = Backoff::default();
         let mut next_check = Instant::now() + period;
         loop {
             let epoch = bus.epoch();
             let mut got = None;
-            take_into(&mut got, sub, want, done, count_duplicates, log)?;
+            take_any(&mut got, sub, want, done, count_duplicates, log)?;
             if let Some(b) = got {
                 return Ok(b);
             }
@@ -414,6 +421,14 @@ impl BusEnv {
             let actions = get!(
                 self.agent_act.as_mut().expect("set with external_agent"),
                 &steps
+            );
+            // The subscriber carries only actions.
+            let actions = Batch::new(
+                actions
+                    .items
+                    .into_iter()
+                    .filter_map(|m| ActionMsg::from_any_owned(m).ok())
+                    .collect(),
             );
             if let Some(a) = actions
                 .items
@@ -527,7 +542,8 @@ impl BusEnv {
     }
 }
 
-/// As [`take_into`], for a subscriber of a graph node's channel.
+/// Moves the batch with stamps `want` from `sub` into `slot` once it is there; drops and
+/// counts the others (a repeat of the last tick, `done`, only when `count_duplicates`).
 fn take_any(
     slot: &mut Option<AnyBatch>,
     sub: &mut AnySubscriber,
@@ -570,39 +586,6 @@ fn peers<'a>(graph: &'a Graph, opts: &MasterOptions) -> Vec<&'a str> {
         v.push(crate::agent::AGENT);
     }
     v
-}
-
-/// Moves the batch with stamps `want` from `sub` into `slot` once it is there; drops and
-/// counts the others (a repeat of the last tick, `done`, only when `count_duplicates`).
-fn take_into<T: Message>(
-    slot: &mut Option<Batch<T>>,
-    sub: &mut Subscriber<T>,
-    want: &[Stamp],
-    done: &[Stamp],
-    count_duplicates: bool,
-    log: &mut DropLog,
-) -> Result<(), MasterError> {
-    if slot.is_some() {
-        return Ok(());
-    }
-    while let Some(b) = sub.try_recv()? {
-        let s = stamps(&b);
-        if s == want {
-            *slot = Some(b);
-            return Ok(());
-        }
-        if s == done {
-            if count_duplicates {
-                log.duplicate(sub.key());
-            }
-        } else {
-            log.wrong_stamp(
-                sub.key(),
-                &format!("{:?} while assembling {:?}", s.first(), want.first()),
-            );
-        }
-    }
-    Ok(())
 }
 
 /// The peer that publishes on `key` (the agent's actions), for error messages.

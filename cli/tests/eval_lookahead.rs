@@ -34,7 +34,7 @@ fn lookahead_clears_the_corridor_on_shorter_paths_than_cpm_greedy() {
 }
 
 /// `--policy shield-greedy` turns the shield on: greedy moves among the allowed ones clear
-/// multi-dynamic, where plain greedy mostly collides (4.6 % of 1000 episodes, docs/STATUS.md).
+/// multi-dynamic, where plain greedy mostly collides (4.6 % of 1000 episodes, docs/RESULTS.md, "Scripted yardsticks").
 #[test]
 fn shield_greedy_is_greedy_behind_the_shield() {
     let shielded = eval("shield-greedy", "multi-dynamic", &["--shield-g", "-0.7"]);

@@ -33,7 +33,8 @@ pub const SLOT_LEN: usize = 14;
 /// Bump when the layout above changes; stored in checkpoints.
 pub const OBS_LAYOUT_VERSION: u32 = 1;
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ObsConfig {
     pub mode: ObsMode,
     /// Number of detection slots of the rich observation.
@@ -250,16 +251,8 @@ pub fn node(
     )
 }
 
+/// No episode state: a reset is a step.
 impl crate::plugin::Plugin for Observer {
-    fn reset(
-        &mut self,
-        stamp: auv_schemas::Stamp,
-        _seed: u64,
-        inputs: &crate::plugin::Inputs,
-    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
-        crate::plugin::Plugin::step(self, stamp, inputs).map(Some)
-    }
-
     fn step(
         &mut self,
         _stamp: auv_schemas::Stamp,

@@ -17,9 +17,6 @@
 //! struct Echo;
 //!
 //! impl Plugin for Echo {
-//!     fn reset(&mut self, stamp: Stamp, _seed: u64, i: &Inputs) -> Result<Option<AnyMessage>, PluginError> {
-//!         self.step(stamp, i).map(Some)
-//!     }
 //!     fn step(&mut self, stamp: Stamp, i: &Inputs) -> Result<AnyMessage, PluginError> {
 //!         Ok(i.get::<Pose>(0)?.clone().with_stamp(stamp).into_any())
 //!     }
@@ -126,13 +123,16 @@ impl<'a> Inputs<'a> {
 /// One plugin instance, serving one environment.
 pub trait Plugin: Send {
     /// Starts an episode at tick 0 (`stamp.tick == 0`) from its seed. `None` when the plugin
-    /// has nothing to publish at a reset (the reward of no move).
+    /// has nothing to publish at a reset (the reward of no move). By default a plugin without
+    /// episode state steps.
     fn reset(
         &mut self,
         stamp: Stamp,
-        seed: u64,
+        _seed: u64,
         inputs: &Inputs,
-    ) -> Result<Option<AnyMessage>, PluginError>;
+    ) -> Result<Option<AnyMessage>, PluginError> {
+        self.step(stamp, inputs).map(Some)
+    }
 
     /// Advances to `stamp.tick`.
     fn step(&mut self, stamp: Stamp, inputs: &Inputs) -> Result<AnyMessage, PluginError>;

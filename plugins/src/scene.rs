@@ -2,7 +2,7 @@
 //!
 //! A scene is a TOML file. The three scenes of the paper ship built in (`basic`,
 //! `multi-dynamic`, `random`) together with small and hard extras; any other name is read as a
-//! path. See `scenes/README.md` for the format.
+//! path. `docs/guide/scenes.md` describes the format.
 
 use crate::geometry::{lattice_from_metres, v3, Aabb, LATTICE_M, V3};
 use serde::Deserialize;
@@ -162,6 +162,8 @@ pub struct Scene {
     pub fixed_phase: bool,
     pub obstacles: Vec<ObstacleSpec>,
     pub random: Option<RandomSpec>,
+    /// The TOML text the scene was parsed from: how a world travels to another process.
+    pub source: String,
 }
 
 impl Scene {
@@ -392,6 +394,7 @@ impl Scene {
             fixed_phase: w.fixed_phase,
             obstacles,
             random,
+            source: text.to_string(),
         })
     }
 
