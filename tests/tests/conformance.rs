@@ -185,6 +185,76 @@ pub fn bad_input_is_dropped_and_counted(kind: BusKind) {
     );
 }
 
+/// Every message type of the schema, on its channel, through the publishers and subscribers
+/// a graph host opens by kind: each arrives unchanged; a batch of another type is an error.
+fn every_kind_by_kind(kind: BusKind) {
+    use auv_bridge::bus::AnyBatch;
+    use auv_schemas::{AnyMessage, Control, ControlKind, Message};
+    let mut world = auv_bridge::SimConfig::new(auv_plugins::scene::Scene::load("random").unwrap());
+    world.cpm.tracker = auv_plugins::cpm::Tracker::FILTERED;
+    let mut sim = auv_bridge::Sim::new(&world, 0);
+    sim.reset(0, 5);
+    let mut msgs: Vec<AnyMessage> = sim
+        .step(auv_schemas::Action::PlusY)
+        .messages
+        .iter()
+        .flatten()
+        .cloned()
+        .collect();
+    msgs.push(action(1, 0).into_any());
+    msgs.push(
+        Control {
+            stamp: Stamp::new(0, 0, 1),
+            kind: ControlKind::Step,
+            seed: 0,
+        }
+        .into_any(),
+    );
+    let mut kinds: Vec<_> = msgs.iter().map(AnyMessage::kind).collect();
+    kinds.sort_by_key(|k| k.type_name());
+    kinds.dedup();
+    assert_eq!(
+        kinds.len(),
+        auv_schemas::MessageKind::ALL.len(),
+        "{kinds:?}"
+    );
+    let sim_name = unique_sim("kinds");
+    let mut h = handles(kind, &sim_name, 2);
+    let b = h.pop().unwrap();
+    let a = h.pop().unwrap();
+    let qos = auv_bridge::bus::Qos::Reliable;
+    let mut subs: Vec<_> = msgs
+        .iter()
+        .map(|m| {
+            b.any_subscriber(m.kind().default_channel(), m.kind(), qos)
+                .unwrap()
+        })
+        .collect();
+    let _token = b.alive_token("sub").unwrap();
+    a.wait_for(&["sub"], false, WAIT).unwrap();
+    for (m, sub) in msgs.iter().zip(&mut subs) {
+        let mut publ = a
+            .any_publisher(m.kind().default_channel(), m.kind(), qos)
+            .unwrap();
+        let sent = AnyBatch::new(m.kind(), vec![m.clone(), m.clone()]);
+        let deadline = Instant::now() + WAIT;
+        let got = loop {
+            publ.publish(sent.clone()).unwrap();
+            let epoch = b.epoch();
+            if let Some(g) = sub.try_recv().unwrap() {
+                break g;
+            }
+            assert!(Instant::now() < deadline, "no {:?} arrived", m.kind());
+            b.wait(epoch, Duration::from_millis(20), &mut Default::default());
+        };
+        assert_eq!(got, sent, "{:?}", m.kind());
+        let wrong = msgs.iter().find(|o| o.kind() != m.kind()).unwrap();
+        assert!(publ
+            .publish(AnyBatch::new(m.kind(), vec![wrong.clone()]))
+            .is_err());
+    }
+}
+
 macro_rules! conformance {
     ($m:ident, $kind:expr) => {
         mod $m {
@@ -216,6 +286,10 @@ macro_rules! conformance {
             #[test]
             fn bad_input_is_dropped_and_counted() {
                 super::bad_input_is_dropped_and_counted($kind)
+            }
+            #[test]
+            fn every_kind_by_kind() {
+                super::every_kind_by_kind($kind)
             }
         }
     };

@@ -17,9 +17,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-fn config() -> SimConfig {
+/// With `tracker`, a noisy sonar and the alpha-beta tracker: a graph of seven nodes.
+fn config(tracker: bool) -> SimConfig {
     let mut c = SimConfig::new(Scene::load("random").unwrap());
     c.cpm.action_conditioned = true;
+    if tracker {
+        c.sonar = auv_plugins::sonar::SonarConfig::realistic();
+        c.cpm.tracker = auv_plugins::cpm::Tracker::FILTERED;
+    }
     c
 }
 
@@ -29,8 +34,14 @@ fn tmp(name: &str) -> PathBuf {
     dir.join(name)
 }
 
-fn record(kind: BusKind, path: &PathBuf, seed: u64, external: bool) -> (u32, Option<u64>) {
-    let cfg = config();
+fn record(
+    kind: BusKind,
+    path: &PathBuf,
+    seed: u64,
+    external: bool,
+    tracker: bool,
+) -> (u32, Option<u64>) {
+    let cfg = config(tracker);
     let sim = unique_sim("rec");
     let mut o = CosimOptions::new(kind, &sim, 1);
     if external {
@@ -88,10 +99,10 @@ fn actions(path: &PathBuf) -> Vec<Vec<u8>> {
         .collect()
 }
 
-fn contracts(kind: BusKind) {
+fn contracts(kind: BusKind, tracker: bool) {
     let (a, b) = (tmp("a.mcap"), tmp("b.mcap"));
-    let (steps, _) = record(kind, &a, 8, false);
-    record(kind, &b, 8, false);
+    let (steps, _) = record(kind, &a, 8, false, tracker);
+    record(kind, &b, 8, false, tracker);
     let (ba, bb) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
     assert!(
         ba == bb,
@@ -100,12 +111,20 @@ fn contracts(kind: BusKind) {
         bb.len()
     );
     let msgs = read(&a).unwrap();
-    assert_eq!(msgs.len() as u32, 8 * (steps + 1), "8 batches per tick");
+    // Control, action and one batch per node of the graph.
+    let per_tick = if tracker { 9 } else { 8 };
+    assert_eq!(
+        msgs.len() as u32,
+        per_tick * (steps + 1),
+        "{per_tick} batches per tick"
+    );
+    let tracks = msgs.iter().filter(|r| r.channel == keys::TRACKS).count() as u32;
+    assert_eq!(tracks, if tracker { steps + 1 } else { 0 });
 
     // Sonar frames from the recording, CPM + reward + agent live: the same actions.
     SOURCE.with(|s| *s.borrow_mut() = a.clone());
     let c = tmp("c.mcap");
-    let (steps_c, sent) = record(kind, &c, 8, true);
+    let (steps_c, sent) = record(kind, &c, 8, true, tracker);
     assert_eq!(steps_c, steps);
     assert_eq!(sent, Some(steps as u64 + 1), "one replayed frame per tick");
     let (want, got) = (actions(&a), actions(&c));
@@ -121,10 +140,21 @@ fn contracts(kind: BusKind) {
 
 #[test]
 fn in_process() {
-    contracts(BusKind::InProcess);
+    contracts(BusKind::InProcess, false);
 }
 
 #[test]
 fn zenoh() {
-    contracts(BusKind::Zenoh);
+    contracts(BusKind::Zenoh, false);
+}
+
+/// The tracker is recorded like every node, and replayed sonar frames feed it.
+#[test]
+fn zenoh_with_the_tracker() {
+    contracts(BusKind::Zenoh, true);
+}
+
+#[test]
+fn iceoryx2_with_the_tracker() {
+    contracts(BusKind::Iceoryx2, true);
 }
