@@ -2,7 +2,7 @@
 //! trip of the same transport measured in the same run, so the overhead is a ratio.
 
 use crate::bus::{Backoff, Bus, BusKind, RawPublisher, RawSubscriber};
-use crate::cli::PeerWorld;
+use crate::world_args::PeerWorld;
 use crate::cosim::{Cosim, CosimOptions, Hosting};
 use crate::env::VecEnv;
 use crate::sim::SimConfig;
@@ -30,7 +30,7 @@ pub struct BenchBusArgs {
         long,
         value_delimiter = ';',
         default_value = "per-plugin;sim-group",
-        value_parser = crate::cli::parse_peers
+        value_parser = crate::world_args::parse_peers
     )]
     pub layouts: Vec<crate::peer::Layout>,
     /// Batch sizes (environments per tick).

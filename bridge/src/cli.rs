@@ -12,186 +12,15 @@ use crate::master::record_episode_on;
 use crate::peer::{run_group, Layout, PeerGroup, PeerOptions};
 use crate::sim::SimConfig;
 use anyhow::{bail, Context, Result};
-use auv_plugins::cpm::DistanceMode;
-use auv_plugins::observation::ObsConfig;
 use auv_plugins::policy::ScriptedKind;
-use auv_plugins::scene::Scene;
-use auv_plugins::sonar::SonarConfig;
-use auv_schemas::ObsMode;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
-pub enum ObsArg {
-    Paper,
-    Rich,
-}
+pub use crate::world_args::{parse_peers, DistanceArg, ObsArg, PeerWorld, DEFAULT_SCENE};
 
-#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
-pub enum DistanceArg {
-    Surface,
-    Centre,
-}
-
-/// The world of an episode: the same flags as `auv run`, so a master can hand them to the
-/// peers it spawns and every process builds the same [`SimConfig`].
-#[derive(Args, Clone, Debug)]
-pub struct PeerWorld {
-    /// Built-in scene name (basic, multi-dynamic, random, dense, corridor) or a scene file path
-    /// [default: multi-dynamic; with --checkpoint, the scene it was trained on].
-    #[arg(long)]
-    pub scene: Option<String>,
-    /// Start shuttles at their first end point instead of a seeded phase.
-    #[arg(long)]
-    pub fixed_phase: bool,
-    #[arg(long, value_enum, default_value = "paper")]
-    pub obs: ObsArg,
-    /// Mask moves that leave the box or that the action-conditioned CPM rates D.
-    #[arg(long)]
-    pub shield: bool,
-    /// With --shield: mask at worst G <= this fraction of G_max instead of at rating D (0.2).
-    #[arg(long, allow_negative_numbers = true)]
-    pub shield_g: Option<f64>,
-    #[arg(long, value_enum, default_value = "surface")]
-    pub distance: DistanceArg,
-    #[arg(long)]
-    pub realistic_sonar: bool,
-    #[arg(long)]
-    pub sonar_range: Option<f64>,
-    #[arg(long)]
-    pub sonar_noise: Option<f64>,
-    #[arg(long)]
-    pub sonar_pd: Option<f64>,
-    #[arg(long)]
-    pub no_cpm_reward: bool,
-    /// R2 per rating A, B, C, D instead of the paper's 0.2,0.1,-10,-30.
-    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
-    pub r2_ratings: Option<Vec<f64>>,
-    /// Compute the action-conditioned CPM (what `cpm-greedy` reads).
-    #[arg(long)]
-    pub action_conditioned: bool,
-    /// The CPM's velocity estimate: paper (two consecutive centres), filtered (alpha-beta,
-    /// for noisy sonars) or alpha-beta:ALPHA,BETA,GATE,COAST.
-    #[arg(long, value_parser = auv_plugins::cpm::Tracker::parse)]
-    pub cpm_tracker: Option<auv_plugins::cpm::Tracker>,
-}
-
-/// The scene of `--scene` when none is given (and no checkpoint names one).
-pub const DEFAULT_SCENE: &str = "multi-dynamic";
-
-impl PeerWorld {
-    /// `--scene`, or `default` when it was not given.
-    pub fn scene_or<'a>(&'a self, default: &'a str) -> &'a str {
-        self.scene.as_deref().unwrap_or(default)
-    }
-
-    pub fn config(&self) -> Result<SimConfig> {
-        let mut scene = Scene::load(self.scene_or(DEFAULT_SCENE))?;
-        scene.fixed_phase |= self.fixed_phase;
-        let mut c = SimConfig::new(scene);
-        let mode = match self.obs {
-            ObsArg::Paper => ObsMode::Paper,
-            ObsArg::Rich => ObsMode::Rich,
-        };
-        c.obs = ObsConfig {
-            mode,
-            shield: self.shield,
-            shield_g: self.shield_g,
-            ..ObsConfig::default()
-        };
-        c.cpm.distance = match self.distance {
-            DistanceArg::Surface => DistanceMode::Surface,
-            DistanceArg::Centre => DistanceMode::Centre,
-        };
-        c.cpm.action_conditioned |= self.action_conditioned;
-        if let Some(t) = self.cpm_tracker {
-            c.cpm.tracker = t;
-        }
-        if self.realistic_sonar {
-            c.sonar = SonarConfig::realistic();
-        }
-        if let Some(r) = self.sonar_range {
-            c.sonar.range = r;
-        }
-        if let Some(n) = self.sonar_noise {
-            c.sonar.noise_std = n;
-        }
-        if let Some(p) = self.sonar_pd {
-            c.sonar.detection_probability = p;
-        }
-        c.reward.use_cpm = !self.no_cpm_reward;
-        if let Some(r) = &self.r2_ratings {
-            c.reward.rating = r
-                .as_slice()
-                .try_into()
-                .map_err(|_| anyhow::anyhow!("--r2-ratings takes 4 values, got {}", r.len()))?;
-        }
-        if let Err(e) = c.validate() {
-            bail!("invalid configuration: {e}");
-        }
-        Ok(c)
-    }
-
-    /// The flags that reproduce this world in another process.
-    pub fn to_args(&self) -> Vec<String> {
-        let mut a = vec![
-            "--scene".to_string(),
-            self.scene_or(DEFAULT_SCENE).to_string(),
-        ];
-        let flag = |a: &mut Vec<String>, on: bool, f: &str| {
-            if on {
-                a.push(f.into())
-            }
-        };
-        flag(&mut a, self.fixed_phase, "--fixed-phase");
-        a.extend([
-            "--obs".into(),
-            if self.obs == ObsArg::Rich {
-                "rich"
-            } else {
-                "paper"
-            }
-            .into(),
-        ]);
-        flag(&mut a, self.shield, "--shield");
-        a.extend([
-            "--distance".into(),
-            if self.distance == DistanceArg::Centre {
-                "centre"
-            } else {
-                "surface"
-            }
-            .into(),
-        ]);
-        flag(&mut a, self.realistic_sonar, "--realistic-sonar");
-        if let Some(t) = self.cpm_tracker {
-            a.extend(["--cpm-tracker".into(), t.spec()]);
-        }
-        for (f, v) in [
-            ("--sonar-range", self.sonar_range),
-            ("--sonar-noise", self.sonar_noise),
-            ("--sonar-pd", self.sonar_pd),
-            ("--shield-g", self.shield_g),
-        ] {
-            if let Some(v) = v {
-                // `{:?}` prints the shortest string that parses back to the same f64.
-                a.extend([f.into(), format!("{v:?}")]);
-            }
-        }
-        flag(&mut a, self.no_cpm_reward, "--no-cpm-reward");
-        if let Some(r) = &self.r2_ratings {
-            let values: Vec<String> = r.iter().map(|v| format!("{v:?}")).collect();
-            a.extend(["--r2-ratings".into(), values.join(",")]);
-        }
-        flag(&mut a, self.action_conditioned, "--action-conditioned");
-        a
-    }
-}
-
-/// Which bus, and how to reach it.
 #[derive(Args, Clone, Debug)]
 pub struct BusArgs {
     /// Transport: in-process, zenoh or iceoryx2.
@@ -229,13 +58,6 @@ pub struct BusArgs {
     /// (`vehicle+obstacles+sonar,cpm,reward,observation`, 4 peers) name the two usual ones.
     #[arg(long, default_value = "per-plugin", value_parser = parse_peers)]
     pub peers: Layout,
-}
-
-/// `per-plugin`, `sim-group`, or an explicit layout ([`Layout`]); checked against the world's
-/// graph when the peers start.
-pub fn parse_peers(s: &str) -> Result<Layout, String> {
-    s.parse()
-        .map_err(|e: crate::peer::LayoutError| e.to_string())
 }
 
 impl BusArgs {
@@ -800,6 +622,7 @@ pub fn peer_main() -> std::process::ExitCode {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use auv_plugins::scene::Scene;
 
     #[derive(Parser)]
     struct Flags {

@@ -98,6 +98,7 @@ pub mod peer;
 pub mod record;
 pub mod sim;
 pub mod stoppable;
+pub mod world_args;
 
 pub use env::{InProcessEnv, StepBatch, StepInfo, VecEnv};
 pub use sim::{Sim, SimConfig, Tick};
