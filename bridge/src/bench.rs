@@ -2,10 +2,10 @@
 //! trip of the same transport measured in the same run, so the overhead is a ratio.
 
 use crate::bus::{Backoff, Bus, BusKind, RawPublisher, RawSubscriber};
-use crate::world_args::PeerWorld;
 use crate::cosim::{Cosim, CosimOptions, Hosting};
 use crate::env::VecEnv;
 use crate::sim::SimConfig;
+use crate::world_args::PeerWorld;
 use anyhow::{Context, Result};
 use auv_plugins::seed::episode_seed;
 use clap::Args;

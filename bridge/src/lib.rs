@@ -46,10 +46,11 @@
 //!
 //! // `reset` (tick 0) defaults to a step: this plugin keeps no episode state.
 //! impl Plugin for Depth {
-//!     fn step(&mut self, stamp: Stamp, i: &Inputs) -> Result<AnyMessage, PluginError> {
+//!     fn step(&mut self, stamp: Stamp, i: &Inputs, out: &mut Option<AnyMessage>) -> Result<(), PluginError> {
 //!         let mut p = *i.get::<Pose>(0)?;
 //!         p.position[2] += self.bias;
-//!         Ok(p.with_stamp(stamp).into_any())
+//!         *out = Some(p.with_stamp(stamp).into_any());
+//!         Ok(())
 //!     }
 //!     fn box_clone(&self) -> Box<dyn Plugin> {
 //!         Box::new(self.clone())

@@ -947,13 +947,13 @@ fn step_node(
             };
         }
         let inputs = Inputs::new(&node.inputs, &buf[..node.inputs.len()]);
+        let mut slot = None;
         if reset {
-            if let Some(m) = entry.0.reset(s, item.seed, &inputs)? {
-                out.push(m);
-            }
+            entry.0.reset(s, item.seed, &inputs, &mut slot)?;
         } else {
-            out.push(entry.0.step(s, &inputs)?);
+            entry.0.step(s, &inputs, &mut slot)?;
         }
+        out.extend(slot);
     }
     Ok(())
 }

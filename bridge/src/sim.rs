@@ -203,19 +203,20 @@ impl Sim {
     pub fn step(&mut self, action: Action) -> &Tick {
         self.tick += 1;
         let stamp = self.stamp();
-        self.master = [
-            ActionMsg {
+        // Rewritten in place: no message is built or dropped per tick.
+        if let AnyMessage::Action(a) = &mut self.master[0] {
+            *a = ActionMsg {
                 stamp,
                 action: action.index(),
-            }
-            .into_any(),
-            Control {
+            };
+        }
+        if let AnyMessage::Control(c) = &mut self.master[1] {
+            *c = Control {
                 stamp,
                 kind: ControlKind::Step,
                 seed: 0,
-            }
-            .into_any(),
-        ];
+            };
+        }
         self.run(None)
             .unwrap_or_else(|e| panic!("a built-in plugin failed at a step: {e}"))
     }
@@ -242,11 +243,12 @@ impl Sim {
             }
             let inputs = Inputs::new(&nodes[i].inputs, &buf[..wiring.len()]);
             let plugin = &mut self.plugins[i];
-            let out = match seed {
-                Some(seed) => plugin.reset(stamp, seed, &inputs),
-                None => plugin.step(stamp, &inputs).map(Some),
+            let out = &mut rest[0];
+            let r = match seed {
+                Some(seed) => plugin.reset(stamp, seed, &inputs, out),
+                None => plugin.step(stamp, &inputs, out),
             };
-            rest[0] = out.map_err(|source| SimError::Plugin {
+            r.map_err(|source| SimError::Plugin {
                 node: nodes[i].name.clone(),
                 source,
             })?;

@@ -185,4 +185,3 @@ pub fn parse_peers(s: &str) -> Result<Layout, String> {
     s.parse()
         .map_err(|e: crate::peer::LayoutError| e.to_string())
 }
-

@@ -658,16 +658,18 @@ impl crate::plugin::Plugin for Cpm {
         stamp: Stamp,
         _seed: u64,
         inputs: &crate::plugin::Inputs,
-    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         Cpm::reset(self);
-        crate::plugin::Plugin::step(self, stamp, inputs).map(Some)
+        crate::plugin::Plugin::step(self, stamp, inputs, out)
     }
 
     fn step(
         &mut self,
         _stamp: Stamp,
         inputs: &crate::plugin::Inputs,
-    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         use auv_schemas::Message;
         let pose = inputs.get::<Pose>(0)?;
         let r = match inputs.get::<Tracks>(1) {
@@ -677,7 +679,8 @@ impl crate::plugin::Plugin for Cpm {
             }
             Err(e) => return Err(e),
         };
-        Ok(r.into_any())
+        *out = Some(r.into_any());
+        Ok(())
     }
 
     fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {

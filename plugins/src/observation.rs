@@ -257,7 +257,8 @@ impl crate::plugin::Plugin for Observer {
         &mut self,
         _stamp: auv_schemas::Stamp,
         inputs: &crate::plugin::Inputs,
-    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         use auv_schemas::Message;
         let o = Observer::step(
             self,
@@ -265,7 +266,8 @@ impl crate::plugin::Plugin for Observer {
             inputs.get::<SonarFrame>(1)?,
             inputs.get::<CpmRatings>(2)?,
         );
-        Ok(o.into_any())
+        *out = Some(o.into_any());
+        Ok(())
     }
 
     fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {

@@ -228,18 +228,22 @@ impl crate::plugin::Plugin for Obstacles {
         stamp: Stamp,
         seed: u64,
         _inputs: &crate::plugin::Inputs,
-    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         use auv_schemas::Message;
-        Ok(Some(Obstacles::reset(self, stamp, seed).into_any()))
+        *out = Some(Obstacles::reset(self, stamp, seed).into_any());
+        Ok(())
     }
 
     fn step(
         &mut self,
         stamp: Stamp,
         _inputs: &crate::plugin::Inputs,
-    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         use auv_schemas::Message;
-        Ok(Obstacles::step(self, stamp).into_any())
+        *out = Some(Obstacles::step(self, stamp).into_any());
+        Ok(())
     }
 
     fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {

@@ -6,7 +6,7 @@
 //! later tick. One instance serves one environment; a host keeps one instance per environment
 //! and steps them over the batch (in process, `auv_bridge::Sim`; on a bus, the bridge's peers).
 //! Inputs arrive as [`AnyMessage`]s in the order of the declared ports and are read back typed
-//! with [`Inputs::get`].
+//! with [`Inputs::get`]; the output goes into a slot the host owns (`process(input, output)`).
 //!
 //! ```
 //! use auv_plugins::plugin::{Inputs, NodeSpec, Plugin, PluginError, Port};
@@ -17,8 +17,9 @@
 //! struct Echo;
 //!
 //! impl Plugin for Echo {
-//!     fn step(&mut self, stamp: Stamp, i: &Inputs) -> Result<AnyMessage, PluginError> {
-//!         Ok(i.get::<Pose>(0)?.clone().with_stamp(stamp).into_any())
+//!     fn step(&mut self, stamp: Stamp, i: &Inputs, out: &mut Option<AnyMessage>) -> Result<(), PluginError> {
+//!         *out = Some(i.get::<Pose>(0)?.clone().with_stamp(stamp).into_any());
+//!         Ok(())
 //!     }
 //!     fn box_clone(&self) -> Box<dyn Plugin> {
 //!         Box::new(self.clone())
@@ -122,20 +123,27 @@ impl<'a> Inputs<'a> {
 
 /// One plugin instance, serving one environment.
 pub trait Plugin: Send {
-    /// Starts an episode at tick 0 (`stamp.tick == 0`) from its seed. `None` when the plugin
-    /// has nothing to publish at a reset (the reward of no move). By default a plugin without
-    /// episode state steps.
+    /// Starts an episode at tick 0 (`stamp.tick == 0`) from its seed and writes its output to
+    /// `out`; `None` when the plugin has nothing to publish at a reset (the reward of no
+    /// move). By default a plugin without episode state steps.
     fn reset(
         &mut self,
         stamp: Stamp,
         _seed: u64,
         inputs: &Inputs,
-    ) -> Result<Option<AnyMessage>, PluginError> {
-        self.step(stamp, inputs).map(Some)
+        out: &mut Option<AnyMessage>,
+    ) -> Result<(), PluginError> {
+        self.step(stamp, inputs, out)
     }
 
-    /// Advances to `stamp.tick`.
-    fn step(&mut self, stamp: Stamp, inputs: &Inputs) -> Result<AnyMessage, PluginError>;
+    /// Advances to `stamp.tick` and writes its output to `out`. The host owns the slot, so
+    /// the message is written once, where its readers find it.
+    fn step(
+        &mut self,
+        stamp: Stamp,
+        inputs: &Inputs,
+        out: &mut Option<AnyMessage>,
+    ) -> Result<(), PluginError>;
 
     /// A copy with the same state (environments are cloned by planners that look ahead).
     fn box_clone(&self) -> Box<dyn Plugin>;

@@ -156,16 +156,19 @@ impl crate::plugin::Plugin for Reward {
         _stamp: auv_schemas::Stamp,
         _seed: u64,
         inputs: &crate::plugin::Inputs,
-    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         Reward::reset(self, inputs.get::<Pose>(0)?);
-        Ok(None)
+        *out = None;
+        Ok(())
     }
 
     fn step(
         &mut self,
         _stamp: auv_schemas::Stamp,
         inputs: &crate::plugin::Inputs,
-    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         use auv_schemas::Message;
         let r = Reward::step(
             self,
@@ -173,7 +176,8 @@ impl crate::plugin::Plugin for Reward {
             inputs.get::<ObstacleTruth>(1)?,
             inputs.get::<CpmRatings>(2)?,
         );
-        Ok(r.into_any())
+        *out = Some(r.into_any());
+        Ok(())
     }
 
     fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {

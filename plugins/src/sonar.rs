@@ -177,23 +177,26 @@ impl crate::plugin::Plugin for Sonar {
         stamp: auv_schemas::Stamp,
         seed: u64,
         inputs: &crate::plugin::Inputs,
-    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         Sonar::reset(self, seed);
-        crate::plugin::Plugin::step(self, stamp, inputs).map(Some)
+        crate::plugin::Plugin::step(self, stamp, inputs, out)
     }
 
     fn step(
         &mut self,
         _stamp: auv_schemas::Stamp,
         inputs: &crate::plugin::Inputs,
-    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         use auv_schemas::Message;
         let frame = Sonar::step(
             self,
             inputs.get::<Pose>(0)?,
             inputs.get::<ObstacleTruth>(1)?,
         );
-        Ok(frame.into_any())
+        *out = Some(frame.into_any());
+        Ok(())
     }
 
     fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {

@@ -197,18 +197,21 @@ impl crate::plugin::Plugin for AlphaBetaTracker {
         stamp: auv_schemas::Stamp,
         _seed: u64,
         inputs: &crate::plugin::Inputs,
-    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         AlphaBetaTracker::reset(self);
-        crate::plugin::Plugin::step(self, stamp, inputs).map(Some)
+        crate::plugin::Plugin::step(self, stamp, inputs, out)
     }
 
     fn step(
         &mut self,
         _stamp: auv_schemas::Stamp,
         inputs: &crate::plugin::Inputs,
-    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         use auv_schemas::Message;
-        Ok(AlphaBetaTracker::step(self, inputs.get::<SonarFrame>(0)?).into_any())
+        *out = Some(AlphaBetaTracker::step(self, inputs.get::<SonarFrame>(0)?).into_any());
+        Ok(())
     }
 
     fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {

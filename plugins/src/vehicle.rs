@@ -60,18 +60,22 @@ impl crate::plugin::Plugin for Vehicle {
         stamp: Stamp,
         _seed: u64,
         _inputs: &crate::plugin::Inputs,
-    ) -> Result<Option<auv_schemas::AnyMessage>, crate::plugin::PluginError> {
-        Ok(Some(Pose::into_any(Vehicle::reset(self, stamp))))
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
+        *out = Some(Pose::into_any(Vehicle::reset(self, stamp)));
+        Ok(())
     }
 
     fn step(
         &mut self,
         stamp: Stamp,
         inputs: &crate::plugin::Inputs,
-    ) -> Result<auv_schemas::AnyMessage, crate::plugin::PluginError> {
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
         let a = inputs.get::<auv_schemas::ActionMsg>(0)?.action;
         let action = Action::from_index(a).ok_or(crate::plugin::PluginError::BadAction(a))?;
-        Ok(Vehicle::step(self, stamp, action).into_any())
+        *out = Some(Vehicle::step(self, stamp, action).into_any());
+        Ok(())
     }
 
     fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
