@@ -43,6 +43,25 @@ impl ScriptedKind {
     }
 }
 
+/// Moves from `lattice` sorted by the distance to `target` they remove (largest first, ties to
+/// the axis with the most distance left, then to the lower action index), with that reduction.
+/// The order every greedy planner here picks from.
+pub fn greedy_order(target: [i32; 3], lattice: [i32; 3]) -> [(i32, Action); 6] {
+    let mut out = Action::ALL.map(|a| {
+        let d = a.lattice_delta();
+        let gain: i32 = (0..3)
+            .map(|i| (target[i] - lattice[i]).abs() - (target[i] - lattice[i] - d[i]).abs())
+            .sum();
+        let remaining = (0..3)
+            .filter(|&i| d[i] != 0)
+            .map(|i| (target[i] - lattice[i]).abs())
+            .sum::<i32>();
+        (gain * 1_000_000 + remaining, a)
+    });
+    out.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.index().cmp(&b.1.index())));
+    out.map(|(score, a)| (score.div_euclid(1_000_000), a))
+}
+
 #[derive(Debug, Clone)]
 pub struct Scripted {
     kind: ScriptedKind,
@@ -88,25 +107,8 @@ impl Scripted {
         }
     }
 
-    /// Moves sorted by the distance reduction they give (largest first), with that reduction.
     fn greedy_order(&self, pose: &Pose) -> [(i32, Action); 6] {
-        let mut out = Action::ALL.map(|a| {
-            let d = a.lattice_delta();
-            let gain: i32 = (0..3)
-                .map(|i| {
-                    (self.scene.target[i] - pose.lattice[i]).abs()
-                        - (self.scene.target[i] - pose.lattice[i] - d[i]).abs()
-                })
-                .sum();
-            // Prefer the axis with the most remaining distance among equal gains.
-            let remaining = (0..3)
-                .filter(|&i| d[i] != 0)
-                .map(|i| (self.scene.target[i] - pose.lattice[i]).abs())
-                .sum::<i32>();
-            (gain * 1_000_000 + remaining, a)
-        });
-        out.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.index().cmp(&b.1.index())));
-        out.map(|(score, a)| (score.div_euclid(1_000_000), a))
+        greedy_order(self.scene.target, pose.lattice)
     }
 
     fn inside(&self, pose: &Pose, a: Action) -> bool {
