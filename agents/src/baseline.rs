@@ -290,7 +290,8 @@ pub fn random_allowed(mask: u8, rng: &mut impl Rng) -> usize {
 #[serde(default, deny_unknown_fields)]
 pub struct DemoConfig {
     pub episodes: usize,
-    /// `cpm-greedy` (the planner PPO clones), `shield-greedy`, `cpm-lookahead` or `oracle`.
+    /// A scripted policy (`auv_bridge::eval::POLICY_NAMES`): `cpm-greedy` (the planner PPO
+    /// clones), `shield-greedy`, `cpm-lookahead`, `oracle`...
     pub teacher: String,
     /// TRPO: epochs of cross-entropy on the demonstrations before the first rollout. DQN:
     /// gradient steps on demonstrations alone before the first transition of its own.

@@ -11,10 +11,9 @@ use crate::ppo::Learner;
 use auv_bridge::env::{InProcessEnv, VecEnv};
 /// The shield-respecting greedy teacher lives beside the other scripted policies.
 pub use auv_bridge::eval::ShieldGreedy;
-use auv_bridge::eval::{LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy};
+use auv_bridge::eval::{policy_by_name, LookaheadPolicy, Policy};
 use auv_bridge::SimConfig;
 use auv_plugins::oracle::Oracle;
-use auv_plugins::policy::ScriptedKind;
 use auv_plugins::seed::{episode_seed, mix};
 use auv_schemas::{Action, Outcome, NUM_ACTIONS};
 use rand::seq::SliceRandom;
@@ -61,8 +60,9 @@ pub struct BcReport {
     pub seconds: f64,
 }
 
-/// Runs the planner for `episodes` episodes on `sim` (seeds disjoint from training and
-/// evaluation seeds) and records them.
+/// Runs the scripted policy `teacher` (any of [`auv_bridge::eval::POLICY_NAMES`]) for
+/// `episodes` episodes on `sim` (seeds disjoint from training and evaluation seeds) and records
+/// them. `sim` must have what the teacher reads (e.g. the shield for `shield-greedy`).
 pub fn demos(
     sim: &SimConfig,
     teacher: &str,
@@ -71,22 +71,10 @@ pub fn demos(
     envs: usize,
 ) -> Result<Vec<Demo>> {
     let envs = envs.clamp(1, episodes.max(1));
-    let mut policy: Box<dyn Policy> = match teacher {
-        "shield-greedy" => Box::new(ShieldGreedy::new(sim)),
-        "cpm-greedy" => Box::new(
-            ScriptedPolicy::new(ScriptedKind::CpmGreedy, sim, envs).map_err(AgentError::Other)?,
-        ),
-        // Privileged teacher: it plans on the true future of the obstacles, which the student
-        // only sees through its observation. Near-shortest demonstrations.
-        "oracle" => Box::new(OraclePolicy::new(sim, envs)),
-        // Plans on the CPM's predictions of what the student's observation holds.
-        "cpm-lookahead" => Box::new(LookaheadPolicy::new(sim).map_err(AgentError::Other)?),
-        other => {
-            return Err(AgentError::Other(format!(
-                "unknown bc_teacher `{other}` (cpm-greedy, shield-greedy, cpm-lookahead, oracle)"
-            )))
-        }
-    };
+    // `oracle` is a privileged teacher: it plans on the true future of the obstacles, which the
+    // student only sees through its observation.
+    let mut policy =
+        policy_by_name(teacher, sim, envs).map_err(AgentError::policy("bc_teacher"))?;
     let mut env = InProcessEnv::new(sim.clone(), envs);
     let l = env.obs_len();
     let base = mix(seed ^ 0x6263_5f64_656d_6f73);
@@ -311,7 +299,9 @@ pub fn dagger(
     // A closed-loop teacher labels the learner's state directly; the oracle re-plans.
     let mut closed_loop: Option<LookaheadPolicy> = match teacher {
         "oracle" => None,
-        "cpm-lookahead" => Some(LookaheadPolicy::new(sim).map_err(AgentError::Other)?),
+        "cpm-lookahead" => {
+            Some(LookaheadPolicy::new(sim).map_err(AgentError::policy("bc_teacher"))?)
+        }
         other => {
             return Err(AgentError::Other(format!(
                 "dagger_rounds needs bc_teacher = \"oracle\" or \"cpm-lookahead\", not `{other}`"

@@ -7,9 +7,8 @@ use crate::plot::{self, PathSource};
 use crate::run::{load_scene, TrainOptions};
 use crate::train;
 use auv_bridge::env::InProcessEnv;
-use auv_bridge::eval::{run_episodes, EvalSummary, Policy, ScriptedPolicy};
+use auv_bridge::eval::{policy_by_name, prepare_world, run_episodes, EvalSummary};
 use auv_bridge::SimConfig;
-use auv_plugins::policy::ScriptedKind;
 use clap::{Args, Subcommand};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -221,7 +220,8 @@ pub use crate::algo::eval_checkpoint;
 pub struct EvalCheckpointArgs {
     #[arg(long, required_unless_present = "policy")]
     pub checkpoint: Option<PathBuf>,
-    /// A scripted policy instead (greedy, cpm-greedy, random); needs --scene.
+    /// A scripted policy instead (greedy, cpm-greedy, random, shield-greedy, cpm-lookahead or
+    /// oracle); needs --scene.
     #[arg(long, conflicts_with = "checkpoint")]
     pub policy: Option<String>,
     /// Scene (default: the one the checkpoint was trained on).
@@ -275,14 +275,10 @@ pub fn eval(args: &EvalCheckpointArgs) -> Result<EvalReport> {
         let mut sim = SimConfig::new(load_scene(&scene_name)?);
         sim.cpm.action_conditioned = true;
         sim.scene.fixed_phase |= args.fixed_phase;
+        prepare_world(&name, &mut sim).map_err(AgentError::policy("--policy"))?;
         let min_steps = sim.scene.min_steps();
-        let mut pol: Box<dyn Policy> = if name == "shield-greedy" {
-            sim.obs.shield = true;
-            Box::new(crate::bc::ShieldGreedy::new(&sim))
-        } else {
-            let kind: ScriptedKind = name.parse().map_err(AgentError::Other)?;
-            Box::new(ScriptedPolicy::new(kind, &sim, args.envs.max(1)).map_err(AgentError::Other)?)
-        };
+        let mut pol = policy_by_name(&name, &sim, args.envs.max(1))
+            .map_err(AgentError::policy("--policy"))?;
         let mut env = InProcessEnv::new(sim, args.envs.max(1));
         let results = run_episodes(&mut env, pol.as_mut(), args.episodes, args.seed, |_| {})?;
         (
@@ -348,7 +344,8 @@ pub struct PlotPathArgs {
     /// Policy from a checkpoint (or run directory)...
     #[arg(long, conflicts_with_all = ["policy", "record"])]
     pub checkpoint: Option<PathBuf>,
-    /// ...or a scripted policy (greedy, cpm-greedy, random)...
+    /// ...or a scripted policy (greedy, cpm-greedy, random, shield-greedy, cpm-lookahead or
+    /// oracle)...
     #[arg(long, conflicts_with = "record")]
     pub policy: Option<String>,
     /// ...or an episode recorded as JSON (`EpisodeRecord`).

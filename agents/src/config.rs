@@ -170,9 +170,10 @@ pub struct PpoConfig {
     pub bc_episodes: usize,
     pub bc_epochs: usize,
     pub bc_lr: f64,
-    /// `cpm-greedy`, `shield-greedy` (greedy among the moves the shield allows),
-    /// `cpm-lookahead` (A* on the CPM's predictions of the detections in the observation; needs
-    /// the rich observation) or `oracle` (the ground-truth planner: a privileged teacher).
+    /// A scripted policy (`auv_bridge::eval::POLICY_NAMES`): `cpm-greedy`, `shield-greedy`
+    /// (greedy among the moves the shield allows; needs the shield), `cpm-lookahead` (A* on the
+    /// CPM's predictions of the detections in the observation; needs the rich observation),
+    /// `oracle` (the ground-truth planner: a privileged teacher), `greedy` or `random`.
     pub bc_teacher: String,
     /// DAgger rounds after cloning (teacher `oracle` or `cpm-lookahead`): the learner drives,
     /// the teacher labels, the learner is refitted on all labels so far.

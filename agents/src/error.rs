@@ -21,6 +21,12 @@ pub enum AgentError {
         what: String,
         source: serde_json::Error,
     },
+    /// A scripted policy by name; `what` says where it was named (`bc_teacher`, `--policy`).
+    #[error("{what}: {source}")]
+    Policy {
+        what: &'static str,
+        source: auv_bridge::eval::PolicyError,
+    },
     #[error("checkpoint {path}: {msg}")]
     Checkpoint { path: String, msg: String },
     #[error("{0}")]
@@ -40,6 +46,11 @@ impl AgentError {
             what: what.as_ref().display().to_string(),
             source,
         }
+    }
+
+    /// Context for a [`auv_bridge::eval::PolicyError`].
+    pub fn policy(what: &'static str) -> impl FnOnce(auv_bridge::eval::PolicyError) -> Self {
+        move |source| AgentError::Policy { what, source }
     }
 
     pub fn ckpt(path: impl AsRef<std::path::Path>, msg: impl Into<String>) -> Self {

@@ -5,9 +5,8 @@
 use crate::error::{AgentError, Result};
 use crate::run::load_scene;
 use auv_bridge::episode::record_episode;
-use auv_bridge::eval::{Policy, ScriptedPolicy};
+use auv_bridge::eval::{policy_by_name, prepare_world, Policy};
 use auv_bridge::SimConfig;
-use auv_plugins::policy::ScriptedKind;
 use auv_plugins::seed::episode_seed;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -336,7 +335,7 @@ pub fn plot_path(
 pub enum PathSource<'a> {
     /// A checkpoint's policy (any algorithm; a checkpoint or run directory).
     Checkpoint(&'a Path),
-    /// A scripted policy (greedy, cpm-greedy, random).
+    /// A scripted policy (any of `auv_bridge::eval::POLICY_NAMES`).
     Policy(&'a str),
     /// An episode recorded as JSON (`EpisodeRecord`).
     Record(&'a Path),
@@ -379,11 +378,12 @@ pub fn plot_episode_path(fig: &PathFigure) -> Result<Vec<PathBuf>> {
             (rec, setup.sim.scene.world, ck.display().to_string())
         }
         PathSource::Policy(name) => {
-            let kind: ScriptedKind = name.parse().map_err(AgentError::Other)?;
             let mut sim = SimConfig::new(scene_for("a scripted policy")?);
             sim.cpm.action_conditioned = true;
-            let mut policy = ScriptedPolicy::new(kind, &sim, 1).map_err(AgentError::Other)?;
-            let rec = record(&sim, fig, &mut policy)?;
+            prepare_world(name, &mut sim).map_err(AgentError::policy("path policy"))?;
+            let mut policy =
+                policy_by_name(name, &sim, 1).map_err(AgentError::policy("path policy"))?;
+            let rec = record(&sim, fig, policy.as_mut())?;
             (rec, sim.scene.world, name.to_string())
         }
     };

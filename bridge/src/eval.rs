@@ -3,10 +3,125 @@
 
 use crate::env::{EnvError, StepBatch, VecEnv};
 use crate::sim::SimConfig;
-use auv_plugins::policy::{Scripted, ScriptedKind};
+use auv_plugins::policy::{greedy_order, Scripted, ScriptedKind};
 use auv_plugins::seed::episode_seed;
 use auv_schemas::Outcome;
 use serde::Serialize;
+
+/// Every scripted policy, by the name each command and file takes (`--policy`, `bc_teacher`,
+/// an experiment's `policy`).
+pub const POLICY_NAMES: [&str; 6] = [
+    "greedy",
+    "cpm-greedy",
+    "random",
+    "shield-greedy",
+    "cpm-lookahead",
+    "oracle",
+];
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PolicyError {
+    #[error("unknown scripted policy `{0}` (one of {names})", names = POLICY_NAMES.join(", "))]
+    Unknown(String),
+    /// The world does not compute what the policy reads ([`prepare_world`] turns it on).
+    #[error("{policy} reads {reads}: set {setting}")]
+    WorldLacks {
+        policy: &'static str,
+        reads: &'static str,
+        setting: &'static str,
+    },
+}
+
+/// A name of [`POLICY_NAMES`], checked when parsed (for command-line arguments).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct PolicyName(&'static str);
+
+impl PolicyName {
+    pub fn as_str(self) -> &'static str {
+        self.0
+    }
+}
+
+impl std::str::FromStr for PolicyName {
+    type Err = PolicyError;
+    fn from_str(s: &str) -> Result<Self, PolicyError> {
+        POLICY_NAMES
+            .iter()
+            .find(|&&n| n == s)
+            .map(|&n| Self(n))
+            .ok_or_else(|| PolicyError::Unknown(s.to_string()))
+    }
+}
+
+impl std::fmt::Display for PolicyName {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.0)
+    }
+}
+
+enum Kind {
+    Scripted(ScriptedKind),
+    ShieldGreedy,
+    Lookahead,
+    Oracle,
+}
+
+fn kind(name: &str) -> Result<Kind, PolicyError> {
+    Ok(match name {
+        "greedy" => Kind::Scripted(ScriptedKind::Greedy),
+        "cpm-greedy" => Kind::Scripted(ScriptedKind::CpmGreedy),
+        "random" => Kind::Scripted(ScriptedKind::Random),
+        "shield-greedy" => Kind::ShieldGreedy,
+        "cpm-lookahead" => Kind::Lookahead,
+        "oracle" => Kind::Oracle,
+        other => return Err(PolicyError::Unknown(other.to_string())),
+    })
+}
+
+/// Turns on in `config` what policy `name` reads, and nothing else: the action-conditioned CPM
+/// for `cpm-greedy`, the shield for `shield-greedy`, the rich observation for `cpm-lookahead`.
+pub fn prepare_world(name: &str, config: &mut SimConfig) -> Result<(), PolicyError> {
+    match kind(name)? {
+        Kind::Scripted(ScriptedKind::CpmGreedy) => config.cpm.action_conditioned = true,
+        Kind::ShieldGreedy => ShieldGreedy::prepare(config),
+        Kind::Lookahead => LookaheadPolicy::prepare(config),
+        Kind::Scripted(_) | Kind::Oracle => {}
+    }
+    Ok(())
+}
+
+/// Whether policy `name` needs the action-conditioned CPM in each step (an agent peer then
+/// waits for it on the bus). False for an unknown name.
+pub fn reads_action_g(name: &str) -> bool {
+    matches!(
+        kind(name),
+        Ok(Kind::Scripted(ScriptedKind::CpmGreedy) | Kind::ShieldGreedy | Kind::Lookahead)
+    )
+}
+
+/// Policy `name` for `envs` environments of `config`; an error when `config` lacks what it
+/// reads (see [`prepare_world`]).
+pub fn policy_by_name(
+    name: &str,
+    config: &SimConfig,
+    envs: usize,
+) -> Result<Box<dyn Policy + Send>, PolicyError> {
+    Ok(match kind(name)? {
+        Kind::Scripted(k) => Box::new(ScriptedPolicy::new(k, config, envs)?),
+        Kind::ShieldGreedy => {
+            if !config.obs.shield {
+                return Err(PolicyError::WorldLacks {
+                    policy: "shield-greedy",
+                    reads: "the shield's action mask",
+                    setting: "obs.shield (--shield)",
+                });
+            }
+            Box::new(ShieldGreedy::new(config))
+        }
+        Kind::Lookahead => Box::new(LookaheadPolicy::new(config)?),
+        Kind::Oracle => Box::new(OraclePolicy::new(config, envs)),
+    })
+}
 
 /// Anything that chooses actions for a batch of environments.
 pub trait Policy {
@@ -24,15 +139,24 @@ pub struct ScriptedPolicy {
 impl ScriptedPolicy {
     /// Planners for `config`; `cpm-greedy` needs `config.cpm.action_conditioned` (or an
     /// observation that turns it on), else this is an error rather than a silent `greedy`.
-    pub fn new(kind: ScriptedKind, config: &SimConfig, num_envs: usize) -> Result<Self, String> {
+    pub fn new(
+        kind: ScriptedKind,
+        config: &SimConfig,
+        num_envs: usize,
+    ) -> Result<Self, PolicyError> {
         let planners: Vec<Scripted> = (0..num_envs)
             .map(|_| Scripted::new(kind, &config.scene, config.cpm.clone()))
             .collect();
-        if planners[0].needs_action_conditioned_cpm() && !config.action_conditioned_cpm() {
-            return Err(format!(
-                "{} reads the action-conditioned CPM: set cpm.action_conditioned",
-                kind.name()
-            ));
+        if planners
+            .first()
+            .is_some_and(|p| p.needs_action_conditioned_cpm())
+            && !config.action_conditioned_cpm()
+        {
+            return Err(PolicyError::WorldLacks {
+                policy: kind.name(),
+                reads: "the action-conditioned CPM",
+                setting: "cpm.action_conditioned (--action-conditioned)",
+            });
         }
         Ok(Self { planners })
     }
@@ -51,8 +175,8 @@ impl Policy for ScriptedPolicy {
     }
 }
 
-/// `shield-greedy`: the greedy move toward the target (largest lattice gain, then the axis with
-/// most distance left) among the moves the shield allows (`action_mask`). It reads only what a
+/// `shield-greedy`: the first move of the greedy planners' order ([`greedy_order`]) that the
+/// shield allows (`action_mask`). It reads only what a
 /// learner's environment gives. A yardstick for shield thresholds (`auv eval --policy
 /// shield-greedy --shield --shield-g G`) and a behaviour-cloning teacher
 /// (`bc_teacher = "shield-greedy"`).
@@ -73,28 +197,13 @@ impl ShieldGreedy {
         }
     }
 
+    /// The first move of the greedy order that `mask` allows; +y when it allows none.
     pub fn choose(&self, lattice: [i32; 3], mask: u8) -> u8 {
-        let mut best: Option<(i64, u8)> = None;
-        for a in auv_schemas::Action::ALL {
-            if mask >> a.index() & 1 == 0 {
-                continue;
-            }
-            let d = a.lattice_delta();
-            let gain: i32 = (0..3)
-                .map(|i| {
-                    (self.target[i] - lattice[i]).abs() - (self.target[i] - lattice[i] - d[i]).abs()
-                })
-                .sum();
-            let remaining: i32 = (0..3)
-                .filter(|&i| d[i] != 0)
-                .map(|i| (self.target[i] - lattice[i]).abs())
-                .sum();
-            let score = gain as i64 * 1_000_000 + remaining as i64;
-            if best.is_none_or(|(s, _)| score > s) {
-                best = Some((score, a.index()));
-            }
-        }
-        best.map(|b| b.1).unwrap_or(2)
+        greedy_order(self.target, lattice)
+            .iter()
+            .map(|&(_, a)| a.index())
+            .find(|&a| mask >> a & 1 == 1)
+            .unwrap_or(2)
     }
 }
 
@@ -164,9 +273,13 @@ impl LookaheadPolicy {
         config.cpm.action_conditioned = true;
     }
 
-    pub fn new(config: &SimConfig) -> Result<Self, String> {
+    pub fn new(config: &SimConfig) -> Result<Self, PolicyError> {
         if config.obs.mode != auv_schemas::ObsMode::Rich {
-            return Err("cpm-lookahead reads the rich observation (--obs rich)".into());
+            return Err(PolicyError::WorldLacks {
+                policy: "cpm-lookahead",
+                reads: "the rich observation",
+                setting: "obs.mode = rich (--obs rich)",
+            });
         }
         Ok(Self {
             scene: config.scene.clone(),
@@ -390,6 +503,86 @@ mod tests {
         assert_eq!(p.choose([0, 0, 0], no_progress), Action::MinusX.index());
         // At the target's x, only y is left.
         assert_eq!(p.choose([10, 0, 0], all), Action::PlusY.index());
+    }
+
+    #[test]
+    fn shield_greedy_unmasked_moves_as_greedy() {
+        let scene = auv_plugins::scene::Scene::load("multi-dynamic").unwrap();
+        let sim = SimConfig::new(scene.clone());
+        let sg = ShieldGreedy::new(&sim);
+        let mut g = Scripted::new(ScriptedKind::Greedy, &scene, sim.cpm.clone());
+        for lattice in [scene.start, [5, 250, 30], [-7, 3, -2], scene.target] {
+            let pose = auv_schemas::Pose {
+                stamp: Default::default(),
+                lattice,
+                position: [0.0; 3],
+                last_action: None,
+            };
+            assert_eq!(
+                sg.choose(lattice, 0b11_1111),
+                g.act(&pose, None).index(),
+                "{lattice:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn an_unknown_policy_name_lists_the_known_ones() {
+        let e = "bogus".parse::<PolicyName>().unwrap_err();
+        assert_eq!(e, PolicyError::Unknown("bogus".into()));
+        let msg = e.to_string();
+        for name in POLICY_NAMES {
+            assert!(msg.contains(name), "{msg}");
+        }
+        let mut sim = SimConfig::new(auv_plugins::scene::Scene::load("basic").unwrap());
+        let before = sim.clone();
+        assert_eq!(
+            prepare_world("bogus", &mut sim).unwrap_err().to_string(),
+            msg
+        );
+        assert!(sim == before);
+        assert!(policy_by_name("bogus", &sim, 1).is_err());
+        assert!(!reads_action_g("bogus"));
+    }
+
+    #[test]
+    fn every_name_builds_a_policy_on_its_prepared_world_and_steps() {
+        use crate::env::InProcessEnv;
+        for name in POLICY_NAMES {
+            let parsed: PolicyName = name.parse().unwrap();
+            assert_eq!(parsed.as_str(), name);
+            let mut sim = SimConfig::new(auv_plugins::scene::Scene::load("multi-dynamic").unwrap());
+            prepare_world(name, &mut sim).unwrap();
+            let mut env = InProcessEnv::new(sim.clone(), 2);
+            let mut policy = policy_by_name(name, &sim, 2).unwrap();
+            for i in 0..2 {
+                env.reset_one(i, 40 + i as u64).unwrap();
+                policy.begin(i, 40 + i as u64);
+            }
+            for _ in 0..5 {
+                let mut actions = [u8::MAX; 2];
+                policy.act(env.batch(), &mut actions);
+                assert!(actions.iter().all(|&a| a < 6), "{name}: {actions:?}");
+                env.step(&actions).unwrap();
+            }
+        }
+    }
+
+    #[test]
+    fn a_world_without_what_the_policy_reads_is_an_error() {
+        let sim = SimConfig::new(auv_plugins::scene::Scene::load("multi-dynamic").unwrap());
+        for (name, says) in [
+            ("cpm-greedy", "action-conditioned CPM"),
+            ("shield-greedy", "shield"),
+            ("cpm-lookahead", "rich observation"),
+        ] {
+            let e = policy_by_name(name, &sim, 1).err().unwrap();
+            assert!(matches!(e, PolicyError::WorldLacks { .. }), "{name}: {e}");
+            assert!(e.to_string().contains(says), "{name}: {e}");
+        }
+        for name in ["greedy", "random", "oracle"] {
+            assert!(policy_by_name(name, &sim, 1).is_ok(), "{name}");
+        }
     }
 
     #[test]

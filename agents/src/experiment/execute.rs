@@ -5,17 +5,14 @@ use super::cache::{status, upstream_ids, write_marker, Marker, StepStatus};
 use super::plan::{plan, EvalSource, Options, Step, StepKind};
 use super::report::{loadavg, write_report};
 use super::spec::{Experiment, SonarCondition};
-use super::{io, slug, ExperimentError, Result, LOOKAHEAD, STEP_FORMAT};
+use super::{io, slug, ExperimentError, Result, STEP_FORMAT};
 use crate::algo::{self, AlgoConfig};
 use crate::error::AgentError;
 use crate::plot::{self, PathFigure, PathSource};
 use crate::run::{self, load_scene, TrainOptions};
 use auv_bridge::env::InProcessEnv;
-use auv_bridge::eval::{
-    run_episodes, EvalSummary, LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy,
-};
+use auv_bridge::eval::{policy_by_name, prepare_world, run_episodes, EvalSummary, Policy};
 use auv_bridge::SimConfig;
-use auv_plugins::policy::ScriptedKind;
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -259,15 +256,9 @@ fn eval_policy(
             let mut sim = SimConfig::new(load_scene(scene)?);
             sim.cpm.action_conditioned = true;
             sonar.apply(&mut sim);
-            let pol: Box<dyn Policy> = if name == "oracle" {
-                Box::new(OraclePolicy::new(&sim, envs))
-            } else if name == LOOKAHEAD {
-                LookaheadPolicy::prepare(&mut sim);
-                Box::new(LookaheadPolicy::new(&sim).map_err(AgentError::Other)?)
-            } else {
-                let kind: ScriptedKind = name.parse().map_err(AgentError::Other)?;
-                Box::new(ScriptedPolicy::new(kind, &sim, envs).map_err(AgentError::Other)?)
-            };
+            prepare_world(name, &mut sim).map_err(AgentError::policy("eval policy"))?;
+            let pol =
+                policy_by_name(name, &sim, envs).map_err(AgentError::policy("eval policy"))?;
             Ok((sim, pol))
         }
     }

@@ -39,9 +39,6 @@ pub use spec::{
 use crate::error::AgentError;
 use std::path::Path;
 
-/// The receding-horizon planner on the CPM's predictions, as an `[[eval]] policy`.
-const LOOKAHEAD: &str = "cpm-lookahead";
-
 /// Bump when the meaning of a step's outputs changes, so old outputs are not reused.
 pub const STEP_FORMAT: u32 = 1;
 pub const DEFAULT_EVAL_SEED: u64 = 1_000_003;

@@ -1,13 +1,13 @@
 //! The experiment file: its types, loading and every check that needs no training.
 
-use super::{io, ExperimentError, Result, DEFAULT_EVAL_SEED, LOOKAHEAD};
+use super::{io, ExperimentError, Result, DEFAULT_EVAL_SEED};
 use crate::algo::AlgoConfig;
 use crate::config::{is_baseline_algo, ALGOS, BASELINE_ALGOS};
 use crate::error::AgentError;
 use crate::run::load_scene;
+use auv_bridge::eval::PolicyName;
 use auv_bridge::SimConfig;
 use auv_plugins::cpm::Tracker;
-use auv_plugins::policy::ScriptedKind;
 use auv_plugins::sonar::SonarConfig;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
@@ -124,7 +124,8 @@ pub struct EvalSpec {
     pub name: Option<String>,
     /// Exactly one of: a run of this experiment (every training seed is evaluated)...
     pub run: Option<String>,
-    /// ...a scripted policy (greedy, cpm-greedy, random, oracle, cpm-lookahead)...
+    /// ...a scripted policy (greedy, cpm-greedy, random, shield-greedy, cpm-lookahead,
+    /// oracle)...
     pub policy: Option<String>,
     /// ...or a checkpoint directory (e.g. a shipped model).
     pub checkpoint: Option<String>,
@@ -510,11 +511,8 @@ impl Experiment {
                 }
             }
             if let Some(p) = &e.policy {
-                if p != "oracle" && p != LOOKAHEAD {
-                    p.parse::<ScriptedKind>().map_err(|m| {
-                        self.err(format!("{at}.policy: {m}, oracle or {LOOKAHEAD}"))
-                    })?;
-                }
+                p.parse::<PolicyName>()
+                    .map_err(|m| self.err(format!("{at}.policy: {m}")))?;
             }
             let scene = self
                 .eval_scene(e)
@@ -553,7 +551,7 @@ impl Experiment {
                     return Err(self.err(format!("{at}.run: no run named `{r}`")));
                 }
                 (None, Some(pol)) => {
-                    pol.parse::<ScriptedKind>()
+                    pol.parse::<PolicyName>()
                         .map_err(|m| self.err(format!("{at}.policy: {m}")))?;
                     if p.scene.is_none() && s.defaults.scene.is_none() {
                         return Err(self.err(format!("{at}.scene: a policy path needs a scene")));
