@@ -7,14 +7,13 @@ use crate::bus::zenoh_bus::{ZenohOptions, ZenohTransport};
 use crate::bus::{iox::Iceoryx2Transport, Bus, BusKind, Transport};
 use crate::cosim::{Cosim, CosimOptions, Hosting};
 use crate::episode::{record_episode, EpisodeRecord};
-use crate::eval::{LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy, ShieldGreedy};
+use crate::eval::{policy_by_name, prepare_world, reads_action_g, Policy, PolicyName};
 use crate::master::record_episode_on;
 use crate::peer::{run_group, Layout, PeerGroup, PeerOptions};
 use crate::sim::SimConfig;
 use anyhow::{bail, Context, Result};
 use auv_plugins::cpm::DistanceMode;
 use auv_plugins::observation::ObsConfig;
-use auv_plugins::policy::ScriptedKind;
 use auv_plugins::scene::Scene;
 use auv_plugins::sonar::SonarConfig;
 use auv_schemas::ObsMode;
@@ -390,8 +389,10 @@ pub struct RunArgs {
     pub bus: BusArgs,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Scripted policy: greedy, cpm-greedy, random, shield-greedy, cpm-lookahead or oracle; the
+    /// world gets what it reads (the shield, the rich observation, the action-conditioned CPM).
     #[arg(long, default_value = "cpm-greedy")]
-    pub policy: ScriptedKind,
+    pub policy: PolicyName,
     #[arg(long)]
     pub tracks: bool,
     #[arg(long)]
@@ -450,18 +451,18 @@ pub fn record_over_bus(
     bus: &BusArgs,
     hosting: Hosting,
     seed: u64,
-    policy: ScriptedKind,
+    policy: PolicyName,
     tracks: bool,
     tick_timeout: Duration,
 ) -> Result<EpisodeRecord> {
-    let mut policy = ScriptedPolicy::new(policy, config, 1).map_err(anyhow::Error::msg)?;
+    let mut policy = policy_by_name(policy.as_str(), config, 1)?;
     record_over_bus_with(
         config,
         world_args,
         bus,
         hosting,
         seed,
-        Some(&mut policy),
+        Some(policy.as_mut()),
         tracks,
         tick_timeout,
         Duration::from_secs(30),
@@ -539,13 +540,18 @@ pub fn run(a: RunArgs) -> Result<()> {
     let external = a.agent.agent == AgentSide::External;
     // With an external agent the world is exactly what the flags say (`--action-conditioned`
     // for a cpm-greedy agent).
-    let cpm_greedy = !external && a.policy == ScriptedKind::CpmGreedy;
     let mut config = a.world.config()?;
-    config.cpm.action_conditioned |= cpm_greedy;
-    let mut world_args = a.world.to_args();
-    if cpm_greedy && !a.world.action_conditioned {
-        world_args.push("--action-conditioned".into());
+    let mut peers = a.world.clone();
+    if !external {
+        prepare_world(a.policy.as_str(), &mut config)?;
+        // The peers build the same world from their flags.
+        peers.action_conditioned |= config.cpm.action_conditioned;
+        peers.shield |= config.obs.shield;
+        if config.obs.mode == ObsMode::Rich {
+            peers.obs = ObsArg::Rich;
+        }
     }
+    let world_args = peers.to_args();
     let hosting = if a.join {
         Hosting::Join
     } else if a.threads {
@@ -559,7 +565,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let mut policy = if external {
         None
     } else {
-        Some(ScriptedPolicy::new(a.policy, &config, 1).map_err(anyhow::Error::msg)?)
+        Some(policy_by_name(a.policy.as_str(), &config, 1)?)
     };
     let rec = record_over_bus_with(
         &config,
@@ -567,7 +573,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         &a.bus,
         hosting,
         a.seed,
-        policy.as_mut().map(|p| p as &mut dyn Policy),
+        policy.as_deref_mut().map(|p| p as &mut dyn Policy),
         a.tracks,
         Duration::from_secs_f64(a.tick_timeout),
         Duration::from_secs_f64(a.agent.agent_timeout),
@@ -580,7 +586,7 @@ pub fn run(a: RunArgs) -> Result<()> {
             if external {
                 "external agent"
             } else {
-                a.policy.name()
+                a.policy.as_str()
             },
             config.scene.name,
             a.seed,
@@ -596,10 +602,11 @@ pub fn run(a: RunArgs) -> Result<()> {
 /// `agent`: a policy as its own bus peer (see [`crate::agent`]).
 #[derive(Args, Clone, Debug)]
 pub struct AgentArgs {
-    /// Scripted policy: greedy, cpm-greedy, random, cpm-lookahead, shield-greedy (greedy among
-    /// the moves the observation's shield allows: give the run `--shield`), or oracle.
+    /// Scripted policy: greedy, cpm-greedy, random, shield-greedy (greedy among the moves the
+    /// observation's shield allows: give the run `--shield`), cpm-lookahead (give the run
+    /// `--obs rich`) or oracle.
     #[arg(long)]
-    pub policy: Option<AgentPolicy>,
+    pub policy: Option<PolicyName>,
     #[command(flatten)]
     pub bus: BusArgs,
     /// The world of the master (the policy is built for it; its scene and CPM settings).
@@ -616,43 +623,6 @@ pub struct AgentArgs {
     pub stay: bool,
 }
 
-/// A policy `agent` can host without libtorch.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum AgentPolicy {
-    Scripted(ScriptedKind),
-    Oracle,
-    /// The receding-horizon planner on the CPM's predictions (`cpm-lookahead`).
-    Lookahead,
-    /// Greedy among the moves the shield allows (`shield-greedy`; turns the shield on).
-    ShieldGreedy,
-}
-
-impl AgentPolicy {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Scripted(k) => k.name(),
-            Self::Oracle => "oracle",
-            Self::Lookahead => "cpm-lookahead",
-            Self::ShieldGreedy => "shield-greedy",
-        }
-    }
-}
-
-impl std::str::FromStr for AgentPolicy {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "oracle" => Ok(Self::Oracle),
-            "cpm-lookahead" => Ok(Self::Lookahead),
-            "shield-greedy" => Ok(Self::ShieldGreedy),
-            other => other
-                .parse()
-                .map(Self::Scripted)
-                .map_err(|e| format!("{e}, cpm-lookahead, shield-greedy or oracle")),
-        }
-    }
-}
-
 impl AgentArgs {
     /// The agent's options for a policy that does (or does not) read the action-conditioned CPM.
     pub fn options(&self, needs_action_g: bool) -> AgentOptions {
@@ -665,36 +635,19 @@ impl AgentArgs {
         }
     }
 
-    /// The world and the scripted policy of `--policy`.
+    /// The world and the scripted policy of `--policy`, and whether it reads the
+    /// action-conditioned CPM.
     pub fn scripted(&self) -> Result<(SimConfig, Box<dyn Policy + Send>, bool)> {
         let Some(p) = self.policy else {
             bail!(
-                "give --policy (greedy, cpm-greedy, random, cpm-lookahead, shield-greedy, oracle) or, with `auv`, --checkpoint"
+                "give --policy ({}) or, with `auv`, --checkpoint",
+                crate::eval::POLICY_NAMES.join(", ")
             );
         };
         let mut config = self.world.config()?;
-        let n = self.envs.max(1);
-        Ok(match p {
-            AgentPolicy::Scripted(kind) => {
-                let needs = kind == ScriptedKind::CpmGreedy;
-                config.cpm.action_conditioned |= needs;
-                let policy = ScriptedPolicy::new(kind, &config, n).map_err(anyhow::Error::msg)?;
-                (config, Box::new(policy), needs)
-            }
-            AgentPolicy::Oracle => {
-                let policy = OraclePolicy::new(&config, n);
-                (config, Box::new(policy), false)
-            }
-            AgentPolicy::Lookahead => {
-                LookaheadPolicy::prepare(&mut config);
-                let policy = LookaheadPolicy::new(&config).map_err(anyhow::Error::msg)?;
-                (config, Box::new(policy), true)
-            }
-            AgentPolicy::ShieldGreedy => {
-                ShieldGreedy::prepare(&mut config);
-                (config.clone(), Box::new(ShieldGreedy::new(&config)), true)
-            }
-        })
+        prepare_world(p.as_str(), &mut config)?;
+        let policy = policy_by_name(p.as_str(), &config, self.envs.max(1))?;
+        Ok((config, policy, reads_action_g(p.as_str())))
     }
 }
 

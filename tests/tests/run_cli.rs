@@ -1,5 +1,6 @@
 //! `run --bus B --peers L`, which spawns the plugin peers as processes in layout `L`, prints
-//! exactly the JSON of the in-process `run`; a bad layout is a clear error.
+//! exactly the JSON of the in-process `run`, also for policies that change the world (the
+//! shield, the rich observation); a bad layout or policy name is a clear error.
 
 use auv_tests::unique_sim;
 use std::process::{Command, Output, Stdio};
@@ -16,11 +17,20 @@ fn run(args: &[&str]) -> Output {
 }
 
 fn same_json(bus: &str, peers: &str, scene: &str, seed: &str) {
-    let common = [
+    same_json_with(bus, peers, scene, seed, &[]);
+}
+
+fn same_json_with(bus: &str, peers: &str, scene: &str, seed: &str, extra: &[&str]) {
+    let mut common = vec![
         "run", "--scene", scene, "--seed", seed, "--json", "--tracks",
     ];
+    common.extend(extra);
     let want = run(&common);
-    assert!(want.status.success());
+    assert!(
+        want.status.success(),
+        "{common:?}: {}",
+        String::from_utf8_lossy(&want.stderr)
+    );
     let sim = unique_sim("runcli");
     let mut args = common.to_vec();
     args.extend(["--bus", bus, "--sim", &sim, "--peers", peers]);
@@ -56,6 +66,32 @@ fn zenoh_custom_layout_prints_the_in_process_json() {
         "random",
         "6",
     );
+}
+
+/// The spawned peers get the world the policy reads: with the flags alone they would run
+/// without the shield or with the paper observation.
+#[test]
+fn zenoh_peers_get_the_world_of_the_policy() {
+    for policy in ["shield-greedy", "cpm-lookahead"] {
+        same_json_with(
+            "zenoh",
+            "sim-group",
+            "multi-dynamic",
+            "3",
+            &["--policy", policy],
+        );
+    }
+}
+
+#[test]
+fn an_unknown_policy_is_a_clear_error_listing_the_known_ones() {
+    let out = run(&["run", "--policy", "bogus", "--json"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    for name in auv_bridge::eval::POLICY_NAMES {
+        assert!(err.contains(name), "{err}");
+    }
+    assert!(err.contains("bogus") && !err.contains("panicked"), "{err}");
 }
 
 #[test]

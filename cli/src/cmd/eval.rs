@@ -2,11 +2,8 @@
 
 use super::common::{print_json, WorldArgs};
 use anyhow::{bail, Result};
-use auv_bridge::eval::{
-    run_episodes, EvalSummary, LookaheadPolicy, OraclePolicy, Policy, ScriptedPolicy, ShieldGreedy,
-};
+use auv_bridge::eval::{policy_by_name, prepare_world, run_episodes, EvalSummary, PolicyName};
 use auv_bridge::{InProcessEnv, VecEnv};
-use auv_plugins::policy::ScriptedKind;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -14,11 +11,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 pub struct EvalArgs {
     #[command(flatten)]
     pub world: WorldArgs,
-    /// Scripted policy: greedy, cpm-greedy, random, cpm-lookahead (A* on the CPM's predictions),
-    /// shield-greedy (greedy among the moves the shield allows; turns --shield on), or oracle
-    /// (ground-truth A*, a bound).
+    /// Scripted policy: greedy, cpm-greedy, random, shield-greedy (greedy among the moves the
+    /// shield allows; turns --shield on), cpm-lookahead (A* on the CPM's predictions; turns
+    /// --obs rich on) or oracle (ground-truth A*, a bound).
     #[arg(long, default_value = "cpm-greedy")]
-    pub policy: PolicyArg,
+    pub policy: PolicyName,
     /// Number of episodes; episode i uses a seed derived from --seed and i.
     #[arg(long, default_value_t = 1000)]
     pub episodes: u64,
@@ -41,9 +38,6 @@ pub struct EvalArgs {
     #[arg(long)]
     pub json: bool,
 }
-
-/// The scripted policies and the oracle: the same set `auv agent --policy` hosts.
-pub use auv_bridge::cli::AgentPolicy as PolicyArg;
 
 pub fn progress(total: u64, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(total);
@@ -88,26 +82,11 @@ pub fn run(a: EvalArgs) -> Result<()> {
         );
     }
     let mut config = a.world.config()?;
-    config.cpm.action_conditioned |= a.policy == PolicyArg::Scripted(ScriptedKind::CpmGreedy);
-    if a.policy == PolicyArg::ShieldGreedy {
-        ShieldGreedy::prepare(&mut config);
-    }
-    if a.policy == PolicyArg::Lookahead {
-        LookaheadPolicy::prepare(&mut config);
-    }
+    prepare_world(a.policy.as_str(), &mut config)?;
     let min_steps = config.scene.min_steps();
     let mut env = InProcessEnv::new(config.clone(), a.envs.min(a.episodes as usize));
-    let mut policy: Box<dyn Policy> = match a.policy {
-        PolicyArg::Scripted(kind) => Box::new(
-            ScriptedPolicy::new(kind, &config, env.num_envs()).map_err(anyhow::Error::msg)?,
-        ),
-        PolicyArg::Oracle => Box::new(OraclePolicy::new(&config, env.num_envs())),
-        PolicyArg::ShieldGreedy => Box::new(ShieldGreedy::new(&config)),
-        PolicyArg::Lookahead => {
-            Box::new(LookaheadPolicy::new(&config).map_err(anyhow::Error::msg)?)
-        }
-    };
-    let pb = progress(a.episodes, a.policy.name());
+    let mut policy = policy_by_name(a.policy.as_str(), &config, env.num_envs())?;
+    let pb = progress(a.episodes, a.policy.as_str());
     let mut successes = 0u64;
     let mut done = 0u64;
     let results = run_episodes(&mut env, policy.as_mut(), a.episodes, a.seed, |r| {
@@ -124,7 +103,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     report(
         &EvalSummary::from_results(&results, min_steps),
         a.json,
-        &format!("{} on {}", a.policy.name(), config.scene.name),
+        &format!("{} on {}", a.policy, config.scene.name),
     )
 }
 

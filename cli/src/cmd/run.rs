@@ -3,9 +3,8 @@
 use super::common::{print_json, WorldArgs};
 use anyhow::{bail, Result};
 use auv_bridge::cli::{AgentSide, AgentSideArgs, ObsArg};
-use auv_bridge::eval::{Policy, ScriptedPolicy};
+use auv_bridge::eval::{policy_by_name, prepare_world, Policy, PolicyName};
 use auv_bridge::SimConfig;
-use auv_plugins::policy::ScriptedKind;
 use auv_plugins::scene::Scene;
 use auv_schemas::ObsMode;
 use clap::Args;
@@ -19,9 +18,10 @@ pub struct RunArgs {
     /// Episode seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Scripted policy: greedy, cpm-greedy or random.
+    /// Scripted policy: greedy, cpm-greedy, random, shield-greedy, cpm-lookahead or oracle; the
+    /// world gets what it reads (the shield, the rich observation, the action-conditioned CPM).
     #[arg(long, default_value = "cpm-greedy")]
-    pub policy: ScriptedKind,
+    pub policy: PolicyName,
     /// A trained checkpoint instead of --policy; the world's observation, shield and reward
     /// settings come from it.
     #[arg(long)]
@@ -91,24 +91,27 @@ pub fn run(a: RunArgs) -> Result<()> {
         .transpose()?;
     // With an external agent the world is exactly what the flags say (`--action-conditioned`
     // for a cpm-greedy agent).
-    let cpm_greedy = !external && ck.is_none() && a.policy == ScriptedKind::CpmGreedy;
     let (mut config, mut peers) = match &ck {
         Some(ck) => checkpoint_world(ck, &a.world)?,
         None => (a.world.config()?, a.world.clone()),
     };
-    config.cpm.action_conditioned |= cpm_greedy;
+    if !external && ck.is_none() {
+        prepare_world(a.policy.as_str(), &mut config)?;
+        peers.shield |= config.obs.shield;
+        if config.obs.mode == ObsMode::Rich {
+            peers.obs = ObsArg::Rich;
+        }
+    }
     peers.action_conditioned |= config.cpm.action_conditioned;
     let name = match (&a.checkpoint, external) {
         (_, true) => "external agent".to_string(),
         (Some(c), _) => c.display().to_string(),
-        (None, _) => a.policy.name().to_string(),
+        (None, _) => a.policy.to_string(),
     };
     let mut policy: Option<Box<dyn Policy>> = match (ck, external) {
         (_, true) => None,
         (Some(ck), _) => Some(Box::new(ck.into_policy(1, a.stochastic))),
-        (None, _) => Some(Box::new(
-            ScriptedPolicy::new(a.policy, &config, 1).map_err(anyhow::Error::msg)?,
-        )),
+        (None, _) => Some(policy_by_name(a.policy.as_str(), &config, 1)?),
     };
     let hosting = if a.join {
         auv_bridge::cosim::Hosting::Join
