@@ -310,7 +310,14 @@ fn bad_experiment_files_name_the_file_and_the_field() {
             "[[eval]]\npolicy = \"cpm-greedy\"\ncheckpoint = \"x\"\n",
             &["eval[0]", "exactly one"],
         ),
-        ("[[eval]]\npolicy = \"telepathy\"\n", &["eval[0]", ".policy"]),
+        (
+            "[[eval]]\npolicy = \"telepathy\"\n",
+            &["eval[0]", ".policy", "telepathy", "shield-greedy", "oracle"],
+        ),
+        (
+            "[[eval]]\npolicy = \"oracle\"\n[[path]]\nname = \"p\"\npolicy = \"telepathy\"\n",
+            &["path[0]", ".policy", "telepathy", "cpm-lookahead", "random"],
+        ),
         (
             "[[run]]\nname = \"a\"\nalgo = \"cpm-lstm-ppo\"\n[[plot]]\nname = \"p\"\nruns = [\"a\", \"z\"]\n",
             &["plot[0]", ".runs", "`z`"],
@@ -348,6 +355,21 @@ fn bad_experiment_files_name_the_file_and_the_field() {
     // Every shipped file parses (the cheap check, for a fast failure).
     for f in shipped() {
         Experiment::load(&f).unwrap();
+    }
+}
+
+/// `[[eval]]` and `[[path]]` take every scripted policy of the registry.
+#[test]
+fn every_scripted_policy_is_an_eval_and_a_path_policy() {
+    for name in auv_bridge::eval::POLICY_NAMES {
+        let text = format!(
+            "[defaults]\nscene = \"basic\"\nsteps = 100\n[[eval]]\npolicy = \"{name}\"\n\
+             [[path]]\nname = \"p\"\npolicy = \"{name}\"\n"
+        );
+        let p = PathBuf::from("experiments/policies.toml");
+        if let Err(e) = Experiment::parse(&text, &p, Path::new(".")) {
+            panic!("{name}: {e}");
+        }
     }
 }
 
