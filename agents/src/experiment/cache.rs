@@ -9,19 +9,6 @@ use crate::error::AgentError;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// FNV-1a over canonical JSON (serde_json maps are sorted): stable across builds and
-/// platforms, unlike `std`'s hasher.
-pub fn config_hash(v: &serde_json::Value) -> String {
-    // `Value`'s Display is its compact JSON, as `serde_json::to_string` writes it.
-    let text = v.to_string();
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in text.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    format!("{h:016x}")
-}
-
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum StepStatus {

@@ -3,7 +3,7 @@
 
 use super::cache::{status, upstream_ids, write_marker, Marker, StepStatus};
 use super::plan::{plan, EvalSource, Options, Step, StepKind};
-use super::report::{loadavg, write_report};
+use super::report::{loadavg, write_report, RunSummary, StepOutcome};
 use super::spec::{Experiment, SonarCondition};
 use super::{io, slug, ExperimentError, Result, STEP_FORMAT};
 use crate::algo::{self, AlgoConfig};
@@ -13,27 +13,8 @@ use crate::run::{self, load_scene, TrainOptions};
 use auv_bridge::env::InProcessEnv;
 use auv_bridge::eval::{policy_by_name, prepare_world, run_episodes, EvalSummary, Policy};
 use auv_bridge::SimConfig;
-use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
-
-#[derive(Debug, Clone, Serialize)]
-pub struct StepOutcome {
-    pub id: String,
-    pub status: StepStatus,
-    pub hash: String,
-    pub wall_s: f64,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct RunSummary {
-    pub experiment: String,
-    pub file: PathBuf,
-    pub out: PathBuf,
-    pub smoke: bool,
-    pub steps: Vec<StepOutcome>,
-    pub wall_s: f64,
-}
 
 /// Runs (or, with `dry_run`, lists) every step of `exp`; writes experiment.json and table.md.
 pub fn run(exp: &Experiment, opts: &Options) -> Result<RunSummary> {

@@ -27,10 +27,10 @@ mod plan;
 mod report;
 mod spec;
 
-pub use cache::{config_hash, status, Marker, StepStatus};
-pub use execute::{run, RunSummary, StepOutcome};
-pub use plan::{plan, EvalSource, Options, Step, StepKind};
-pub use report::{mean_sd, Row, ThresholdRow};
+pub use cache::{status, Marker, StepStatus};
+pub use execute::run;
+pub use plan::{config_hash, plan, EvalSource, Options, Step, StepKind};
+pub use report::{mean_sd, Row, RunSummary, StepOutcome, ThresholdRow};
 pub use spec::{
     default_dir, find, list, Defaults, EvalSpec, Experiment, ExperimentFile, InitSpec, PathSpec,
     PlotSpec, ReferenceSpec, ReportSpec, RunSpec, SmokeSpec, SonarCondition,

@@ -1,7 +1,6 @@
 //! The plan: the steps an experiment consists of, each with the hash of what determines its
 //! output.
 
-use super::cache::config_hash;
 use super::spec::{resolve_config, Experiment, InitSpec, SonarCondition};
 use super::{io, slug, Result, DEFAULT_EVAL_SEED, STEP_FORMAT};
 use crate::checkpoint;
@@ -413,4 +412,17 @@ fn first_seed(exp: &Experiment, run: &str, smoke: bool) -> Result<u64> {
         .first()
         .copied()
         .ok_or_else(|| exp.err(format!("run `{run}` has no seeds")))
+}
+
+/// FNV-1a over canonical JSON (serde_json maps are sorted): stable across builds and
+/// platforms, unlike `std`'s hasher.
+pub fn config_hash(v: &serde_json::Value) -> String {
+    // `Value`'s Display is its compact JSON, as `serde_json::to_string` writes it.
+    let text = v.to_string();
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in text.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
 }

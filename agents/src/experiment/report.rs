@@ -1,8 +1,8 @@
 //! The report of an experiment: experiment.json (every step, its hash and result, and the
 //! aggregates over seeds) and table.md (Table 2 style tables, steps to thresholds, wall times).
 
+use super::cache::StepStatus;
 use super::cache::{read_marker, Marker};
-use super::execute::RunSummary;
 use super::plan::{Options, Step, StepKind};
 use super::spec::Experiment;
 use super::{io, Result};
@@ -12,6 +12,7 @@ use auv_bridge::eval::wilson95;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::Path;
+use std::path::PathBuf;
 
 /// The load average over 1, 5 and 15 minutes; None where the system does not report one.
 pub(super) fn loadavg() -> Option<String> {
@@ -492,4 +493,22 @@ impl fmt::Display for Markdown<'_> {
         }
         Ok(())
     }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepOutcome {
+    pub id: String,
+    pub status: StepStatus,
+    pub hash: String,
+    pub wall_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    pub experiment: String,
+    pub file: PathBuf,
+    pub out: PathBuf,
+    pub smoke: bool,
+    pub steps: Vec<StepOutcome>,
+    pub wall_s: f64,
 }
