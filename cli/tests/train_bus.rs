@@ -6,6 +6,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 fn train(name: &str, bus: &[&str]) -> PathBuf {
+    train_with(name, bus, &[])
+}
+
+fn train_with(name: &str, bus: &[&str], world: &[&str]) -> PathBuf {
     let out = std::env::temp_dir().join(format!("auv-train-bus-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
     let o = Command::new(env!("CARGO_BIN_EXE_auv"))
@@ -13,6 +17,7 @@ fn train(name: &str, bus: &[&str]) -> PathBuf {
         .args(["--steps", "8192", "--seed", "3", "--quiet", "--out"])
         .arg(&out)
         .args(bus)
+        .args(world)
         .env("AUV_LOG", "warn,zenoh=error")
         .stdin(Stdio::null())
         .output()
@@ -51,6 +56,32 @@ fn training_over_the_bus_trains_the_in_process_policy() {
         }
         let _ = std::fs::remove_dir_all(&run);
     }
+    let _ = std::fs::remove_dir_all(&reference);
+}
+
+/// With the tracker as a seventh plugin (a noisy sonar, the alpha-beta filter), spawned peer
+/// processes get the world as one value and train the same bytes.
+#[test]
+fn training_with_the_tracker_over_the_bus_trains_the_in_process_policy() {
+    let world = [
+        "--set",
+        "cpm_tracker=\"filtered\"",
+        "--set",
+        "realistic_sonar=true",
+    ];
+    let reference = train_with("tracker-in-process", &[], &world);
+    let run = train_with(
+        "tracker-iox",
+        &["--bus", "iceoryx2", "--peers", "per-plugin"],
+        &world,
+    );
+    let config = String::from_utf8(read(&reference, "config.json")).unwrap();
+    assert!(config.contains("cpm_tracker"), "{config}");
+    assert!(read(&run, "episodes.jsonl") == read(&reference, "episodes.jsonl"));
+    for f in ["final/model.safetensors", "final/optimizer.safetensors"] {
+        assert!(read(&run, f) == read(&reference, f), "{f} differs");
+    }
+    let _ = std::fs::remove_dir_all(&run);
     let _ = std::fs::remove_dir_all(&reference);
 }
 
