@@ -82,7 +82,8 @@ pub struct TrainArgs {
     #[arg(long, default_value = "sim-group", value_parser = auv_bridge::cli::parse_peers, requires = "bus")]
     pub peers: auv_bridge::peer::Layout,
     /// With --bus: host the peers as threads of this process, each with its own session or
-    /// node, instead of as processes (any configuration; processes need one their flags carry).
+    /// node, instead of as processes (both take any configuration: processes get it as
+    /// `--world-json`).
     #[arg(long, requires = "bus")]
     pub peer_threads: bool,
 }
