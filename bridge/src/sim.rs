@@ -185,8 +185,21 @@ impl Sim {
         Stamp::new(self.env, self.episode, self.tick)
     }
 
-    /// Starts episode `episode` from `seed`: the tick-0 messages.
+    /// Starts episode `episode` from `seed`: the tick-0 messages. For the world's own graph,
+    /// whose plugins do not fail; a graph with plugins of your own uses [`Sim::try_reset`].
     pub fn reset(&mut self, episode: u64, seed: u64) -> &Tick {
+        self.try_reset(episode, seed)
+            .unwrap_or_else(|e| panic!("a built-in plugin failed at a reset: {e}"))
+    }
+
+    /// One tick with `action` (see [`Sim::reset`]; [`Sim::try_step`] returns the error).
+    pub fn step(&mut self, action: Action) -> &Tick {
+        self.try_step(action)
+            .unwrap_or_else(|e| panic!("a built-in plugin failed at a step: {e}"))
+    }
+
+    /// As [`Sim::reset`]; a plugin's error names its node and aborts the tick.
+    pub fn try_reset(&mut self, episode: u64, seed: u64) -> Result<&Tick, SimError> {
         self.episode = episode;
         self.tick = 0;
         self.master[1] = Control {
@@ -196,11 +209,10 @@ impl Sim {
         }
         .into_any();
         self.run(Some(seed))
-            .unwrap_or_else(|e| panic!("a built-in plugin failed at a reset: {e}"))
     }
 
-    /// One tick with `action`.
-    pub fn step(&mut self, action: Action) -> &Tick {
+    /// As [`Sim::step`]; a plugin's error names its node and aborts the tick.
+    pub fn try_step(&mut self, action: Action) -> Result<&Tick, SimError> {
         self.tick += 1;
         let stamp = self.stamp();
         // Rewritten in place: no message is built or dropped per tick.
@@ -218,7 +230,6 @@ impl Sim {
             };
         }
         self.run(None)
-            .unwrap_or_else(|e| panic!("a built-in plugin failed at a step: {e}"))
     }
 
     /// Steps every node in graph order; `seed` for a reset.

@@ -104,3 +104,47 @@ fn a_world_without_a_tracker_has_the_six_plugins_of_the_paper() {
         ]
     );
 }
+
+/// A plugin of your own that fails: the tick is an error naming the node, not a panic.
+#[test]
+fn a_failing_plugin_is_an_error_naming_its_node() {
+    use auv_plugins::plugin::{Inputs, NodeSpec, Plugin, PluginError, Port};
+    use auv_schemas::{AnyMessage, Pose, Stamp};
+
+    #[derive(Clone)]
+    struct Picky;
+    impl Plugin for Picky {
+        fn step(
+            &mut self,
+            _stamp: Stamp,
+            i: &Inputs,
+            _out: &mut Option<AnyMessage>,
+        ) -> Result<(), PluginError> {
+            // Asks its pose input for the wrong type.
+            i.get::<RewardMsg>(0).map(|_| ())
+        }
+        fn box_clone(&self) -> Box<dyn Plugin> {
+            Box::new(self.clone())
+        }
+    }
+    let world = SimConfig::new(Scene::load("corridor").unwrap());
+    let node = NodeSpec::new(
+        "picky",
+        vec![Port::of::<Pose>()],
+        Port::on::<Pose>("picky/pose"),
+        || Box::new(Picky),
+    );
+    let graph = Arc::new(from_world(&world).with(node).unwrap());
+    let mut sim = Sim::from_graph(graph, 0).unwrap();
+    let e = sim.try_reset(0, 1).unwrap_err().to_string();
+    assert!(e.contains("picky") && e.contains("vehicle/pose"), "{e}");
+    // Without a reward the graph cannot serve the environment interface.
+    let no_reward: Vec<_> = from_world(&world)
+        .nodes()
+        .iter()
+        .filter(|n| n.name != "reward")
+        .cloned()
+        .collect();
+    let e = Sim::from_graph(Arc::new(Graph::new(no_reward).unwrap()), 0).unwrap_err();
+    assert!(e.to_string().contains("RewardMsg"), "{e}");
+}
