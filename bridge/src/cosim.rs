@@ -190,8 +190,12 @@ pub fn peer_transport(
 /// `sonar/frame` rerouted to its relay's lockstep channel when the sonar is external. Master,
 /// thread peers and peer processes (`auv plugin ... --sonar external`) all build it here.
 pub fn hosted_graph(config: &SimConfig, external_sonar: bool) -> Result<Graph, GraphError> {
-    let g = graph::from_world(config);
-    if !external_sonar {
+    with_external_sonar(graph::from_world(config), external_sonar)
+}
+
+/// `g`, with the sonar's node rerouted to its relay when the sonar is external.
+fn with_external_sonar(g: Graph, external: bool) -> Result<Graph, GraphError> {
+    if !external {
         return Ok(g);
     }
     let node = external_node(&g)?;
@@ -243,14 +247,11 @@ impl Cosim {
             BusKind::Iceoryx2 => Arc::new(Iceoryx2Transport::open()?),
         };
         let master_bus = Bus::new(master_t.clone(), &o.sim)?;
-        let graph = match &o.graph {
-            Some(g) if o.external_sonar.is_some() => {
-                let node = external_node(g)?;
-                Arc::new(g.rerouted(&node, &crate::bus::lockstep_channel(keys::SONAR))?)
-            }
-            Some(g) => g.clone(),
-            None => Arc::new(hosted_graph(config, o.external_sonar.is_some())?),
+        let base = match &o.graph {
+            Some(g) => (**g).clone(),
+            None => graph::from_world(config),
         };
+        let graph = Arc::new(with_external_sonar(base, o.external_sonar.is_some())?);
         let mut groups = o.layout.groups(&graph)?;
         let mut mo = o.master.clone();
         for n in &o.unhosted {

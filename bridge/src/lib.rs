@@ -52,9 +52,6 @@
 //!         *out = Some(p.with_stamp(stamp).into_any());
 //!         Ok(())
 //!     }
-//!     fn box_clone(&self) -> Box<dyn Plugin> {
-//!         Box::new(self.clone())
-//!     }
 //! }
 //!
 //! let world = SimConfig::new(Scene::load("corridor").unwrap());

@@ -221,7 +221,7 @@ impl BusEnv {
     fn record_any(&mut self, channel: &str, b: &AnyBatch) -> Result<(), MasterError> {
         if let Some(r) = self.recorder.as_mut() {
             let bytes = b.encode().map_err(|e| MasterError::Record(e.to_string()))?;
-            let channel = channel.strip_suffix("/lockstep").unwrap_or(channel);
+            let channel = crate::bus::source_channel(channel);
             r.record(channel, &bytes)
                 .map_err(|e| MasterError::Record(e.to_string()))?;
         }
@@ -556,19 +556,22 @@ fn take_any(
         return Ok(());
     }
     while let Some(b) = sub.try_recv()? {
-        let s = b.stamps();
-        if s == want {
+        if b.has_stamps(want) {
             *slot = Some(b);
             return Ok(());
         }
-        if s == done {
+        if b.has_stamps(done) {
             if count_duplicates {
                 log.duplicate(sub.key());
             }
         } else {
             log.wrong_stamp(
                 sub.key(),
-                &format!("{:?} while assembling {:?}", s.first(), want.first()),
+                &format!(
+                    "{:?} while assembling {:?}",
+                    b.items.first().map(AnyMessage::stamp),
+                    want.first()
+                ),
             );
         }
     }

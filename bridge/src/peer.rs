@@ -291,20 +291,19 @@ impl Inbox {
     }
 
     fn holds(&self, s: &[Stamp]) -> bool {
-        self.pending.iter().any(|b| b.stamps() == s)
+        self.pending.iter().any(|b| b.has_stamps(s))
     }
 
     /// Removes and returns the batch whose stamps are `want`; older mismatching ones are dropped.
     fn take(&mut self, want: &[Stamp], done: &[Stamp]) -> Option<AnyBatch> {
-        let pos = self.pending.iter().position(|b| b.stamps() == want)?;
+        let pos = self.pending.iter().position(|b| b.has_stamps(want))?;
         for b in self.pending.drain(..pos).collect::<Vec<_>>() {
-            let s = b.stamps();
-            if s == done {
+            if b.has_stamps(done) {
                 self.note_duplicate();
             } else {
                 self.note_wrong_stamp(&format!(
                     "{:?} while assembling {:?}",
-                    s.first(),
+                    b.items.first().map(AnyMessage::stamp),
                     want.first()
                 ));
             }
@@ -316,7 +315,7 @@ impl Inbox {
     /// left is a duplicate or a stray.
     fn clear_after(&mut self, done: &[Stamp]) {
         for b in std::mem::take(&mut self.pending) {
-            if b.stamps() == done {
+            if b.has_stamps(done) {
                 self.note_duplicate();
             } else {
                 self.note_wrong_stamp("batch matches no tick");
@@ -922,7 +921,7 @@ fn step_node(
 ) -> Result<(), Rejected> {
     check_control(states, c).map_err(Rejected::Control)?;
     // Inputs present on steps only hold the stepped environments, in order.
-    let mut cursor = vec![0usize; batches.len()];
+    let mut cursor = [0usize; MAX_INPUTS];
     for (k, item) in c.items.iter().enumerate() {
         let s = item.stamp;
         if item.kind == ControlKind::Close {

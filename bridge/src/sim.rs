@@ -14,7 +14,7 @@ use auv_schemas::{
 };
 use std::sync::Arc;
 
-/// The world configuration under the name the bridge's API used first.
+/// The world configuration, under the name the bridge's API and its callers use.
 pub type SimConfig = WorldConfig;
 
 /// The most inputs a node may declare (inputs are gathered on the stack).

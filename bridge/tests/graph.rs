@@ -123,9 +123,6 @@ fn a_failing_plugin_is_an_error_naming_its_node() {
             // Asks its pose input for the wrong type.
             i.get::<RewardMsg>(0).map(|_| ())
         }
-        fn box_clone(&self) -> Box<dyn Plugin> {
-            Box::new(self.clone())
-        }
     }
     let world = SimConfig::new(Scene::load("corridor").unwrap());
     let node = NodeSpec::new(

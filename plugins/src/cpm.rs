@@ -672,19 +672,13 @@ impl crate::plugin::Plugin for Cpm {
     ) -> Result<(), crate::plugin::PluginError> {
         use auv_schemas::Message;
         let pose = inputs.get::<Pose>(0)?;
-        let r = match inputs.get::<Tracks>(1) {
-            Ok(t) => self.step_tracks(pose, t),
-            Err(crate::plugin::PluginError::WrongType { .. }) => {
-                Cpm::step(self, pose, inputs.get::<SonarFrame>(1)?)
-            }
-            Err(e) => return Err(e),
+        // The node reads tracks or frames (see `node`); either drives it.
+        let r = match inputs.any(1)? {
+            auv_schemas::AnyMessage::Tracks(t) => self.step_tracks(pose, t),
+            _ => Cpm::step(self, pose, inputs.get::<SonarFrame>(1)?),
         };
         *out = Some(r.into_any());
         Ok(())
-    }
-
-    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
-        Box::new(self.clone())
     }
 }
 

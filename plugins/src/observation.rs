@@ -269,10 +269,6 @@ impl crate::plugin::Plugin for Observer {
         *out = Some(o.into_any());
         Ok(())
     }
-
-    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
-        Box::new(self.clone())
-    }
 }
 
 #[cfg(test)]

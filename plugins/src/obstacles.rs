@@ -245,10 +245,6 @@ impl crate::plugin::Plugin for Obstacles {
         *out = Some(Obstacles::step(self, stamp).into_any());
         Ok(())
     }
-
-    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
-        Box::new(self.clone())
-    }
 }
 
 #[cfg(test)]

@@ -21,9 +21,6 @@
 //!         *out = Some(i.get::<Pose>(0)?.clone().with_stamp(stamp).into_any());
 //!         Ok(())
 //!     }
-//!     fn box_clone(&self) -> Box<dyn Plugin> {
-//!         Box::new(self.clone())
-//!     }
 //! }
 //!
 //! let spec = NodeSpec::new("echo", vec![Port::of::<Pose>()], Port::on::<Pose>("echo/pose"), || Box::new(Echo));
@@ -95,26 +92,31 @@ impl<'a> Inputs<'a> {
         Self { msgs, ports }
     }
 
+    fn channel(&self, index: usize) -> String {
+        self.ports
+            .get(index)
+            .map(|p| p.channel.clone())
+            .unwrap_or_default()
+    }
+
+    /// Input `index` as it arrived, for a plugin that reads one of several types there.
+    pub fn any(&self, index: usize) -> Result<&'a AnyMessage, PluginError> {
+        self.msgs
+            .get(index)
+            .copied()
+            .flatten()
+            .ok_or_else(|| PluginError::MissingInput {
+                index,
+                channel: self.channel(index),
+            })
+    }
+
     /// Input `index`, typed.
     pub fn get<T: Message>(&self, index: usize) -> Result<&'a T, PluginError> {
-        let channel = || {
-            self.ports
-                .get(index)
-                .map(|p| p.channel.clone())
-                .unwrap_or_default()
-        };
-        let m =
-            self.msgs
-                .get(index)
-                .copied()
-                .flatten()
-                .ok_or_else(|| PluginError::MissingInput {
-                    index,
-                    channel: channel(),
-                })?;
+        let m = self.any(index)?;
         T::from_any(m).ok_or_else(|| PluginError::WrongType {
             index,
-            channel: channel(),
+            channel: self.channel(index),
             found: m.kind(),
             expected: std::any::type_name::<T>(),
         })
@@ -122,7 +124,7 @@ impl<'a> Inputs<'a> {
 }
 
 /// One plugin instance, serving one environment.
-pub trait Plugin: Send {
+pub trait Plugin: PluginClone + Send {
     /// Starts an episode at tick 0 (`stamp.tick == 0`) from its seed and writes its output to
     /// `out`; `None` when the plugin has nothing to publish at a reset (the reward of no
     /// move). By default a plugin without episode state steps.
@@ -144,9 +146,18 @@ pub trait Plugin: Send {
         inputs: &Inputs,
         out: &mut Option<AnyMessage>,
     ) -> Result<(), PluginError>;
+}
 
-    /// A copy with the same state (environments are cloned by planners that look ahead).
+/// A copy with the same state (environments are cloned by planners that look ahead); every
+/// `Clone` plugin has it.
+pub trait PluginClone {
     fn box_clone(&self) -> Box<dyn Plugin>;
+}
+
+impl<P: Plugin + Clone + 'static> PluginClone for P {
+    fn box_clone(&self) -> Box<dyn Plugin> {
+        Box::new(self.clone())
+    }
 }
 
 impl Clone for Box<dyn Plugin> {

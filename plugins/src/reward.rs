@@ -179,10 +179,6 @@ impl crate::plugin::Plugin for Reward {
         *out = Some(r.into_any());
         Ok(())
     }
-
-    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
-        Box::new(self.clone())
-    }
 }
 
 #[cfg(test)]

@@ -198,10 +198,6 @@ impl crate::plugin::Plugin for Sonar {
         *out = Some(frame.into_any());
         Ok(())
     }
-
-    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
-        Box::new(self.clone())
-    }
 }
 
 #[cfg(test)]

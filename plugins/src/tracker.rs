@@ -46,15 +46,19 @@ pub struct AlphaBetaTracker {
     params: AlphaBetaParams,
     /// Measurement noise variance per coordinate, m².
     noise_var: f64,
+    /// The filter's steady-state variances (position, velocity at dt = 1).
+    steady: (f64, f64),
     tracks: Vec<Track>,
     scratch: Vec<Track>,
 }
 
 impl AlphaBetaTracker {
     pub fn new(params: AlphaBetaParams, noise_std: f64) -> Self {
+        let noise_var = noise_std * noise_std;
         Self {
             params,
-            noise_var: noise_std * noise_std,
+            noise_var,
+            steady: steady(params, noise_var),
             tracks: Vec::new(),
             scratch: Vec::new(),
         }
@@ -62,21 +66,6 @@ impl AlphaBetaTracker {
 
     pub fn reset(&mut self) {
         self.tracks.clear();
-    }
-
-    /// Steady-state variances (position, velocity at dt = 1) of the filter.
-    fn steady(&self) -> (f64, f64) {
-        let AlphaBetaParams {
-            alpha: a, beta: b, ..
-        } = self.params;
-        let d = a * (4.0 - 2.0 * a - b);
-        if d <= 0.0 {
-            return (self.noise_var, 2.0 * self.noise_var);
-        }
-        (
-            self.noise_var * (2.0 * a * a + 2.0 * b - 3.0 * a * b) / d,
-            self.noise_var * 2.0 * b * b / d,
-        )
     }
 
     /// Filters the frame's detections: their tracks in the frame's order, then the coasting ones.
@@ -88,7 +77,7 @@ impl AlphaBetaTracker {
             gate,
             coast,
         } = self.params;
-        let (steady_pos, steady_vel) = self.steady();
+        let (steady_pos, steady_vel) = self.steady;
         let mut out = Vec::with_capacity(frame.detections.len());
         self.scratch.clear();
         for d in &frame.detections {
@@ -163,6 +152,22 @@ impl AlphaBetaTracker {
     }
 }
 
+/// Steady-state variances (position, velocity at dt = 1) of the filter for measurement noise
+/// variance `noise_var`.
+fn steady(p: AlphaBetaParams, noise_var: f64) -> (f64, f64) {
+    let AlphaBetaParams {
+        alpha: a, beta: b, ..
+    } = p;
+    let d = a * (4.0 - 2.0 * a - b);
+    if d <= 0.0 {
+        return (noise_var, 2.0 * noise_var);
+    }
+    (
+        noise_var * (2.0 * a * a + 2.0 * b - 3.0 * a * b) / d,
+        noise_var * 2.0 * b * b / d,
+    )
+}
+
 /// The published estimate of `t`, `age` frames after it was last seen.
 fn estimate(t: &Track, age: u32) -> TrackEstimate {
     let v = t.velocity.unwrap_or_else(V3::zeros);
@@ -212,10 +217,6 @@ impl crate::plugin::Plugin for AlphaBetaTracker {
         use auv_schemas::Message;
         *out = Some(AlphaBetaTracker::step(self, inputs.get::<SonarFrame>(0)?).into_any());
         Ok(())
-    }
-
-    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
-        Box::new(self.clone())
     }
 }
 

@@ -77,10 +77,6 @@ impl crate::plugin::Plugin for Vehicle {
         *out = Some(Vehicle::step(self, stamp, action).into_any());
         Ok(())
     }
-
-    fn box_clone(&self) -> Box<dyn crate::plugin::Plugin> {
-        Box::new(self.clone())
-    }
 }
 
 #[cfg(test)]

@@ -20,6 +20,12 @@ impl AnyBatch {
         self.items.iter().map(AnyMessage::stamp).collect()
     }
 
+    /// The items carry exactly `stamps`, in order (no list is built: it runs per arrival).
+    pub fn has_stamps(&self, stamps: &[Stamp]) -> bool {
+        self.items.len() == stamps.len()
+            && self.items.iter().zip(stamps).all(|(m, s)| m.stamp() == *s)
+    }
+
     /// The CBOR batch of these items (recordings).
     pub fn encode(&self) -> Result<Vec<u8>, auv_schemas::DecodeError> {
         auv_schemas::encode_any(self.kind, &self.items)

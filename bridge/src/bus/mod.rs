@@ -708,8 +708,15 @@ impl Drop for Acknowledger {
 /// A node fed from outside (HIL) publishes on `<channel>/lockstep` through its relay; its
 /// own channel is then the input from the external source ([`crate::hil`]).
 pub fn lockstep_channel(channel: &str) -> String {
-    format!("{channel}/lockstep")
+    format!("{channel}{LOCKSTEP}")
 }
+
+/// The external source's channel of a relay's lockstep channel (itself for any other).
+pub fn source_channel(channel: &str) -> &str {
+    channel.strip_suffix(LOCKSTEP).unwrap_or(channel)
+}
+
+const LOCKSTEP: &str = "/lockstep";
 
 pub fn ready_key(sim: &str, name: &str) -> String {
     format!("auv/{sim}/@ready/{name}")
