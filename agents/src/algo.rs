@@ -89,6 +89,17 @@ impl AlgoConfig {
         v.map_err(|e| AgentError::json(self.algo(), e))
     }
 
+    /// The configuration as JSON in the form whose hash names an experiment step: as
+    /// configuration format 1 wrote it wherever its keys can express the world.
+    pub fn hash_view(&self) -> Result<serde_json::Value> {
+        use crate::config::format1::{hash_view, Flavour};
+        let flavour = match self {
+            Self::Ppo(_) => Flavour::Ppo,
+            _ => Flavour::Baseline,
+        };
+        Ok(hash_view(self.to_json()?, flavour))
+    }
+
     pub fn envs(&self) -> usize {
         match self {
             Self::Ppo(c) => c.envs,
@@ -225,7 +236,7 @@ fn load_baseline(
             cfg.validate()?;
             // Tiny per-step ops: more intra-op threads only add contention (as for PPO).
             tch::set_num_threads(cfg.torch_threads.max(1) as i32);
-            let expect = cfg.obs_config().len();
+            let expect = cfg.world.obs.len();
             let net = dqn::q_net(&vs.root(), expect, &cfg);
             let pick = if stochastic {
                 Pick::EpsGreedy(cfg.eps_end)
@@ -238,7 +249,7 @@ fn load_baseline(
             let cfg: TrpoConfig = serde_json::from_value(meta.config.clone()).map_err(bad)?;
             cfg.validate()?;
             tch::set_num_threads(cfg.torch_threads.max(1) as i32);
-            let expect = cfg.obs_config().len();
+            let expect = cfg.world.obs.len();
             let net = trpo::policy_net(&vs.root(), expect, &cfg);
             let pick = if stochastic {
                 Pick::Sample
@@ -302,8 +313,10 @@ mod tests {
     fn names_resolve_to_their_algorithm() {
         let r = |a: &str| AlgoConfig::resolve(a, None, &[], Some(2)).unwrap();
         assert!(matches!(r("cpm-lstm-ppo+"), AlgoConfig::Ppo(c) if c.envs == 2));
-        assert!(matches!(r("dqn+"), AlgoConfig::Dqn { cfg, .. } if cfg.shield && cfg.envs == 2));
-        assert!(matches!(r("trpo"), AlgoConfig::Trpo { cfg, .. } if !cfg.shield));
+        assert!(
+            matches!(r("dqn+"), AlgoConfig::Dqn { cfg, .. } if cfg.world.obs.shield && cfg.envs == 2)
+        );
+        assert!(matches!(r("trpo"), AlgoConfig::Trpo { cfg, .. } if !cfg.world.obs.shield));
         assert_eq!(r("trpo+").algo(), "trpo+");
         assert!(AlgoConfig::resolve("dqn++", None, &[], None).is_err());
     }

@@ -13,9 +13,9 @@ use crate::run::{self, load_scene, Episodes, RunLogs, TrainOptions, TrainReport}
 use auv_bridge::env::{InProcessEnv, StepBatch};
 use auv_bridge::eval::Policy;
 use auv_bridge::SimConfig;
-use auv_plugins::observation::{ObsConfig, OBS_LAYOUT_VERSION};
+use auv_plugins::observation::OBS_LAYOUT_VERSION;
 use auv_plugins::seed::{self, Stream};
-use auv_schemas::{ObsMode, Outcome, NUM_ACTIONS};
+use auv_schemas::{Outcome, NUM_ACTIONS};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::de::DeserializeOwned;
@@ -29,7 +29,11 @@ use tch::{Kind, Tensor};
 pub use crate::model::mlp;
 
 /// The `+` presets' changes to a baseline's defaults, as overrides.
-const PLUS: [&str; 3] = ["obs_mode=rich", "shield=true", "demos.episodes=64"];
+const PLUS: [&str; 3] = [
+    "world.obs.mode=rich",
+    "world.obs.shield=true",
+    "demos.episodes=64",
+];
 
 /// A baseline's defaults `base` (the paper's comparison, for `dqn` and `trpo`), with [`PLUS`]
 /// for `dqn+` and `trpo+`.
@@ -39,17 +43,6 @@ pub fn plus_preset<T: Serialize + DeserializeOwned>(base: T, algo: &str) -> Resu
         Ok(apply_overrides(&base, None, &plus)?)
     } else {
         Ok(base)
-    }
-}
-
-/// A baseline's observation: the paper's or the rich one, with the shield of `cpm-lstm-ppo+`
-/// when `shield` (masking at `shield_g` of G_max if set), the default K nearest obstacles.
-pub fn obs_config(mode: ObsMode, shield: bool, shield_g: Option<f64>) -> ObsConfig {
-    ObsConfig {
-        mode,
-        shield,
-        shield_g,
-        ..ObsConfig::default()
     }
 }
 

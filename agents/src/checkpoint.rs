@@ -4,7 +4,7 @@
 //! `format = "auv-agents-baseline"` and names the algorithm, so a loader can tell the two apart
 //! before parsing either ([`kind`]). Also the evaluation policy of a PPO checkpoint.
 
-use crate::config::{is_baseline_algo, PpoConfig};
+use crate::config::{format1, is_baseline_algo, ConfigError, PpoConfig};
 use crate::error::{AgentError, Result};
 use crate::model;
 use crate::normalize::{RewardScaler, RunningMeanStd};
@@ -26,9 +26,9 @@ use std::path::{Path, PathBuf};
 use tch::{nn, Tensor};
 
 pub const FORMAT: &str = "auv-agents-checkpoint";
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 pub const BASELINE_FORMAT: &str = "auv-agents-baseline";
-pub const BASELINE_FORMAT_VERSION: u32 = 1;
+pub const BASELINE_FORMAT_VERSION: u32 = 2;
 pub const WEIGHTS: &str = "model.safetensors";
 pub const META: &str = "meta.json";
 
@@ -180,9 +180,24 @@ pub fn save_baseline(dir: &Path, stores: &[&nn::VarStore], meta: &BaselineMeta) 
 fn read_json<T: DeserializeOwned>(dir: &Path) -> Result<(PathBuf, T)> {
     let p = dir.join(META);
     let text = std::fs::read_to_string(&p).map_err(|e| AgentError::io(&p, e))?;
-    let v = serde_json::from_str(&text)
-        .map_err(|e| AgentError::ckpt(&p, format!("bad meta.json: {e}")))?;
+    let bad = |e: String| AgentError::ckpt(&p, format!("bad meta.json: {e}"));
+    let mut v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    upgrade(&mut v).map_err(|e| bad(e.to_string()))?;
+    let v = serde_json::from_value(v).map_err(|e| bad(e.to_string()))?;
     Ok((p, v))
+}
+
+/// Version 1 of either format kept the world settings flat in `config`; version 2 nests them
+/// under `config.world`. The one migration: v1 is read as the v2 it stands for.
+fn upgrade(meta: &mut serde_json::Value) -> std::result::Result<(), ConfigError> {
+    if meta["version"] != 1 || !matches!(meta["format"].as_str(), Some(FORMAT | BASELINE_FORMAT)) {
+        return Ok(());
+    }
+    if let Some(config) = meta["config"].as_object_mut() {
+        format1::migrate(config)?;
+    }
+    meta["version"] = 2.into();
+    Ok(())
 }
 
 /// The format, version and observation layout a meta.json must name to be read by this build.
@@ -218,7 +233,7 @@ pub fn read_meta(dir: &Path) -> Result<Meta> {
         meta.obs_layout_version,
     )?;
     meta.config.validate()?;
-    if meta.obs_len != meta.config.obs_config().len() {
+    if meta.obs_len != meta.config.world.obs.len() {
         return Err(AgentError::ckpt(
             &p,
             format!(

@@ -15,16 +15,15 @@
 //!    [`margin_loss`] on those rows ranks the demonstrated action first.
 
 use crate::baseline::{self, masked, random_allowed, rows_tensor, DemoConfig, Progress};
-use crate::config::sim_config_for;
 use crate::error::{AgentError, Result};
 use crate::ppo::argmax;
 use crate::run::{self, TrainOptions, TrainReport, UpdateLine};
 use auv_bridge::env::VecEnv;
 use auv_bridge::SimConfig;
-use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
 use auv_plugins::seed::mix;
-use auv_schemas::{ObsMode, Outcome, NUM_ACTIONS};
+use auv_plugins::world::WorldSettings;
+use auv_schemas::{Outcome, NUM_ACTIONS};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -62,16 +61,6 @@ pub struct DqnConfig {
     /// did (and at 1e-1).
     pub reward_scale: f64,
     pub fc_hidden: usize,
-    pub obs_mode: ObsMode,
-    /// The safety shield of `cpm-lstm-ppo+` (SPEC §8): masks the moves whose action-conditioned
-    /// rating is D (or worst G at or below `shield_g` of G_max) and those that leave the box.
-    /// Off in the paper's comparison; written only when on, so older configurations keep their
-    /// experiment hashes.
-    #[serde(skip_serializing_if = "std::ops::Not::not")]
-    pub shield: bool,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub shield_g: Option<f64>,
-    pub use_cpm_reward: bool,
     /// Learning from demonstrations (DQfD; ours, off in the paper's comparison): a planner's
     /// episodes kept in a replay of their own, a share of every minibatch, with a
     /// large-margin loss that ranks the demonstrated action first.
@@ -82,6 +71,9 @@ pub struct DqnConfig {
     pub log_every: usize,
     /// Log lines between periodic checkpoints (0: final only).
     pub checkpoint_every: usize,
+    /// The world it trains in, less the scene (see `PpoConfig::world`). The `+` preset turns
+    /// on the rich observation and the shield of `cpm-lstm-ppo+` (SPEC §8).
+    pub world: WorldSettings,
 }
 
 impl Default for DqnConfig {
@@ -104,14 +96,11 @@ impl Default for DqnConfig {
             double: false,
             reward_scale: 1e-2,
             fc_hidden: 64,
-            obs_mode: ObsMode::Paper,
-            shield: false,
-            shield_g: None,
-            use_cpm_reward: true,
             demos: None,
             torch_threads: 1,
             log_every: 2048,
             checkpoint_every: 20,
+            world: WorldSettings::default(),
         }
     }
 }
@@ -148,15 +137,14 @@ impl DqnConfig {
         if let Some(d) = &self.demos {
             d.validate("dqn")?;
         }
+        self.world
+            .validate()
+            .map_err(|e| crate::config::ConfigError::Invalid(format!("dqn: {e}")))?;
         Ok(())
     }
 
-    pub fn obs_config(&self) -> ObsConfig {
-        baseline::obs_config(self.obs_mode, self.shield, self.shield_g)
-    }
-
     pub fn sim_config(&self, scene: Scene) -> SimConfig {
-        sim_config_for(scene, self.obs_config(), self.use_cpm_reward)
+        self.world.on(scene)
     }
 
     /// ε after `step` of `total` transitions: linear from `eps_start` to `eps_end`.

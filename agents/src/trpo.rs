@@ -16,17 +16,17 @@
 
 use crate::advantage::Transitions;
 use crate::baseline::{self, rows_tensor, DemoConfig, Progress};
-use crate::config::{self, sim_config_for};
+use crate::config;
 use crate::error::{AgentError, Result};
 use crate::model::{self, mask_tensor, masked_log_softmax};
 use crate::ppo::{explained_variance, sample};
 use crate::run::{self, TrainOptions, TrainReport, UpdateLine};
 use auv_bridge::env::VecEnv;
 use auv_bridge::SimConfig;
-use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
 use auv_plugins::seed::mix;
-use auv_schemas::{ObsMode, Outcome, NUM_ACTIONS};
+use auv_plugins::world::WorldSettings;
+use auv_schemas::{Outcome, NUM_ACTIONS};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -59,16 +59,6 @@ pub struct TrpoConfig {
     /// Rewards are multiplied by this before learning (logs keep the raw return).
     pub reward_scale: f64,
     pub fc_hidden: usize,
-    pub obs_mode: ObsMode,
-    /// The safety shield of `cpm-lstm-ppo+` (SPEC §8): masks the moves whose action-conditioned
-    /// rating is D (or worst G at or below `shield_g` of G_max) and those that leave the box.
-    /// Off in the paper's comparison; written only when on, so older configurations keep their
-    /// experiment hashes.
-    #[serde(skip_serializing_if = "std::ops::Not::not")]
-    pub shield: bool,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub shield_g: Option<f64>,
-    pub use_cpm_reward: bool,
     /// Behaviour-cloning warm start from a planner's episodes (ours; off in the paper's
     /// comparison): the policy is fitted to them, the value function to their returns.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -76,6 +66,9 @@ pub struct TrpoConfig {
     pub torch_threads: usize,
     /// Updates between periodic checkpoints (0: final only).
     pub checkpoint_every: usize,
+    /// The world it trains in, less the scene (see `PpoConfig::world`). The `+` preset turns
+    /// on the rich observation and the shield of `cpm-lstm-ppo+` (SPEC §8).
+    pub world: WorldSettings,
 }
 
 impl Default for TrpoConfig {
@@ -97,13 +90,10 @@ impl Default for TrpoConfig {
             norm_adv: true,
             reward_scale: 1e-3,
             fc_hidden: 64,
-            obs_mode: ObsMode::Paper,
-            shield: false,
-            shield_g: None,
-            use_cpm_reward: true,
             demos: None,
             torch_threads: 1,
             checkpoint_every: 20,
+            world: WorldSettings::default(),
         }
     }
 }
@@ -138,6 +128,9 @@ impl TrpoConfig {
         if let Some(d) = &self.demos {
             d.validate("trpo")?;
         }
+        self.world
+            .validate()
+            .map_err(|e| crate::config::ConfigError::Invalid(format!("trpo: {e}")))?;
         Ok(())
     }
 
@@ -145,12 +138,8 @@ impl TrpoConfig {
         config::steps_per_env(self.rollout_steps, self.envs)
     }
 
-    pub fn obs_config(&self) -> ObsConfig {
-        baseline::obs_config(self.obs_mode, self.shield, self.shield_g)
-    }
-
     pub fn sim_config(&self, scene: Scene) -> SimConfig {
-        sim_config_for(scene, self.obs_config(), self.use_cpm_reward)
+        self.world.on(scene)
     }
 }
 

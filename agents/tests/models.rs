@@ -117,3 +117,65 @@ fn shipped_multi_dynamic_model_clears_other_held_out_episodes() {
     let eff = summary.path_efficiency.expect("successes");
     assert!(eff < 1.4, "path efficiency {eff}");
 }
+
+/// The shipped models are checkpoint format 1 (flat world keys). They load as format 2, with
+/// each flat key read as its `world` key, and a checkpoint written now is format 2.
+#[test]
+fn format_1_checkpoints_load_with_their_world_nested() {
+    use auv_agents::checkpoint::{self, Kind};
+    for entry in std::fs::read_dir(models_dir()).unwrap() {
+        let dir = entry.unwrap().path();
+        let text = std::fs::read_to_string(dir.join("meta.json")).unwrap();
+        let v1: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v1["version"], 1, "{}", dir.display());
+        let flat = &v1["config"];
+        match checkpoint::kind(&dir).unwrap() {
+            Kind::Ppo => {
+                let meta = checkpoint::read_meta(&dir).unwrap();
+                assert_eq!(meta.version, checkpoint::FORMAT_VERSION);
+                let w = &meta.config.world;
+                assert_eq!(serde_json::to_value(w.obs.mode).unwrap(), flat["obs_mode"]);
+                assert_eq!(w.obs.shield, flat["shield"].as_bool().unwrap());
+                assert_eq!(w.obs.shield_g, flat["shield_g"].as_f64());
+                assert_eq!(w.reward.use_cpm, flat["use_cpm_reward"].as_bool().unwrap());
+                if let Some(r) = flat.get("r2_ratings") {
+                    assert_eq!(serde_json::to_value(w.reward.rating).unwrap(), *r);
+                }
+                let realistic = flat.get("realistic_sonar") == Some(&true.into());
+                assert_eq!(
+                    w.sonar == auv_plugins::sonar::SonarConfig::realistic(),
+                    realistic
+                );
+                // Written back, it is format 2 and reads the same.
+                let out = std::env::temp_dir().join(format!(
+                    "auv-format2-{}-{}",
+                    std::process::id(),
+                    dir.file_name().unwrap().to_string_lossy()
+                ));
+                checkpoint::save_dir(&out, &meta, |tmp| {
+                    std::fs::copy(dir.join("model.safetensors"), tmp.join("model.safetensors"))
+                        .map(drop)
+                        .map_err(|e| auv_agents::error::AgentError::io(tmp, e))
+                })
+                .unwrap();
+                let v2: serde_json::Value =
+                    serde_json::from_str(&std::fs::read_to_string(out.join("meta.json")).unwrap())
+                        .unwrap();
+                assert_eq!(v2["version"], 2);
+                assert!(
+                    v2["config"]["world"]["cpm"]["m"] == 30 && v2["config"].get("shield").is_none()
+                );
+                assert_eq!(checkpoint::read_meta(&out).unwrap().config, meta.config);
+                std::fs::remove_dir_all(&out).unwrap();
+            }
+            Kind::Baseline => {
+                let meta = checkpoint::read_baseline_meta(&dir).unwrap();
+                assert_eq!(meta.version, checkpoint::BASELINE_FORMAT_VERSION);
+                let w = &meta.config["world"];
+                assert_eq!(w["obs"]["mode"], flat["obs_mode"]);
+                assert_eq!(w["reward"]["use_cpm"], flat["use_cpm_reward"]);
+                assert!(meta.config.get("obs_mode").is_none());
+            }
+        }
+    }
+}

@@ -65,7 +65,7 @@ fn training_over_the_bus_trains_the_in_process_policy() {
 fn training_with_the_tracker_over_the_bus_trains_the_in_process_policy() {
     let world = [
         "--set",
-        "cpm_tracker=\"filtered\"",
+        "world.cpm.tracker=\"filtered\"",
         "--set",
         "realistic_sonar=true",
     ];
@@ -76,7 +76,15 @@ fn training_with_the_tracker_over_the_bus_trains_the_in_process_policy() {
         &world,
     );
     let config = String::from_utf8(read(&reference, "config.json")).unwrap();
-    assert!(config.contains("cpm_tracker"), "{config}");
+    let written: serde_json::Value = serde_json::from_str(&config).unwrap();
+    assert_eq!(
+        written["config"]["world"]["cpm"]["tracker"], "filtered",
+        "{config}"
+    );
+    assert_eq!(
+        written["config"]["world"]["sonar"]["noise_std"], 0.1,
+        "{config}"
+    );
     assert!(read(&run, "episodes.jsonl") == read(&reference, "episodes.jsonl"));
     for f in ["final/model.safetensors", "final/optimizer.safetensors"] {
         assert!(read(&run, f) == read(&reference, f), "{f} differs");

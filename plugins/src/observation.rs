@@ -34,7 +34,7 @@ pub const SLOT_LEN: usize = 14;
 pub const OBS_LAYOUT_VERSION: u32 = 1;
 
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ObsConfig {
     pub mode: ObsMode,
     /// Number of detection slots of the rich observation.

@@ -24,6 +24,118 @@ pub struct WorldConfig {
     pub reward: RewardParams,
 }
 
+/// A world without its scene: what a training configuration carries under `world`, with
+/// every constant of the sonar, the CPM, the observation and the reward as a key (the paper's
+/// values by default). The CPM's AUV radius is the scene's, so it is not a key here.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct WorldSettings {
+    pub obs: ObsConfig,
+    pub sonar: SonarConfig,
+    pub cpm: CpmSettings,
+    pub reward: RewardParams,
+}
+
+/// [`CpmParams`] less the AUV radius, which follows the scene.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CpmSettings {
+    pub m: u32,
+    pub gamma: f64,
+    pub levels: [f64; 3],
+    pub scores: [f64; 4],
+    pub fractions: [f64; 3],
+    pub distance: crate::cpm::DistanceMode,
+    pub action_conditioned: bool,
+    #[serde(skip_serializing_if = "crate::cpm::Tracker::is_paper")]
+    pub tracker: crate::cpm::Tracker,
+}
+
+impl Default for CpmSettings {
+    fn default() -> Self {
+        Self::from_params(&CpmParams::default())
+    }
+}
+
+impl CpmSettings {
+    fn from_params(p: &CpmParams) -> Self {
+        Self {
+            m: p.m,
+            gamma: p.gamma,
+            levels: p.levels,
+            scores: p.scores,
+            fractions: p.fractions,
+            distance: p.distance,
+            action_conditioned: p.action_conditioned,
+            tracker: p.tracker,
+        }
+    }
+
+    fn with_radius(&self, auv_radius: f64) -> CpmParams {
+        CpmParams {
+            m: self.m,
+            gamma: self.gamma,
+            levels: self.levels,
+            scores: self.scores,
+            fractions: self.fractions,
+            distance: self.distance,
+            auv_radius,
+            action_conditioned: self.action_conditioned,
+            tracker: self.tracker,
+        }
+    }
+}
+
+impl Default for WorldSettings {
+    fn default() -> Self {
+        Self {
+            obs: ObsConfig::default(),
+            sonar: SonarConfig::default(),
+            cpm: CpmSettings::default(),
+            reward: RewardParams::default(),
+        }
+    }
+}
+
+impl WorldSettings {
+    /// These settings on `scene` (checked by [`WorldSettings::validate`], not here).
+    pub fn on(&self, scene: Scene) -> WorldConfig {
+        WorldConfig {
+            cpm: self.cpm.with_radius(scene.auv_radius),
+            scene,
+            obs: self.obs,
+            sonar: self.sonar,
+            reward: self.reward.clone(),
+        }
+    }
+
+    /// Checks every setting (the scene is checked when it loads).
+    pub fn validate(&self) -> Result<(), WorldError> {
+        self.sonar.validate().map_err(WorldError)?;
+        let radius = CpmParams::default().auv_radius;
+        self.cpm
+            .with_radius(radius)
+            .validate()
+            .map_err(WorldError)?;
+        if self.obs.k > 64 {
+            return Err(WorldError(format!(
+                "{} detection slots is more than 64",
+                self.obs.k
+            )));
+        }
+        if self
+            .obs
+            .shield_g
+            .is_some_and(|g| !(-1.0..=1.0).contains(&g))
+        {
+            return Err(WorldError(
+                "obs.shield_g must lie in [-1, 1] (a fraction of G_max)".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Why a world configuration is not usable.
 #[derive(Debug, thiserror::Error, PartialEq)]
 #[error("invalid world configuration: {0}")]
@@ -106,6 +218,16 @@ impl WorldConfig {
         }
     }
 
+    /// The world less its scene.
+    pub fn settings(&self) -> WorldSettings {
+        WorldSettings {
+            obs: self.obs,
+            sonar: self.sonar,
+            cpm: CpmSettings::from_params(&self.cpm),
+            reward: self.reward.clone(),
+        }
+    }
+
     /// The action-conditioned CPM runs when asked for, or when the rich observation or the
     /// shield reads it.
     pub fn action_conditioned_cpm(&self) -> bool {
@@ -121,15 +243,9 @@ impl WorldConfig {
     }
 
     pub fn validate(&self) -> Result<(), WorldError> {
-        self.sonar.validate().map_err(WorldError)?;
-        self.cpm.validate().map_err(WorldError)?;
-        if self.obs.k > 64 {
-            return Err(WorldError(format!(
-                "{} detection slots is more than 64",
-                self.obs.k
-            )));
-        }
-        Ok(())
+        self.settings().validate()?;
+        // The radius, which the settings leave to the scene.
+        self.cpm.validate().map_err(WorldError)
     }
 }
 

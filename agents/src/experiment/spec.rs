@@ -589,7 +589,7 @@ impl Experiment {
 
 /// A run's resolved hyper-parameters, as JSON (what the hash covers).
 pub(super) fn resolve_config(algo: &str, sets: &[String]) -> Result<serde_json::Value, AgentError> {
-    AlgoConfig::resolve(algo, None, sets, None)?.to_json()
+    AlgoConfig::resolve(algo, None, sets, None)?.hash_view()
 }
 
 fn known_algo(algo: &str) -> bool {

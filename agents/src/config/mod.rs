@@ -1,11 +1,13 @@
 //! Training configuration: the named algorithm presets (SPEC §8) and every hyper-parameter,
 //! serialisable so that the effective configuration is written next to each run.
 
+pub mod format1;
+
 use crate::model::Heads;
 use auv_bridge::SimConfig;
-use auv_plugins::cpm::Tracker;
 use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
+use auv_plugins::world::WorldSettings;
 use auv_schemas::ObsMode;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -78,11 +80,26 @@ fn merge_layers<T: Serialize + DeserializeOwned>(
     let mut table = toml::Table::try_from(base).map_err(|e| err(last, e.to_string()))?;
     for (origin, text) in layers {
         let top: toml::Table = toml::from_str(text).map_err(|e| err(origin, e.to_string()))?;
-        merge_tables(&mut table, top);
+        merge_tables(
+            &mut table,
+            migrate_table(top).map_err(|e| err(origin, e.to_string()))?,
+        );
     }
     toml::Value::Table(table)
         .try_into()
         .map_err(|e: toml::de::Error| err(last, e.to_string()))
+}
+
+/// A layer written with format 1's flat world keys, in format 2.
+fn migrate_table(top: toml::Table) -> Result<toml::Table, ConfigError> {
+    let bad = |e: String| ConfigError::Invalid(e);
+    let serde_json::Value::Object(mut json) =
+        serde_json::to_value(&top).map_err(|e| bad(e.to_string()))?
+    else {
+        unreachable!("a TOML table is a JSON object")
+    };
+    format1::migrate(&mut json)?;
+    toml::Table::try_from(json).map_err(|e| bad(e.to_string()))
 }
 
 fn merge_tables(base: &mut toml::Table, top: toml::Table) {
@@ -141,29 +158,6 @@ pub struct PpoConfig {
     /// before this option existed are `separate`.
     #[serde(default = "legacy_heads")]
     pub heads: Heads,
-    pub obs_mode: ObsMode,
-    pub obs_k: usize,
-    pub shield: bool,
-    /// The shield masks a move when its worst action-conditioned G is at or below this
-    /// fraction of G_max (unset: at rating D, 0.2). Written only when set.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub shield_g: Option<f64>,
-    /// The CPM reward term R2 (off for `lstm-ppo`).
-    pub use_cpm_reward: bool,
-    /// Train (and, by default, evaluate) with `SonarConfig::realistic()`: position noise
-    /// σ = 0.1 m, detection probability 0.95, occlusion. Off: the exact sonar. Written only
-    /// when on, so configurations from before it keep their experiment hashes.
-    #[serde(skip_serializing_if = "std::ops::Not::not")]
-    pub realistic_sonar: bool,
-    /// R2 per rating A, B, C, D instead of the paper's `[0.2, 0.1, -10, -30]` (written only
-    /// when set).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub r2_ratings: Option<[f64; 4]>,
-    /// The CPM's velocity estimate: `paper` (two consecutive centres), `filtered` or
-    /// `alpha-beta:ALPHA,BETA,GATE,COAST` (see `auv_plugins::cpm::Tracker`). Written only when
-    /// not the paper's.
-    #[serde(skip_serializing_if = "Tracker::is_paper")]
-    pub cpm_tracker: Tracker,
     pub torch_threads: usize,
     pub checkpoint_every: usize,
     /// Behaviour-cloning warm start: `cpm-greedy` episodes to imitate before PPO (0 = off).
@@ -182,6 +176,9 @@ pub struct PpoConfig {
     pub dagger_epochs: usize,
     /// Oracle re-plans per DAgger episode before it is cut short (each costs an A* search).
     pub dagger_max_replans: usize,
+    /// The world it trains in, less the scene: `world.obs` (mode, `k`, `shield`,
+    /// `shield_g`), `world.sonar`, `world.cpm` (incl. `tracker`), `world.reward`.
+    pub world: WorldSettings,
 }
 
 impl Default for PpoConfig {
@@ -213,14 +210,6 @@ impl Default for PpoConfig {
             lstm_layers: 1,
             fc_hidden: 64,
             heads: Heads::Shared,
-            obs_mode: ObsMode::Paper,
-            obs_k: 7,
-            shield: false,
-            shield_g: None,
-            use_cpm_reward: true,
-            realistic_sonar: false,
-            r2_ratings: None,
-            cpm_tracker: Tracker::TwoFrame,
             torch_threads: 1,
             checkpoint_every: 20,
             bc_episodes: 0,
@@ -231,6 +220,7 @@ impl Default for PpoConfig {
             dagger_episodes: 64,
             dagger_epochs: 20,
             dagger_max_replans: 30,
+            world: WorldSettings::default(),
         }
     }
 }
@@ -238,15 +228,6 @@ impl Default for PpoConfig {
 /// Transitions each of `envs` environments contributes to a rollout of `rollout_steps`.
 pub fn steps_per_env(rollout_steps: usize, envs: usize) -> usize {
     rollout_steps.div_ceil(envs)
-}
-
-/// The environment every algorithm's configuration starts from: `scene` with the observation
-/// `obs`, and the CPM reward term R2 on or off.
-pub fn sim_config_for(scene: Scene, obs: ObsConfig, use_cpm_reward: bool) -> SimConfig {
-    let mut sim = SimConfig::new(scene);
-    sim.obs = obs;
-    sim.reward.use_cpm = use_cpm_reward;
-    sim
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -270,19 +251,26 @@ impl PpoConfig {
             // The paper's method: paper observation, full reward, Table-1 PPO.
             "cpm-lstm-ppo" => Ok(base),
             // Same without the CPM reward term.
-            "lstm-ppo" => Ok(Self {
-                use_cpm_reward: false,
-                ..base
-            }),
+            "lstm-ppo" => {
+                let mut c = base;
+                c.world.reward.use_cpm = false;
+                Ok(c)
+            }
             // Ours: rich observation, the safety shield in the distribution, normalisation.
             "cpm-lstm-ppo+" => Ok(Self {
-                obs_mode: ObsMode::Rich,
-                shield: true,
-                // Mask only moves whose roll-out is mostly within 2-3.5 m of an obstacle. At
-                // rating D (0.2) the direct line is often forbidden: shield-greedy succeeds in
-                // 121 of 200 multi-dynamic episodes at 0.2, 200 of 200 at -0.7, and collides
-                // in 26 of 200 at -0.8.
-                shield_g: Some(-0.7),
+                world: WorldSettings {
+                    obs: ObsConfig {
+                        mode: ObsMode::Rich,
+                        shield: true,
+                        // Mask only moves whose roll-out is mostly within 2-3.5 m of an
+                        // obstacle. At rating D (0.2) the direct line is often forbidden:
+                        // shield-greedy succeeds in 121 of 200 multi-dynamic episodes at 0.2,
+                        // 200 of 200 at -0.7, and collides in 26 of 200 at -0.8.
+                        shield_g: Some(-0.7),
+                        ..ObsConfig::default()
+                    },
+                    ..WorldSettings::default()
+                },
                 norm_obs: true,
                 freeze_obs_norm: true,
                 heads: Heads::Separate,
@@ -357,79 +345,72 @@ impl PpoConfig {
         if self.clip <= 0.0 || self.max_grad_norm <= 0.0 {
             return bad("clip and max_grad_norm must be positive");
         }
-        if self.shield_g.is_some_and(|g| !(-1.0..=1.0).contains(&g)) {
-            return bad("shield_g must lie in [-1, 1] (a fraction of G_max)");
-        }
-        Ok(())
+        self.world
+            .validate()
+            .map_err(|e| ConfigError::Invalid(e.to_string()))
     }
 
     pub fn steps_per_env(&self) -> usize {
         steps_per_env(self.rollout_steps, self.envs)
     }
 
-    pub fn obs_config(&self) -> ObsConfig {
-        ObsConfig {
-            mode: self.obs_mode,
-            k: self.obs_k,
-            shield: self.shield,
-            shield_g: self.shield_g,
-        }
-    }
-
     /// The environment this configuration trains on, for `scene`.
     pub fn sim_config(&self, scene: Scene) -> SimConfig {
-        let mut sim = sim_config_for(scene, self.obs_config(), self.use_cpm_reward);
-        if self.realistic_sonar {
-            sim.sonar = auv_plugins::sonar::SonarConfig::realistic();
-        }
-        if let Some(r) = self.r2_ratings {
-            sim.reward.rating = r;
-        }
-        sim.cpm.tracker = self.cpm_tracker;
-        sim
+        self.world.on(scene)
+    }
+
+    /// The configuration as JSON in the form whose hash names an experiment step.
+    pub fn hash_view(&self) -> Result<serde_json::Value, serde_json::Error> {
+        Ok(format1::hash_view(
+            serde_json::to_value(self)?,
+            format1::Flavour::Ppo,
+        ))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use auv_plugins::cpm::Tracker;
+    use auv_plugins::sonar::SonarConfig;
 
     #[test]
-    fn realistic_sonar_reaches_the_training_world() {
+    fn world_settings_reach_the_training_world_under_either_spelling() {
         let scene = Scene::load("corridor").unwrap();
         let p = PpoConfig::preset("cpm-lstm-ppo+").unwrap();
-        assert_eq!(
-            p.sim_config(scene.clone()).sonar,
-            auv_plugins::sonar::SonarConfig::default()
-        );
-        let r = p
-            .set("realistic_sonar=true")
-            .unwrap()
-            .sim_config(scene.clone());
-        assert_eq!(r.sonar, auv_plugins::sonar::SonarConfig::realistic());
+        assert_eq!(p.sim_config(scene.clone()).sonar, SonarConfig::default());
+        let r = p.set("realistic_sonar=true").unwrap();
+        assert_eq!(r.sim_config(scene.clone()).sonar, SonarConfig::realistic());
+        let n = p.set("world.sonar.noise_std=0.05").unwrap();
+        assert_eq!(n.world.sonar.noise_std, 0.05);
+        assert_eq!(n.world.sonar.detection_probability, 1.0);
         let q = p.set("r2_ratings=[0.0, 0.0, -10.0, -30.0]").unwrap();
-        assert_eq!(q.sim_config(scene).reward.rating, [0.0, 0.0, -10.0, -30.0]);
-        // Unset options stay out of the written config (experiment hashes do not move).
-        let text = serde_json::to_string(&p).unwrap();
-        assert!(!text.contains("r2_ratings") && !text.contains("realistic_sonar"));
-        assert!(!text.contains("cpm_tracker"));
-        let f = p.set("cpm_tracker=filtered").unwrap();
         assert_eq!(
-            f.sim_config(Scene::load("corridor").unwrap()).cpm.tracker,
-            Tracker::FILTERED
+            q.sim_config(scene.clone()).reward.rating,
+            [0.0, 0.0, -10.0, -30.0]
         );
+        assert_eq!(
+            q,
+            p.set("world.reward.rating=[0.0, 0.0, -10.0, -30.0]")
+                .unwrap()
+        );
+        let f = p.set("cpm_tracker=filtered").unwrap();
+        assert_eq!(f.sim_config(scene.clone()).cpm.tracker, Tracker::FILTERED);
+        assert_eq!(f.sim_config(scene.clone()).cpm.auv_radius, scene.auv_radius);
         let back: PpoConfig = serde_json::from_str(&serde_json::to_string(&f).unwrap()).unwrap();
         assert_eq!(back, f);
         let e = p.set("cpm_tracker=kalman").unwrap_err().to_string();
         assert!(e.contains("kalman"), "{e}");
+        let e = p.set("world.cpm.auv_radius=1.0").unwrap_err().to_string();
+        assert!(e.contains("auv_radius"), "{e}");
     }
 
     #[test]
     fn presets_and_overrides() {
         let p = PpoConfig::preset("cpm-lstm-ppo+").unwrap();
-        assert!(p.shield && p.norm_obs && p.obs_mode == ObsMode::Rich);
-        assert_eq!(p.shield_g, Some(-0.7));
-        assert!(!PpoConfig::preset("lstm-ppo").unwrap().use_cpm_reward);
+        assert!(p.world.obs.shield && p.norm_obs && p.world.obs.mode == ObsMode::Rich);
+        assert_eq!(p.world.obs.shield_g, Some(-0.7));
+        assert!(!PpoConfig::preset("lstm-ppo").unwrap().world.reward.use_cpm);
         assert!(matches!(
             PpoConfig::preset("dqn++"),
             Err(ConfigError::UnknownAlgo(_))
@@ -444,6 +425,8 @@ mod tests {
         assert_eq!((q.lr, q.envs, q.target_kl), (1e-3, 4, Some(0.02)));
         assert!(p.set("nonsense=1").is_err());
         assert!(p.set("lr=abc").is_err());
-        assert!(p.set("obs_mode=\"paper\"").unwrap().obs_mode == ObsMode::Paper);
+        assert!(p.set("obs_mode=\"paper\"").unwrap().world.obs.mode == ObsMode::Paper);
+        let bad = PpoConfig::resolve("cpm-lstm-ppo+", None, &["shield_g=-2".into()], None);
+        assert!(bad.unwrap_err().to_string().contains("shield_g"));
     }
 }
