@@ -36,11 +36,22 @@ pub struct ConfigArgs {
     /// Number of environments stepped together.
     #[arg(long)]
     pub envs: Option<usize>,
+    /// `paper`: train in the paper's one fixed scene (`world.fixed_phase = true`, before the
+    /// --set overrides); `held-out` (default): obstacle phases seeded per episode.
+    #[arg(long, value_enum, default_value_t = auv_bridge::eval::Protocol::HeldOut)]
+    pub protocol: auv_bridge::eval::Protocol,
 }
 
 impl ConfigArgs {
     pub fn resolve(&self) -> Result<AlgoConfig> {
-        AlgoConfig::resolve(&self.algo, self.config.as_deref(), &self.set, self.envs)
+        let mut sets: Vec<String> = self
+            .protocol
+            .train_sets()
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        sets.extend(self.set.iter().cloned());
+        AlgoConfig::resolve(&self.algo, self.config.as_deref(), &sets, self.envs)
     }
 }
 

@@ -57,6 +57,8 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
         "hard-dense-sonar",
         "dense-realistic",
         "baselines-plus",
+        "paper-readings",
+        "paper-table2",
     ] {
         assert!(names.iter().any(|n| n == want), "missing {want}.toml");
     }
@@ -99,7 +101,11 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
             let counts = ["success", "collision", "out_of_bounds", "time_limit"]
                 .iter()
                 .map(|k| r[k].as_u64().unwrap())
-                .sum::<u64>();
+                .sum::<u64>()
+                + ["return_limit", "time_limit_failure"]
+                    .iter()
+                    .filter_map(|k| r[k].as_u64())
+                    .sum::<u64>();
             assert_eq!(counts, r["episodes"].as_u64().unwrap());
         }
         let md = std::fs::read_to_string(dir.join("table.md")).unwrap();
@@ -517,4 +523,46 @@ fn shipped_plans_keep_their_step_hashes() {
         .map(|(n, s, d)| (n.as_str(), *s, d.as_str()))
         .collect();
     assert_eq!(got, pinned);
+}
+
+/// `protocol = "paper"`: every run trains in the fixed scene (its resolved configuration says
+/// so, and so does its hash), every evaluation runs in it with sampled actions, and the
+/// held-out experiments' plans are untouched (their hashes are pinned above).
+#[test]
+fn the_paper_protocol_fixes_the_scene_and_samples_actions() {
+    use auv_agents::experiment::StepKind;
+    let e = Experiment::load(&shipped_dir().join("paper-readings.toml")).unwrap();
+    let out = tmp("protocol");
+    let steps = experiment::plan(&e, &opts(&out)).unwrap();
+    let _ = std::fs::remove_dir_all(&out);
+    let (mut trains, mut evals) = (0, 0);
+    for s in &steps {
+        match &s.kind {
+            StepKind::Train { .. } => {
+                trains += 1;
+                let world = &s.identity["step"]["config"]["world"];
+                assert_eq!(world["fixed_phase"], true, "{}", s.id);
+            }
+            StepKind::Eval {
+                stochastic,
+                fixed_phase,
+                ..
+            } => {
+                evals += 1;
+                assert!(*stochastic && *fixed_phase, "{}", s.id);
+                assert_eq!(s.identity["step"]["protocol"], "paper", "{}", s.id);
+            }
+            _ => {}
+        }
+    }
+    assert!(trains == 11 && evals == 12, "{trains} {evals}");
+    // The readings reach the trained world.
+    let cum = steps
+        .iter()
+        .find(|s| s.id.contains("cpm-lstm-ppo-cumulative"))
+        .unwrap();
+    assert_eq!(
+        cum.identity["step"]["config"]["world"]["reward"]["termination"],
+        "cumulative"
+    );
 }

@@ -356,12 +356,79 @@ pub struct EvalSummary {
     pub collision: u64,
     pub out_of_bounds: u64,
     pub time_limit: u64,
+    /// Ends of the paper's alternative readings (`reward.termination`, `reward.time_limit`);
+    /// written only when some episode ended so.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub return_limit: u64,
+    #[serde(skip_serializing_if = "is_zero")]
+    pub time_limit_failure: u64,
     pub success_rate: f64,
     pub ci95: [f64; 2],
     /// Mean steps of successful episodes; `null` without successes.
     pub avg_steps_success: Option<f64>,
     /// `avg_steps_success` / minimum lattice steps from start to target.
     pub path_efficiency: Option<f64>,
+}
+
+/// How policies are trained and evaluated.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Protocol {
+    /// Obstacles start at a phase drawn from each episode's seed, so evaluation episodes are
+    /// held out from training; a trained policy takes its most probable action.
+    #[default]
+    HeldOut,
+    /// The paper's: one fixed scene (obstacles start at their first end point) in training and
+    /// evaluation, and a trained policy samples its actions (DQN: epsilon-greedy at its final
+    /// epsilon), so that episodes differ only through the policy.
+    Paper,
+}
+
+impl Protocol {
+    pub fn name(self) -> &'static str {
+        match self {
+            Protocol::HeldOut => "held-out",
+            Protocol::Paper => "paper",
+        }
+    }
+
+    /// Every episode's obstacles start at the same phase.
+    pub fn fixed_phase(self) -> bool {
+        self == Protocol::Paper
+    }
+
+    /// Trained policies sample their actions in evaluation.
+    pub fn sampled_actions(self) -> bool {
+        self == Protocol::Paper
+    }
+
+    /// The training overrides of this protocol.
+    pub fn train_sets(self) -> &'static [&'static str] {
+        match self {
+            Protocol::HeldOut => &[],
+            Protocol::Paper => &["world.fixed_phase=true"],
+        }
+    }
+}
+
+impl std::fmt::Display for Protocol {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 /// Wilson score interval for `k` successes in `n` trials at 95 %.
@@ -407,6 +474,8 @@ impl EvalSummary {
             collision: count(Outcome::Collision),
             out_of_bounds: count(Outcome::OutOfBounds),
             time_limit: count(Outcome::TimeLimit),
+            return_limit: count(Outcome::ReturnLimit),
+            time_limit_failure: count(Outcome::TimeLimitFailure),
             success_rate: if n == 0 {
                 0.0
             } else {

@@ -534,7 +534,7 @@ impl BusEnv {
         }
         for (stamp, messages) in all.iter().zip(rows) {
             let i = stamp.env as usize;
-            let t = Tick { messages };
+            let t = Tick::new(messages);
             self.batch.write_row(i, &t);
             self.ticks[i] = Some(t);
         }

@@ -9,8 +9,8 @@ use auv_plugins::graph::{self, Graph};
 use auv_plugins::plugin::{Inputs, Plugin, PluginError};
 pub use auv_plugins::world::{WorldConfig, WorldError};
 use auv_schemas::{
-    keys, Action, ActionMsg, AnyMessage, Control, ControlKind, CpmRatings, Message, ObservationMsg,
-    ObstacleTruth, Outcome, Pose, RewardMsg, SonarFrame, Stamp,
+    keys, Action, ActionMsg, AnyMessage, Control, ControlKind, CpmRatings, Message, MessageKind,
+    ObservationMsg, ObstacleTruth, Outcome, Pose, RewardMsg, SonarFrame, Stamp,
 };
 use std::sync::Arc;
 
@@ -33,15 +33,63 @@ pub enum SimError {
 
 /// All messages of one tick, one per node of the graph in its order; `None` for a node that
 /// published nothing (the reward at a reset).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Clone)]
 pub struct Tick {
-    pub messages: Vec<Option<AnyMessage>>,
+    /// The master's action and control, then one slot per node: a node reads only slots
+    /// before its own.
+    slots: Vec<Option<AnyMessage>>,
+    /// The slot of the first node publishing each kind, by [`MessageKind`] index.
+    by_kind: Arc<[Option<usize>]>,
+}
+
+/// Slots before the first node's: the master's action and control.
+const MASTER_SLOTS: usize = 2;
+
+/// The slot of the first producer of each kind among `kinds` (one per node, in order).
+fn first_of_kind(kinds: impl Iterator<Item = Option<MessageKind>>) -> Arc<[Option<usize>]> {
+    let mut by_kind = vec![None; MessageKind::ALL.len()];
+    for (i, k) in kinds.enumerate() {
+        if let Some(k) = k {
+            by_kind[k as usize].get_or_insert(MASTER_SLOTS + i);
+        }
+    }
+    by_kind.into()
+}
+
+/// Two ticks are equal when their nodes published the same messages.
+impl PartialEq for Tick {
+    fn eq(&self, other: &Self) -> bool {
+        self.messages() == other.messages()
+    }
+}
+
+impl std::fmt::Debug for Tick {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Tick")
+            .field("messages", &self.messages())
+            .finish()
+    }
 }
 
 impl Tick {
-    /// The first message of type `T`.
+    /// The tick of one message per node (in graph order; `None` where a node published
+    /// nothing).
+    pub fn new(messages: Vec<Option<AnyMessage>>) -> Self {
+        let by_kind = first_of_kind(messages.iter().map(|m| m.as_ref().map(AnyMessage::kind)));
+        let mut slots = vec![None; MASTER_SLOTS];
+        slots.extend(messages);
+        Self { slots, by_kind }
+    }
+
+    /// One message per node, in graph order.
+    pub fn messages(&self) -> &[Option<AnyMessage>] {
+        &self.slots[MASTER_SLOTS..]
+    }
+
+    /// The message of type `T` of the first node that publishes one.
     pub fn get<T: Message>(&self) -> Option<&T> {
-        self.messages.iter().flatten().find_map(T::from_any)
+        let i = self.by_kind[T::KIND as usize]?;
+        self.slots[i].as_ref().and_then(T::from_any)
     }
 
     /// The message published on `channel` of `graph`.
@@ -50,7 +98,7 @@ impl Tick {
             .nodes()
             .iter()
             .position(|n| n.output.channel == channel)?;
-        self.messages.get(i)?.as_ref().and_then(T::from_any)
+        self.messages().get(i)?.as_ref().and_then(T::from_any)
     }
 
     pub fn pose(&self) -> &Pose {
@@ -104,14 +152,6 @@ pub fn check_graph(graph: &Graph) -> Result<(), SimError> {
     Ok(())
 }
 
-/// Where a node's input comes from.
-#[derive(Debug, Clone, Copy)]
-enum Source {
-    Node(usize),
-    Action,
-    Control,
-}
-
 /// The plugins of one environment, stepped in lockstep.
 #[derive(Clone)]
 pub struct Sim {
@@ -119,9 +159,11 @@ pub struct Sim {
     episode: u64,
     tick: u32,
     graph: Arc<Graph>,
-    wiring: Arc<Vec<Vec<Source>>>,
+    /// Every node's inputs as tick slots, node after node; `inputs[i]` is node i's range.
+    wiring: Arc<[usize]>,
+    inputs: Arc<[std::ops::Range<usize>]>,
+    by_kind: Arc<[Option<usize>]>,
     plugins: Vec<Box<dyn Plugin>>,
-    master: [AnyMessage; 2],
     pub(crate) last: Option<Tick>,
 }
 
@@ -135,44 +177,33 @@ impl Sim {
     pub fn from_graph(graph: Arc<Graph>, env: u32) -> Result<Self, SimError> {
         check_graph(&graph)?;
         let nodes = graph.nodes();
-        let wiring = nodes
-            .iter()
-            .map(|n| {
-                n.inputs
-                    .iter()
-                    .map(|p| match p.channel.as_str() {
-                        c if c == keys::ACTION => Source::Action,
-                        c if c == keys::CONTROL => Source::Control,
-                        c => Source::Node(
-                            nodes
+        let (mut wiring, mut inputs) = (Vec::new(), Vec::new());
+        for n in nodes {
+            let start = wiring.len();
+            wiring.extend(n.inputs.iter().map(|p| {
+                match p.channel.as_str() {
+                    c if c == keys::ACTION => 0,
+                    c if c == keys::CONTROL => 1,
+                    c => {
+                        MASTER_SLOTS
+                            + nodes
                                 .iter()
                                 .position(|m| m.output.channel == c)
-                                .expect("a graph's inputs have producers"),
-                        ),
-                    })
-                    .collect()
-            })
-            .collect();
+                                .expect("a graph's inputs have producers")
+                    }
+                }
+            }));
+            inputs.push(start..wiring.len());
+        }
         Ok(Self {
             env,
             episode: 0,
             tick: 0,
             plugins: nodes.iter().map(|n| n.instantiate()).collect(),
-            wiring: Arc::new(wiring),
+            wiring: wiring.into(),
+            inputs: inputs.into(),
+            by_kind: first_of_kind(nodes.iter().map(|n| Some(n.output.kind))),
             graph,
-            master: [
-                ActionMsg {
-                    stamp: Stamp::default(),
-                    action: 0,
-                }
-                .into_any(),
-                Control {
-                    stamp: Stamp::default(),
-                    kind: ControlKind::Reset,
-                    seed: 0,
-                }
-                .into_any(),
-            ],
             last: None,
         })
     }
@@ -202,12 +233,15 @@ impl Sim {
     pub fn try_reset(&mut self, episode: u64, seed: u64) -> Result<&Tick, SimError> {
         self.episode = episode;
         self.tick = 0;
-        self.master[1] = Control {
+        let control = Control {
             stamp: self.stamp(),
             kind: ControlKind::Reset,
             seed,
-        }
-        .into_any();
+        };
+        let tick = self.tick_slots();
+        // No action has been taken at a reset.
+        tick.slots[0] = None;
+        tick.slots[1] = Some(control.into_any());
         self.run(Some(seed))
     }
 
@@ -215,45 +249,42 @@ impl Sim {
     pub fn try_step(&mut self, action: Action) -> Result<&Tick, SimError> {
         self.tick += 1;
         let stamp = self.stamp();
-        // Rewritten in place: no message is built or dropped per tick.
-        if let AnyMessage::Action(a) = &mut self.master[0] {
-            *a = ActionMsg {
-                stamp,
-                action: action.index(),
-            };
-        }
-        if let AnyMessage::Control(c) = &mut self.master[1] {
-            *c = Control {
-                stamp,
-                kind: ControlKind::Step,
-                seed: 0,
-            };
-        }
+        let tick = self.tick_slots();
+        let action = ActionMsg {
+            stamp,
+            action: action.index(),
+        };
+        let control = Control {
+            stamp,
+            kind: ControlKind::Step,
+            seed: 0,
+        };
+        tick.slots[0] = Some(action.into_any());
+        tick.slots[1] = Some(control.into_any());
         self.run(None)
+    }
+
+    /// The tick the nodes write into: last tick's, whose messages they overwrite in place.
+    fn tick_slots(&mut self) -> &mut Tick {
+        let n = MASTER_SLOTS + self.plugins.len();
+        let by_kind = &self.by_kind;
+        self.last.get_or_insert_with(|| Tick {
+            slots: vec![None; n],
+            by_kind: by_kind.clone(),
+        })
     }
 
     /// Steps every node in graph order; `seed` for a reset.
     fn run(&mut self, seed: Option<u64>) -> Result<&Tick, SimError> {
         let stamp = self.stamp();
-        let n = self.plugins.len();
-        let mut tick = self.last.take().unwrap_or_else(|| Tick {
-            messages: vec![None; n],
-        });
         let nodes = self.graph.nodes();
-        for i in 0..n {
-            let (done, rest) = tick.messages.split_at_mut(i);
-            let wiring = &self.wiring[i];
-            let mut buf: [Option<&AnyMessage>; MAX_INPUTS] = [None; MAX_INPUTS];
-            for (slot, src) in buf.iter_mut().zip(wiring) {
-                *slot = match *src {
-                    Source::Node(j) => done[j].as_ref(),
-                    Source::Action if seed.is_some() => None,
-                    Source::Action => Some(&self.master[0]),
-                    Source::Control => Some(&self.master[1]),
-                };
-            }
-            let inputs = Inputs::new(&nodes[i].inputs, &buf[..wiring.len()]);
-            let plugin = &mut self.plugins[i];
+        let Some(tick) = self.last.as_mut() else {
+            unreachable!("try_reset and try_step give the tick its slots first")
+        };
+        for (i, plugin) in self.plugins.iter_mut().enumerate() {
+            let (done, rest) = tick.slots.split_at_mut(MASTER_SLOTS + i);
+            let wiring = &self.wiring[self.inputs[i].clone()];
+            let inputs = Inputs::indexed(&nodes[i].inputs, wiring, done);
             let out = &mut rest[0];
             let r = match seed {
                 Some(seed) => plugin.reset(stamp, seed, &inputs, out),
@@ -264,7 +295,7 @@ impl Sim {
                 source,
             })?;
         }
-        Ok(self.last.insert(tick))
+        Ok(tick)
     }
 
     pub fn last(&self) -> Option<&Tick> {

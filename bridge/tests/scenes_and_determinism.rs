@@ -16,7 +16,7 @@ fn config(scene: &str) -> SimConfig {
 
 /// Every message of a tick, CBOR-encoded in graph order.
 fn encode_tick(t: &Tick, out: &mut Vec<Vec<u8>>) {
-    for m in t.messages.iter().flatten() {
+    for m in t.messages().iter().flatten() {
         out.push(auv_schemas::encode_any(m.kind(), std::slice::from_ref(m)).unwrap());
     }
 }

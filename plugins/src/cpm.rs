@@ -504,9 +504,16 @@ impl Cpm {
     /// Rates the frame's detections for the action that produced `pose` (held still after a
     /// reset), and every action for the action-conditioned CPM.
     pub fn step(&mut self, pose: &Pose, frame: &SonarFrame) -> CpmRatings {
+        let mut out = CpmRatings::default();
+        self.step_into(pose, frame, &mut out);
+        out
+    }
+
+    /// [`Cpm::step`] written over `out`.
+    pub fn step_into(&mut self, pose: &Pose, frame: &SonarFrame, out: &mut CpmRatings) {
         if let Some(f) = self.filter.as_mut() {
             let tracks = f.step(frame);
-            return self.step_tracks(pose, &tracks);
+            return self.step_tracks_into(pose, &tracks, out);
         }
         let tick = frame.stamp.tick;
         let mut estimates = std::mem::take(&mut self.estimates);
@@ -535,14 +542,20 @@ impl Cpm {
             });
         }
         std::mem::swap(&mut self.tracks, &mut self.scratch);
-        let r = self.rate(pose, frame.stamp, &estimates);
+        self.rate(pose, frame.stamp, &estimates, out);
         self.estimates = estimates;
-        r
     }
 
     /// Rates the tracks detected in this tick's frame (`frames_since_seen == 0`), in their
     /// order, with the tracker's centres and velocities.
     pub fn step_tracks(&mut self, pose: &Pose, tracks: &Tracks) -> CpmRatings {
+        let mut out = CpmRatings::default();
+        self.step_tracks_into(pose, tracks, &mut out);
+        out
+    }
+
+    /// [`Cpm::step_tracks`] written over `out`.
+    pub fn step_tracks_into(&mut self, pose: &Pose, tracks: &Tracks, out: &mut CpmRatings) {
         let mut estimates = std::mem::take(&mut self.estimates);
         estimates.clear();
         estimates.extend(
@@ -557,19 +570,20 @@ impl Cpm {
                     half_extents: v3(t.half_extents),
                 }),
         );
-        let r = self.rate(pose, tracks.stamp, &estimates);
+        self.rate(pose, tracks.stamp, &estimates, out);
         self.estimates = estimates;
-        r
     }
 
-    fn rate(&self, pose: &Pose, stamp: Stamp, estimates: &[Estimate]) -> CpmRatings {
+    fn rate(&self, pose: &Pose, stamp: Stamp, estimates: &[Estimate], out: &mut CpmRatings) {
+        out.stamp = stamp;
+        let ratings = &mut out.ratings;
+        ratings.clear();
         let auv = v3(pose.position);
         let taken_action = pose.last_action.and_then(Action::from_index);
         let taken = auv_step(taken_action);
         let steps: [V3; NUM_ACTIONS] = Action::ALL.map(|a| auv_step(Some(a)));
         let conditioned = self.predictor.params.action_conditioned;
         let mut action_g = [self.predictor.g_max; NUM_ACTIONS];
-        let mut ratings = Vec::with_capacity(estimates.len());
         for e in estimates {
             let mut per_action = [0.0; NUM_ACTIONS];
             if conditioned {
@@ -595,11 +609,7 @@ impl Cpm {
                 velocity: [e.velocity.x, e.velocity.y, e.velocity.z],
             });
         }
-        CpmRatings {
-            stamp,
-            ratings,
-            action_g: conditioned.then_some(action_g),
-        }
+        out.action_g = conditioned.then_some(action_g);
     }
 }
 
@@ -670,14 +680,17 @@ impl crate::plugin::Plugin for Cpm {
         inputs: &crate::plugin::Inputs,
         out: &mut Option<auv_schemas::AnyMessage>,
     ) -> Result<(), crate::plugin::PluginError> {
-        use auv_schemas::Message;
         let pose = inputs.get::<Pose>(0)?;
         // The node reads tracks or frames (see `node`); either drives it.
-        let r = match inputs.any(1)? {
-            auv_schemas::AnyMessage::Tracks(t) => self.step_tracks(pose, t),
-            _ => Cpm::step(self, pose, inputs.get::<SonarFrame>(1)?),
-        };
-        *out = Some(r.into_any());
+        match inputs.any(1)? {
+            auv_schemas::AnyMessage::Tracks(t) => {
+                self.step_tracks_into(pose, t, crate::plugin::refill(out))
+            }
+            _ => {
+                let frame = inputs.get::<SonarFrame>(1)?;
+                self.step_into(pose, frame, crate::plugin::refill(out))
+            }
+        }
         Ok(())
     }
 }

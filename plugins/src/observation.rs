@@ -159,7 +159,24 @@ impl Observer {
         frame: &SonarFrame,
         ratings: &CpmRatings,
     ) -> ObservationMsg {
-        let mut values = Vec::with_capacity(self.config.len());
+        let mut out = ObservationMsg::default();
+        self.step_into(pose, frame, ratings, &mut out);
+        out
+    }
+
+    /// [`Observer::step`] written over `out`.
+    pub fn step_into(
+        &mut self,
+        pose: &Pose,
+        frame: &SonarFrame,
+        ratings: &CpmRatings,
+        out: &mut ObservationMsg,
+    ) {
+        out.stamp = pose.stamp;
+        out.mode = self.config.mode;
+        out.action_mask = self.action_mask(pose, ratings);
+        let values = &mut out.values;
+        values.clear();
         let p = v3(pose.position);
         let w = &self.scene.world;
         let size = w.size();
@@ -221,12 +238,6 @@ impl Observer {
             }
         }
         debug_assert_eq!(values.len(), self.config.len());
-        ObservationMsg {
-            stamp: pose.stamp,
-            mode: self.config.mode,
-            values,
-            action_mask: self.action_mask(pose, ratings),
-        }
     }
 }
 
@@ -259,14 +270,10 @@ impl crate::plugin::Plugin for Observer {
         inputs: &crate::plugin::Inputs,
         out: &mut Option<auv_schemas::AnyMessage>,
     ) -> Result<(), crate::plugin::PluginError> {
-        use auv_schemas::Message;
-        let o = Observer::step(
-            self,
-            inputs.get::<Pose>(0)?,
-            inputs.get::<SonarFrame>(1)?,
-            inputs.get::<CpmRatings>(2)?,
-        );
-        *out = Some(o.into_any());
+        let pose = inputs.get::<Pose>(0)?;
+        let frame = inputs.get::<SonarFrame>(1)?;
+        let ratings = inputs.get::<CpmRatings>(2)?;
+        self.step_into(pose, frame, ratings, crate::plugin::refill(out));
         Ok(())
     }
 }

@@ -91,11 +91,20 @@ impl Obstacles {
                 });
             }
         }
-        self.truth(stamp)
+        let mut truth = ObstacleTruth::default();
+        self.write_truth(stamp, &mut truth);
+        truth
     }
 
     /// Advances every obstacle by one step.
     pub fn step(&mut self, stamp: Stamp) -> ObstacleTruth {
+        let mut truth = ObstacleTruth::default();
+        self.step_into(stamp, &mut truth);
+        truth
+    }
+
+    /// [`Obstacles::step`] written over `truth`.
+    pub fn step_into(&mut self, stamp: Stamp, truth: &mut ObstacleTruth) {
         for b in &mut self.bodies {
             let before = b.center;
             match &mut b.law {
@@ -135,24 +144,20 @@ impl Obstacles {
             }
             b.velocity = b.center - before;
         }
-        self.truth(stamp)
+        self.write_truth(stamp, truth);
     }
 
-    fn truth(&self, stamp: Stamp) -> ObstacleTruth {
-        ObstacleTruth {
-            stamp,
-            obstacles: self
-                .bodies
-                .iter()
-                .enumerate()
-                .map(|(i, b)| ObstacleState {
-                    id: i as u32,
-                    center: arr(&b.center),
-                    half_extents: arr(&b.half_extents),
-                    velocity: arr(&b.velocity),
-                })
-                .collect(),
-        }
+    fn write_truth(&self, stamp: Stamp, truth: &mut ObstacleTruth) {
+        truth.stamp = stamp;
+        truth.obstacles.clear();
+        truth
+            .obstacles
+            .extend(self.bodies.iter().enumerate().map(|(i, b)| ObstacleState {
+                id: i as u32,
+                center: arr(&b.center),
+                half_extents: arr(&b.half_extents),
+                velocity: arr(&b.velocity),
+            }));
     }
 }
 
@@ -241,8 +246,7 @@ impl crate::plugin::Plugin for Obstacles {
         _inputs: &crate::plugin::Inputs,
         out: &mut Option<auv_schemas::AnyMessage>,
     ) -> Result<(), crate::plugin::PluginError> {
-        use auv_schemas::Message;
-        *out = Some(Obstacles::step(self, stamp).into_any());
+        self.step_into(stamp, crate::plugin::refill(out));
         Ok(())
     }
 }

@@ -31,6 +31,19 @@
 use auv_schemas::{AnyMessage, Message, MessageKind, Stamp};
 use std::sync::Arc;
 
+/// The message of type `T` in `out`, to overwrite in place: the one the node wrote on the
+/// previous tick, whose buffers keep their capacity, or else a new default one. A plugin fills
+/// every field, so nothing of the previous tick survives.
+pub fn refill<T: Message + Default>(out: &mut Option<AnyMessage>) -> &mut T {
+    if out.as_ref().map(AnyMessage::kind) != Some(T::KIND) {
+        *out = Some(T::default().into_any());
+    }
+    match out.as_mut().and_then(T::from_any_mut) {
+        Some(m) => m,
+        None => unreachable!("`out` was just given a message of kind T"),
+    }
+}
+
 /// A channel a plugin reads or writes, with the message type it carries.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Port {
@@ -83,13 +96,68 @@ pub enum PluginError {
 /// One environment's inputs at one tick, in the order of the plugin's input ports. A
 /// `steps_only` input is `None` at a reset.
 pub struct Inputs<'a> {
-    msgs: &'a [Option<&'a AnyMessage>],
+    msgs: Msgs<'a>,
     ports: &'a [Port],
 }
 
+enum Msgs<'a> {
+    /// One message (or none) per port.
+    Gathered(&'a [Option<&'a AnyMessage>]),
+    /// Port `i` reads `slots[wiring[i]]`: a host that keeps every message of a tick in one
+    /// array wires its nodes once and gathers nothing per tick.
+    Indexed {
+        wiring: &'a [usize],
+        slots: &'a [Option<AnyMessage>],
+    },
+}
+
 impl<'a> Inputs<'a> {
+    /// Message `i` (or none) for port `i`.
     pub fn new(ports: &'a [Port], msgs: &'a [Option<&'a AnyMessage>]) -> Self {
-        Self { msgs, ports }
+        Self {
+            msgs: Msgs::Gathered(msgs),
+            ports,
+        }
+    }
+
+    /// Port `i` reads `slots[wiring[i]]`.
+    pub fn indexed(
+        ports: &'a [Port],
+        wiring: &'a [usize],
+        slots: &'a [Option<AnyMessage>],
+    ) -> Self {
+        Self {
+            msgs: Msgs::Indexed { wiring, slots },
+            ports,
+        }
+    }
+
+    #[inline]
+    fn slot(&self, index: usize) -> Option<&'a AnyMessage> {
+        match self.msgs {
+            Msgs::Gathered(m) => m.get(index).copied().flatten(),
+            Msgs::Indexed { wiring, slots } => {
+                slots.get(*wiring.get(index)?).and_then(Option::as_ref)
+            }
+        }
+    }
+
+    #[cold]
+    fn missing(&self, index: usize) -> PluginError {
+        PluginError::MissingInput {
+            index,
+            channel: self.channel(index),
+        }
+    }
+
+    #[cold]
+    fn wrong_type<T>(&self, index: usize, found: &AnyMessage) -> PluginError {
+        PluginError::WrongType {
+            index,
+            channel: self.channel(index),
+            found: found.kind(),
+            expected: std::any::type_name::<T>(),
+        }
     }
 
     fn channel(&self, index: usize) -> String {
@@ -100,26 +168,16 @@ impl<'a> Inputs<'a> {
     }
 
     /// Input `index` as it arrived, for a plugin that reads one of several types there.
+    #[inline]
     pub fn any(&self, index: usize) -> Result<&'a AnyMessage, PluginError> {
-        self.msgs
-            .get(index)
-            .copied()
-            .flatten()
-            .ok_or_else(|| PluginError::MissingInput {
-                index,
-                channel: self.channel(index),
-            })
+        self.slot(index).ok_or_else(|| self.missing(index))
     }
 
     /// Input `index`, typed.
+    #[inline]
     pub fn get<T: Message>(&self, index: usize) -> Result<&'a T, PluginError> {
         let m = self.any(index)?;
-        T::from_any(m).ok_or_else(|| PluginError::WrongType {
-            index,
-            channel: self.channel(index),
-            found: m.kind(),
-            expected: std::any::type_name::<T>(),
-        })
+        T::from_any(m).ok_or_else(|| self.wrong_type::<T>(index, m))
     }
 }
 

@@ -20,6 +20,46 @@ pub struct RewardParams {
     pub failure: f64,
     /// Success when the distance to the target is below this, metres.
     pub success_radius: f64,
+    /// The paper's open readings (SPEC §7); each default is the step-reward reading.
+    pub termination: Termination,
+    /// With `termination = "cumulative"`: the episode ends once the return so far is at or
+    /// below the first or at or above the second.
+    pub return_limits: [f64; 2],
+    pub r2_mode: R2Mode,
+    pub time_limit: TimeLimitMode,
+}
+
+/// How "R >= 30000 or R <= -10000 ends the round" reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Termination {
+    /// R is the step reward: exactly success and failure under the default constants.
+    #[default]
+    Step,
+    /// R is the return so far: penalties adding up to `return_limits[0]` also end it.
+    Cumulative,
+}
+
+/// Which ratings R2 charges.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum R2Mode {
+    /// Every detected obstacle's rating (eq 21 over the collision prediction set).
+    #[default]
+    Sum,
+    /// Only the worst rating of the step.
+    Worst,
+}
+
+/// What the step limit is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TimeLimitMode {
+    /// A truncation: the learner bootstraps the value.
+    #[default]
+    Truncate,
+    /// A failure: R3's penalty, and a terminal state.
+    Fail,
 }
 
 impl Default for RewardParams {
@@ -32,6 +72,10 @@ impl Default for RewardParams {
             success: 30000.0,
             failure: -30000.0,
             success_radius: 0.1,
+            termination: Termination::Step,
+            return_limits: [-10000.0, 30000.0],
+            r2_mode: R2Mode::Sum,
+            time_limit: TimeLimitMode::Truncate,
         }
     }
 }
@@ -59,6 +103,8 @@ pub struct Reward {
     radius: f64,
     step_limit: u32,
     prev_dist: f64,
+    /// The return so far in this episode (the cumulative reading).
+    return_so_far: f64,
 }
 
 impl Reward {
@@ -70,6 +116,7 @@ impl Reward {
             radius: scene.auv_radius,
             step_limit: scene.step_limit,
             prev_dist: 0.0,
+            return_so_far: 0.0,
         }
     }
 
@@ -79,6 +126,7 @@ impl Reward {
 
     pub fn reset(&mut self, pose: &Pose) {
         self.prev_dist = (v3(pose.position) - self.target).norm();
+        self.return_so_far = 0.0;
     }
 
     /// The outcome of the tick: collision, then leaving the box, then success, then the limit.
@@ -110,23 +158,38 @@ impl Reward {
             p.not_closer
         };
         self.prev_dist = dist;
-        let r2 = if p.use_cpm {
-            ratings.ratings.iter().map(|r| p.r2(&[r.rating])).sum()
-        } else {
-            0.0
+        let r2 = match (p.use_cpm, p.r2_mode) {
+            (false, _) => 0.0,
+            (true, R2Mode::Sum) => ratings.ratings.iter().map(|r| p.r2(&[r.rating])).sum(),
+            (true, R2Mode::Worst) => match ratings.ratings.iter().map(|r| r.rating).max() {
+                Some(worst) => p.r2(&[worst]),
+                None => 0.0,
+            },
         };
-        let outcome = self.outcome(pose, truth, dist);
+        let mut outcome = self.outcome(pose, truth, dist);
+        if outcome == Outcome::TimeLimit && p.time_limit == TimeLimitMode::Fail {
+            outcome = Outcome::TimeLimitFailure;
+        }
         let r3 = match outcome {
             Outcome::Success => p.success,
-            Outcome::Collision | Outcome::OutOfBounds => p.failure,
-            Outcome::Running | Outcome::TimeLimit => 0.0,
+            Outcome::Collision | Outcome::OutOfBounds | Outcome::TimeLimitFailure => p.failure,
+            Outcome::Running | Outcome::TimeLimit | Outcome::ReturnLimit => 0.0,
         };
+        let total = r1 + r2 + r3;
+        self.return_so_far += total;
+        let [low, high] = p.return_limits;
+        if outcome == Outcome::Running
+            && p.termination == Termination::Cumulative
+            && (self.return_so_far <= low || self.return_so_far >= high)
+        {
+            outcome = Outcome::ReturnLimit;
+        }
         RewardMsg {
             stamp: pose.stamp,
             r1,
             r2,
             r3,
-            total: r1 + r2 + r3,
+            total,
             outcome,
             dist_end: dist,
         }
@@ -264,5 +327,53 @@ mod tests {
                 .r2,
             0.0
         );
+    }
+
+    /// The paper's open readings, each switched on alone against the step-reward defaults.
+    #[test]
+    fn each_reading_of_the_end_rule_and_of_r2() {
+        let scene = Scene::load("multi-dynamic").unwrap();
+        let empty = ObstacleTruth {
+            stamp: Stamp::default(),
+            obstacles: vec![],
+        };
+        let with = |f: fn(&mut RewardParams)| {
+            let mut p = RewardParams::default();
+            f(&mut p);
+            let mut r = Reward::new(&scene, p);
+            r.reset(&pose(0, [0.0, 0.0, 6.0]));
+            r
+        };
+        let d3 = ratings(&[Rating::D, Rating::C, Rating::A]);
+        // R2 of the worst rating only.
+        let m = with(|p| p.r2_mode = R2Mode::Worst).step(&pose(1, [0.0, 0.2, 6.0]), &empty, &d3);
+        assert_eq!(m.r2, -30.0);
+        // The cumulative reading: each step costs 3 - 40 + 0.2 = -36.8, so the 272nd reaches
+        // -10,000 and ends the episode; the step reading goes on.
+        let mut cum = with(|p| p.termination = Termination::Cumulative);
+        let mut step = with(|_| {});
+        let mut ended = None;
+        for t in 1..400u32 {
+            let y = 0.1 * t as f64;
+            let m = cum.step(&pose(t, [0.0, y, 6.0]), &empty, &d3);
+            assert_eq!(
+                step.step(&pose(t, [0.0, y, 6.0]), &empty, &d3).outcome,
+                Outcome::Running
+            );
+            if m.outcome != Outcome::Running {
+                ended = Some((t, m.outcome, m.r3));
+                break;
+            }
+        }
+        assert_eq!(ended, Some((272, Outcome::ReturnLimit, 0.0)));
+        assert!(Outcome::ReturnLimit.is_terminal());
+        // The time limit as a failure: R3's penalty, terminal.
+        let m = with(|p| p.time_limit = TimeLimitMode::Fail).step(
+            &pose(scene.step_limit, [0.0, 3.0, 6.0]),
+            &empty,
+            &ratings(&[]),
+        );
+        assert_eq!((m.outcome, m.r3), (Outcome::TimeLimitFailure, -30000.0));
+        assert!(m.outcome.is_terminal() && !m.outcome.is_truncated());
     }
 }

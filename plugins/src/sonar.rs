@@ -93,12 +93,22 @@ impl Sonar {
     }
 
     pub fn step(&mut self, pose: &Pose, truth: &ObstacleTruth) -> SonarFrame {
+        let mut frame = SonarFrame::default();
+        self.step_into(pose, truth, &mut frame);
+        frame
+    }
+
+    /// [`Sonar::step`] written over `frame`.
+    pub fn step_into(&mut self, pose: &Pose, truth: &ObstacleTruth, frame: &mut SonarFrame) {
+        frame.stamp = pose.stamp;
+        frame.origin = pose.position;
+        let detections = &mut frame.detections;
+        detections.clear();
         let origin = v3(pose.position);
         let c = &self.config;
         let noise = Normal::new(0.0, c.noise_std.max(0.0)).expect("std validated >= 0");
         let cos_fov = c.fov_half_angle_deg.map(|a| a.to_radians().cos());
         let range2 = c.range * c.range;
-        let mut detections = Vec::with_capacity(truth.obstacles.len());
         for o in &truth.obstacles {
             let center = v3(o.center);
             let half = v3(o.half_extents);
@@ -151,11 +161,6 @@ impl Sonar {
                 half_extents: o.half_extents,
             });
         }
-        SonarFrame {
-            stamp: pose.stamp,
-            origin: pose.position,
-            detections,
-        }
     }
 }
 
@@ -189,13 +194,8 @@ impl crate::plugin::Plugin for Sonar {
         inputs: &crate::plugin::Inputs,
         out: &mut Option<auv_schemas::AnyMessage>,
     ) -> Result<(), crate::plugin::PluginError> {
-        use auv_schemas::Message;
-        let frame = Sonar::step(
-            self,
-            inputs.get::<Pose>(0)?,
-            inputs.get::<ObstacleTruth>(1)?,
-        );
-        *out = Some(frame.into_any());
+        let (pose, truth) = (inputs.get::<Pose>(0)?, inputs.get::<ObstacleTruth>(1)?);
+        self.step_into(pose, truth, crate::plugin::refill(out));
         Ok(())
     }
 }

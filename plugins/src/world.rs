@@ -30,6 +30,9 @@ pub struct WorldConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct WorldSettings {
+    /// Every episode's obstacles start at their first end point (the paper's one fixed
+    /// scene), instead of at a phase drawn from the episode's seed.
+    pub fixed_phase: bool,
     pub obs: ObsConfig,
     pub sonar: SonarConfig,
     pub cpm: CpmSettings,
@@ -89,6 +92,7 @@ impl CpmSettings {
 impl Default for WorldSettings {
     fn default() -> Self {
         Self {
+            fixed_phase: false,
             obs: ObsConfig::default(),
             sonar: SonarConfig::default(),
             cpm: CpmSettings::default(),
@@ -99,7 +103,8 @@ impl Default for WorldSettings {
 
 impl WorldSettings {
     /// These settings on `scene` (checked by [`WorldSettings::validate`], not here).
-    pub fn on(&self, scene: Scene) -> WorldConfig {
+    pub fn on(&self, mut scene: Scene) -> WorldConfig {
+        scene.fixed_phase |= self.fixed_phase;
         WorldConfig {
             cpm: self.cpm.with_radius(scene.auv_radius),
             scene,
@@ -121,6 +126,12 @@ impl WorldSettings {
             return Err(WorldError(format!(
                 "{} detection slots is more than 64",
                 self.obs.k
+            )));
+        }
+        let [low, high] = self.reward.return_limits;
+        if !(low < high) {
+            return Err(WorldError(format!(
+                "reward.return_limits [{low}, {high}] must be [low, high] with low < high"
             )));
         }
         if self
@@ -221,6 +232,7 @@ impl WorldConfig {
     /// The world less its scene.
     pub fn settings(&self) -> WorldSettings {
         WorldSettings {
+            fixed_phase: self.scene.fixed_phase,
             obs: self.obs,
             sonar: self.sonar,
             cpm: CpmSettings::from_params(&self.cpm),

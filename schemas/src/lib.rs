@@ -181,7 +181,7 @@ pub struct ObstacleState {
     pub velocity: [f64; 3],
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ObstacleTruth {
     pub stamp: Stamp,
     pub obstacles: Vec<ObstacleState>,
@@ -198,7 +198,7 @@ pub struct Detection {
 }
 
 /// What the sonar saw at a tick. Simulated or real, it has this one shape.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct SonarFrame {
     pub stamp: Stamp,
     /// The vehicle position the frame was taken from, metres.
@@ -228,7 +228,7 @@ pub struct TrackEstimate {
 
 /// A tracker's output for one tick: the tracks detected in the frame (in the frame's order),
 /// then the coasting ones.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Tracks {
     pub stamp: Stamp,
     pub tracks: Vec<TrackEstimate>,
@@ -267,7 +267,7 @@ pub struct TrackRating {
     pub velocity: [f64; 3],
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct CpmRatings {
     pub stamp: Stamp,
     /// The collision prediction set S (eq 16) for the action just taken.
@@ -286,6 +286,10 @@ pub enum Outcome {
     Collision,
     OutOfBounds,
     TimeLimit,
+    /// The return so far crossed a bound (the cumulative reading of the paper's end rule).
+    ReturnLimit,
+    /// The step limit, read as a failure: R3's penalty, and a terminal state.
+    TimeLimitFailure,
 }
 
 impl Outcome {
@@ -296,6 +300,8 @@ impl Outcome {
             Outcome::Collision => "collision",
             Outcome::OutOfBounds => "out_of_bounds",
             Outcome::TimeLimit => "time_limit",
+            Outcome::ReturnLimit => "return_limit",
+            Outcome::TimeLimitFailure => "time_limit_failure",
         }
     }
 
@@ -303,7 +309,11 @@ impl Outcome {
     pub fn is_terminal(self) -> bool {
         matches!(
             self,
-            Outcome::Success | Outcome::Collision | Outcome::OutOfBounds
+            Outcome::Success
+                | Outcome::Collision
+                | Outcome::OutOfBounds
+                | Outcome::ReturnLimit
+                | Outcome::TimeLimitFailure
         )
     }
 
@@ -330,15 +340,16 @@ pub struct RewardMsg {
     pub dist_end: f64,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ObsMode {
+    #[default]
     Paper,
     Rich,
 }
 
 /// The agent's input for the next action.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ObservationMsg {
     pub stamp: Stamp,
     pub mode: ObsMode,
@@ -514,6 +525,7 @@ pub trait Message:
     /// The message inside `m`, when `m` holds this type.
     fn from_any(m: &AnyMessage) -> Option<&Self>;
     fn from_any_owned(m: AnyMessage) -> Result<Self, AnyMessage>;
+    fn from_any_mut(m: &mut AnyMessage) -> Option<&mut Self>;
 }
 
 /// Runs code generic over one message type chosen at run time ([`MessageKind::visit`]): how a
@@ -586,6 +598,13 @@ macro_rules! messages {
                     AnyMessage::$variant(x) => Ok(x),
                     #[allow(unreachable_patterns)]
                     other => Err(other),
+                }
+            }
+            fn from_any_mut(m: &mut AnyMessage) -> Option<&mut Self> {
+                match m {
+                    AnyMessage::$variant(x) => Some(x),
+                    #[allow(unreachable_patterns)]
+                    _ => None,
                 }
             }
         })*

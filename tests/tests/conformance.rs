@@ -196,7 +196,7 @@ fn every_kind_by_kind(kind: BusKind) {
     sim.reset(0, 5);
     let mut msgs: Vec<AnyMessage> = sim
         .step(auv_schemas::Action::PlusY)
-        .messages
+        .messages()
         .iter()
         .flatten()
         .cloned()

@@ -140,11 +140,13 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
             sonar,
             cpm_tracker,
             stochastic,
+            fixed_phase,
             envs,
             ..
         } => {
             let t = Instant::now();
             let (mut sim, mut policy) = eval_policy(source, scene, *sonar, *envs, *stochastic)?;
+            sim.scene.fixed_phase |= *fixed_phase;
             sonar.apply(&mut sim);
             if let Some(t) = cpm_tracker {
                 sim.cpm.tracker = *t;

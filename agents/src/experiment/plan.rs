@@ -30,6 +30,8 @@ pub enum StepKind {
         sonar: SonarCondition,
         cpm_tracker: Option<Tracker>,
         stochastic: bool,
+        /// Every episode starts its obstacles at the same phase (the paper protocol).
+        fixed_phase: bool,
         envs: usize,
         train_seed: Option<u64>,
     },
@@ -246,6 +248,12 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
             // Only when set: the ids of existing evaluations do not move.
             base["cpm_tracker"] = t.spec().into();
         }
+        let protocol = exp.protocol();
+        let stochastic = e.stochastic || protocol.sampled_actions();
+        if protocol != auv_bridge::eval::Protocol::HeldOut {
+            base["protocol"] = protocol.name().into();
+            base["stochastic"] = stochastic.into();
+        }
         let slug = format!("{row:02}-{}", slug(&label));
         let mut sources = Vec::new();
         if let Some(run) = &e.run {
@@ -294,7 +302,8 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
                     seed,
                     sonar: e.sonar,
                     cpm_tracker: e.cpm_tracker,
-                    stochastic: e.stochastic,
+                    stochastic,
+                    fixed_phase: protocol.fixed_phase(),
                     envs,
                     train_seed,
                 },

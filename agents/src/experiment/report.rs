@@ -53,6 +53,11 @@ pub struct Row {
     pub collision: u64,
     pub out_of_bounds: u64,
     pub time_limit: u64,
+    /// Ends of the paper's alternative readings; written only when some episode ended so.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub return_limit: u64,
+    #[serde(skip_serializing_if = "is_zero")]
+    pub time_limit_failure: u64,
     pub episodes: u64,
     /// Wilson 95 % interval of the pooled success rate.
     pub ci95: [f64; 2],
@@ -153,6 +158,8 @@ pub(super) fn write_report(
             collision: sum(|s| s.collision),
             out_of_bounds: sum(|s| s.out_of_bounds),
             time_limit: sum(|s| s.time_limit),
+            return_limit: sum(|s| s.return_limit),
+            time_limit_failure: sum(|s| s.time_limit_failure),
             episodes,
             ci95: wilson95(success, episodes),
             success_rate_mean: rm,
@@ -246,6 +253,22 @@ pub(super) fn write_report(
     std::fs::write(&p, md.to_string()).map_err(|e| io(&p, e))
 }
 
+fn is_zero(n: &u64) -> bool {
+    *n == 0
+}
+
+/// The "time limit" cell, with the ends of the paper's alternative readings when there are any.
+fn other_ends(r: &Row) -> String {
+    let mut s = r.time_limit.to_string();
+    if r.time_limit_failure > 0 {
+        s += &format!(" (+ {} as failure)", r.time_limit_failure);
+    }
+    if r.return_limit > 0 {
+        s += &format!(", return limit {}", r.return_limit);
+    }
+    s
+}
+
 #[derive(Debug, Clone, Deserialize)]
 struct EvalSummaryLite {
     episodes: u64,
@@ -253,6 +276,10 @@ struct EvalSummaryLite {
     collision: u64,
     out_of_bounds: u64,
     time_limit: u64,
+    #[serde(default)]
+    return_limit: u64,
+    #[serde(default)]
+    time_limit_failure: u64,
     success_rate: f64,
     avg_steps_success: Option<f64>,
     path_efficiency: Option<f64>,
@@ -368,7 +395,7 @@ impl fmt::Display for Markdown<'_> {
                     100.0 * r.ci95[1],
                     r.collision,
                     r.out_of_bounds,
-                    r.time_limit,
+                    other_ends(r),
                     fmt_pm(r.path_efficiency_mean, r.path_efficiency_sd, 3, 1.0),
                 )?;
             }

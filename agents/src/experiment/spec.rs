@@ -55,6 +55,9 @@ pub struct ReferenceSpec {
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Defaults {
+    /// `paper`: every run trains in the paper's one fixed scene and every evaluation runs in
+    /// it with sampled actions (`auv_bridge::eval::Protocol`); unset: the held-out protocol.
+    pub protocol: Option<auv_bridge::eval::Protocol>,
     pub scene: Option<String>,
     pub seeds: Option<Vec<u64>>,
     pub steps: Option<u64>,
@@ -350,8 +353,18 @@ impl Experiment {
         r.scene.clone().or_else(|| self.spec.defaults.scene.clone())
     }
 
+    pub(super) fn protocol(&self) -> auv_bridge::eval::Protocol {
+        self.spec.defaults.protocol.unwrap_or_default()
+    }
+
     pub(super) fn sets_of(&self, r: &RunSpec, smoke: bool) -> Vec<String> {
-        let mut v = r.set.clone();
+        let mut v: Vec<String> = self
+            .protocol()
+            .train_sets()
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        v.extend(r.set.iter().cloned());
         if smoke {
             if let Some(extra) = self.spec.smoke.as_ref().and_then(|s| s.set.get(&r.algo)) {
                 v.extend(extra.iter().cloned());

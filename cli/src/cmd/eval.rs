@@ -32,6 +32,12 @@ pub struct EvalArgs {
     /// With --checkpoint: sample actions instead of taking the argmax.
     #[arg(long, requires = "checkpoint")]
     pub stochastic: bool,
+    /// `paper`: the paper's protocol, one fixed scene (as --fixed-phase) and, for a
+    /// checkpoint, sampled actions (as --stochastic; DQN: epsilon-greedy at its final
+    /// epsilon). Unset: seeded obstacle phases (a checkpoint trained in a fixed scene keeps
+    /// it), and the argmax.
+    #[arg(long, value_enum)]
+    pub protocol: Option<auv_bridge::eval::Protocol>,
     /// Write one JSON line per episode to this file.
     #[arg(long)]
     pub episodes_out: Option<std::path::PathBuf>,
@@ -59,6 +65,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    let protocol = a.protocol.unwrap_or_default();
     if let Some(ck) = &a.checkpoint {
         reject_world_flags_for_checkpoint(&a.world)?;
         let (summary, results) = auv_agents::cli::eval_checkpoint(
@@ -67,12 +74,13 @@ pub fn run(a: EvalArgs) -> Result<()> {
             a.episodes,
             a.seed,
             a.envs,
-            a.stochastic,
-            a.world.fixed_phase,
+            a.stochastic || protocol.sampled_actions(),
+            a.world.fixed_phase || protocol.fixed_phase(),
         )?;
         write_episodes(a.episodes_out.as_deref(), &results)?;
         return report(
             &summary,
+            a.protocol,
             a.json,
             &format!(
                 "{} on {}",
@@ -82,6 +90,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         );
     }
     let mut config = a.world.config()?;
+    config.scene.fixed_phase |= protocol.fixed_phase();
     prepare_world(a.policy.as_str(), &mut config)?;
     let min_steps = config.scene.min_steps();
     let mut env = InProcessEnv::new(config.clone(), a.envs.min(a.episodes as usize));
@@ -102,6 +111,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     write_episodes(a.episodes_out.as_deref(), &results)?;
     report(
         &EvalSummary::from_results(&results, min_steps),
+        a.protocol,
         a.json,
         &format!("{} on {}", a.policy, config.scene.name),
     )
@@ -147,12 +157,24 @@ fn write_episodes(
     std::fs::write(path, out).map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
 }
 
-/// Prints a summary as JSON or as a short table.
-pub fn report(s: &EvalSummary, json: bool, what: &str) -> Result<()> {
+/// Prints a summary as JSON or as a short table; the protocol when one was asked for.
+pub fn report(
+    s: &EvalSummary,
+    protocol: Option<auv_bridge::eval::Protocol>,
+    json: bool,
+    what: &str,
+) -> Result<()> {
     if json {
-        return print_json(s);
+        let mut v = serde_json::to_value(s)?;
+        if let Some(p) = protocol {
+            v["protocol"] = p.name().into();
+        }
+        return print_json(&v);
     }
-    println!("{what}: {} episodes", s.episodes);
+    match protocol {
+        Some(p) => println!("{what}: {} episodes, {p} protocol", s.episodes),
+        None => println!("{what}: {} episodes", s.episodes),
+    }
     println!(
         "  success {} ({:.2} %, 95 % CI {:.2}-{:.2} %)",
         s.success,
@@ -164,6 +186,12 @@ pub fn report(s: &EvalSummary, json: bool, what: &str) -> Result<()> {
         "  collision {}, out of bounds {}, time limit {}",
         s.collision, s.out_of_bounds, s.time_limit
     );
+    if s.return_limit + s.time_limit_failure > 0 {
+        println!(
+            "  return limit {}, time limit as failure {}",
+            s.return_limit, s.time_limit_failure
+        );
+    }
     match (s.avg_steps_success, s.path_efficiency) {
         (Some(a), Some(e)) => println!("  avg steps of successes {a:.1}, path efficiency {e:.3}"),
         _ => println!("  no successful episode"),
