@@ -2,4 +2,39 @@
 //!
 //! A checkpoint written by `auv-agents` (a directory with `meta.json` and `model.safetensors`)
 //! is read here, and its network runs as plain Rust over contiguous weights, so evaluation,
-//! the vehicle agent and rollout workers need no libtorch.
+//! the vehicle agent and rollout workers need no libtorch. Every network the project trains
+//! runs: PPO's LSTM with either head layout, its observation normaliser and the shield's
+//! action mask; DQN's Q-network; TRPO's policy. The probabilities agree with tch's to about
+//! 1e-7 (the `policy_equality` test of `auv-agents` checks every shipped model).
+//!
+//! ```no_run
+//! use auv_bridge::eval::run_episodes;
+//! use auv_bridge::env::InProcessEnv;
+//! # fn sim() -> auv_bridge::SimConfig { unimplemented!() }
+//! let ck = auv_policy::Checkpoint::load("models/cpm-lstm-ppo-plus_multi-dynamic".as_ref())?;
+//! // The world the checkpoint was trained for (its observation, shield and reward settings).
+//! let mut env = InProcessEnv::new(sim(), 8);
+//! let mut policy = ck.into_policy(8, false);
+//! let results = run_episodes(&mut env, policy.as_mut(), 100, 1_000_003, |_| {})?;
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
+//! - [`Checkpoint`]: loads a checkpoint directory; [`Checkpoint::into_policy`] gives the
+//!   evaluation policy ([`RecurrentPolicy`] for PPO, [`FeedForwardPolicy`] for DQN and TRPO).
+//! - [`net`]: the forward passes, over a batch of environments, with the LSTM state kept per
+//!   environment ([`net::RecurrentState`]) and no allocation per step.
+//! - [`act`]: masking, probabilities, argmax and sampling.
+//! - [`arch`]: what the network needs from `meta.json`.
+//! - [`PolicyError`]: why a checkpoint did not load, naming the file and the tensor.
+
+pub mod act;
+pub mod arch;
+mod error;
+mod kernel;
+pub mod net;
+mod policy;
+pub mod weights;
+
+pub use arch::{Algo, Arch, Heads};
+pub use error::{PolicyError, Result};
+pub use policy::{Checkpoint, FeedForwardPolicy, Network, Pick, RecurrentPolicy};
