@@ -271,15 +271,8 @@ impl Policy for FfPolicy {
     }
 }
 
-/// A uniformly random action among those allowed by `mask` (any action if none is).
-pub fn random_allowed(mask: u8, rng: &mut impl Rng) -> usize {
-    let allowed: Vec<usize> = (0..NUM_ACTIONS).filter(|a| mask & (1 << a) != 0).collect();
-    if allowed.is_empty() {
-        rng.random_range(0..NUM_ACTIONS)
-    } else {
-        allowed[rng.random_range(0..allowed.len())]
-    }
-}
+/// DQN's exploring choice, shared with the libtorch-free policies.
+pub use auv_policy::act::random_allowed;
 
 // ---------------------------------------------------------------------------------------------
 // Demonstrations (ours, beyond the paper): the warm start PPO's `cpm-lstm-ppo+` uses.
@@ -416,18 +409,4 @@ pub fn clone_policy(
         (loss, acc) = (sl / nb, sa / nb);
     }
     Ok((loss, acc))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn random_allowed_respects_the_mask() {
-        let mut rng = seed::rng(3, Stream::Policy);
-        for _ in 0..200 {
-            let a = random_allowed(0b001010, &mut rng);
-            assert!(a == 1 || a == 3);
-        }
-    }
 }

@@ -22,6 +22,8 @@ use crate::run::Episodes;
 pub use crate::run::{train_episode_seed, EpisodeLog};
 use auv_bridge::env::{StepBatch, VecEnv};
 use auv_plugins::seed::mix;
+/// The action choices of evaluation and rollouts, shared with the libtorch-free policies.
+pub use auv_policy::act::{argmax, sample};
 use auv_schemas::NUM_ACTIONS;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -170,28 +172,6 @@ pub struct UpdateStats {
     /// must reproduce the rollout's log-probabilities (same states, masks and inputs), so this
     /// is ~1e-6 unless something is inconsistent.
     pub first_logp_drift: f64,
-}
-
-/// Samples from probabilities `p` (sums to 1) with one uniform draw.
-pub fn sample(p: &[f32], u: f32) -> usize {
-    let mut acc = 0.0;
-    let mut last = 0;
-    for (i, &x) in p.iter().enumerate() {
-        if x > 0.0 {
-            acc += x;
-            last = i;
-            if u < acc {
-                return i;
-            }
-        }
-    }
-    last
-}
-
-pub fn argmax(p: &[f32]) -> usize {
-    p.iter()
-        .enumerate()
-        .fold(0, |b, (i, &x)| if x > p[b] { i } else { b })
 }
 
 /// The network, its optimiser and normalisers: what a checkpoint holds.
@@ -747,17 +727,6 @@ mod tests {
         for (got, want) in adv.iter().zip([-2.0 / s, 0.0, 100.0, 2.0 / s]) {
             assert!((got - want).abs() < 1e-5, "{adv:?}");
         }
-    }
-
-    #[test]
-    fn sampling_never_picks_zero_probability_actions() {
-        let p = [0.0, 0.5, 0.0, 0.5, 0.0, 0.0];
-        for k in 0..100 {
-            let a = sample(&p, k as f32 / 100.0);
-            assert!(a == 1 || a == 3);
-        }
-        assert_eq!(sample(&p, 0.9999999), 3);
-        assert_eq!(argmax(&[0.1, 0.2, 0.7, 0.0, 0.0, 0.0]), 2);
     }
 
     #[test]

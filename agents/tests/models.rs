@@ -35,8 +35,10 @@ fn outcome_name(r: &EpisodeResult) -> String {
         .unwrap_or_default()
 }
 
-#[test]
-fn shipped_models_reproduce_their_published_episodes() {
+/// Re-evaluates every model with published episodes through `eval` (the model's directory,
+/// scene, episode count and base seed in; the episodes out) and checks them against the
+/// published ones.
+fn check_published(path: &str, eval: impl Fn(&Path, &str, u64, u64) -> Vec<EpisodeResult>) {
     let mut checked = Vec::new();
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(models_dir())
         .expect("models/ exists")
@@ -56,16 +58,7 @@ fn shipped_models_reproduce_their_published_episodes() {
             .lines()
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
-        let (_, got) = auv_agents::cli::eval_checkpoint(
-            dir,
-            Some(&p.scene),
-            want.len() as u64,
-            p.seed,
-            8,
-            false,
-            false,
-        )
-        .unwrap_or_else(|e| panic!("{name} does not load: {e}"));
+        let got = eval(dir, &p.scene, want.len() as u64, p.seed);
         assert_eq!(got.len(), want.len(), "{name}");
         for (g, w) in got.iter().zip(&want) {
             let same = g.index == w.index
@@ -75,8 +68,8 @@ fn shipped_models_reproduce_their_published_episodes() {
                 && (g.ret - w.ret).abs() <= 1e-6 * w.ret.abs().max(1.0);
             assert!(
                 same,
-                "{name}, episode {}: got {} in {} steps (return {}), published {} in {} steps \
-                 (return {})",
+                "{name} ({path}), episode {}: got {} in {} steps (return {}), published {} in \
+                 {} steps (return {})",
                 w.index,
                 outcome_name(g),
                 g.steps,
@@ -94,7 +87,34 @@ fn shipped_models_reproduce_their_published_episodes() {
             .any(|n| n == "cpm-lstm-ppo-plus_multi-dynamic"),
         "the headline model was not checked: {checked:?}"
     );
-    eprintln!("re-evaluated {} models: {checked:?}", checked.len());
+    eprintln!(
+        "re-evaluated {} models ({path}): {checked:?}",
+        checked.len()
+    );
+}
+
+#[test]
+fn shipped_models_reproduce_their_published_episodes() {
+    check_published("tch", |dir, scene, episodes, seed| {
+        let (_, got) =
+            auv_agents::cli::eval_checkpoint(dir, Some(scene), episodes, seed, 8, false, false)
+                .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
+        got
+    });
+}
+
+/// The same episodes with the libtorch-free forward pass of `auv-policy` choosing.
+#[test]
+fn shipped_models_reproduce_their_published_episodes_without_libtorch() {
+    check_published("auv-policy", |dir, scene, episodes, seed| {
+        let mut setup = auv_agents::algo::eval_setup(dir, Some(scene), 8, false)
+            .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
+        setup.policy = auv_policy::Checkpoint::load(dir)
+            .unwrap_or_else(|e| panic!("{e}"))
+            .into_policy(8, false);
+        let (_, got) = auv_agents::algo::evaluate(setup, episodes, seed, 8, false).unwrap();
+        got
+    });
 }
 
 #[test]
