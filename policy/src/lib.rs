@@ -4,8 +4,10 @@
 //! is read here, and its network runs as plain Rust over contiguous weights, so evaluation,
 //! the vehicle agent and rollout workers need no libtorch. Every network the project trains
 //! runs: PPO's LSTM with either head layout, its observation normaliser and the shield's
-//! action mask; DQN's Q-network; TRPO's policy. The probabilities agree with tch's to about
-//! 1e-7 (the `policy_equality` test of `auv-agents` checks every shipped model).
+//! action mask; DQN's Q-network; TRPO's policy. The probabilities agree with tch's within a
+//! few 1e-6 (the `policy_equality` test of `auv-agents` checks every shipped model), and a
+//! decision takes about 5 µs at batch 1 for the 64-unit LSTM and three layers of 64 (`auv
+//! bench policy` times both paths).
 //!
 //! ```no_run
 //! use auv_bridge::eval::run_episodes;

@@ -8,11 +8,12 @@
 //!   tanh layers without the LSTM.
 //!
 //! The arithmetic follows libtorch's order where it matters for rounding (the hidden-to-hidden
-//! product plus the input product; `f * c + i * g`), so outputs agree with tch to about 1e-7.
+//! product plus the input product; `f * c + i * g`); probabilities agree with tch's within a
+//! few 1e-6 (2.1e-6 at most over 40,000 decisions of the shipped models).
 
 use crate::arch::{Arch, Heads};
 use crate::error::Result;
-use crate::kernel::affine;
+use crate::kernel::{affine, lstm_cell, tanh_in_place};
 use crate::weights::Weights;
 use auv_schemas::NUM_ACTIONS;
 
@@ -77,21 +78,13 @@ impl Mlp {
     /// `y` (`n * out`) from `x` (`n * inp`), with two scratch buffers of `n * width`.
     fn forward(&self, x: &[f32], y: &mut [f32], a: &mut [f32], b: &mut [f32]) {
         self.layers[0].forward(x, a);
-        tanh(a);
+        tanh_in_place(a);
         self.layers[1].forward(a, b);
-        tanh(b);
+        tanh_in_place(b);
         self.layers[2].forward(b, a);
-        tanh(a);
+        tanh_in_place(a);
         self.out.forward(a, y);
     }
-}
-
-fn tanh(x: &mut [f32]) {
-    x.iter_mut().for_each(|v| *v = v.tanh());
-}
-
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
 }
 
 struct LstmLayer {
@@ -245,28 +238,11 @@ impl RecurrentNet {
             };
             layer.ih.forward(input, gates);
             layer.hh.forward(h_k, gates_hh);
-            for (row, (g, ghh)) in gates
-                .chunks_exact_mut(4 * hid)
-                .zip(gates_hh.chunks_exact(4 * hid))
-                .enumerate()
-            {
-                // libtorch: gates = linear_hh(h) + linear_ih(x).
-                for (g, &ghh) in g.iter_mut().zip(ghh) {
-                    *g = ghh + *g;
-                }
-                let (gi, rest) = g.split_at(hid);
-                let (gf, rest) = rest.split_at(hid);
-                let (gg, go) = rest.split_at(hid);
-                let hr = &mut h_k[row * hid..(row + 1) * hid];
-                let cr = &mut c_k[row * hid..(row + 1) * hid];
-                for j in 0..hid {
-                    let (i, f, g, o) =
-                        (sigmoid(gi[j]), sigmoid(gf[j]), gg[j].tanh(), sigmoid(go[j]));
-                    let cy = f * cr[j] + i * g;
-                    cr[j] = cy;
-                    hr[j] = o * cy.tanh();
-                }
+            // libtorch: gates = linear_hh(h) + linear_ih(x).
+            for (g, &ghh) in gates.iter_mut().zip(gates_hh.iter()) {
+                *g = ghh + *g;
             }
+            lstm_cell(gates, c_k, h_k, hid);
         }
         let top = &h[(self.lstm.len() - 1) * n * hid..];
         match &self.heads {

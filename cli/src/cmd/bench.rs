@@ -1,4 +1,5 @@
-//! `auv bench env`: environment stepping speed on one thread, JSON out.
+//! `auv bench env`: environment stepping speed on one thread, JSON out. `auv bench policy`
+//! is in [`super::bench_policy`].
 
 use super::common::{print_json, WorldArgs};
 use anyhow::{bail, Result};
@@ -18,6 +19,9 @@ pub enum BenchCommand {
     Bus(auv_bridge::bench::BenchBusArgs),
     /// End-to-end training env-steps/s (rollout + update) and its split.
     Train(auv_agents::cli::BenchTrainArgs),
+    /// A trained policy's decision through auv-policy (no libtorch) and through tch: latency
+    /// at batch 1 (p50, p99) and decisions/s at larger batches, in one run.
+    Policy(super::bench_policy::PolicyBenchArgs),
 }
 
 #[derive(Args)]
@@ -41,6 +45,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Train(a) => auv_agents::cli::bench_train(&a)
             .map(|_| ())
             .map_err(Into::into),
+        BenchCommand::Policy(a) => super::bench_policy::run(a),
     }
 }
 

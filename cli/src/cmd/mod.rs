@@ -2,6 +2,7 @@
 
 pub mod agent;
 pub mod bench;
+pub mod bench_policy;
 pub mod common;
 pub mod cpm;
 pub mod eval;
