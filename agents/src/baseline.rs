@@ -8,13 +8,13 @@ use crate::config::apply_overrides;
 pub use crate::config::{is_baseline_algo, BASELINE_ALGOS as ALGOS};
 use crate::error::{AgentError, Result};
 use crate::model;
-use crate::ppo::{argmax, sample};
 use crate::run::{self, load_scene, Episodes, RunLogs, TrainOptions, TrainReport};
 use auv_bridge::env::{InProcessEnv, StepBatch};
 use auv_bridge::eval::Policy;
 use auv_bridge::SimConfig;
 use auv_plugins::observation::{ObsConfig, OBS_LAYOUT_VERSION};
 use auv_plugins::seed::{self, Stream};
+use auv_policy::act::choose;
 use auv_schemas::{ObsMode, Outcome, NUM_ACTIONS};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -190,15 +190,8 @@ impl RunSetup {
 // ---------------------------------------------------------------------------------------------
 // Evaluation policy.
 
-/// How a [`FfPolicy`] picks among its network's six outputs.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Pick {
-    Argmax,
-    /// Sample from the softmax of the outputs (TRPO's stochastic policy).
-    Sample,
-    /// A uniformly random allowed action with this probability, else the argmax (DQN).
-    EpsGreedy(f64),
-}
+/// How a [`FfPolicy`] picks among its network's six outputs, as the libtorch-free policies do.
+pub use auv_policy::act::Pick;
 
 /// A feed-forward checkpoint as an evaluation policy: one forward per batch, masked actions are
 /// never chosen.
@@ -254,19 +247,7 @@ impl Policy for FfPolicy {
         });
         for i in 0..n {
             let row = &out[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS];
-            let rng = &mut self.rngs[i];
-            let a = match self.pick {
-                Pick::Argmax => argmax(row),
-                Pick::Sample => sample(row, rng.random::<f32>()),
-                Pick::EpsGreedy(eps) => {
-                    if rng.random::<f64>() < eps {
-                        random_allowed(batch.action_mask[i], rng)
-                    } else {
-                        argmax(row)
-                    }
-                }
-            };
-            actions[i] = a as u8;
+            actions[i] = choose(self.pick, row, batch.action_mask[i], &mut self.rngs[i]) as u8;
         }
     }
 }

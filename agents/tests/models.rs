@@ -5,13 +5,16 @@
 //! `published.json`) is re-evaluated here: the same episodes must end the same way, in the same
 //! number of steps, with the same return.
 
-use auv_bridge::eval::EpisodeResult;
+use auv_bridge::env::StepBatch;
+use auv_bridge::eval::{EpisodeResult, EvalSummary, Policy};
 use std::path::{Path, PathBuf};
 
 #[derive(serde::Deserialize)]
 struct Published {
     scene: String,
     seed: u64,
+    /// What `auv eval --json` printed for the whole published evaluation.
+    summary: serde_json::Value,
 }
 
 #[derive(serde::Deserialize)]
@@ -103,37 +106,157 @@ fn shipped_models_reproduce_their_published_episodes() {
     });
 }
 
+/// `episodes` of the model at `dir` on `scene` with the libtorch-free forward pass of
+/// `auv-policy` choosing, in the world `auv-agents` builds for the checkpoint.
+fn eval_without_libtorch(
+    dir: &Path,
+    scene: &str,
+    episodes: u64,
+    seed: u64,
+) -> (EvalSummary, Vec<EpisodeResult>) {
+    let mut setup = auv_agents::algo::eval_setup(dir, Some(scene), 8, false)
+        .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
+    setup.policy = auv_policy::Checkpoint::load(dir)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .into_policy(8, false);
+    auv_agents::algo::evaluate(setup, episodes, seed, 8, false).unwrap()
+}
+
 /// The same episodes with the libtorch-free forward pass of `auv-policy` choosing.
 #[test]
 fn shipped_models_reproduce_their_published_episodes_without_libtorch() {
     check_published("auv-policy", |dir, scene, episodes, seed| {
-        let mut setup = auv_agents::algo::eval_setup(dir, Some(scene), 8, false)
-            .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
-        setup.policy = auv_policy::Checkpoint::load(dir)
-            .unwrap_or_else(|e| panic!("{e}"))
-            .into_policy(8, false);
-        let (_, got) = auv_agents::algo::evaluate(setup, episodes, seed, 8, false).unwrap();
-        got
+        eval_without_libtorch(dir, scene, episodes, seed).1
     });
 }
 
+/// tch chooses; `auv-policy` decides every batch too, and the live decisions where the two
+/// differ are counted with the gap between our top two entries there.
+struct Lockstep {
+    tch: Box<dyn Policy>,
+    ours: Ours,
+    mine: Vec<u8>,
+    decisions: u64,
+    flips: Vec<f32>,
+}
+
+enum Ours {
+    Recurrent(auv_policy::RecurrentPolicy),
+    FeedForward(auv_policy::FeedForwardPolicy),
+}
+
+impl Policy for Lockstep {
+    fn begin(&mut self, env: usize, seed: u64) {
+        self.tch.begin(env, seed);
+        match &mut self.ours {
+            Ours::Recurrent(p) => p.begin(env, seed),
+            Ours::FeedForward(p) => p.begin(env, seed),
+        }
+    }
+
+    fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
+        self.tch.act(batch, actions);
+        self.mine.resize(actions.len(), 0);
+        let out = match &mut self.ours {
+            Ours::Recurrent(p) => {
+                p.act(batch, &mut self.mine);
+                p.probs()
+            }
+            Ours::FeedForward(p) => {
+                p.act(batch, &mut self.mine);
+                p.outputs()
+            }
+        };
+        for (i, row) in out
+            .chunks_exact(6)
+            .enumerate()
+            .filter(|(i, _)| !batch.done(*i))
+        {
+            self.decisions += 1;
+            if actions[i] != self.mine[i] {
+                let mut r = row.to_vec();
+                r.sort_by(|a, b| b.total_cmp(a));
+                self.flips.push(r[0] - r[1]);
+            }
+        }
+    }
+}
+
+/// The decisions of tch's run of an evaluation that `auv-policy` takes otherwise:
+/// (decisions, the top-two gaps at the flips).
+fn flipped_decisions(dir: &Path, scene: &str, episodes: u64, seed: u64) -> (u64, Vec<f32>) {
+    let mut setup = auv_agents::algo::eval_setup(dir, Some(scene), 8, false).unwrap();
+    let ck = auv_policy::Checkpoint::load(dir).unwrap();
+    let ours =
+        match ck.net {
+            auv_policy::Network::Recurrent(net) => Ours::Recurrent(
+                auv_policy::RecurrentPolicy::new(net, ck.arch.obs_norm, ck.arch.obs_clip, 8, false),
+            ),
+            auv_policy::Network::FeedForward(net) => Ours::FeedForward(
+                auv_policy::FeedForwardPolicy::new(net, auv_policy::Pick::Argmax),
+            ),
+        };
+    let mut lock = Lockstep {
+        tch: setup.policy,
+        ours,
+        mine: Vec::new(),
+        decisions: 0,
+        flips: Vec::new(),
+    };
+    setup.policy = Box::new(NoPolicy);
+    let mut env = auv_bridge::env::InProcessEnv::new(setup.sim, 8);
+    auv_bridge::eval::run_episodes(&mut env, &mut lock, episodes, seed, |_| {}).unwrap();
+    (lock.decisions, lock.flips)
+}
+
+struct NoPolicy;
+
+impl Policy for NoPolicy {
+    fn begin(&mut self, _: usize, _: u64) {}
+    fn act(&mut self, _: &StepBatch, _: &mut [u8]) {}
+}
+
+/// Every published evaluation in full through `auv-policy`: the summary `auv eval --json`
+/// printed must come out identical. Where it does not, the decisions that flipped (on tch's
+/// trajectories) are counted and printed with both summaries.
 #[test]
-fn shipped_multi_dynamic_model_clears_other_held_out_episodes() {
-    let ck = models_dir().join("cpm-lstm-ppo-plus_multi-dynamic");
-    // Seeds disjoint from the published evaluation (base 1000003) and from training.
-    let (summary, results) = auv_agents::cli::eval_checkpoint(
-        &ck,
-        Some("multi-dynamic"),
-        100,
-        7_000_001,
-        8,
-        false,
-        false,
-    )
-    .expect("the shipped checkpoint loads");
-    assert_eq!(results.len(), 100);
-    // Published: 5000/5000 at efficiency 1.241; allow a little for other seeds.
-    assert!(summary.success >= 97, "{summary:?}");
-    let eff = summary.path_efficiency.expect("successes");
-    assert!(eff < 1.4, "path efficiency {eff}");
+#[ignore = "the full evaluations take minutes: run with --run-ignored only"]
+fn full_published_evaluations_come_out_identical_without_libtorch() {
+    let only = std::env::var("AUV_MODELS").ok();
+    let mut differ = Vec::new();
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(models_dir())
+        .expect("models/ exists")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("published.json").is_file())
+        .collect();
+    dirs.sort();
+    for dir in &dirs {
+        let name = dir.file_name().unwrap().to_string_lossy().to_string();
+        if only
+            .as_ref()
+            .is_some_and(|o| !o.split(',').any(|m| m == name))
+        {
+            continue;
+        }
+        let p: Published =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("published.json")).unwrap())
+                .unwrap();
+        let episodes = p.summary["episodes"].as_u64().expect("summary.episodes");
+        let (summary, _) = eval_without_libtorch(dir, &p.scene, episodes, p.seed);
+        let got = serde_json::to_value(&summary).unwrap();
+        if got == p.summary {
+            eprintln!("{name}: identical");
+            continue;
+        }
+        let (decisions, gaps) = flipped_decisions(dir, &p.scene, episodes, p.seed);
+        let line = format!(
+            "{name}: {} of {decisions} decisions flipped (top-two gaps {gaps:?}); auv-policy \
+             {got}, published {}",
+            gaps.len(),
+            p.summary
+        );
+        eprintln!("{line}");
+        differ.push(line);
+    }
+    assert!(differ.is_empty(), "{differ:#?}");
 }

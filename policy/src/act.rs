@@ -57,6 +57,31 @@ pub fn argmax(p: &[f32]) -> usize {
         .fold(0, |b, (i, &x)| if x > p[b] { i } else { b })
 }
 
+/// How a feed-forward policy picks among its network's six (masked) outputs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pick {
+    Argmax,
+    /// Sample from the outputs, already a softmax (TRPO's stochastic policy).
+    Sample,
+    /// A uniformly random allowed action with this probability, else the argmax (DQN).
+    EpsGreedy(f64),
+}
+
+/// The action `pick` takes from one row of outputs, drawing from `rng` as it needs.
+pub fn choose(pick: Pick, row: &[f32], mask: u8, rng: &mut impl Rng) -> usize {
+    match pick {
+        Pick::Argmax => argmax(row),
+        Pick::Sample => sample(row, rng.random::<f32>()),
+        Pick::EpsGreedy(eps) => {
+            if rng.random::<f64>() < eps {
+                random_allowed(mask, rng)
+            } else {
+                argmax(row)
+            }
+        }
+    }
+}
+
 /// A uniformly random action among those allowed by `mask` (any action if none is).
 pub fn random_allowed(mask: u8, rng: &mut impl Rng) -> usize {
     let mut allowed = [0usize; NUM_ACTIONS];

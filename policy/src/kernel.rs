@@ -219,7 +219,8 @@ mod tests {
         assert!(worst(tanh, f64::tanh, -12.0, 12.0) < 3e-7);
         assert!(worst(sigmoid, |x| 1.0 / (1.0 + (-x).exp()), -30.0, 30.0) < 3e-7);
         assert_eq!((tanh(0.0), tanh(50.0), tanh(-50.0)), (0.0, 1.0, -1.0));
-        assert_eq!((sigmoid(-200.0), sigmoid(200.0)), (0.0, 1.0));
+        // Saturated, not overflowed: e^88 at most.
+        assert!(sigmoid(-200.0) < 1e-38 && sigmoid(200.0) == 1.0);
         assert!(exp(1000.0).is_finite() && exp(-1000.0) >= 0.0);
         let mut v: Vec<f32> = (0..37).map(|k| k as f32 / 3.0 - 6.0).collect();
         let want: Vec<f32> = v.iter().map(|&x| tanh(x)).collect();

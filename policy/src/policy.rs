@@ -4,7 +4,8 @@
 //! the argmax of its masked logits or samples their softmax. Sampling is seeded per episode
 //! (`auv_plugins::seed::rng(seed, Stream::Policy)`).
 
-use crate::act::{argmax, mask_outputs, probs_from_logits, random_allowed, sample, softmax};
+pub use crate::act::Pick;
+use crate::act::{argmax, choose, mask_outputs, probs_from_logits, sample, softmax};
 use crate::arch::{Algo, Arch, ObsNorm, META, WEIGHTS};
 use crate::error::{PolicyError, Result};
 use crate::net::{FeedForwardNet, FeedForwardScratch, RecurrentNet, RecurrentState};
@@ -194,16 +195,6 @@ impl Policy for RecurrentPolicy {
     }
 }
 
-/// How a [`FeedForwardPolicy`] picks among its network's six outputs.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Pick {
-    Argmax,
-    /// Sample from the softmax of the outputs (TRPO's stochastic policy).
-    Sample,
-    /// A uniformly random allowed action with this probability, else the argmax (DQN).
-    EpsGreedy(f64),
-}
-
 /// A DQN or TRPO checkpoint as a policy: one forward per batch; masked actions are never
 /// chosen.
 pub struct FeedForwardPolicy {
@@ -273,19 +264,7 @@ impl Policy for FeedForwardPolicy {
         }
         self.forward(&batch.obs, &batch.action_mask, n);
         for (i, row) in self.out.chunks_exact(NUM_ACTIONS).enumerate() {
-            let rng = &mut self.rngs[i];
-            let a = match self.pick {
-                Pick::Argmax => argmax(row),
-                Pick::Sample => sample(row, rng.random::<f32>()),
-                Pick::EpsGreedy(eps) => {
-                    if rng.random::<f64>() < eps {
-                        random_allowed(batch.action_mask[i], rng)
-                    } else {
-                        argmax(row)
-                    }
-                }
-            };
-            actions[i] = a as u8;
+            actions[i] = choose(self.pick, row, batch.action_mask[i], &mut self.rngs[i]) as u8;
         }
     }
 }

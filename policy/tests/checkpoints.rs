@@ -64,19 +64,27 @@ fn ppo_tensors(layers: usize, seed: u64) -> BTreeMap<String, Tensor> {
         t.insert(format!("lstm.bias_ih_l{k}"), f32_tensor(&[4 * H], &mut rng));
         t.insert(format!("lstm.bias_hh_l{k}"), f32_tensor(&[4 * H], &mut rng));
     }
-    for (name, inp, out) in [
-        ("l0", H, FC),
+    mlp_tensors(&mut t, "trunk", H, 7, &mut rng);
+    t
+}
+
+/// The tensors of `prefix`'s three tanh layers and output layer.
+fn mlp_tensors(
+    t: &mut BTreeMap<String, Tensor>,
+    prefix: &str,
+    inp: usize,
+    out: usize,
+    rng: &mut impl Rng,
+) {
+    for (name, i, o) in [
+        ("l0", inp, FC),
         ("l1", FC, FC),
         ("l2", FC, FC),
-        ("out", FC, 7),
+        ("out", FC, out),
     ] {
-        t.insert(
-            format!("trunk.{name}.weight"),
-            f32_tensor(&[out, inp], &mut rng),
-        );
-        t.insert(format!("trunk.{name}.bias"), f32_tensor(&[out], &mut rng));
+        t.insert(format!("{prefix}.{name}.weight"), f32_tensor(&[o, i], rng));
+        t.insert(format!("{prefix}.{name}.bias"), f32_tensor(&[o], rng));
     }
-    t
 }
 
 fn meta(layers: usize, norm: Option<usize>) -> String {
@@ -360,18 +368,7 @@ fn a_baseline_checkpoint_loads_its_own_network() {
     let dir = Dir::new("dqn");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let mut t = BTreeMap::new();
-    for (name, inp, out) in [
-        ("l0", OBS, FC),
-        ("l1", FC, FC),
-        ("l2", FC, FC),
-        ("out", FC, 6),
-    ] {
-        t.insert(
-            format!("q.{name}.weight"),
-            f32_tensor(&[out, inp], &mut rng),
-        );
-        t.insert(format!("q.{name}.bias"), f32_tensor(&[out], &mut rng));
-    }
+    mlp_tensors(&mut t, "q", OBS, 6, &mut rng);
     let meta = format!(
         r#"{{"format": "auv-agents-baseline", "version": 1, "algo": "dqn", "obs_layout_version": 1,
             "obs_len": {OBS}, "config": {{"fc_hidden": {FC}, "eps_end": 0.1}}}}"#
