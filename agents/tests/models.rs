@@ -216,9 +216,29 @@ impl Policy for NoPolicy {
     fn act(&mut self, _: &StepBatch, _: &mut [u8]) {}
 }
 
+/// The fields of `got` that differ from `published`: all exactly, but the interval, whose
+/// last digit the published files do not all share with this build's arithmetic.
+fn summary_differences(got: &serde_json::Value, published: &serde_json::Value) -> Vec<String> {
+    let fields = got.as_object().into_iter().flatten();
+    fields
+        .filter(|(k, v)| {
+            let p = &published[k.as_str()];
+            match (k.as_str(), v.as_array(), p.as_array()) {
+                ("ci95", Some(a), Some(b)) => a.iter().zip(b).any(|(a, b)| {
+                    let (a, b) = (a.as_f64().unwrap_or(f64::NAN), b.as_f64().unwrap_or(0.0));
+                    !((a - b).abs() <= 1e-12)
+                }),
+                _ => *v != p,
+            }
+        })
+        .map(|(k, v)| format!("{k} {v} (published {})", published[k.as_str()]))
+        .collect()
+}
+
 /// Every published evaluation in full through `auv-policy`: the summary `auv eval --json`
-/// printed must come out identical. Where it does not, the decisions that flipped (on tch's
-/// trajectories) are counted and printed with both summaries.
+/// printed must come out the same. Where it does not, with `AUV_FLIPS` set, the decisions
+/// that flipped (on tch's trajectories) are counted and printed. `AUV_MODELS=a,b` runs only
+/// those models.
 #[test]
 #[ignore = "the full evaluations take minutes: run with --run-ignored only"]
 fn full_published_evaluations_come_out_identical_without_libtorch() {
@@ -244,17 +264,19 @@ fn full_published_evaluations_come_out_identical_without_libtorch() {
         let episodes = p.summary["episodes"].as_u64().expect("summary.episodes");
         let (summary, _) = eval_without_libtorch(dir, &p.scene, episodes, p.seed);
         let got = serde_json::to_value(&summary).unwrap();
-        if got == p.summary {
-            eprintln!("{name}: identical");
+        let fields = summary_differences(&got, &p.summary);
+        if fields.is_empty() {
+            eprintln!("{name}: the same");
             continue;
         }
-        let (decisions, gaps) = flipped_decisions(dir, &p.scene, episodes, p.seed);
-        let line = format!(
-            "{name}: {} of {decisions} decisions flipped (top-two gaps {gaps:?}); auv-policy \
-             {got}, published {}",
-            gaps.len(),
-            p.summary
-        );
+        let mut line = format!("{name}: {}", fields.join(", "));
+        if std::env::var_os("AUV_FLIPS").is_some() {
+            let (decisions, gaps) = flipped_decisions(dir, &p.scene, episodes, p.seed);
+            line += &format!(
+                "; {} of {decisions} decisions flipped (top-two gaps {gaps:?})",
+                gaps.len()
+            );
+        }
         eprintln!("{line}");
         differ.push(line);
     }
