@@ -226,6 +226,9 @@ impl FeedForwardPolicy {
     }
 
     /// The masked outputs of `n` rows of `obs`, into [`FeedForwardPolicy::outputs`].
+    ///
+    /// # Panics
+    /// If `obs` or `masks` hold fewer than `n` rows.
     pub fn forward(&mut self, obs: &[f32], masks: &[u8], n: usize) {
         if n > self.rows {
             self.scratch = self.net.scratch(n);
