@@ -223,8 +223,8 @@ impl Policy for NoPolicy {
 }
 
 /// The fields of `got` that differ from `published`: counts exactly, rates and means to 1e-12
-/// relative (the last digit of some published figures is not this build's rounding; a changed
-/// episode moves them by far more).
+/// relative (serde_json reads a float to within an ulp of the one written; a changed episode
+/// moves them by far more).
 fn summary_differences(got: &serde_json::Value, published: &serde_json::Value) -> Vec<String> {
     fn same(a: &serde_json::Value, b: &serde_json::Value) -> bool {
         match (a, b) {
