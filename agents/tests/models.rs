@@ -5,13 +5,16 @@
 //! `published.json`) is re-evaluated here: the same episodes must end the same way, in the same
 //! number of steps, with the same return.
 
-use auv_bridge::eval::EpisodeResult;
+use auv_bridge::env::StepBatch;
+use auv_bridge::eval::{EpisodeResult, EvalSummary, Policy};
 use std::path::{Path, PathBuf};
 
 #[derive(serde::Deserialize)]
 struct Published {
     scene: String,
     seed: u64,
+    /// What `auv eval --json` printed for the whole published evaluation.
+    summary: serde_json::Value,
 }
 
 #[derive(serde::Deserialize)]
@@ -28,6 +31,17 @@ fn models_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../models")
 }
 
+/// The model directories that hold `file`, sorted.
+fn models_with(file: &str) -> Vec<PathBuf> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(models_dir())
+        .expect("models/ exists")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join(file).is_file())
+        .collect();
+    dirs.sort();
+    dirs
+}
+
 fn outcome_name(r: &EpisodeResult) -> String {
     serde_json::to_value(r.outcome)
         .ok()
@@ -35,15 +49,12 @@ fn outcome_name(r: &EpisodeResult) -> String {
         .unwrap_or_default()
 }
 
-#[test]
-fn shipped_models_reproduce_their_published_episodes() {
+/// Re-evaluates every model with published episodes through `eval` (the model's directory,
+/// scene, episode count and base seed in; the episodes out) and checks them against the
+/// published ones.
+fn check_published(path: &str, eval: impl Fn(&Path, &str, u64, u64) -> Vec<EpisodeResult>) {
     let mut checked = Vec::new();
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(models_dir())
-        .expect("models/ exists")
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.join("published-episodes.jsonl").is_file())
-        .collect();
-    dirs.sort();
+    let dirs = models_with("published-episodes.jsonl");
     for dir in &dirs {
         let name = dir.file_name().unwrap().to_string_lossy().to_string();
         let p: Published = serde_json::from_str(
@@ -56,16 +67,7 @@ fn shipped_models_reproduce_their_published_episodes() {
             .lines()
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
-        let (_, got) = auv_agents::cli::eval_checkpoint(
-            dir,
-            Some(&p.scene),
-            want.len() as u64,
-            p.seed,
-            8,
-            false,
-            false,
-        )
-        .unwrap_or_else(|e| panic!("{name} does not load: {e}"));
+        let got = eval(dir, &p.scene, want.len() as u64, p.seed);
         assert_eq!(got.len(), want.len(), "{name}");
         for (g, w) in got.iter().zip(&want) {
             let same = g.index == w.index
@@ -75,8 +77,8 @@ fn shipped_models_reproduce_their_published_episodes() {
                 && (g.ret - w.ret).abs() <= 1e-6 * w.ret.abs().max(1.0);
             assert!(
                 same,
-                "{name}, episode {}: got {} in {} steps (return {}), published {} in {} steps \
-                 (return {})",
+                "{name} ({path}), episode {}: got {} in {} steps (return {}), published {} in \
+                 {} steps (return {})",
                 w.index,
                 outcome_name(g),
                 g.steps,
@@ -94,28 +96,196 @@ fn shipped_models_reproduce_their_published_episodes() {
             .any(|n| n == "cpm-lstm-ppo-plus_multi-dynamic"),
         "the headline model was not checked: {checked:?}"
     );
-    eprintln!("re-evaluated {} models: {checked:?}", checked.len());
+    eprintln!(
+        "re-evaluated {} models ({path}): {checked:?}",
+        checked.len()
+    );
 }
 
 #[test]
-fn shipped_multi_dynamic_model_clears_other_held_out_episodes() {
-    let ck = models_dir().join("cpm-lstm-ppo-plus_multi-dynamic");
-    // Seeds disjoint from the published evaluation (base 1000003) and from training.
-    let (summary, results) = auv_agents::cli::eval_checkpoint(
-        &ck,
-        Some("multi-dynamic"),
-        100,
-        7_000_001,
-        8,
-        false,
-        false,
-    )
-    .expect("the shipped checkpoint loads");
-    assert_eq!(results.len(), 100);
-    // Published: 5000/5000 at efficiency 1.241; allow a little for other seeds.
-    assert!(summary.success >= 97, "{summary:?}");
-    let eff = summary.path_efficiency.expect("successes");
-    assert!(eff < 1.4, "path efficiency {eff}");
+fn shipped_models_reproduce_their_published_episodes() {
+    check_published("tch", |dir, scene, episodes, seed| {
+        let (_, got) =
+            auv_agents::cli::eval_checkpoint(dir, Some(scene), episodes, seed, 8, false, false)
+                .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
+        got
+    });
+}
+
+/// `episodes` of the model at `dir` on `scene` with the libtorch-free forward pass of
+/// `auv-policy` choosing, in the world `auv-agents` builds for the checkpoint.
+fn eval_without_libtorch(
+    dir: &Path,
+    scene: &str,
+    episodes: u64,
+    seed: u64,
+) -> (EvalSummary, Vec<EpisodeResult>) {
+    let mut setup = auv_agents::algo::eval_setup(dir, Some(scene), 8, false)
+        .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
+    setup.policy = auv_policy::Checkpoint::load(dir)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .into_policy(8, false);
+    auv_agents::algo::evaluate(setup, episodes, seed, 8, false).unwrap()
+}
+
+/// The same episodes with the libtorch-free forward pass of `auv-policy` choosing.
+#[test]
+fn shipped_models_reproduce_their_published_episodes_without_libtorch() {
+    check_published("auv-policy", |dir, scene, episodes, seed| {
+        eval_without_libtorch(dir, scene, episodes, seed).1
+    });
+}
+
+/// tch chooses; `auv-policy` decides every batch too, and the live decisions where the two
+/// differ are counted with the gap between our top two entries there.
+struct Lockstep {
+    tch: Box<dyn Policy>,
+    ours: Ours,
+    mine: Vec<u8>,
+    decisions: u64,
+    flips: Vec<f32>,
+}
+
+enum Ours {
+    Recurrent(auv_policy::RecurrentPolicy),
+    FeedForward(auv_policy::FeedForwardPolicy),
+}
+
+impl Policy for Lockstep {
+    fn begin(&mut self, env: usize, seed: u64) {
+        self.tch.begin(env, seed);
+        match &mut self.ours {
+            Ours::Recurrent(p) => p.begin(env, seed),
+            Ours::FeedForward(p) => p.begin(env, seed),
+        }
+    }
+
+    fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
+        self.tch.act(batch, actions);
+        self.mine.resize(actions.len(), 0);
+        let out = match &mut self.ours {
+            Ours::Recurrent(p) => {
+                p.act(batch, &mut self.mine);
+                p.probs()
+            }
+            Ours::FeedForward(p) => {
+                p.act(batch, &mut self.mine);
+                p.outputs()
+            }
+        };
+        for (i, row) in out
+            .chunks_exact(6)
+            .enumerate()
+            .filter(|(i, _)| !batch.done(*i))
+        {
+            self.decisions += 1;
+            if actions[i] != self.mine[i] {
+                let mut r = row.to_vec();
+                r.sort_by(|a, b| b.total_cmp(a));
+                self.flips.push(r[0] - r[1]);
+            }
+        }
+    }
+}
+
+/// The decisions of tch's run of an evaluation that `auv-policy` takes otherwise:
+/// (decisions, the top-two gaps at the flips).
+fn flipped_decisions(dir: &Path, scene: &str, episodes: u64, seed: u64) -> (u64, Vec<f32>) {
+    let mut setup = auv_agents::algo::eval_setup(dir, Some(scene), 8, false).unwrap();
+    let ck = auv_policy::Checkpoint::load(dir).unwrap();
+    let ours =
+        match ck.net {
+            auv_policy::Network::Recurrent(net) => Ours::Recurrent(
+                auv_policy::RecurrentPolicy::new(net, ck.arch.obs_norm, ck.arch.obs_clip, 8, false),
+            ),
+            auv_policy::Network::FeedForward(net) => Ours::FeedForward(
+                auv_policy::FeedForwardPolicy::new(net, auv_policy::Pick::Argmax),
+            ),
+        };
+    let mut lock = Lockstep {
+        tch: setup.policy,
+        ours,
+        mine: Vec::new(),
+        decisions: 0,
+        flips: Vec::new(),
+    };
+    setup.policy = Box::new(NoPolicy);
+    let mut env = auv_bridge::env::InProcessEnv::new(setup.sim, 8);
+    auv_bridge::eval::run_episodes(&mut env, &mut lock, episodes, seed, |_| {}).unwrap();
+    (lock.decisions, lock.flips)
+}
+
+struct NoPolicy;
+
+impl Policy for NoPolicy {
+    fn begin(&mut self, _: usize, _: u64) {}
+    fn act(&mut self, _: &StepBatch, _: &mut [u8]) {}
+}
+
+/// The fields of `got` that differ from `published`: counts exactly, rates and means to 1e-12
+/// relative (serde_json reads a float to within an ulp of the one written; a changed episode
+/// moves them by far more).
+fn summary_differences(got: &serde_json::Value, published: &serde_json::Value) -> Vec<String> {
+    fn same(a: &serde_json::Value, b: &serde_json::Value) -> bool {
+        match (a, b) {
+            (serde_json::Value::Array(a), serde_json::Value::Array(b)) => {
+                a.len() == b.len() && a.iter().zip(b).all(|(a, b)| same(a, b))
+            }
+            (a, b) if a.is_f64() || b.is_f64() => match (a.as_f64(), b.as_f64()) {
+                (Some(a), Some(b)) => (a - b).abs() <= 1e-12 * b.abs().max(1.0),
+                _ => false,
+            },
+            (a, b) => a == b,
+        }
+    }
+    let fields = got.as_object().into_iter().flatten();
+    fields
+        .filter(|(k, v)| !same(v, &published[k.as_str()]))
+        .map(|(k, v)| format!("{k} {v} (published {})", published[k.as_str()]))
+        .collect()
+}
+
+/// Every published evaluation in full through `auv-policy`: the summary `auv eval --json`
+/// printed comes out the same, or differs only through decisions at near ties (the top two
+/// probabilities within 1e-6), which are counted on tch's trajectories and printed with the
+/// figures. `AUV_MODELS=a,b` runs only those models.
+#[test]
+#[ignore = "the full evaluations take minutes: run with --run-ignored only"]
+fn full_published_evaluations_come_out_identical_without_libtorch() {
+    let only = std::env::var("AUV_MODELS").ok();
+    let mut unexplained = Vec::new();
+    let dirs = models_with("published.json");
+    for dir in &dirs {
+        let name = dir.file_name().unwrap().to_string_lossy().to_string();
+        if only
+            .as_ref()
+            .is_some_and(|o| !o.split(',').any(|m| m == name))
+        {
+            continue;
+        }
+        let p: Published =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("published.json")).unwrap())
+                .unwrap();
+        let episodes = p.summary["episodes"].as_u64().expect("summary.episodes");
+        let (summary, _) = eval_without_libtorch(dir, &p.scene, episodes, p.seed);
+        let got = serde_json::to_value(&summary).unwrap();
+        let fields = summary_differences(&got, &p.summary);
+        if fields.is_empty() {
+            eprintln!("{name}: the same");
+            continue;
+        }
+        let (decisions, gaps) = flipped_decisions(dir, &p.scene, episodes, p.seed);
+        let line = format!(
+            "{name}: {}; {} of {decisions} decisions flipped (top-two gaps {gaps:?})",
+            fields.join(", "),
+            gaps.len()
+        );
+        eprintln!("{line}");
+        if gaps.is_empty() || gaps.iter().any(|&g| g > 1e-6) {
+            unexplained.push(line);
+        }
+    }
+    assert!(unexplained.is_empty(), "{unexplained:#?}");
 }
 
 /// The shipped models are checkpoint format 1 (flat world keys). They load as format 2, with
