@@ -482,7 +482,8 @@ fn a_reduced_budget_replaces_seeds_steps_and_episodes() {
 
 /// Experiment caches key on the step hashes: refactoring how configurations are resolved or
 /// serialised must not move them. One FNV-1a digest per shipped file and budget over every
-/// step's `id hash`, pinned from the planner before the experiment module was split.
+/// step's `id hash`, pinned from the planner before the experiment module was split (the paper-protocol
+/// files since they were added).
 #[test]
 fn shipped_plans_keep_their_step_hashes() {
     let pinned = [
@@ -498,6 +499,10 @@ fn shipped_plans_keep_their_step_hashes() {
         ("exp3-random", true, "164fe58a3dc219fc"),
         ("hard-dense-sonar", false, "d3e6a3094cdb1d99"),
         ("hard-dense-sonar", true, "8fb73bf1fa5fab00"),
+        ("paper-readings", false, "231586b0571fbad5"),
+        ("paper-readings", true, "e03c6eb417e7d318"),
+        ("paper-table2", false, "e7b4c6577ad35949"),
+        ("paper-table2", true, "16e97a7abba93a6e"),
     ];
     let out = tmp("pinned-hashes");
     let mut got = Vec::new();
