@@ -165,11 +165,17 @@ pub fn report(
     what: &str,
 ) -> Result<()> {
     if json {
-        let mut v = serde_json::to_value(s)?;
-        if let Some(p) = protocol {
-            v["protocol"] = p.name().into();
+        #[derive(serde::Serialize)]
+        struct WithProtocol<'a> {
+            #[serde(flatten)]
+            summary: &'a EvalSummary,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            protocol: Option<&'static str>,
         }
-        return print_json(&v);
+        return print_json(&WithProtocol {
+            summary: s,
+            protocol: protocol.map(|p| p.name()),
+        });
     }
     match protocol {
         Some(p) => println!("{what}: {} episodes, {p} protocol", s.episodes),
