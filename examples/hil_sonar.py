@@ -58,7 +58,6 @@ def main():
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
     if args.connect:
         conf.insert_json5("connect/endpoints", json.dumps(args.connect))
@@ -87,8 +86,9 @@ def main():
             print(f"hil_sonar: skipped a pose: {e}", file=sys.stderr)
 
     _sub = session.declare_subscriber(f"auv/{args.sim}/vehicle/pose", on_pose)
-    # Announced after subscribing: whoever sees the token knows poses will be answered.
-    _token = session.liveliness().declare_token(f"auv/{args.sim}/@alive/hil-sonar")
+    # Announced after subscribing: whoever sees the token knows poses will be answered. The
+    # master waits for this name (`<node>-driver`) before the first tick.
+    _token = session.liveliness().declare_token(f"auv/{args.sim}/@alive/sonar-driver")
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     done.wait(args.max_seconds)

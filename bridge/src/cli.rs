@@ -49,9 +49,20 @@ pub struct BusArgs {
     /// and the master relays the newest one into the lockstep.
     #[arg(long, default_value = "emulated")]
     pub sonar: SonarSource,
-    /// With `--sonar external`: the longest wait for a frame of the current tick, ms.
-    #[arg(long, default_value_t = 200)]
+    /// With `--sonar external`: the longest wait for a frame of the current tick, ms; a tick
+    /// without its frame then follows --on-missing.
+    #[arg(long, default_value_t = 1000)]
     pub staleness_ms: u64,
+    /// With `--sonar external`: seconds to wait before the first tick for the driver's
+    /// liveliness token `auv/<sim>/@alive/sonar-driver` (and, on Zenoh, for the vehicle and
+    /// obstacles peers to see it); then fail naming the driver and the endpoints.
+    #[arg(long, default_value_t = 10.0)]
+    pub source_timeout: f64,
+    /// With `--sonar external`: what a tick without its frame does. `abort` ends the episode
+    /// with outcome sensor_fault and a non-zero exit; `hold` keeps the vehicle on station
+    /// (counted, toward the time limit) until frames come back. Never an empty or old frame.
+    #[arg(long, value_enum, default_value_t = crate::hil::OnMissing::Abort)]
+    pub on_missing: crate::hil::OnMissing,
     /// How `run` groups the plugins into peers it spawns: comma-separated groups, members
     /// joined by `+`. Co-hosted plugins exchange their messages inside one process (they still
     /// publish them), so the tick has fewer hops. `per-plugin` (6 peers) or `sim-group`
@@ -237,7 +248,43 @@ pub fn episode_json(rec: &EpisodeRecord, tracks: bool) -> Result<serde_json::Val
     Ok(v)
 }
 
-/// Runs one episode over the bus given by `bus` and returns its record. Peers are spawned from
+/// One episode over a bus, with the external source's relay report (HIL).
+#[derive(Debug, Clone)]
+pub struct BusEpisode {
+    pub rec: EpisodeRecord,
+    pub relay: Option<crate::hil::RelayReport>,
+}
+
+impl BusEpisode {
+    /// [`episode_json`], plus `relay` with an external source.
+    pub fn json(&self, tracks: bool) -> Result<serde_json::Value> {
+        let mut v = episode_json(&self.rec, tracks)?;
+        if let Some(r) = &self.relay {
+            v["relay"] = serde_json::to_value(r)?;
+        }
+        Ok(v)
+    }
+
+    /// An error when an external source ended the episode (policy `abort`): `auv run`
+    /// exits non-zero after printing the result.
+    pub fn check(&self) -> Result<()> {
+        if self.rec.outcome == auv_schemas::Outcome::SensorFault {
+            let r = self.relay.clone().unwrap_or_default();
+            bail!(
+                "the external source left tick {} without input (sensor_fault; relay: {} \
+                 fresh, {} stale, {} missing)",
+                self.rec.steps,
+                r.fresh,
+                r.stale,
+                r.missing
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Runs one episode over the bus given by `bus` and returns its record (and the relay's
+/// report with an external source). Peers are spawned from
 /// `exe` (which must understand `plugin`) unless `join` or `threads`.
 #[allow(clippy::too_many_arguments)]
 pub fn record_over_bus(
@@ -249,7 +296,7 @@ pub fn record_over_bus(
     policy: PolicyName,
     tracks: bool,
     tick_timeout: Duration,
-) -> Result<EpisodeRecord> {
+) -> Result<BusEpisode> {
     let mut policy = policy_by_name(policy.as_str(), config, 1)?;
     record_over_bus_with(
         config,
@@ -277,7 +324,7 @@ pub fn record_over_bus_with(
     tracks: bool,
     tick_timeout: Duration,
     agent_timeout: Duration,
-) -> Result<EpisodeRecord> {
+) -> Result<BusEpisode> {
     let external = policy.is_none();
     let mut placeholder = ExternalAgent;
     let policy: &mut dyn Policy = match policy {
@@ -288,7 +335,10 @@ pub fn record_over_bus_with(
         bail!("--agent external needs a bus another process can join (--bus zenoh or iceoryx2)");
     }
     if bus.bus == BusKind::InProcess && bus.record.is_none() && bus.sonar == SonarSource::Emulated {
-        return Ok(record_episode(config, seed, policy, tracks)?);
+        return Ok(BusEpisode {
+            rec: record_episode(config, seed, policy, tracks)?,
+            relay: None,
+        });
     }
     let hosting = match hosting {
         _ if bus.bus == BusKind::InProcess => Hosting::Threads,
@@ -309,11 +359,16 @@ pub fn record_over_bus_with(
     }
     if bus.sonar == SonarSource::External {
         o.external_sonar = Some(Duration::from_millis(bus.staleness_ms));
+        o.source.timeout = Duration::from_secs_f64(bus.source_timeout);
+        o.source.on_missing = bus.on_missing;
     }
     let mut cosim = Cosim::start(config, o)?;
     if bus.sonar == SonarSource::External {
         eprintln!(
-            "waiting for external sonar frames on {} (zenoh endpoints: {})",
+            "waiting up to {}s for the external sonar driver (token {}), frames on {} \
+             (zenoh endpoints: {})",
+            bus.source_timeout,
+            auv_schemas::keys::alive(&bus.sim, &crate::hil::driver_name("sonar")),
             bus.sonar_key(),
             cosim.mesh.join(" ")
         );
@@ -328,7 +383,8 @@ pub fn record_over_bus_with(
         let n = r.finish()?;
         tracing::info!(batches = n, "recorded");
     }
-    Ok(rec)
+    let relay = cosim.stop_relay().transpose()?;
+    Ok(BusEpisode { rec, relay })
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
@@ -362,7 +418,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     } else {
         Some(policy_by_name(a.policy.as_str(), &config, 1)?)
     };
-    let rec = record_over_bus_with(
+    let run = record_over_bus_with(
         &config,
         world_args,
         &a.bus,
@@ -373,8 +429,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         Duration::from_secs_f64(a.tick_timeout),
         Duration::from_secs_f64(a.agent.agent_timeout),
     )?;
+    let rec = &run.rec;
     if a.json {
-        println!("{}", serde_json::to_string(&episode_json(&rec, a.tracks)?)?);
+        println!("{}", serde_json::to_string(&run.json(a.tracks)?)?);
     } else {
         println!(
             "{} on {} (seed {}) over {}: {} after {} steps, return {:.1}",
@@ -391,7 +448,7 @@ pub fn run(a: RunArgs) -> Result<()> {
             rec.ret
         );
     }
-    Ok(())
+    run.check()
 }
 
 /// `agent`: a policy as its own bus peer (see [`crate::agent`]).

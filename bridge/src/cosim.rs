@@ -5,6 +5,7 @@ use crate::bus::inproc::InProcess;
 use crate::bus::iox::Iceoryx2Transport;
 use crate::bus::zenoh_bus::{reserve_port, PortReservation, ZenohOptions, ZenohTransport};
 use crate::bus::{Bus, BusError, BusKind, Transport};
+use crate::hil::{ExternalSource, SourceOptions};
 use crate::master::{BusEnv, MasterError, MasterOptions};
 use crate::peer::{Layout, LayoutError, PeerGroup, PeerOptions, PeerThread};
 use crate::sim::SimConfig;
@@ -46,6 +47,9 @@ pub struct CosimOptions {
     /// HIL: the node publishing `sonar/frame` is not run; a relay takes external frames with
     /// this staleness bound.
     pub external_sonar: Option<std::time::Duration>,
+    /// HIL: how long the master waits for the driver, and what a tick without its input
+    /// does (the staleness bound is `external_sonar`'s).
+    pub source: SourceOptions,
     /// A graph of your own instead of the world's ([`hosted_graph`]): nodes added by a user
     /// crate run as thread peers, or in any process that calls [`crate::peer::run_group`]
     /// with the same graph (`auv plugin` builds the world's).
@@ -64,6 +68,7 @@ impl CosimOptions {
             layout: Layout::PerPlugin,
             unhosted: Vec::new(),
             external_sonar: None,
+            source: SourceOptions::default(),
             graph: None,
         }
     }
@@ -103,6 +108,9 @@ pub struct PeerSpawner {
     pub own: Vec<(PeerGroup, String)>,
     /// The reserved ports of `own`.
     ports: Vec<(PeerGroup, Arc<PortReservation>)>,
+    /// Gossip scouting stays on (an external driver that connects to one peer learns the
+    /// others' endpoints); off, only the explicit mesh exists.
+    pub gossip: bool,
 }
 
 impl PeerSpawner {
@@ -131,7 +139,10 @@ impl PeerSpawner {
             for e in &self.mesh {
                 cmd.arg("--connect").arg(e);
             }
-            cmd.arg("--listen").arg(&own).arg("--no-gossip");
+            cmd.arg("--listen").arg(&own);
+            if !self.gossip {
+                cmd.arg("--no-gossip");
+            }
             self.mesh.push(own);
         }
         for w in &self.wait_for {
@@ -210,6 +221,45 @@ pub fn external_node(g: &Graph) -> Result<String, GraphError> {
         .ok_or_else(|| GraphError::UnknownNode(keys::SONAR.into(), g.names().join(", ")))
 }
 
+/// The nodes (not the master) whose outputs node `node` reads.
+fn upstream(g: &Graph, node: &str) -> Result<Vec<String>, GraphError> {
+    let mut v: Vec<String> = Vec::new();
+    for p in &g.node(node)?.inputs {
+        if let Some(n) = g.producer(&p.channel) {
+            if !v.contains(&n.name) {
+                v.push(n.name.clone());
+            }
+        }
+    }
+    Ok(v)
+}
+
+/// Where the master of `kind` is reachable, for error messages.
+fn endpoints(kind: BusKind, z: &ZenohOptions) -> String {
+    match kind {
+        BusKind::Zenoh => {
+            let list = |v: &[String]| {
+                if v.is_empty() {
+                    "nothing".to_string()
+                } else {
+                    v.join(", ")
+                }
+            };
+            let mut s = format!(
+                "the master listens on {} and connects to {}",
+                list(&z.listen),
+                list(&z.connect)
+            );
+            if let Some(f) = &z.config_file {
+                s.push_str(&format!(" (zenoh config {})", f.display()));
+            }
+            s
+        }
+        BusKind::Iceoryx2 => "iceoryx2 services on this host".into(),
+        BusKind::InProcess => "the in-process bus (no outside driver can join)".into(),
+    }
+}
+
 impl Cosim {
     pub fn start(config: &SimConfig, mut o: CosimOptions) -> Result<Cosim, CosimError> {
         let mut endpoint = None;
@@ -221,6 +271,9 @@ impl Cosim {
             })
         };
         let spawning = !matches!(o.hosting, Hosting::Join);
+        // An external driver may connect to the master alone: gossip then tells it the
+        // peers whose outputs it reads (Zenoh peers route only their own data).
+        let gossip = o.external_sonar.is_some();
         // Spawned Zenoh peers form an explicit full mesh on loopback: the master listens first,
         // peer i listens on its own port and connects to the master and to peers 0..i.
         let mut mesh: Vec<String> = Vec::new();
@@ -233,7 +286,7 @@ impl Cosim {
                     o.zenoh.listen = vec![p.endpoint()];
                     reserved = Some(p);
                 }
-                if spawning {
+                if spawning && !gossip {
                     o.zenoh.no_gossip = true;
                 }
                 endpoint = o.zenoh.listen.first().cloned();
@@ -274,12 +327,29 @@ impl Cosim {
             // The relay answers for the replaced node and runs in this process.
             let node = external_node(&graph)?;
             groups = groups.iter().filter_map(|g| g.without(&node)).collect();
-            relay = Some(crate::hil::RelayThread::spawn(
-                master_bus.fork(),
-                node,
-                peer_opts.clone(),
+            let opts = SourceOptions {
                 staleness,
-            ));
+                ..o.source
+            };
+            let r = crate::hil::RelayThread::spawn(
+                master_bus.fork(),
+                node.clone(),
+                peer_opts.clone(),
+                opts,
+            );
+            mo.sources.push(ExternalSource {
+                driver: crate::hil::driver_name(&node),
+                upstream: upstream(&graph, &node)?,
+                key: master_bus.key(keys::SONAR),
+                endpoints: endpoints(o.kind, &o.zenoh),
+                node,
+                opts,
+                state: r.state.clone(),
+            });
+            // The relay gives up on a tick after `staleness`: its lapse, not a timeout,
+            // must reach the master first.
+            mo.tick_timeout += staleness;
+            relay = Some(r);
             if let Hosting::Processes { extra, .. } = &mut hosting {
                 extra.extend(["--sonar".to_string(), "external".to_string()]);
             }
@@ -295,7 +365,7 @@ impl Cosim {
                         let z = ZenohOptions {
                             listen: vec![own.clone()],
                             connect: mesh.clone(),
-                            no_gossip: true,
+                            no_gossip: !gossip,
                             config_file: None,
                         };
                         mesh.push(own);
@@ -328,6 +398,7 @@ impl Cosim {
                     extra: extra.clone(),
                     own: Vec::new(),
                     ports: Vec::new(),
+                    gossip,
                 };
                 spawner = Some(sp);
                 for k in &groups {

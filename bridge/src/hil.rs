@@ -1,31 +1,162 @@
-//! Hardware in the loop: `--sonar external` replaces the sonar emulator by frames from outside.
+//! Hardware in the loop: a node of the tick graph fed from outside (today `--sonar external`:
+//! the sonar emulator is replaced by frames of a driver; the contract is `docs/drivers.md`).
 //!
-//! Any process that speaks `schemas/schema.cddl` publishes `SonarFrame` batches on
-//! `auv/<sim>/sonar/frame` (a real sonar driver, `examples/hil_sonar.py`, or `replay`). The
-//! relay below stands in the replaced node's place in the lockstep (it announces itself under
-//! that node's name): for each tick it takes the newest external frame, waiting at most
-//! `staleness` for one stamped with this tick, re-stamps it and passes it on to the node's
-//! readers on `sonar/frame/lockstep` ([`crate::bus::lockstep_channel`]). A frame older than the bound, or no frame at all, is used or replaced by
-//! an empty one, counted and logged once: never a hang.
+//! The driver publishes `SonarFrame` batches on `auv/<sim>/sonar/frame`, each item stamped
+//! with the stamp of the tick it belongs to (the pose's). The relay below stands in the
+//! replaced node's place in the lockstep (it announces itself under that node's name): for each
+//! tick it waits at most `staleness` for frames stamped with this tick's stamps and passes them
+//! on to the node's readers on `sonar/frame/lockstep` ([`crate::bus::lockstep_channel`]).
+//!
+//! Fail safe: a tick without its frames is never served an empty or an older frame. The relay
+//! reports the lapse to the master ([`SourceState`]), which applies the declared policy
+//! ([`OnMissing`]): `abort` ends the episode with outcome `sensor_fault`; `hold` keeps the
+//! vehicle on station until frames come back ([`crate::master`]). The driver announces itself
+//! with the liveliness token `auv/<sim>/@alive/<node>-driver` ([`driver_name`]); the master
+//! waits for it before the first tick, up to [`SourceOptions::timeout`].
 
 use crate::bus::{lockstep_channel, Backoff, Bus, BusError, Qos};
 use crate::peer::PeerOptions;
 use crate::stoppable::StoppableThread;
-use auv_schemas::{Batch, Control, ControlKind, SonarFrame};
+use auv_schemas::{Batch, Control, ControlKind, SonarFrame, Stamp};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+/// What happens to a tick whose external input is missing or stale.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum OnMissing {
+    /// The episode ends with outcome `sensor_fault`; `auv run` exits non-zero.
+    #[default]
+    Abort,
+    /// The vehicle keeps station (a `hold` control, no policy action) until input comes back;
+    /// held ticks count toward the time limit and are counted.
+    Hold,
+}
+
+impl OnMissing {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            OnMissing::Abort => "abort",
+            OnMissing::Hold => "hold",
+        }
+    }
+}
+
+/// How the master treats an external source.
+#[derive(Debug, Clone, Copy)]
+pub struct SourceOptions {
+    /// The longest wait for a tick's input once the tick's control is out.
+    pub staleness: Duration,
+    /// The longest wait for the driver's announcement before the first tick.
+    pub timeout: Duration,
+    pub on_missing: OnMissing,
+}
+
+impl Default for SourceOptions {
+    fn default() -> Self {
+        Self {
+            staleness: Duration::from_secs(1),
+            timeout: Duration::from_secs(10),
+            on_missing: OnMissing::Abort,
+        }
+    }
+}
+
+/// The liveliness name a driver of node `node` announces: `<node>-driver`, i.e. the token
+/// `auv/<sim>/@alive/<node>-driver` (an extra `/<anything>` segment is allowed).
+pub fn driver_name(node: &str) -> String {
+    format!("{node}-driver")
+}
 
 /// What the relay did.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct RelayReport {
     /// External batches received.
     pub frames_in: u64,
-    /// Ticks served with a frame stamped for that tick.
+    /// Ticks served with frames stamped for that tick.
     pub fresh: u64,
-    /// Ticks served with an older frame (no frame for the tick within the bound).
+    /// Ticks without their frames although older frames had come.
     pub stale: u64,
-    /// Ticks served with an empty frame (nothing received yet).
+    /// Ticks without their frames and no frame received before.
     pub missing: u64,
+    /// Ticks the vehicle held station for (policy `hold`).
+    pub held: u64,
+    pub policy: OnMissing,
+}
+
+impl RelayReport {
+    /// Ticks the source failed to serve.
+    pub fn lapses(&self) -> u64 {
+        self.stale + self.missing
+    }
+}
+
+/// Why a tick got no external input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Lapse {
+    /// Frames came, but none stamped for this tick within the staleness bound.
+    Stale,
+    /// No frame came at all.
+    Missing,
+}
+
+impl std::fmt::Display for Lapse {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Lapse::Stale => "stale (no frame stamped for this tick)",
+            Lapse::Missing => "missing (no frame received yet)",
+        })
+    }
+}
+
+/// The relay's report and its lapse of the current tick, shared with the master.
+#[derive(Debug, Default)]
+pub struct SourceState {
+    inner: Mutex<(RelayReport, Option<(Vec<Stamp>, Lapse)>)>,
+}
+
+impl SourceState {
+    fn lock(&self) -> std::sync::MutexGuard<'_, (RelayReport, Option<(Vec<Stamp>, Lapse)>)> {
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The lapse of the tick with stamps `stamps`, if the relay gave up on it.
+    pub fn lapse(&self, stamps: &[Stamp]) -> Option<Lapse> {
+        match &self.lock().1 {
+            Some((s, l)) if s == stamps => Some(*l),
+            _ => None,
+        }
+    }
+
+    /// Counts `n` held ticks (the master holds, the relay does not know).
+    pub fn add_held(&self, n: u64) {
+        self.lock().0.held += n;
+    }
+
+    pub fn report(&self) -> RelayReport {
+        self.lock().0.clone()
+    }
+}
+
+/// An external source as the master sees it.
+#[derive(Debug, Clone)]
+pub struct ExternalSource {
+    /// The graph node it replaces.
+    pub node: String,
+    /// The key the driver publishes on.
+    pub key: String,
+    /// The driver's liveliness name ([`driver_name`]).
+    pub driver: String,
+    /// Nodes whose outputs the driver may read: on Zenoh each must acknowledge the driver's
+    /// token (proof that it routes to the driver) before the first tick.
+    pub upstream: Vec<String>,
+    /// Where the master is reachable, for the error when the driver never comes.
+    pub endpoints: String,
+    pub opts: SourceOptions,
+    pub state: Arc<SourceState>,
 }
 
 /// Runs the relay for node `node` until `stop`. Announces `@alive/<node>` and `@ready/<node>`.
@@ -34,8 +165,9 @@ pub fn run_sonar_relay(
     node: &str,
     opts: &PeerOptions,
     staleness: Duration,
+    state: &SourceState,
     stop: &AtomicBool,
-) -> Result<RelayReport, BusError> {
+) -> Result<(), BusError> {
     let mut control = bus.subscriber::<Control>()?;
     let mut external = bus.subscriber_with::<SonarFrame>(Qos::Newest)?;
     let mut out =
@@ -45,42 +177,47 @@ pub fn run_sonar_relay(
     let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
     let _ready = bus.ready_token(node)?;
-    let mut report = RelayReport::default();
-    let mut latest: Option<SonarFrame> = None;
+    // The newest frame of each environment; a newer batch replaces an environment's frame.
+    let mut latest: HashMap<u32, SonarFrame> = HashMap::new();
+    let mut received = false;
     let mut idle = Backoff::default();
     let mut warned = false;
+    // The stamps of the last tick and whether it was answered (the master may re-send it).
+    let mut last: Option<(Vec<Stamp>, bool)> = None;
     while !stop.load(Ordering::Relaxed) {
         let epoch = bus.epoch();
         let mut ctl = None;
         while let Some(c) = control.try_recv()? {
             ctl = Some(c);
         }
-        while let Some(b) = external.try_recv()? {
-            report.frames_in += 1;
-            if let Some(f) = b.items.into_iter().next_back() {
-                latest = Some(f);
-            }
-        }
+        received |= drain(&mut external, &mut latest, state)?;
         let Some(c) = ctl else {
             bus.wait(epoch, Duration::from_millis(50), &mut idle);
             continue;
         };
         idle.reset();
-        let want = c.items.first().map(|i| (i.stamp.episode, i.stamp.tick));
-        let deadline = Instant::now() + staleness;
-        let fresh = |f: &Option<SonarFrame>| {
-            f.as_ref()
-                .map(|f| Some((f.stamp.episode, f.stamp.tick)) == want)
-                .unwrap_or(false)
+        let want: Vec<Stamp> = c
+            .items
+            .iter()
+            .filter(|i| i.kind != ControlKind::Close)
+            .map(|i| i.stamp)
+            .collect();
+        if want.is_empty() {
+            continue;
+        }
+        let repeat = last.as_ref().filter(|(s, _)| *s == want).map(|(_, a)| *a);
+        if repeat == Some(true) {
+            out.republish()?;
+            continue;
+        }
+        let fresh = |latest: &HashMap<u32, SonarFrame>| {
+            want.iter()
+                .all(|s| latest.get(&s.env).is_some_and(|f| f.stamp == *s))
         };
+        let deadline = Instant::now() + staleness;
         while !fresh(&latest) && Instant::now() < deadline && !stop.load(Ordering::Relaxed) {
             let epoch = bus.epoch();
-            while let Some(b) = external.try_recv()? {
-                report.frames_in += 1;
-                if let Some(f) = b.items.into_iter().next_back() {
-                    latest = Some(f);
-                }
-            }
+            received |= drain(&mut external, &mut latest, state)?;
             if !fresh(&latest) {
                 bus.wait(
                     epoch,
@@ -91,53 +228,93 @@ pub fn run_sonar_relay(
                 );
             }
         }
-        match &latest {
-            _ if fresh(&latest) => report.fresh += 1,
-            Some(_) => report.stale += 1,
-            None => report.missing += 1,
+        if stop.load(Ordering::Relaxed) {
+            break;
         }
-        if !fresh(&latest) && !warned {
+        let counted = repeat.is_none();
+        if fresh(&latest) {
+            let items = want.iter().map(|s| latest[&s.env].clone()).collect();
+            out.publish(Batch::new(items))?;
+            let mut st = state.lock();
+            st.0.fresh += counted as u64;
+            st.1 = None;
+            last = Some((want, true));
+            continue;
+        }
+        let lapse = if received {
+            Lapse::Stale
+        } else {
+            Lapse::Missing
+        };
+        {
+            let mut st = state.lock();
+            if counted {
+                match lapse {
+                    Lapse::Stale => st.0.stale += 1,
+                    Lapse::Missing => st.0.missing += 1,
+                }
+            }
+            st.1 = Some((want.clone(), lapse));
+        }
+        if !warned {
             warned = true;
-            tracing::warn!(?staleness, "external sonar: no frame for this tick within the staleness bound; using the newest one (further stale ticks are only counted)");
+            tracing::warn!(
+                node,
+                tick = want[0].tick,
+                ?staleness,
+                "external source: {lapse} within the staleness bound (further lapses are only counted)"
+            );
         }
-        let items = c
-            .items
-            .iter()
-            .filter(|i| i.kind != ControlKind::Close)
-            .map(|i| match &latest {
-                Some(f) => SonarFrame {
-                    stamp: i.stamp,
-                    ..f.clone()
-                },
-                None => SonarFrame {
-                    stamp: i.stamp,
-                    origin: [0.0; 3],
-                    detections: Vec::new(),
-                },
-            })
-            .collect();
-        out.publish(Batch::new(items))?;
+        last = Some((want, false));
     }
-    Ok(report)
+    Ok(())
+}
+
+/// Takes every queued external batch into `latest`; true when one came.
+fn drain(
+    external: &mut crate::bus::Subscriber<SonarFrame>,
+    latest: &mut HashMap<u32, SonarFrame>,
+    state: &SourceState,
+) -> Result<bool, BusError> {
+    let mut any = false;
+    while let Some(b) = external.try_recv()? {
+        state.lock().0.frames_in += 1;
+        any = true;
+        for f in b.items {
+            latest.insert(f.stamp.env, f);
+        }
+    }
+    Ok(any)
 }
 
 /// The relay on its own thread.
-pub struct RelayThread(StoppableThread<Result<RelayReport, BusError>>);
+pub struct RelayThread {
+    thread: StoppableThread<Result<(), BusError>>,
+    pub state: Arc<SourceState>,
+}
 
 impl RelayThread {
-    pub fn spawn(bus: Bus, node: String, opts: PeerOptions, staleness: Duration) -> Self {
-        Self(StoppableThread::spawn(
-            format!("{node}-relay"),
-            move |stop| run_sonar_relay(&bus, &node, &opts, staleness, stop),
-        ))
+    pub fn spawn(bus: Bus, node: String, opts: PeerOptions, source: SourceOptions) -> Self {
+        let state = Arc::new(SourceState::default());
+        state.lock().0.policy = source.on_missing;
+        let staleness = source.staleness;
+        let s = state.clone();
+        Self {
+            thread: StoppableThread::spawn(format!("{node}-relay"), move |stop| {
+                run_sonar_relay(&bus, &node, &opts, staleness, &s, stop)
+            }),
+            state,
+        }
     }
 
     pub fn stop(self) -> Result<RelayReport, BusError> {
-        self.0.stop().unwrap_or_else(|| {
+        let state = self.state.clone();
+        self.thread.stop().unwrap_or_else(|| {
             Err(BusError::Receive {
                 key: "sonar relay".into(),
                 detail: "thread panicked".into(),
             })
-        })
+        })?;
+        Ok(state.report())
     }
 }

@@ -42,6 +42,25 @@ pub enum MasterError {
     Record(String),
     #[error("the agent peer sent action {action} for env {env} (actions are 0..=5)")]
     BadAgentAction { env: u32, action: u8 },
+    #[error(
+        "external source `{driver}` (the driver publishing `{key}` in place of node `{node}`) \
+         was not ready after {waited:?}: the master waited for {detail}; {endpoints}"
+    )]
+    SourceMissing {
+        driver: String,
+        node: String,
+        key: String,
+        detail: String,
+        endpoints: String,
+        waited: Duration,
+    },
+    #[error("external source `{driver}` on `{key}`: tick {tick} input {lapse}")]
+    SourceLapse {
+        driver: String,
+        key: String,
+        tick: u32,
+        lapse: crate::hil::Lapse,
+    },
 }
 
 impl From<MasterError> for EnvError {
@@ -65,6 +84,9 @@ pub struct MasterOptions {
     pub external_agent: bool,
     /// Nodes the master does not wait for at start-up (fault tests: a peer that never comes).
     pub absent: Vec<String>,
+    /// Nodes fed from outside (HIL): their drivers must announce themselves before each
+    /// episode, and a tick they leave without input follows their policy.
+    pub sources: Vec<crate::hil::ExternalSource>,
 }
 
 impl Default for MasterOptions {
@@ -75,6 +97,7 @@ impl Default for MasterOptions {
             presence_period: Duration::from_millis(50),
             external_agent: false,
             absent: Vec::new(),
+            sources: Vec::new(),
         }
     }
 }
@@ -306,6 +329,59 @@ impl BusEnv {
         }
     }
 
+    /// Waits until every external driver is announced and routed to ([`Bus::wait_announced`]).
+    fn wait_sources(&self) -> Result<(), MasterError> {
+        for s in &self.opts.sources {
+            let by: Vec<&str> = s.upstream.iter().map(String::as_str).collect();
+            match self.bus.wait_announced(&s.driver, &by, s.opts.timeout) {
+                Ok(()) => {}
+                Err(BusError::Timeout { what, waited }) => {
+                    return Err(MasterError::SourceMissing {
+                        driver: s.driver.clone(),
+                        node: s.node.clone(),
+                        key: s.key.clone(),
+                        detail: what,
+                        endpoints: s.endpoints.clone(),
+                        waited,
+                    })
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Ok(())
+    }
+
+    /// The first external source that gave up on the tick of stamps `all`.
+    fn check_sources(&self, all: &[Stamp]) -> Result<(), MasterError> {
+        for s in &self.opts.sources {
+            if let Some(lapse) = s.state.lapse(all) {
+                return Err(MasterError::SourceLapse {
+                    driver: s.driver.clone(),
+                    key: s.key.clone(),
+                    tick: all.iter().map(|s| s.tick).max().unwrap_or(0),
+                    lapse,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Ends the episodes of `stamps` (the tick a source left without input, policy
+    /// `abort`) with outcome `sensor_fault`; their rows keep the last observation.
+    fn end_with_sensor_fault(&mut self, stamps: Vec<Stamp>) {
+        for s in &stamps {
+            let i = s.env as usize;
+            self.batch.reward[i] = 0.0;
+            self.batch.terminated[i] = false;
+            self.batch.truncated[i] = true;
+            self.batch.info[i].outcome = auv_schemas::Outcome::SensorFault;
+            self.batch.info[i].tick = s.tick;
+        }
+        // Outputs of the abandoned tick may still come: expected, not bad input.
+        self.last_done = stamps;
+        self.resent = true;
+    }
+
     fn check_presence(&mut self) -> Result<(), MasterError> {
         if let Some(peer) = lost_peer(&mut self.presence, &self.serving)? {
             self.aborted = Some(peer.clone());
@@ -471,6 +547,7 @@ impl BusEnv {
             let now = Instant::now();
             if now >= next_check {
                 self.check_presence()?;
+                self.check_sources(&all)?;
                 next_check = now + period;
             }
             if now >= tick_deadline {
@@ -620,6 +697,7 @@ impl VecEnv for BusEnv {
                 got: seeds.len(),
             });
         }
+        self.wait_sources()?;
         let items = (0..self.n).map(|i| self.reset_item(i, seeds[i])).collect();
         self.round(items, Vec::new())?;
         self.started.iter_mut().for_each(|s| *s = true);
@@ -630,6 +708,7 @@ impl VecEnv for BusEnv {
         if i >= self.n {
             return Err(EnvError::Index(i));
         }
+        self.wait_sources()?;
         let item = self.reset_item(i, seed);
         self.round(vec![item], Vec::new())?;
         self.started[i] = true;
@@ -673,7 +752,13 @@ impl VecEnv for BusEnv {
             return Ok(&self.batch);
         }
         let stepped: Vec<usize> = items.iter().map(|c| c.stamp.env as usize).collect();
+        let stamps: Vec<Stamp> = items.iter().map(|c| c.stamp).collect();
         if let Err(e) = self.round(items, acts) {
+            if matches!(e, MasterError::SourceLapse { .. }) && self.abort_on_lapse() {
+                tracing::warn!("{e}: episode ended (sensor_fault)");
+                self.end_with_sensor_fault(stamps);
+                return Ok(&self.batch);
+            }
             for i in stepped {
                 self.stamps[i].tick -= 1;
             }
@@ -688,6 +773,14 @@ impl VecEnv for BusEnv {
 }
 
 impl BusEnv {
+    /// Every external source aborts on a lapse (the default policy).
+    fn abort_on_lapse(&self) -> bool {
+        self.opts
+            .sources
+            .iter()
+            .all(|s| s.opts.on_missing == crate::hil::OnMissing::Abort)
+    }
+
     fn reset_item(&mut self, i: usize, seed: u64) -> Control {
         let stamp = Stamp::new(i as u32, self.episodes[i], 0);
         self.episodes[i] += 1;

@@ -169,7 +169,7 @@ pub fn replay_all(bus: &Bus, rec: &[Recorded]) -> Result<u64, RecordError> {
 
 /// Stands in for a vehicle's sonar: for every pose on the bus, publishes the recorded sonar
 /// frame of the same (episode, tick) on `auv/<sim>/sonar/frame`, for `--sonar external`.
-/// Announces `@alive/replay` once subscribed. Returns the number of frames sent.
+/// Announces `@alive/sonar-driver` once subscribed. Returns the number of frames sent.
 pub fn replay_sonar(bus: &Bus, rec: &[Recorded], stop: &AtomicBool) -> Result<u64, RecordError> {
     let mut frames: HashMap<(u64, u32), &[u8]> = HashMap::new();
     for r in rec.iter().filter(|r| r.channel == keys::SONAR) {
@@ -181,7 +181,8 @@ pub fn replay_sonar(bus: &Bus, rec: &[Recorded], stop: &AtomicBool) -> Result<u6
     }
     let mut poses = bus.subscriber::<Pose>()?;
     let mut out = bus.raw_publisher(keys::SONAR)?;
-    let _token = bus.alive_token("replay")?;
+    // The name the master waits for before the first tick ([`crate::hil::driver_name`]).
+    let _token = bus.alive_token(&crate::hil::driver_name("sonar"))?;
     let mut sent = 0;
     let mut idle = Backoff::default();
     while !stop.load(Ordering::Relaxed) {

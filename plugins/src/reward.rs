@@ -119,7 +119,7 @@ impl Reward {
         let r3 = match outcome {
             Outcome::Success => p.success,
             Outcome::Collision | Outcome::OutOfBounds => p.failure,
-            Outcome::Running | Outcome::TimeLimit => 0.0,
+            Outcome::Running | Outcome::TimeLimit | Outcome::SensorFault => 0.0,
         };
         RewardMsg {
             stamp: pose.stamp,

@@ -388,6 +388,7 @@ impl Compact for RewardMsg {
             2 => Outcome::Collision,
             3 => Outcome::OutOfBounds,
             4 => Outcome::TimeLimit,
+            5 => Outcome::SensorFault,
             x => return Err(bad_enum("Outcome", x)),
         };
         Ok(RewardMsg {

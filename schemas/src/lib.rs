@@ -286,6 +286,9 @@ pub enum Outcome {
     Collision,
     OutOfBounds,
     TimeLimit,
+    /// An external source (HIL) gave no input for a tick under the `abort` policy: the
+    /// episode ends, and it says nothing about the agent. Never set by the plugins.
+    SensorFault,
 }
 
 impl Outcome {
@@ -296,6 +299,7 @@ impl Outcome {
             Outcome::Collision => "collision",
             Outcome::OutOfBounds => "out_of_bounds",
             Outcome::TimeLimit => "time_limit",
+            Outcome::SensorFault => "sensor_fault",
         }
     }
 
@@ -307,9 +311,9 @@ impl Outcome {
         )
     }
 
-    /// Ended by the step limit: the learner bootstraps the value.
+    /// Ended by the step limit or a sensor fault: the learner bootstraps the value.
     pub fn is_truncated(self) -> bool {
-        matches!(self, Outcome::TimeLimit)
+        matches!(self, Outcome::TimeLimit | Outcome::SensorFault)
     }
 
     pub fn is_done(self) -> bool {

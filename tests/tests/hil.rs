@@ -95,7 +95,8 @@ fn hil(layout: &str) {
     cfg.cpm.action_conditioned = true;
     let sim = unique_sim("hil");
     let mut o = CosimOptions::new(BusKind::Zenoh, &sim, 1);
-    o.external_sonar = Some(Duration::from_millis(500));
+    // Generous: under the default `abort` policy a tick without its frame ends the episode.
+    o.external_sonar = Some(Duration::from_secs(5));
     o.layout = layout.parse().unwrap();
     let mut cosim = Cosim::start(&cfg, o).unwrap();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/hil_sonar.py");
@@ -109,7 +110,7 @@ fn hil(layout: &str) {
     cosim
         .env
         .bus()
-        .wait_for(&["hil-sonar"], false, Duration::from_secs(30))
+        .wait_for(&["sonar-driver"], false, Duration::from_secs(30))
         .unwrap();
 
     // Without the CPM the straight run hits the scripted obstacles: avoidance is needed.

@@ -58,7 +58,7 @@ fn record(
         cosim
             .env
             .bus()
-            .wait_for(&["replay"], false, Duration::from_secs(10))
+            .wait_for(&["sonar-driver"], false, Duration::from_secs(10))
             .unwrap();
         replayer = Some((stop, h));
     }

@@ -619,6 +619,68 @@ impl Bus {
         }
     }
 
+    /// Waits until `name` (an external driver) has an `@alive` token and, on transports whose
+    /// declarations travel per link, every peer in `by` acknowledges that token
+    /// ([`Bus::acknowledge`]): then each of them routes its outputs to the driver. The timeout
+    /// error says which of the two is missing.
+    pub fn wait_announced(
+        &self,
+        name: &str,
+        by: &[&str],
+        timeout: Duration,
+    ) -> Result<(), BusError> {
+        let mut alive = self.presence(false)?;
+        let mut seen = if self.transport.declarations_per_link() {
+            Some(self.presence_under("@seen")?)
+        } else {
+            None
+        };
+        let start = Instant::now();
+        let mut idle = Backoff::default();
+        loop {
+            let epoch = self.epoch();
+            let tokens: Vec<String> = alive
+                .incarnations()?
+                .into_iter()
+                .filter(|k| k.split('/').next() == Some(name))
+                .collect();
+            let mut unacked: Vec<&str> = Vec::new();
+            if let (false, Some(seen)) = (tokens.is_empty(), seen.as_mut()) {
+                let acks = seen.incarnations()?;
+                unacked = by
+                    .iter()
+                    .copied()
+                    .filter(|p| !tokens.iter().any(|t| acks.contains(&format!("{p}/{t}"))))
+                    .collect();
+            }
+            if !tokens.is_empty() && unacked.is_empty() {
+                return Ok(());
+            }
+            let waited = start.elapsed();
+            if waited >= timeout {
+                let what = if tokens.is_empty() {
+                    format!(
+                        "its liveliness token auv/{}/@alive/{name} (none seen)",
+                        self.sim
+                    )
+                } else {
+                    format!(
+                        "the peers of {} to see its token (only the master sees it: the driver \
+                         has no link to them; connect it to them or to a router, or leave \
+                         gossip scouting on in the driver)",
+                        unacked.join(", ")
+                    )
+                };
+                return Err(BusError::Timeout { what, waited });
+            }
+            let slice = Duration::from_millis(if self.transport.polled() { 5 } else { 100 });
+            self.wait(epoch, slice.min(timeout - waited), &mut idle);
+            if self.transport.polled() {
+                std::thread::sleep(slice);
+            }
+        }
+    }
+
     /// Watches the tokens under `auv/<sim>/<dir>/`.
     fn presence_under(&self, dir: &str) -> Result<PresenceWatch, BusError> {
         let prefix = format!("auv/{}/{dir}/", self.sim);

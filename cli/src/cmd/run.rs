@@ -8,7 +8,6 @@ use auv_bridge::SimConfig;
 use auv_plugins::scene::Scene;
 use auv_schemas::ObsMode;
 use clap::Args;
-use serde_json::json;
 use std::time::Duration;
 
 #[derive(Args)]
@@ -121,7 +120,7 @@ pub fn run(a: RunArgs) -> Result<()> {
             extra: Vec::new(),
         }
     };
-    let rec = auv_bridge::cli::record_over_bus_with(
+    let run = auv_bridge::cli::record_over_bus_with(
         &config,
         peers.to_args(),
         &a.bus,
@@ -132,12 +131,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         Duration::from_secs(5),
         Duration::from_secs_f64(a.agent.agent_timeout),
     )?;
+    let rec = &run.rec;
     if a.json {
-        let mut v = json!({"outcome": rec.outcome.as_str(), "steps": rec.steps, "return": rec.ret, "path": rec.path});
-        if a.tracks {
-            v["obstacles"] = serde_json::to_value(&rec.obstacles)?;
-        }
-        print_json(&v)
+        print_json(&run.json(a.tracks)?)?;
     } else {
         println!(
             "{} on {} (seed {}): {} after {} steps, return {:.1}",
@@ -148,6 +144,7 @@ pub fn run(a: RunArgs) -> Result<()> {
             rec.steps,
             rec.ret
         );
-        Ok(())
     }
+    // After the result: a sensor fault under `abort` exits non-zero.
+    run.check()
 }
