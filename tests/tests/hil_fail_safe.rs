@@ -1,0 +1,229 @@
+//! HIL fails loud and safe: `run --sonar external` with the reference Python driver
+//! (`drivers/python`, `auv_driver.exact_sonar`, run from the repository via PYTHONPATH).
+//! - no driver, or a driver the peers cannot reach: a clear error naming it and the
+//!   endpoints, non-zero exit;
+//! - a driver started late is waited for, in either connection direction, and the episode is
+//!   the in-process one, byte for byte;
+//! - a driver that stops mid-episode ends it with `sensor_fault` and a non-zero exit under
+//!   `--on-missing abort` (the default), and is held and counted under `hold`.
+//!
+//! Assertions are on outcomes and counts; waits are generous. Needs eclipse-zenoh and cbor2
+//! (`scripts/setup-python.sh`); skips with a message when they are missing.
+
+use auv_bridge::bus::zenoh_bus::{reserve_port, PortReservation};
+use auv_tests::unique_sim;
+use serde_json::Value;
+use std::process::{Child, Command, Output, Stdio};
+use std::time::Duration;
+
+const PEER: &str = env!("CARGO_BIN_EXE_auv-test-peer");
+const DRIVERS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../drivers/python");
+const SCENE: &str = "multi-dynamic";
+const SEED: &str = "4";
+
+fn python_ready() -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", "import zenoh, cbor2"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    if !ok {
+        eprintln!(
+            "SKIPPED: python3 with eclipse-zenoh and cbor2 is needed: scripts/setup-python.sh"
+        );
+    }
+    ok
+}
+
+/// The reference exact sonar driver with `args`.
+fn driver(sim: &str, args: &[&str]) -> Child {
+    Command::new("python3")
+        .args([
+            "-m",
+            "auv_driver.exact_sonar",
+            "--sim",
+            sim,
+            "--max-seconds",
+            "300",
+        ])
+        .args(args)
+        .env("PYTHONPATH", DRIVERS)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("python3 runs")
+}
+
+/// `run` over Zenoh with the external sonar (the master's process), not yet waited for.
+fn master(sim: &str, args: &[&str]) -> Child {
+    Command::new(PEER)
+        .args(["run", "--scene", SCENE, "--seed", SEED, "--json"])
+        .args(["--bus", "zenoh", "--sim", sim, "--sonar", "external"])
+        .args(args)
+        .env("AUV_LOG", "warn,zenoh=error")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn finish(mut driver: Child, master: Child) -> Output {
+    let out = master.wait_with_output().unwrap();
+    let _ = driver.kill();
+    let _ = driver.wait();
+    out
+}
+
+fn port() -> (PortReservation, String) {
+    let p = reserve_port().unwrap();
+    let e = p.endpoint();
+    (p, e)
+}
+
+/// The in-process episode's JSON.
+fn in_process() -> Value {
+    let out = Command::new(PEER)
+        .args(["run", "--scene", SCENE, "--seed", SEED, "--json"])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn json(out: &Output) -> Value {
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{e}: stdout {:?}, stderr {}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    })
+}
+
+/// The run's JSON equals the in-process one (but for the relay report), and every tick had
+/// its frame.
+fn assert_in_process_episode(out: &Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut got = json(out);
+    let relay = got
+        .as_object_mut()
+        .unwrap()
+        .remove("relay")
+        .expect("relay report");
+    assert_eq!(
+        got,
+        in_process(),
+        "the HIL episode differs from the in-process one"
+    );
+    let steps = got["steps"].as_u64().unwrap();
+    assert_eq!(relay["fresh"].as_u64(), Some(steps + 1), "{relay}");
+    assert_eq!(relay["stale"].as_u64(), Some(0), "{relay}");
+    assert_eq!(relay["missing"].as_u64(), Some(0), "{relay}");
+    assert_eq!(relay["policy"], "abort");
+}
+
+#[test]
+fn no_driver_is_an_error_naming_it_and_the_endpoint() {
+    let sim = unique_sim("hilfs");
+    let (_p, e) = port();
+    let out = master(&sim, &["--listen", &e, "--source-timeout", "2"])
+        .wait_with_output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "no driver, yet success: {err}");
+    assert!(out.stdout.is_empty(), "no result without a driver");
+    assert!(err.contains("sonar-driver"), "{err}");
+    assert!(
+        err.contains(&format!("auv/{sim}/@alive/sonar-driver")),
+        "{err}"
+    );
+    assert!(err.contains(&e), "the error names the endpoint: {err}");
+}
+
+#[test]
+fn driver_the_peers_cannot_reach_is_an_error_naming_them() {
+    if !python_ready() {
+        return;
+    }
+    // Gossip off and connected to the master alone: the master sees the driver, the vehicle
+    // and obstacles peers (whose outputs it reads) do not.
+    let sim = unique_sim("hilfs");
+    let (_p, e) = port();
+    let m = master(&sim, &["--listen", &e, "--source-timeout", "8"]);
+    let d = driver(&sim, &["--connect", &e, "--no-gossip"]);
+    let out = finish(d, m);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("sonar-driver"), "{err}");
+    assert!(
+        err.contains("vehicle") && err.contains("obstacles"),
+        "{err}"
+    );
+    assert!(err.contains(&e), "{err}");
+}
+
+#[test]
+fn late_driver_connecting_to_the_master_is_waited_for() {
+    if !python_ready() {
+        return;
+    }
+    let sim = unique_sim("hilfs");
+    let (_p, e) = port();
+    let m = master(&sim, &["--listen", &e, "--source-timeout", "120"]);
+    // Late on purpose: the master must wait, whatever the delay.
+    std::thread::sleep(Duration::from_secs(3));
+    let d = driver(&sim, &["--connect", &e]);
+    assert_in_process_episode(&finish(d, m));
+}
+
+#[test]
+fn master_connecting_to_the_driver_reproduces_the_in_process_episode() {
+    if !python_ready() {
+        return;
+    }
+    let sim = unique_sim("hilfs");
+    // The driver's listener binds the reserved port (both set SO_REUSEADDR).
+    let (_p, e) = port();
+    let d = driver(&sim, &["--listen", &e]);
+    let m = master(&sim, &["--connect", &e, "--source-timeout", "120"]);
+    assert_in_process_episode(&finish(d, m));
+}
+
+#[test]
+fn driver_that_stops_aborts_the_episode_with_sensor_fault() {
+    if !python_ready() {
+        return;
+    }
+    let sim = unique_sim("hilfs");
+    let (_p, e) = port();
+    let m = master(&sim, &["--listen", &e, "--source-timeout", "120"]);
+    let d = driver(&sim, &["--connect", &e, "--stop-after", "20"]);
+    let out = finish(d, m);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "a sensor fault must exit non-zero: {err}"
+    );
+    assert!(err.contains("sensor_fault"), "{err}");
+    let v = json(&out);
+    assert_eq!(v["outcome"], "sensor_fault", "{v}");
+    // Frames for the reset and 19 steps; tick 20 has none.
+    assert_eq!(v["steps"].as_u64(), Some(20), "{v}");
+    let relay = &v["relay"];
+    assert_eq!(relay["fresh"].as_u64(), Some(20), "{relay}");
+    assert_eq!(relay["stale"].as_u64(), Some(1), "{relay}");
+    assert_eq!(relay["missing"].as_u64(), Some(0), "{relay}");
+    assert_eq!(relay["policy"], "abort");
+}
