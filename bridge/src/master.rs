@@ -137,6 +137,10 @@ pub struct BusEnv {
     first_round: bool,
     /// The last round was re-sent: duplicates of its outputs are expected, not bad input.
     resent: bool,
+    /// The scene's step limit, for episodes held past it ([`crate::hil::OnMissing::Hold`]).
+    step_limit: u32,
+    /// Ticks the vehicle held station for, over all environments.
+    pub held: u64,
 }
 
 /// When the first round after readiness re-sends its action and control batches (then at
@@ -212,6 +216,8 @@ impl BusEnv {
             serving: Vec::new(),
             first_round: true,
             resent: false,
+            step_limit: config.scene.step_limit,
+            held: 0,
             opts,
         };
         env.snapshot(ready_timeout)?;
@@ -441,6 +447,17 @@ impl BusEnv {
             .map(|c| c.stamp)
             .collect();
         let tick = all.iter().map(|s| s.tick).max().unwrap_or(0);
+        // Nodes silent at resets answer held ticks too (no allocation on plain steps).
+        let evaluated: std::borrow::Cow<[Stamp]> =
+            if items.iter().any(|c| c.kind == ControlKind::Hold) {
+                items
+                    .iter()
+                    .filter(|c| c.kind != ControlKind::Reset)
+                    .map(|c| c.stamp)
+                    .collect()
+            } else {
+                std::borrow::Cow::Borrowed(&steps)
+            };
         let (actions, items) = (Batch::new(actions), Batch::new(items));
         let tick_deadline = Instant::now() + self.opts.tick_timeout;
         let period = self.opts.presence_period;
@@ -538,7 +555,11 @@ impl BusEnv {
                 .zip(&mut self.outputs)
                 .zip(self.graph.nodes())
             {
-                let want = if node.silent_at_reset { &steps } else { &all };
+                let want = if node.silent_at_reset {
+                    &evaluated[..]
+                } else {
+                    &all[..]
+                };
                 take_any(slot, sub, want, &done, count_duplicates, log)?;
             }
             if got.iter().all(Option::is_some) {
@@ -754,10 +775,13 @@ impl VecEnv for BusEnv {
         let stepped: Vec<usize> = items.iter().map(|c| c.stamp.env as usize).collect();
         let stamps: Vec<Stamp> = items.iter().map(|c| c.stamp).collect();
         if let Err(e) = self.round(items, acts) {
-            if matches!(e, MasterError::SourceLapse { .. }) && self.abort_on_lapse() {
-                tracing::warn!("{e}: episode ended (sensor_fault)");
-                self.end_with_sensor_fault(stamps);
-                return Ok(&self.batch);
+            if matches!(e, MasterError::SourceLapse { .. }) {
+                if self.abort_on_lapse() {
+                    tracing::warn!("{e}: episode ended (sensor_fault)");
+                    self.end_with_sensor_fault(stamps);
+                    return Ok(&self.batch);
+                }
+                return self.hold(stamps).map(|()| &self.batch).map_err(Into::into);
             }
             for i in stepped {
                 self.stamps[i].tick -= 1;
@@ -779,6 +803,56 @@ impl BusEnv {
             .sources
             .iter()
             .all(|s| s.opts.on_missing == crate::hil::OnMissing::Abort)
+    }
+
+    /// Policy `hold`: the tick of `stamps` moved the vehicle but got no external input, so it
+    /// is not evaluated; the vehicle keeps station tick after tick (a `hold` control, counted)
+    /// until a tick is complete again, whose row the agent gets. Past the step limit the
+    /// episode ends with `time_limit`.
+    fn hold(&mut self, mut stamps: Vec<Stamp>) -> Result<(), MasterError> {
+        // Outputs of the unevaluated tick may still come: expected, not bad input.
+        self.last_done = stamps.clone();
+        self.resent = true;
+        loop {
+            if stamps.iter().any(|s| s.tick >= self.step_limit) {
+                for s in &stamps {
+                    let i = s.env as usize;
+                    self.batch.reward[i] = 0.0;
+                    self.batch.terminated[i] = false;
+                    self.batch.truncated[i] = true;
+                    self.batch.info[i].outcome = auv_schemas::Outcome::TimeLimit;
+                    self.batch.info[i].tick = s.tick;
+                }
+                self.last_done = stamps;
+                self.resent = true;
+                return Ok(());
+            }
+            for s in stamps.iter_mut() {
+                s.tick += 1;
+                self.stamps[s.env as usize].tick = s.tick;
+            }
+            self.held += stamps.len() as u64;
+            for src in &self.opts.sources {
+                src.state.add_held(stamps.len() as u64);
+            }
+            let items = stamps
+                .iter()
+                .map(|&stamp| Control {
+                    stamp,
+                    kind: ControlKind::Hold,
+                    seed: 0,
+                })
+                .collect();
+            match self.round(items, Vec::new()) {
+                Ok(()) => return Ok(()),
+                Err(MasterError::SourceLapse { .. }) => {
+                    // Outputs of the unevaluated tick may still come.
+                    self.last_done = stamps.clone();
+                    self.resent = true;
+                }
+                Err(e) => return Err(e),
+            }
+        }
     }
 
     fn reset_item(&mut self, i: usize, seed: u64) -> Control {

@@ -488,7 +488,7 @@ impl Core {
                         }
                         continue;
                     }
-                    if let Err(why) = check_control(&self.states, &c) {
+                    if let Err(why) = check_control(&self.states, &c, false) {
                         control.log.wrong_stamp(keys::CONTROL, &why);
                         continue;
                     }
@@ -600,7 +600,7 @@ impl Core {
                 }
                 continue;
             }
-            if let Err(why) = check_control(&self.states, &control_of(&s)) {
+            if let Err(why) = check_control(&self.states, &control_of(&s), true) {
                 self.inputs[d].pending.remove(i);
                 self.inputs[d].note_wrong_stamp(&why);
                 continue;
@@ -879,9 +879,12 @@ fn control_of(stamps: &[Stamp]) -> Batch<Control> {
 /// A control batch fits the plugin's state: steps follow the last tick of the same episode,
 /// resets start a later episode at tick 0. Checked on arrival, so a stray control never
 /// displaces the master's.
+/// `gaps`: a node driven by its inputs may skip ticks (those a held external source left
+/// without input, see [`crate::hil`]); one reading control sees every tick.
 fn check_control(
     states: &HashMap<u32, (Box<dyn Plugin>, Stamp)>,
     c: &Batch<Control>,
+    gaps: bool,
 ) -> Result<(), String> {
     for item in &c.items {
         let s = item.stamp;
@@ -897,11 +900,13 @@ fn check_control(
                 ))
             }
             (ControlKind::Reset, _) => {}
-            (ControlKind::Step, Some(l)) if l.episode == s.episode && l.tick + 1 == s.tick => {}
-            (ControlKind::Step, Some(l)) => {
+            (ControlKind::Step | ControlKind::Hold, Some(l))
+                if l.episode == s.episode
+                    && (l.tick + 1 == s.tick || (gaps && l.tick < s.tick)) => {}
+            (ControlKind::Step | ControlKind::Hold, Some(l)) => {
                 return Err(format!("env {} step to {:?} after {:?}", s.env, s, l))
             }
-            (ControlKind::Step, None) => {
+            (ControlKind::Step | ControlKind::Hold, None) => {
                 return Err(format!("env {} stepped before its reset", s.env))
             }
             (ControlKind::Close, _) => {}
@@ -919,7 +924,7 @@ fn step_node(
     batches: &[Option<AnyBatch>],
     out: &mut Vec<AnyMessage>,
 ) -> Result<(), Rejected> {
-    check_control(states, c).map_err(Rejected::Control)?;
+    check_control(states, c, !node.reads_control).map_err(Rejected::Control)?;
     // Inputs present on steps only hold the stepped environments, in order.
     let mut cursor = [0usize; MAX_INPUTS];
     for (k, item) in c.items.iter().enumerate() {
@@ -929,6 +934,8 @@ fn step_node(
             continue;
         }
         let reset = item.kind == ControlKind::Reset;
+        // Neither a reset nor a held tick has an action.
+        let no_step = reset || item.kind == ControlKind::Hold;
         let entry = states
             .entry(s.env)
             .or_insert_with(|| (node.instantiate(), s));
@@ -937,7 +944,7 @@ fn step_node(
         for (j, (p, b)) in node.inputs.iter().zip(batches).enumerate() {
             buf[j] = match b {
                 None => None,
-                Some(_) if p.steps_only && reset => None,
+                Some(_) if p.steps_only && no_step => None,
                 Some(b) if p.steps_only => {
                     cursor[j] += 1;
                     b.items.get(cursor[j] - 1)
@@ -947,10 +954,10 @@ fn step_node(
         }
         let inputs = Inputs::new(&node.inputs, &buf[..node.inputs.len()]);
         let mut slot = None;
-        if reset {
-            entry.0.reset(s, item.seed, &inputs, &mut slot)?;
-        } else {
-            entry.0.step(s, &inputs, &mut slot)?;
+        match item.kind {
+            ControlKind::Reset => entry.0.reset(s, item.seed, &inputs, &mut slot)?,
+            ControlKind::Hold => entry.0.hold(s, &inputs, &mut slot)?,
+            _ => entry.0.step(s, &inputs, &mut slot)?,
         }
         out.extend(slot);
     }

@@ -146,6 +146,18 @@ pub trait Plugin: PluginClone + Send {
         inputs: &Inputs,
         out: &mut Option<AnyMessage>,
     ) -> Result<(), PluginError>;
+
+    /// Advances to `stamp.tick` while the vehicle keeps station (a `hold` control: no action,
+    /// see `auv_schemas::ControlKind::Hold`). Time passes for everything else, so by default
+    /// this steps; the vehicle stays where it is.
+    fn hold(
+        &mut self,
+        stamp: Stamp,
+        inputs: &Inputs,
+        out: &mut Option<AnyMessage>,
+    ) -> Result<(), PluginError> {
+        self.step(stamp, inputs, out)
+    }
 }
 
 /// A copy with the same state (environments are cloned by planners that look ahead); every

@@ -77,6 +77,17 @@ impl crate::plugin::Plugin for Vehicle {
         *out = Some(Vehicle::step(self, stamp, action).into_any());
         Ok(())
     }
+
+    /// Keeps station: the same lattice position at the new tick, no action.
+    fn hold(
+        &mut self,
+        stamp: Stamp,
+        _inputs: &crate::plugin::Inputs,
+        out: &mut Option<auv_schemas::AnyMessage>,
+    ) -> Result<(), crate::plugin::PluginError> {
+        *out = Some(self.pose(stamp, None).into_any());
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -157,6 +157,7 @@ impl Compact for Control {
             0 => ControlKind::Reset,
             1 => ControlKind::Step,
             2 => ControlKind::Close,
+            3 => ControlKind::Hold,
             x => return Err(bad_enum("ControlKind", x)),
         };
         Ok(Control {

@@ -142,6 +142,9 @@ pub enum ControlKind {
     Step,
     /// The environment is closed; peers may release its resources.
     Close,
+    /// Advance to `stamp.tick` with the vehicle keeping station (no action): the master's
+    /// fallback while an external source gives no input (HIL, `--on-missing hold`).
+    Hold,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

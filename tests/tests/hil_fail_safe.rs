@@ -227,3 +227,49 @@ fn driver_that_stops_aborts_the_episode_with_sensor_fault() {
     assert_eq!(relay["missing"].as_u64(), Some(0), "{relay}");
     assert_eq!(relay["policy"], "abort");
 }
+
+#[test]
+fn driver_that_pauses_is_held_and_counted_under_hold() {
+    if !python_ready() {
+        return;
+    }
+    let sim = unique_sim("hilfs");
+    let (_p, e) = port();
+    let m = master(
+        &sim,
+        &[
+            "--listen",
+            &e,
+            "--source-timeout",
+            "120",
+            "--on-missing",
+            "hold",
+            "--staleness-ms",
+            "500",
+        ],
+    );
+    // Ticks 0..=19 answered, 20..=24 not, then every tick again.
+    let d = driver(
+        &sim,
+        &["--connect", &e, "--stop-after", "20", "--skip", "5"],
+    );
+    let out = finish(d, m);
+    assert!(
+        out.status.success(),
+        "held ticks are a declared fallback: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = json(&out);
+    assert_ne!(v["outcome"], "sensor_fault", "{v}");
+    let steps = v["steps"].as_u64().unwrap();
+    let relay = &v["relay"];
+    assert_eq!(relay["policy"], "hold");
+    // Tick 20 moved the vehicle but was not evaluated; it held at 21..=25, 25 had its frame.
+    assert_eq!(relay["stale"].as_u64(), Some(5), "{relay}");
+    assert_eq!(relay["missing"].as_u64(), Some(0), "{relay}");
+    assert_eq!(relay["held"].as_u64(), Some(5), "{relay}");
+    assert_eq!(relay["fresh"].as_u64(), Some(steps + 1 - 5), "{relay}");
+    // The path has one point per agent step: held ticks are not the agent's.
+    let path = v["path"].as_array().unwrap().len() as u64;
+    assert_eq!(path, steps + 1 - 5, "{v}");
+}

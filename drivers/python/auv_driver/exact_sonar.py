@@ -44,6 +44,7 @@ def main(argv=None):
     ap.add_argument("--no-gossip", action="store_true", help="only the explicit endpoints")
     ap.add_argument("--range", type=float, default=15.0, help="range to the obstacle surface, m (inclusive)")
     ap.add_argument("--stop-after", type=int, default=None, help="fault injection: answer this many ticks, then none (the token stays)")
+    ap.add_argument("--skip", type=int, default=None, help="with --stop-after: answer again after skipping this many ticks")
     ap.add_argument("--max-seconds", type=float, default=600.0, help="exit after this long")
     args = ap.parse_args(argv)
 
@@ -53,6 +54,7 @@ def main(argv=None):
     pairs = StampPairer(2)
     sent = [0]
     answered = set()
+    skipped = set()
     lock = threading.Lock()
 
     def on(channel, item_type):
@@ -70,9 +72,13 @@ def main(argv=None):
             with lock:
                 # A repeated tick (the master re-sends its first round) is answered again and
                 # not counted.
+                if stamps in skipped:
+                    return
                 if stamps not in answered:
                     if args.stop_after is not None and len(answered) >= args.stop_after:
-                        return
+                        if args.skip is None or len(skipped) < args.skip:
+                            skipped.add(stamps)
+                            return
                     answered.add(stamps)
                 out.put(encode_batch([frame(p, t, args.range) for p, t in zip(poses, truths)]))
                 sent[0] += 1
