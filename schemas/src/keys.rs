@@ -1,8 +1,13 @@
 //! Key expressions of the co-simulation bus.
 //!
-//! Every channel of simulation `<sim>` lives under `auv/<sim>/`. A plugin peer announces itself
-//! with a liveliness token at `auv/<sim>/@alive/<plugin>`; the master waits on those tokens, never
-//! on sleeps.
+//! Every channel of simulation `<sim>` lives under `auv/<sim>/`. A peer announces itself with a
+//! liveliness token `auv/<sim>/@alive/<name>/<incarnation>` (the incarnation tells a restarted
+//! peer from its predecessor; an external driver may declare `auv/<sim>/@alive/<name>` without
+//! it), then `auv/<sim>/@ready/<name>/<incarnation>` once it sees everyone it talks to; on Zenoh
+//! it acknowledges each `@alive` token it sees with `auv/<sim>/@seen/<me>/<name>/<incarnation>`.
+//! Match tokens with `**` ([`alive_all`]). The master waits on tokens, never on sleeps. An
+//! external driver replacing node `<node>` announces `auv/<sim>/@alive/<node>-driver`
+//! (`docs/drivers.md`).
 //!
 //! | channel          | key                         | message                    |
 //! |------------------|-----------------------------|----------------------------|
@@ -36,14 +41,15 @@ pub fn key(sim: &str, channel: &str) -> String {
     format!("auv/{sim}/{channel}")
 }
 
-/// Liveliness token of one plugin peer: `auv/<sim>/@alive/<plugin>`.
+/// The prefix of one peer's liveliness tokens, `auv/<sim>/@alive/<plugin>`; the token itself
+/// has one more segment, its incarnation.
 pub fn alive(sim: &str, plugin: &str) -> String {
     format!("auv/{sim}/@alive/{plugin}")
 }
 
-/// Matches every liveliness token of a simulation.
+/// Matches every liveliness token of a simulation (with or without an incarnation).
 pub fn alive_all(sim: &str) -> String {
-    format!("auv/{sim}/@alive/*")
+    format!("auv/{sim}/@alive/**")
 }
 
 /// True when `sim` can be embedded in a key expression without wildcards or separators.

@@ -202,6 +202,38 @@ fn master_connecting_to_the_driver_reproduces_the_in_process_episode() {
 }
 
 #[test]
+fn master_and_driver_both_connecting_to_a_router() {
+    if !python_ready() {
+        return;
+    }
+    let sim = unique_sim("hilfs");
+    let (_p, e) = port();
+    // A Zenoh router in Python (the eclipse-zenoh package embeds one).
+    let router = Command::new("python3")
+        .args(["-c", ROUTER, &e])
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("python3 runs");
+    let d = driver(&sim, &["--connect", &e]);
+    let m = master(&sim, &["--connect", &e, "--source-timeout", "120"]);
+    let out = finish(d, m);
+    let mut router = router;
+    let _ = router.kill();
+    let _ = router.wait();
+    assert_in_process_episode(&out);
+}
+
+const ROUTER: &str = r#"
+import json, sys, threading, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"router"')
+c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+s = zenoh.open(c)
+threading.Event().wait(300)
+"#;
+
+#[test]
 fn driver_that_stops_aborts_the_episode_with_sensor_fault() {
     if !python_ready() {
         return;

@@ -50,8 +50,9 @@
 //!
 //! **HIL** (`CosimOptions::external_sonar`, `auv plugin ... --sonar external`): the sonar
 //! emulator is replaced by frames any process publishes on `auv/<sim>/sonar/frame` following
-//! `schemas/schema.cddl` (see `examples/hil_sonar.py`); [`crate::hil`] relays the newest one
-//! into the lockstep with a staleness bound.
+//! `schemas/schema.cddl` (see `docs/drivers.md`, `drivers/python`); [`crate::hil`] relays the
+//! frame of each tick into the lockstep, and a tick without one follows the declared policy
+//! (abort with `sensor_fault`, or hold the vehicle), never an empty or older frame.
 //!
 //! ## Transports
 //!

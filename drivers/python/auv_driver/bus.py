@@ -59,6 +59,23 @@ class Driver:
     def announce(self) -> None:
         self._token = self.session.liveliness().declare_token(self.token_key)
 
+    def on_master_gone(self, callback: Callable[[], None]) -> None:
+        """Calls `callback` once the master, seen before, is gone (its token
+        `auv/<sim>/@alive/master/...` withdrawn): the end of the run."""
+        seen = [False]
+
+        def cb(sample):
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen[0] = True
+            elif seen[0]:
+                callback()
+
+        self._subs.append(
+            self.session.liveliness().declare_subscriber(
+                key(self.sim, "@alive/master/**"), cb, history=True
+            )
+        )
+
     def withdraw(self) -> None:
         if self._token is not None:
             self._token.undeclare()

@@ -45,6 +45,7 @@ def main(argv=None):
     ap.add_argument("--range", type=float, default=15.0, help="range to the obstacle surface, m (inclusive)")
     ap.add_argument("--stop-after", type=int, default=None, help="fault injection: answer this many ticks, then none (the token stays)")
     ap.add_argument("--skip", type=int, default=None, help="with --stop-after: answer again after skipping this many ticks")
+    ap.add_argument("--stay", action="store_true", help="keep running when the master goes (default: exit)")
     ap.add_argument("--max-seconds", type=float, default=600.0, help="exit after this long")
     args = ap.parse_args(argv)
 
@@ -89,6 +90,8 @@ def main(argv=None):
     driver.subscribe("obstacles/truth", on(1, ObstacleTruth))
     driver.announce()
     done = threading.Event()
+    if not args.stay:
+        driver.on_master_gone(done.set)
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
     done.wait(args.max_seconds)
