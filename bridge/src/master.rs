@@ -372,15 +372,16 @@ impl BusEnv {
         Ok(())
     }
 
-    /// Ends the episodes of `stamps` (the tick a source left without input, policy
-    /// `abort`) with outcome `sensor_fault`; their rows keep the last observation.
-    fn end_with_sensor_fault(&mut self, stamps: Vec<Stamp>) {
+    /// Ends the episodes of `stamps`, a tick a source left without input, with `outcome`
+    /// (`sensor_fault`, or `time_limit` when held past it); their rows keep the last
+    /// observation.
+    fn end_unevaluated(&mut self, stamps: Vec<Stamp>, outcome: auv_schemas::Outcome) {
         for s in &stamps {
             let i = s.env as usize;
             self.batch.reward[i] = 0.0;
             self.batch.terminated[i] = false;
             self.batch.truncated[i] = true;
-            self.batch.info[i].outcome = auv_schemas::Outcome::SensorFault;
+            self.batch.info[i].outcome = outcome;
             self.batch.info[i].tick = s.tick;
         }
         // Outputs of the abandoned tick may still come: expected, not bad input.
@@ -778,7 +779,7 @@ impl VecEnv for BusEnv {
             if matches!(e, MasterError::SourceLapse { .. }) {
                 if self.abort_on_lapse() {
                     tracing::warn!("{e}: episode ended (sensor_fault)");
-                    self.end_with_sensor_fault(stamps);
+                    self.end_unevaluated(stamps, auv_schemas::Outcome::SensorFault);
                     return Ok(&self.batch);
                 }
                 return self.hold(stamps).map(|()| &self.batch).map_err(Into::into);
@@ -815,16 +816,7 @@ impl BusEnv {
         self.resent = true;
         loop {
             if stamps.iter().any(|s| s.tick >= self.step_limit) {
-                for s in &stamps {
-                    let i = s.env as usize;
-                    self.batch.reward[i] = 0.0;
-                    self.batch.terminated[i] = false;
-                    self.batch.truncated[i] = true;
-                    self.batch.info[i].outcome = auv_schemas::Outcome::TimeLimit;
-                    self.batch.info[i].tick = s.tick;
-                }
-                self.last_done = stamps;
-                self.resent = true;
+                self.end_unevaluated(stamps, auv_schemas::Outcome::TimeLimit);
                 return Ok(());
             }
             for s in stamps.iter_mut() {

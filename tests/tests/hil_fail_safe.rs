@@ -305,3 +305,67 @@ fn driver_that_pauses_is_held_and_counted_under_hold() {
     let path = v["path"].as_array().unwrap().len() as u64;
     assert_eq!(path, steps + 1 - 5, "{v}");
 }
+
+/// A short box without obstacles: 50 lattice steps to the target, a step limit of 60.
+const SHORT: &str = r#"
+name = "hil-short"
+description = "50 steps to the target, step limit 60, no obstacles"
+[world]
+min = [-9, -2, 0]
+max = [9, 13, 14]
+start = [0, 0, 6]
+target = [0, 10, 6]
+step_limit = 60
+"#;
+
+#[test]
+fn driver_that_stops_is_held_until_the_step_limit_under_hold() {
+    if !python_ready() {
+        return;
+    }
+    let dir = std::env::temp_dir().join(unique_sim("hilfs"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let scene = dir.join("hil-short.toml");
+    std::fs::write(&scene, SHORT).unwrap();
+    let sim = unique_sim("hilfs");
+    let (_p, e) = port();
+    let m = Command::new(PEER)
+        .args([
+            "run",
+            "--scene",
+            scene.to_str().unwrap(),
+            "--seed",
+            "1",
+            "--json",
+        ])
+        .args(["--bus", "zenoh", "--sim", &sim, "--sonar", "external"])
+        .args(["--listen", &e, "--source-timeout", "120"])
+        .args(["--on-missing", "hold", "--staleness-ms", "200"])
+        .env("AUV_LOG", "warn,zenoh=error")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let d = driver(&sim, &["--connect", &e, "--stop-after", "20"]);
+    let out = finish(d, m);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = json(&out);
+    // Straight on, the target is 50 steps away; held from tick 21 on, the AUV never gets there.
+    assert_eq!(v["outcome"], "time_limit", "{v}");
+    assert_eq!(v["steps"].as_u64(), Some(60), "{v}");
+    let relay = &v["relay"];
+    assert_eq!(relay["fresh"].as_u64(), Some(20), "{relay}");
+    assert_eq!(relay["stale"].as_u64(), Some(41), "ticks 20..=60: {relay}");
+    assert_eq!(relay["held"].as_u64(), Some(40), "ticks 21..=60: {relay}");
+    let path = v["path"].as_array().unwrap();
+    assert_eq!(path.len(), 21, "the reset and 20 steps: {v}");
+    assert_eq!(
+        path[20], path[19],
+        "the unevaluated tick keeps the last row: {v}"
+    );
+}
