@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Python packages for the example external sonar driver (examples/hil_sonar.py) and its test.
+# Python packages for the external sonar drivers (examples/hil_sonar.py, drivers/python, run
+# from the repository via PYTHONPATH) and their tests.
 # Idempotent: skips pip when both import.
 set -euo pipefail
 PY="${PYTHON:-python3}"

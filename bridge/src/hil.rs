@@ -115,11 +115,15 @@ impl std::fmt::Display for Lapse {
 /// The relay's report and its lapse of the current tick, shared with the master.
 #[derive(Debug, Default)]
 pub struct SourceState {
-    inner: Mutex<(RelayReport, Option<(Vec<Stamp>, Lapse)>)>,
+    inner: Mutex<Shared>,
 }
 
+/// The report, and the stamps of the tick the relay gave up on.
+#[derive(Debug, Default)]
+struct Shared(RelayReport, Option<(Vec<Stamp>, Lapse)>);
+
 impl SourceState {
-    fn lock(&self) -> std::sync::MutexGuard<'_, (RelayReport, Option<(Vec<Stamp>, Lapse)>)> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Shared> {
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
     }
 

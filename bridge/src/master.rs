@@ -42,18 +42,8 @@ pub enum MasterError {
     Record(String),
     #[error("the agent peer sent action {action} for env {env} (actions are 0..=5)")]
     BadAgentAction { env: u32, action: u8 },
-    #[error(
-        "external source `{driver}` (the driver publishing `{key}` in place of node `{node}`) \
-         was not ready after {waited:?}: the master waited for {detail}; {endpoints}"
-    )]
-    SourceMissing {
-        driver: String,
-        node: String,
-        key: String,
-        detail: String,
-        endpoints: String,
-        waited: Duration,
-    },
+    #[error(transparent)]
+    SourceMissing(Box<SourceMissing>),
     #[error("external source `{driver}` on `{key}`: tick {tick} input {lapse}")]
     SourceLapse {
         driver: String,
@@ -61,6 +51,22 @@ pub enum MasterError {
         tick: u32,
         lapse: crate::hil::Lapse,
     },
+}
+
+/// An external source that was not ready before an episode.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "external source `{driver}` (the driver publishing `{key}` in place of node `{node}`) was \
+     not ready after {:.1} s: the master waited for {detail}; {endpoints}",
+    waited.as_secs_f64()
+)]
+pub struct SourceMissing {
+    pub driver: String,
+    pub node: String,
+    pub key: String,
+    pub detail: String,
+    pub endpoints: String,
+    pub waited: Duration,
 }
 
 impl From<MasterError> for EnvError {
@@ -342,14 +348,14 @@ impl BusEnv {
             match self.bus.wait_announced(&s.driver, &by, s.opts.timeout) {
                 Ok(()) => {}
                 Err(BusError::Timeout { what, waited }) => {
-                    return Err(MasterError::SourceMissing {
+                    return Err(MasterError::SourceMissing(Box::new(SourceMissing {
                         driver: s.driver.clone(),
                         node: s.node.clone(),
                         key: s.key.clone(),
                         detail: what,
                         endpoints: s.endpoints.clone(),
                         waited,
-                    })
+                    })))
                 }
                 Err(e) => return Err(e.into()),
             }
