@@ -58,8 +58,12 @@ fn driver(sim: &str, args: &[&str]) -> Child {
 
 /// `run` over Zenoh with the external sonar (the master's process), not yet waited for.
 fn master(sim: &str, args: &[&str]) -> Child {
+    master_on(SCENE, SEED, sim, args)
+}
+
+fn master_on(scene: &str, seed: &str, sim: &str, args: &[&str]) -> Child {
     Command::new(PEER)
-        .args(["run", "--scene", SCENE, "--seed", SEED, "--json"])
+        .args(["run", "--scene", scene, "--seed", seed, "--json"])
         .args(["--bus", "zenoh", "--sim", sim, "--sonar", "external"])
         .args(args)
         .env("AUV_LOG", "warn,zenoh=error")
@@ -329,24 +333,17 @@ fn driver_that_stops_is_held_until_the_step_limit_under_hold() {
     std::fs::write(&scene, SHORT).unwrap();
     let sim = unique_sim("hilfs");
     let (_p, e) = port();
-    let m = Command::new(PEER)
-        .args([
-            "run",
-            "--scene",
-            scene.to_str().unwrap(),
-            "--seed",
-            "1",
-            "--json",
-        ])
-        .args(["--bus", "zenoh", "--sim", &sim, "--sonar", "external"])
-        .args(["--listen", &e, "--source-timeout", "120"])
-        .args(["--on-missing", "hold", "--staleness-ms", "200"])
-        .env("AUV_LOG", "warn,zenoh=error")
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let args = [
+        "--listen",
+        &e,
+        "--source-timeout",
+        "120",
+        "--on-missing",
+        "hold",
+        "--staleness-ms",
+        "200",
+    ];
+    let m = master_on(scene.to_str().unwrap(), "1", &sim, &args);
     let d = driver(&sim, &["--connect", &e, "--stop-after", "20"]);
     let out = finish(d, m);
     assert!(
