@@ -780,9 +780,10 @@ impl VecEnv for BusEnv {
             return Ok(&self.batch);
         }
         let stepped: Vec<usize> = items.iter().map(|c| c.stamp.env as usize).collect();
-        let stamps: Vec<Stamp> = items.iter().map(|c| c.stamp).collect();
         if let Err(e) = self.round(items, acts) {
             if matches!(e, MasterError::SourceLapse { .. }) {
+                // The stamps of the lapsed tick (built here: no allocation on good ticks).
+                let stamps: Vec<Stamp> = stepped.iter().map(|&i| self.stamps[i]).collect();
                 if self.abort_on_lapse() {
                     tracing::warn!("{e}: episode ended (sensor_fault)");
                     self.end_unevaluated(stamps, auv_schemas::Outcome::SensorFault);
