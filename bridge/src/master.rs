@@ -42,6 +42,31 @@ pub enum MasterError {
     Record(String),
     #[error("the agent peer sent action {action} for env {env} (actions are 0..=5)")]
     BadAgentAction { env: u32, action: u8 },
+    #[error(transparent)]
+    SourceMissing(Box<SourceMissing>),
+    #[error("external source `{driver}` on `{key}`: tick {tick} input {lapse}")]
+    SourceLapse {
+        driver: String,
+        key: String,
+        tick: u32,
+        lapse: crate::hil::Lapse,
+    },
+}
+
+/// An external source that was not ready before an episode.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "external source `{driver}` (the driver publishing `{key}` in place of node `{node}`) was \
+     not ready after {:.1} s: the master waited for {detail}; {endpoints}",
+    waited.as_secs_f64()
+)]
+pub struct SourceMissing {
+    pub driver: String,
+    pub node: String,
+    pub key: String,
+    pub detail: String,
+    pub endpoints: String,
+    pub waited: Duration,
 }
 
 impl From<MasterError> for EnvError {
@@ -65,6 +90,9 @@ pub struct MasterOptions {
     pub external_agent: bool,
     /// Nodes the master does not wait for at start-up (fault tests: a peer that never comes).
     pub absent: Vec<String>,
+    /// Nodes fed from outside (HIL): their drivers must announce themselves before each
+    /// episode, and a tick they leave without input follows their policy.
+    pub sources: Vec<crate::hil::ExternalSource>,
 }
 
 impl Default for MasterOptions {
@@ -75,6 +103,7 @@ impl Default for MasterOptions {
             presence_period: Duration::from_millis(50),
             external_agent: false,
             absent: Vec::new(),
+            sources: Vec::new(),
         }
     }
 }
@@ -114,6 +143,10 @@ pub struct BusEnv {
     first_round: bool,
     /// The last round was re-sent: duplicates of its outputs are expected, not bad input.
     resent: bool,
+    /// The scene's step limit, for episodes held past it ([`crate::hil::OnMissing::Hold`]).
+    step_limit: u32,
+    /// Ticks the vehicle held station for, over all environments.
+    pub held: u64,
 }
 
 /// When the first round after readiness re-sends its action and control batches (then at
@@ -189,6 +222,8 @@ impl BusEnv {
             serving: Vec::new(),
             first_round: true,
             resent: false,
+            step_limit: config.scene.step_limit,
+            held: 0,
             opts,
         };
         env.snapshot(ready_timeout)?;
@@ -306,6 +341,60 @@ impl BusEnv {
         }
     }
 
+    /// Waits until every external driver is announced and routed to ([`Bus::wait_announced`]).
+    fn wait_sources(&self) -> Result<(), MasterError> {
+        for s in &self.opts.sources {
+            let by: Vec<&str> = s.upstream.iter().map(String::as_str).collect();
+            match self.bus.wait_announced(&s.driver, &by, s.opts.timeout) {
+                Ok(()) => {}
+                Err(BusError::Timeout { what, waited }) => {
+                    return Err(MasterError::SourceMissing(Box::new(SourceMissing {
+                        driver: s.driver.clone(),
+                        node: s.node.clone(),
+                        key: s.key.clone(),
+                        detail: what,
+                        endpoints: s.endpoints.clone(),
+                        waited,
+                    })))
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Ok(())
+    }
+
+    /// The first external source that gave up on the tick of stamps `all`.
+    fn check_sources(&self, all: &[Stamp]) -> Result<(), MasterError> {
+        for s in &self.opts.sources {
+            if let Some(lapse) = s.state.lapse(all) {
+                return Err(MasterError::SourceLapse {
+                    driver: s.driver.clone(),
+                    key: s.key.clone(),
+                    tick: all.iter().map(|s| s.tick).max().unwrap_or(0),
+                    lapse,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Ends the episodes of `stamps`, a tick a source left without input, with `outcome`
+    /// (`sensor_fault`, or `time_limit` when held past it); their rows keep the last
+    /// observation.
+    fn end_unevaluated(&mut self, stamps: Vec<Stamp>, outcome: auv_schemas::Outcome) {
+        for s in &stamps {
+            let i = s.env as usize;
+            self.batch.reward[i] = 0.0;
+            self.batch.terminated[i] = false;
+            self.batch.truncated[i] = true;
+            self.batch.info[i].outcome = outcome;
+            self.batch.info[i].tick = s.tick;
+        }
+        // Outputs of the abandoned tick may still come: expected, not bad input.
+        self.last_done = stamps;
+        self.resent = true;
+    }
+
     fn check_presence(&mut self) -> Result<(), MasterError> {
         if let Some(peer) = lost_peer(&mut self.presence, &self.serving)? {
             self.aborted = Some(peer.clone());
@@ -365,6 +454,17 @@ impl BusEnv {
             .map(|c| c.stamp)
             .collect();
         let tick = all.iter().map(|s| s.tick).max().unwrap_or(0);
+        // Nodes silent at resets answer held ticks too (no allocation on plain steps).
+        let evaluated: std::borrow::Cow<[Stamp]> =
+            if items.iter().any(|c| c.kind == ControlKind::Hold) {
+                items
+                    .iter()
+                    .filter(|c| c.kind != ControlKind::Reset)
+                    .map(|c| c.stamp)
+                    .collect()
+            } else {
+                std::borrow::Cow::Borrowed(&steps)
+            };
         let (actions, items) = (Batch::new(actions), Batch::new(items));
         let tick_deadline = Instant::now() + self.opts.tick_timeout;
         let period = self.opts.presence_period;
@@ -462,7 +562,11 @@ impl BusEnv {
                 .zip(&mut self.outputs)
                 .zip(self.graph.nodes())
             {
-                let want = if node.silent_at_reset { &steps } else { &all };
+                let want = if node.silent_at_reset {
+                    &evaluated[..]
+                } else {
+                    &all[..]
+                };
                 take_any(slot, sub, want, &done, count_duplicates, log)?;
             }
             if got.iter().all(Option::is_some) {
@@ -471,6 +575,7 @@ impl BusEnv {
             let now = Instant::now();
             if now >= next_check {
                 self.check_presence()?;
+                self.check_sources(&all)?;
                 next_check = now + period;
             }
             if now >= tick_deadline {
@@ -620,6 +725,7 @@ impl VecEnv for BusEnv {
                 got: seeds.len(),
             });
         }
+        self.wait_sources()?;
         let items = (0..self.n).map(|i| self.reset_item(i, seeds[i])).collect();
         self.round(items, Vec::new())?;
         self.started.iter_mut().for_each(|s| *s = true);
@@ -630,6 +736,7 @@ impl VecEnv for BusEnv {
         if i >= self.n {
             return Err(EnvError::Index(i));
         }
+        self.wait_sources()?;
         let item = self.reset_item(i, seed);
         self.round(vec![item], Vec::new())?;
         self.started[i] = true;
@@ -674,6 +781,16 @@ impl VecEnv for BusEnv {
         }
         let stepped: Vec<usize> = items.iter().map(|c| c.stamp.env as usize).collect();
         if let Err(e) = self.round(items, acts) {
+            if matches!(e, MasterError::SourceLapse { .. }) {
+                // The stamps of the lapsed tick (built here: no allocation on good ticks).
+                let stamps: Vec<Stamp> = stepped.iter().map(|&i| self.stamps[i]).collect();
+                if self.abort_on_lapse() {
+                    tracing::warn!("{e}: episode ended (sensor_fault)");
+                    self.end_unevaluated(stamps, auv_schemas::Outcome::SensorFault);
+                    return Ok(&self.batch);
+                }
+                return self.hold(stamps).map(|()| &self.batch).map_err(Into::into);
+            }
             for i in stepped {
                 self.stamps[i].tick -= 1;
             }
@@ -688,6 +805,55 @@ impl VecEnv for BusEnv {
 }
 
 impl BusEnv {
+    /// Every external source aborts on a lapse (the default policy).
+    fn abort_on_lapse(&self) -> bool {
+        self.opts
+            .sources
+            .iter()
+            .all(|s| s.opts.on_missing == crate::hil::OnMissing::Abort)
+    }
+
+    /// Policy `hold`: the tick of `stamps` moved the vehicle but got no external input, so it
+    /// is not evaluated; the vehicle keeps station tick after tick (a `hold` control, counted)
+    /// until a tick is complete again, whose row the agent gets. Past the step limit the
+    /// episode ends with `time_limit`.
+    fn hold(&mut self, mut stamps: Vec<Stamp>) -> Result<(), MasterError> {
+        // Outputs of the unevaluated tick may still come: expected, not bad input.
+        self.last_done = stamps.clone();
+        self.resent = true;
+        loop {
+            if stamps.iter().any(|s| s.tick >= self.step_limit) {
+                self.end_unevaluated(stamps, auv_schemas::Outcome::TimeLimit);
+                return Ok(());
+            }
+            for s in stamps.iter_mut() {
+                s.tick += 1;
+                self.stamps[s.env as usize].tick = s.tick;
+            }
+            self.held += stamps.len() as u64;
+            for src in &self.opts.sources {
+                src.state.add_held(stamps.len() as u64);
+            }
+            let items = stamps
+                .iter()
+                .map(|&stamp| Control {
+                    stamp,
+                    kind: ControlKind::Hold,
+                    seed: 0,
+                })
+                .collect();
+            match self.round(items, Vec::new()) {
+                Ok(()) => return Ok(()),
+                Err(MasterError::SourceLapse { .. }) => {
+                    // Outputs of the unevaluated tick may still come.
+                    self.last_done = stamps.clone();
+                    self.resent = true;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
     fn reset_item(&mut self, i: usize, seed: u64) -> Control {
         let stamp = Stamp::new(i as u32, self.episodes[i], 0);
         self.episodes[i] += 1;

@@ -173,7 +173,9 @@ impl Reward {
         let r3 = match outcome {
             Outcome::Success => p.success,
             Outcome::Collision | Outcome::OutOfBounds | Outcome::TimeLimitFailure => p.failure,
-            Outcome::Running | Outcome::TimeLimit | Outcome::ReturnLimit => 0.0,
+            Outcome::Running | Outcome::TimeLimit | Outcome::ReturnLimit | Outcome::SensorFault => {
+                0.0
+            }
         };
         let total = r1 + r2 + r3;
         self.return_so_far += total;

@@ -157,6 +157,7 @@ impl Compact for Control {
             0 => ControlKind::Reset,
             1 => ControlKind::Step,
             2 => ControlKind::Close,
+            3 => ControlKind::Hold,
             x => return Err(bad_enum("ControlKind", x)),
         };
         Ok(Control {
@@ -388,8 +389,9 @@ impl Compact for RewardMsg {
             2 => Outcome::Collision,
             3 => Outcome::OutOfBounds,
             4 => Outcome::TimeLimit,
-            5 => Outcome::ReturnLimit,
-            6 => Outcome::TimeLimitFailure,
+            5 => Outcome::SensorFault,
+            6 => Outcome::ReturnLimit,
+            7 => Outcome::TimeLimitFailure,
             x => return Err(bad_enum("Outcome", x)),
         };
         Ok(RewardMsg {

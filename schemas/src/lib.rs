@@ -142,6 +142,9 @@ pub enum ControlKind {
     Step,
     /// The environment is closed; peers may release its resources.
     Close,
+    /// Advance to `stamp.tick` with the vehicle keeping station (no action): the master's
+    /// fallback while an external source gives no input (HIL, `--on-missing hold`).
+    Hold,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -286,6 +289,9 @@ pub enum Outcome {
     Collision,
     OutOfBounds,
     TimeLimit,
+    /// An external source (HIL) gave no input for a tick under the `abort` policy: the
+    /// episode ends, and it says nothing about the agent. Never set by the plugins.
+    SensorFault,
     /// The return so far crossed a bound (the cumulative reading of the paper's end rule).
     ReturnLimit,
     /// The step limit, read as a failure: R3's penalty, and a terminal state.
@@ -300,6 +306,7 @@ impl Outcome {
             Outcome::Collision => "collision",
             Outcome::OutOfBounds => "out_of_bounds",
             Outcome::TimeLimit => "time_limit",
+            Outcome::SensorFault => "sensor_fault",
             Outcome::ReturnLimit => "return_limit",
             Outcome::TimeLimitFailure => "time_limit_failure",
         }
@@ -317,9 +324,9 @@ impl Outcome {
         )
     }
 
-    /// Ended by the step limit: the learner bootstraps the value.
+    /// Ended by the step limit or a sensor fault: the learner bootstraps the value.
     pub fn is_truncated(self) -> bool {
-        matches!(self, Outcome::TimeLimit)
+        matches!(self, Outcome::TimeLimit | Outcome::SensorFault)
     }
 
     pub fn is_done(self) -> bool {
