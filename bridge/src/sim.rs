@@ -259,8 +259,15 @@ impl Sim {
             kind: ControlKind::Step,
             seed: 0,
         };
-        tick.slots[0] = Some(action.into_any());
-        tick.slots[1] = Some(control.into_any());
+        // In place when the slots already hold these kinds (every step but the first).
+        match &mut tick.slots[0] {
+            Some(AnyMessage::Action(a)) => *a = action,
+            slot => *slot = Some(action.into_any()),
+        }
+        match &mut tick.slots[1] {
+            Some(AnyMessage::Control(c)) => *c = control,
+            slot => *slot = Some(control.into_any()),
+        }
         self.run(None)
     }
 
