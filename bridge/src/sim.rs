@@ -259,15 +259,8 @@ impl Sim {
             kind: ControlKind::Step,
             seed: 0,
         };
-        // In place when the slots already hold these kinds (every step but the first).
-        match &mut tick.slots[0] {
-            Some(AnyMessage::Action(a)) => *a = action,
-            slot => *slot = Some(action.into_any()),
-        }
-        match &mut tick.slots[1] {
-            Some(AnyMessage::Control(c)) => *c = control,
-            slot => *slot = Some(control.into_any()),
-        }
+        auv_plugins::plugin::put(&mut tick.slots[0], action);
+        auv_plugins::plugin::put(&mut tick.slots[1], control);
         self.run(None)
     }
 

@@ -31,6 +31,14 @@
 use auv_schemas::{AnyMessage, Message, MessageKind, Stamp};
 use std::sync::Arc;
 
+/// Stores `msg` in `out`: in place when `out` already holds a `T` (every tick but the first).
+pub fn put<T: Message>(out: &mut Option<AnyMessage>, msg: T) {
+    match out.as_mut().and_then(T::from_any_mut) {
+        Some(m) => *m = msg,
+        None => *out = Some(msg.into_any()),
+    }
+}
+
 /// The message of type `T` in `out`, to overwrite in place: the one the node wrote on the
 /// previous tick, whose buffers keep their capacity, or else a new default one. A plugin fills
 /// every field, so nothing of the previous tick survives.

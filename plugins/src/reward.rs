@@ -178,13 +178,14 @@ impl Reward {
             }
         };
         let total = r1 + r2 + r3;
-        self.return_so_far += total;
-        let [low, high] = p.return_limits;
-        if outcome == Outcome::Running
-            && p.termination == Termination::Cumulative
-            && (self.return_so_far <= low || self.return_so_far >= high)
-        {
-            outcome = Outcome::ReturnLimit;
+        if p.termination == Termination::Cumulative {
+            self.return_so_far += total;
+            let [low, high] = p.return_limits;
+            if outcome == Outcome::Running
+                && (self.return_so_far <= low || self.return_so_far >= high)
+            {
+                outcome = Outcome::ReturnLimit;
+            }
         }
         RewardMsg {
             stamp: pose.stamp,
@@ -234,14 +235,13 @@ impl crate::plugin::Plugin for Reward {
         inputs: &crate::plugin::Inputs,
         out: &mut Option<auv_schemas::AnyMessage>,
     ) -> Result<(), crate::plugin::PluginError> {
-        use auv_schemas::Message;
         let r = Reward::step(
             self,
             inputs.get::<Pose>(0)?,
             inputs.get::<ObstacleTruth>(1)?,
             inputs.get::<CpmRatings>(2)?,
         );
-        *out = Some(r.into_any());
+        crate::plugin::put(out, r);
         Ok(())
     }
 }

@@ -74,7 +74,7 @@ impl crate::plugin::Plugin for Vehicle {
     ) -> Result<(), crate::plugin::PluginError> {
         let a = inputs.get::<auv_schemas::ActionMsg>(0)?.action;
         let action = Action::from_index(a).ok_or(crate::plugin::PluginError::BadAction(a))?;
-        *out = Some(Vehicle::step(self, stamp, action).into_any());
+        crate::plugin::put(out, Vehicle::step(self, stamp, action));
         Ok(())
     }
 
