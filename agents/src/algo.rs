@@ -3,7 +3,7 @@
 //! loading any checkpoint as an evaluation policy.
 
 use crate::baseline::{FfPolicy, Pick};
-use crate::checkpoint::{self, Checkpoint, Kind};
+use crate::checkpoint::{self, BaselineConfig, Checkpoint, Kind};
 use crate::config::{apply_overrides, PpoConfig};
 use crate::dqn::{self, DqnConfig};
 use crate::error::{AgentError, Result};
@@ -227,47 +227,30 @@ fn load_baseline(
 ) -> Result<(checkpoint::BaselineMeta, SimOf, FfPolicy)> {
     let dir = checkpoint::resolve(path)?;
     let meta = checkpoint::read_baseline_meta(&dir)?;
-    let p = dir.join(checkpoint::META);
-    let bad = |e: serde_json::Error| AgentError::ckpt(&p, format!("bad config: {e}"));
     let mut vs = nn::VarStore::new(Device::Cpu);
-    let (net, sim_of, pick, expect): (_, SimOf, _, _) = match meta.algo.trim_end_matches('+') {
-        "dqn" => {
-            let cfg: DqnConfig = serde_json::from_value(meta.config.clone()).map_err(bad)?;
-            cfg.validate()?;
+    let (net, sim_of, pick): (_, SimOf, _) = match meta.config(&dir)? {
+        BaselineConfig::Dqn(cfg) => {
             // Tiny per-step ops: more intra-op threads only add contention (as for PPO).
             tch::set_num_threads(cfg.torch_threads.max(1) as i32);
-            let expect = cfg.world.obs.len();
-            let net = dqn::q_net(&vs.root(), expect, &cfg);
+            let net = dqn::q_net(&vs.root(), meta.obs_len, &cfg);
             let pick = if stochastic {
                 Pick::EpsGreedy(cfg.eps_end)
             } else {
                 Pick::Argmax
             };
-            (net, Box::new(move |s| cfg.sim_config(s)), pick, expect)
+            (net, Box::new(move |s| cfg.sim_config(s)), pick)
         }
-        _ => {
-            let cfg: TrpoConfig = serde_json::from_value(meta.config.clone()).map_err(bad)?;
-            cfg.validate()?;
+        BaselineConfig::Trpo(cfg) => {
             tch::set_num_threads(cfg.torch_threads.max(1) as i32);
-            let expect = cfg.world.obs.len();
-            let net = trpo::policy_net(&vs.root(), expect, &cfg);
+            let net = trpo::policy_net(&vs.root(), meta.obs_len, &cfg);
             let pick = if stochastic {
                 Pick::Sample
             } else {
                 Pick::Argmax
             };
-            (net, Box::new(move |s| cfg.sim_config(s)), pick, expect)
+            (net, Box::new(move |s| cfg.sim_config(s)), pick)
         }
     };
-    if expect != meta.obs_len {
-        return Err(AgentError::ckpt(
-            &p,
-            format!(
-                "obs_len {} does not match the configured observation ({expect})",
-                meta.obs_len
-            ),
-        ));
-    }
     checkpoint::load_weights(&dir, &mut vs)?;
     let policy = FfPolicy::new(vs, net, meta.obs_len, pick);
     Ok((meta, sim_of, policy))

@@ -4,7 +4,6 @@
 //! demonstrations.
 
 use crate::checkpoint::{self, BaselineMeta, BASELINE_FORMAT, BASELINE_FORMAT_VERSION};
-use crate::config::apply_overrides;
 pub use crate::config::{is_baseline_algo, BASELINE_ALGOS as ALGOS};
 use crate::error::{AgentError, Result};
 use crate::model;
@@ -18,8 +17,7 @@ use auv_policy::act::choose;
 use auv_schemas::{Outcome, NUM_ACTIONS};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use serde::de::DeserializeOwned;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::path::Path;
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
@@ -28,23 +26,7 @@ use tch::{Kind, Tensor};
 /// the LSTM, the same stack as the PPO heads.
 pub use crate::model::mlp;
 
-/// The `+` presets' changes to a baseline's defaults, as overrides.
-const PLUS: [&str; 3] = [
-    "world.obs.mode=rich",
-    "world.obs.shield=true",
-    "demos.episodes=64",
-];
-
-/// A baseline's defaults `base` (the paper's comparison, for `dqn` and `trpo`), with [`PLUS`]
-/// for `dqn+` and `trpo+`.
-pub fn plus_preset<T: Serialize + DeserializeOwned>(base: T, algo: &str) -> Result<T> {
-    if algo.ends_with('+') {
-        let plus: Vec<String> = PLUS.iter().map(|s| s.to_string()).collect();
-        Ok(apply_overrides(&base, None, &plus)?)
-    } else {
-        Ok(base)
-    }
-}
+pub use auv_policy::config::plus_preset;
 
 /// Writes per-step `[f32]` slices into one tensor `[rows, len]`.
 pub fn rows_tensor(data: &[f32], len: usize) -> Tensor {
@@ -251,75 +233,26 @@ pub use auv_policy::act::random_allowed;
 // ---------------------------------------------------------------------------------------------
 // Demonstrations (ours, beyond the paper): the warm start PPO's `cpm-lstm-ppo+` uses.
 
-/// Teacher demonstrations for a baseline: `episodes` episodes of the scripted `teacher`
-/// (`crate::bc::demos`) before learning starts. Off (`None`) in the paper's comparison.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DemoConfig {
-    pub episodes: usize,
-    /// A scripted policy (`auv_bridge::eval::POLICY_NAMES`): `cpm-greedy` (the planner PPO
-    /// clones), `shield-greedy`, `cpm-lookahead`, `oracle`...
-    pub teacher: String,
-    /// TRPO: epochs of cross-entropy on the demonstrations before the first rollout. DQN:
-    /// gradient steps on demonstrations alone before the first transition of its own.
-    pub pretrain: usize,
-    pub lr: f64,
-    /// DQN only: share of every minibatch drawn from the demonstrations, which are never
-    /// overwritten (DQfD).
-    pub fraction: f64,
-    /// DQN only: the large-margin loss `max_a [Q(s,a) + margin (a != a_E)] - Q(s,a_E)` on the
-    /// demonstrated transitions, weighted by `margin_weight` (0 turns it off).
-    pub margin: f64,
-    pub margin_weight: f64,
-}
+pub use auv_policy::config::DemoConfig;
 
-impl Default for DemoConfig {
-    fn default() -> Self {
-        Self {
-            episodes: 64,
-            teacher: "cpm-greedy".into(),
-            pretrain: 50,
-            lr: 1e-3,
-            fraction: 0.25,
-            margin: 0.8,
-            margin_weight: 1.0,
-        }
+/// Records the demonstrations of `d` on `sim` (seeds disjoint from training and evaluation).
+pub fn record_demos(
+    d: &DemoConfig,
+    sim: &SimConfig,
+    seed: u64,
+    envs: usize,
+) -> Result<Vec<crate::bc::Demo>> {
+    let mut sim = sim.clone();
+    // The planners read the action-conditioned CPM; the observation is unchanged by it.
+    sim.cpm.action_conditioned = true;
+    let demos = crate::bc::demos(&sim, &d.teacher, d.episodes, seed, envs)?;
+    if !demos.iter().any(|d| d.outcome == Outcome::Success) {
+        return Err(AgentError::Other(format!(
+            "demos: {} succeeded in none of {} episodes",
+            d.teacher, d.episodes
+        )));
     }
-}
-
-impl DemoConfig {
-    pub fn validate(&self, algo: &str) -> Result<()> {
-        let ok = self.episodes > 0
-            && self.lr > 0.0
-            && self.lr.is_finite()
-            && (0.0..1.0).contains(&self.fraction)
-            && self.margin >= 0.0
-            && self.margin_weight >= 0.0;
-        if ok {
-            Ok(())
-        } else {
-            Err(crate::config::ConfigError::Invalid(format!(
-                "{algo}: demos need episodes > 0, lr > 0, fraction in [0, 1), margin and \
-                 margin_weight >= 0"
-            ))
-            .into())
-        }
-    }
-
-    /// Records the demonstrations on `sim` (seeds disjoint from training and evaluation).
-    pub fn record(&self, sim: &SimConfig, seed: u64, envs: usize) -> Result<Vec<crate::bc::Demo>> {
-        let mut sim = sim.clone();
-        // The planners read the action-conditioned CPM; the observation is unchanged by it.
-        sim.cpm.action_conditioned = true;
-        let demos = crate::bc::demos(&sim, &self.teacher, self.episodes, seed, envs)?;
-        if !demos.iter().any(|d| d.outcome == Outcome::Success) {
-            return Err(AgentError::Other(format!(
-                "demos: {} succeeded in none of {} episodes",
-                self.teacher, self.episodes
-            )));
-        }
-        Ok(demos)
-    }
+    Ok(demos)
 }
 
 /// The labelled steps of successful demonstrations whose action the mask allows:

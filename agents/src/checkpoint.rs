@@ -2,133 +2,30 @@
 //! `meta.json` (format, configuration, counters). PPO's `meta.json` also holds the normaliser
 //! state, and training adds `optimizer.safetensors` (Adam's state). A baseline's `meta.json` has
 //! `format = "auv-agents-baseline"` and names the algorithm, so a loader can tell the two apart
-//! before parsing either ([`kind`]). Also the evaluation policy of a PPO checkpoint.
+//! before parsing either ([`kind`]). The format and its reader are [`auv_policy::checkpoint`]'s;
+//! here are the writers, the tch loaders and the tch evaluation policy of a PPO checkpoint.
 
-use crate::config::{format1, is_baseline_algo, ConfigError, PpoConfig};
 use crate::error::{AgentError, Result};
 use crate::model;
-use crate::normalize::{RewardScaler, RunningMeanStd};
 use crate::optim::{FlatAdam, OPTIMIZER_FILE};
 use crate::ppo::{argmax, sample, Agent};
 use auv_bridge::env::StepBatch;
 use auv_bridge::eval::Policy;
 use auv_bridge::SimConfig;
-use auv_plugins::observation::OBS_LAYOUT_VERSION;
 use auv_plugins::scene::Scene;
 use auv_plugins::seed::{self, Stream};
+pub use auv_policy::checkpoint::{
+    kind, latest, read_baseline_meta, read_meta, resolve, upgrade, AnyMeta, BaselineConfig,
+    BaselineMeta, Kind, Meta, BASELINE_FORMAT, BASELINE_FORMAT_VERSION, FORMAT, FORMAT_VERSION,
+    META, WEIGHTS,
+};
 use auv_schemas::NUM_ACTIONS;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use serde::de::DeserializeOwned;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use tch::{nn, Tensor};
-
-pub const FORMAT: &str = "auv-agents-checkpoint";
-pub const FORMAT_VERSION: u32 = 2;
-pub const BASELINE_FORMAT: &str = "auv-agents-baseline";
-pub const BASELINE_FORMAT_VERSION: u32 = 2;
-pub const WEIGHTS: &str = "model.safetensors";
-pub const META: &str = "meta.json";
-
-/// `meta.json` of a PPO checkpoint.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Meta {
-    pub format: String,
-    pub version: u32,
-    pub obs_layout_version: u32,
-    pub obs_len: usize,
-    pub scene: String,
-    pub seed: u64,
-    pub config: PpoConfig,
-    pub obs_norm: Option<RunningMeanStd>,
-    /// The observation statistics are fixed (see `PpoConfig::freeze_obs_norm`).
-    #[serde(default)]
-    pub obs_norm_frozen: bool,
-    pub reward_scaler: Option<RewardScaler>,
-    pub global_step: u64,
-    pub updates: u64,
-    pub episodes_started: u64,
-    pub episodes_done: u64,
-    /// Wall-clock seconds of training up to this checkpoint (summed over resumes).
-    pub train_seconds: f64,
-}
-
-/// `meta.json` of a DQN or TRPO checkpoint.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct BaselineMeta {
-    pub format: String,
-    pub version: u32,
-    pub algo: String,
-    pub obs_layout_version: u32,
-    pub obs_len: usize,
-    pub scene: String,
-    pub seed: u64,
-    /// The algorithm's configuration (`DqnConfig` or `TrpoConfig`).
-    pub config: serde_json::Value,
-    pub global_step: u64,
-    pub updates: u64,
-    pub episodes_done: u64,
-    pub train_seconds: f64,
-}
-
-/// Which learner wrote a checkpoint.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Kind {
-    Ppo,
-    Baseline,
-}
-
-/// Finds the checkpoint directory: `path` itself, or a run directory's `final/`, or its newest
-/// `checkpoints/*`.
-pub fn resolve(path: &Path) -> Result<PathBuf> {
-    if path.join(META).is_file() {
-        return Ok(path.to_path_buf());
-    }
-    if path.join("final").join(META).is_file() {
-        return Ok(path.join("final"));
-    }
-    if let Some(p) = latest(path)? {
-        return Ok(p);
-    }
-    Err(AgentError::ckpt(
-        path,
-        "not a checkpoint (no meta.json) nor a run directory with one",
-    ))
-}
-
-/// The newest periodic checkpoint of a run directory.
-pub fn latest(run: &Path) -> Result<Option<PathBuf>> {
-    let dir = run.join("checkpoints");
-    if !dir.is_dir() {
-        return Ok(None);
-    }
-    let mut found = Vec::new();
-    for entry in std::fs::read_dir(&dir).map_err(|e| AgentError::io(&dir, e))? {
-        let p = entry.map_err(|e| AgentError::io(&dir, e))?.path();
-        if p.join(META).is_file() {
-            found.push(p);
-        }
-    }
-    found.sort();
-    Ok(found.pop())
-}
-
-/// The learner that wrote the checkpoint at `path` (a checkpoint or run directory), from the
-/// `format` of its `meta.json`.
-pub fn kind(path: &Path) -> Result<Kind> {
-    #[derive(Deserialize)]
-    struct Format {
-        format: String,
-    }
-    let (p, f): (_, Format) = read_json(&resolve(path)?)?;
-    match f.format.as_str() {
-        FORMAT => Ok(Kind::Ppo),
-        BASELINE_FORMAT => Ok(Kind::Baseline),
-        other => Err(AgentError::ckpt(p, format!("unknown format `{other}`"))),
-    }
-}
 
 /// Writes a checkpoint into a temporary sibling of `dir` (`write_weights` fills it), then
 /// renames it over `dir`, so an interrupted save never leaves a half checkpoint under `dir`.
@@ -175,99 +72,6 @@ pub fn save_baseline(dir: &Path, stores: &[&nn::VarStore], meta: &BaselineMeta) 
         named.sort_by(|a, b| a.0.cmp(&b.0));
         Ok(Tensor::write_safetensors(&named, tmp.join(WEIGHTS))?)
     })
-}
-
-fn read_json<T: DeserializeOwned>(dir: &Path) -> Result<(PathBuf, T)> {
-    let p = dir.join(META);
-    let text = std::fs::read_to_string(&p).map_err(|e| AgentError::io(&p, e))?;
-    let bad = |e: String| AgentError::ckpt(&p, format!("bad meta.json: {e}"));
-    let mut v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-    upgrade(&mut v).map_err(|e| bad(e.to_string()))?;
-    let v = serde_json::from_value(v).map_err(|e| bad(e.to_string()))?;
-    Ok((p, v))
-}
-
-/// Version 1 of either format kept the world settings flat in `config`; version 2 nests them
-/// under `config.world`. The one migration: v1 is read as the v2 it stands for.
-fn upgrade(meta: &mut serde_json::Value) -> std::result::Result<(), ConfigError> {
-    if meta["version"] != 1 || !matches!(meta["format"].as_str(), Some(FORMAT | BASELINE_FORMAT)) {
-        return Ok(());
-    }
-    if let Some(config) = meta["config"].as_object_mut() {
-        format1::migrate(config)?;
-    }
-    meta["version"] = 2.into();
-    Ok(())
-}
-
-/// The format, version and observation layout a meta.json must name to be read by this build.
-fn check_header(
-    p: &Path,
-    (format, version): (&str, u32),
-    (want_format, want_version): (&str, u32),
-    obs_layout_version: u32,
-) -> Result<()> {
-    if format != want_format || version != want_version {
-        return Err(AgentError::ckpt(
-            p,
-            format!("format {format} v{version} is not {want_format} v{want_version}"),
-        ));
-    }
-    if obs_layout_version != OBS_LAYOUT_VERSION {
-        return Err(AgentError::ckpt(
-            p,
-            format!(
-                "observation layout v{obs_layout_version} (this build has v{OBS_LAYOUT_VERSION})"
-            ),
-        ));
-    }
-    Ok(())
-}
-
-pub fn read_meta(dir: &Path) -> Result<Meta> {
-    let (p, meta): (_, Meta) = read_json(dir)?;
-    check_header(
-        &p,
-        (&meta.format, meta.version),
-        (FORMAT, FORMAT_VERSION),
-        meta.obs_layout_version,
-    )?;
-    meta.config.validate()?;
-    if meta.obs_len != meta.config.world.obs.len() {
-        return Err(AgentError::ckpt(
-            &p,
-            format!(
-                "obs_len {} does not match the configured observation",
-                meta.obs_len
-            ),
-        ));
-    }
-    if let Some(n) = &meta.obs_norm {
-        if n.dim() != meta.obs_len || n.var.len() != meta.obs_len {
-            return Err(AgentError::ckpt(
-                &p,
-                "observation normaliser has the wrong size",
-            ));
-        }
-    }
-    Ok(meta)
-}
-
-pub fn read_baseline_meta(dir: &Path) -> Result<BaselineMeta> {
-    let (p, meta): (_, BaselineMeta) = read_json(dir)?;
-    check_header(
-        &p,
-        (&meta.format, meta.version),
-        (BASELINE_FORMAT, BASELINE_FORMAT_VERSION),
-        meta.obs_layout_version,
-    )?;
-    if !is_baseline_algo(&meta.algo) {
-        return Err(AgentError::ckpt(
-            &p,
-            format!("unknown algorithm `{}`", meta.algo),
-        ));
-    }
-    Ok(meta)
 }
 
 /// Copies the stored weights into every variable of `vs`, checking every tensor's name, shape

@@ -14,146 +14,21 @@
 //!    successful episodes for the whole run, part of every minibatch comes from it, and
 //!    [`margin_loss`] on those rows ranks the demonstrated action first.
 
-use crate::baseline::{self, masked, random_allowed, rows_tensor, DemoConfig, Progress};
+use crate::baseline::{self, masked, random_allowed, rows_tensor, Progress};
 use crate::error::{AgentError, Result};
 use crate::ppo::argmax;
 use crate::run::{self, TrainOptions, TrainReport, UpdateLine};
 use auv_bridge::env::VecEnv;
-use auv_bridge::SimConfig;
-use auv_plugins::scene::Scene;
 use auv_plugins::seed::mix;
-use auv_plugins::world::WorldSettings;
 use auv_schemas::{Outcome, NUM_ACTIONS};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::time::Instant;
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Reduction, Tensor};
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DqnConfig {
-    pub envs: usize,
-    pub lr: f64,
-    pub gamma: f64,
-    pub buffer_size: usize,
-    pub batch_size: usize,
-    /// Transitions stored before the first gradient step.
-    pub learning_starts: usize,
-    /// Transitions collected per gradient step.
-    pub train_freq: usize,
-    /// Gradient steps between target-network updates.
-    pub target_update: usize,
-    /// Polyak factor of the target update (1.0 = hard copy).
-    pub tau: f64,
-    pub eps_start: f64,
-    pub eps_end: f64,
-    /// Fraction of the run's steps over which ε decays linearly to `eps_end`.
-    pub eps_fraction: f64,
-    /// Threshold of the Huber loss (smooth L1).
-    pub huber_delta: f64,
-    pub max_grad_norm: f64,
-    pub double: bool,
-    /// Rewards are multiplied by this before learning (logs keep the raw return). Q-values are
-    /// not normalised like TRPO's advantages: at 1e-3 the R1 term (±0.003) drowned in the
-    /// network's initial output noise and DQN did not even learn the open corridor; at 1e-2 it
-    /// did (and at 1e-1).
-    pub reward_scale: f64,
-    pub fc_hidden: usize,
-    /// Learning from demonstrations (DQfD; ours, off in the paper's comparison): a planner's
-    /// episodes kept in a replay of their own, a share of every minibatch, with a
-    /// large-margin loss that ranks the demonstrated action first.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub demos: Option<DemoConfig>,
-    pub torch_threads: usize,
-    /// Transitions between lines of `updates.jsonl` (and the unit of `checkpoint_every`).
-    pub log_every: usize,
-    /// Log lines between periodic checkpoints (0: final only).
-    pub checkpoint_every: usize,
-    /// The world it trains in, less the scene (see `PpoConfig::world`). The `+` preset turns
-    /// on the rich observation and the shield of `cpm-lstm-ppo+` (SPEC §8).
-    pub world: WorldSettings,
-}
-
-impl Default for DqnConfig {
-    fn default() -> Self {
-        Self {
-            envs: 8,
-            lr: 5e-4,
-            gamma: 0.99,
-            buffer_size: 100_000,
-            batch_size: 64,
-            learning_starts: 2_000,
-            train_freq: 4,
-            target_update: 250,
-            tau: 1.0,
-            eps_start: 1.0,
-            eps_end: 0.05,
-            eps_fraction: 0.3,
-            huber_delta: 1.0,
-            max_grad_norm: 10.0,
-            double: false,
-            reward_scale: 1e-2,
-            fc_hidden: 64,
-            demos: None,
-            torch_threads: 1,
-            log_every: 2048,
-            checkpoint_every: 20,
-            world: WorldSettings::default(),
-        }
-    }
-}
-
-impl DqnConfig {
-    /// `dqn` (the paper's comparison) or `dqn+`.
-    pub fn preset(algo: &str) -> Result<Self> {
-        baseline::plus_preset(Self::default(), algo)
-    }
-
-    pub fn validate(&self) -> Result<()> {
-        let bad = |m: &str| Err(crate::config::ConfigError::Invalid(format!("dqn: {m}")).into());
-        if self.envs == 0 || self.batch_size == 0 || self.train_freq == 0 || self.log_every == 0 {
-            return bad("envs, batch_size, train_freq and log_every must be positive");
-        }
-        if self.buffer_size < self.batch_size || self.target_update == 0 || self.fc_hidden == 0 {
-            return bad("need buffer_size >= batch_size, target_update and fc_hidden > 0");
-        }
-        if self.lr <= 0.0 || !self.lr.is_finite() || !(0.0..=1.0).contains(&self.gamma) {
-            return bad("lr must be positive and gamma in [0, 1]");
-        }
-        if !(0.0..=1.0).contains(&self.eps_start)
-            || !(0.0..=1.0).contains(&self.eps_end)
-            || !(0.0..=1.0).contains(&self.eps_fraction)
-            || self.tau.is_nan()
-            || self.tau <= 0.0
-            || self.tau > 1.0
-        {
-            return bad("eps_start, eps_end, eps_fraction in [0, 1]; tau in (0, 1]");
-        }
-        if self.huber_delta <= 0.0 || self.max_grad_norm <= 0.0 || self.reward_scale <= 0.0 {
-            return bad("huber_delta, max_grad_norm and reward_scale must be positive");
-        }
-        if let Some(d) = &self.demos {
-            d.validate("dqn")?;
-        }
-        self.world
-            .validate()
-            .map_err(|e| crate::config::ConfigError::Invalid(format!("dqn: {e}")))?;
-        Ok(())
-    }
-
-    pub fn sim_config(&self, scene: Scene) -> SimConfig {
-        self.world.on(scene)
-    }
-
-    /// ε after `step` of `total` transitions: linear from `eps_start` to `eps_end`.
-    pub fn epsilon(&self, step: u64, total: u64) -> f64 {
-        let span = (self.eps_fraction * total as f64).max(1.0);
-        let f = (step as f64 / span).min(1.0);
-        self.eps_start + f * (self.eps_end - self.eps_start)
-    }
-}
+pub use auv_policy::config::DqnConfig;
 
 /// The Q-network: observation -> 3 tanh layers -> one value per action.
 pub fn q_net(p: &nn::Path, obs_len: usize, cfg: &DqnConfig) -> nn::Sequential {
@@ -507,7 +382,7 @@ pub fn train_as(algo: &str, cfg: &DqnConfig, opts: &TrainOptions) -> Result<Trai
     let start = Instant::now();
     let demos = match &cfg.demos {
         Some(d) => {
-            let demos = d.record(&run.sim, opts.seed, cfg.envs)?;
+            let demos = baseline::record_demos(d, &run.sim, opts.seed, cfg.envs)?;
             let dr = DemoReplay::new(&demos, l, cfg.reward_scale);
             if dr.replay.is_empty() {
                 return Err(AgentError::Other(

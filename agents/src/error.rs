@@ -61,4 +61,21 @@ impl AgentError {
     }
 }
 
+/// The checkpoint reader's errors, as the variants `auv-agents` has always given them.
+impl From<auv_policy::PolicyError> for AgentError {
+    fn from(e: auv_policy::PolicyError) -> Self {
+        use auv_policy::PolicyError as P;
+        match e {
+            P::Io { path, source } => AgentError::io(path, source),
+            P::Meta { path, msg } => AgentError::ckpt(path, msg),
+            P::Config(c) => AgentError::Config(c),
+            P::Scene(s) => AgentError::Scene(s),
+            P::Env(e) => AgentError::Env(e),
+            e @ (P::Weights { .. } | P::MissingTensor { .. } | P::Shape { .. }) => {
+                AgentError::Other(e.to_string())
+            }
+        }
+    }
+}
+
 pub type Result<T, E = AgentError> = std::result::Result<T, E>;

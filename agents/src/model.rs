@@ -14,12 +14,7 @@ use tch::{Kind, Tensor};
 /// `0 * logit` in the entropy stays finite.
 pub const MASKED_LOGIT: f64 = -1e8;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Heads {
-    Shared,
-    Separate,
-}
+pub use auv_policy::config::Heads;
 
 enum HeadNets {
     Shared(nn::Sequential),

@@ -16,132 +16,23 @@
 
 use crate::advantage::Transitions;
 use crate::baseline::{self, rows_tensor, DemoConfig, Progress};
-use crate::config;
 use crate::error::{AgentError, Result};
 use crate::model::{self, mask_tensor, masked_log_softmax};
 use crate::ppo::{explained_variance, sample};
 use crate::run::{self, TrainOptions, TrainReport, UpdateLine};
 use auv_bridge::env::VecEnv;
 use auv_bridge::SimConfig;
-use auv_plugins::scene::Scene;
 use auv_plugins::seed::mix;
-use auv_plugins::world::WorldSettings;
 use auv_schemas::{Outcome, NUM_ACTIONS};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::time::Instant;
 use tch::nn::{self, Module, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct TrpoConfig {
-    pub envs: usize,
-    /// Transitions per update, over all environments.
-    pub rollout_steps: usize,
-    pub gamma: f64,
-    pub gae_lambda: f64,
-    /// The trust region: bound on the mean KL(old || new) of one update.
-    pub max_kl: f64,
-    pub cg_iters: usize,
-    /// Added to the Fisher-vector product (F + damping I) for a well-conditioned solve.
-    pub cg_damping: f64,
-    pub backtrack_iters: usize,
-    pub backtrack_coef: f64,
-    /// Minimum ratio of actual to expected surrogate improvement for a step to be accepted.
-    pub accept_ratio: f64,
-    pub vf_lr: f64,
-    pub vf_epochs: usize,
-    pub vf_minibatch: usize,
-    pub norm_adv: bool,
-    /// Rewards are multiplied by this before learning (logs keep the raw return).
-    pub reward_scale: f64,
-    pub fc_hidden: usize,
-    /// Behaviour-cloning warm start from a planner's episodes (ours; off in the paper's
-    /// comparison): the policy is fitted to them, the value function to their returns.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub demos: Option<DemoConfig>,
-    pub torch_threads: usize,
-    /// Updates between periodic checkpoints (0: final only).
-    pub checkpoint_every: usize,
-    /// The world it trains in, less the scene (see `PpoConfig::world`). The `+` preset turns
-    /// on the rich observation and the shield of `cpm-lstm-ppo+` (SPEC §8).
-    pub world: WorldSettings,
-}
-
-impl Default for TrpoConfig {
-    fn default() -> Self {
-        Self {
-            envs: 8,
-            rollout_steps: 2048,
-            gamma: 0.99,
-            gae_lambda: 0.95,
-            max_kl: 0.01,
-            cg_iters: 10,
-            cg_damping: 0.1,
-            backtrack_iters: 10,
-            backtrack_coef: 0.5,
-            accept_ratio: 0.1,
-            vf_lr: 1e-3,
-            vf_epochs: 5,
-            vf_minibatch: 64,
-            norm_adv: true,
-            reward_scale: 1e-3,
-            fc_hidden: 64,
-            demos: None,
-            torch_threads: 1,
-            checkpoint_every: 20,
-            world: WorldSettings::default(),
-        }
-    }
-}
-
-impl TrpoConfig {
-    /// `trpo` (the paper's comparison) or `trpo+`.
-    pub fn preset(algo: &str) -> Result<Self> {
-        baseline::plus_preset(Self::default(), algo)
-    }
-
-    pub fn validate(&self) -> Result<()> {
-        let bad = |m: &str| Err(crate::config::ConfigError::Invalid(format!("trpo: {m}")).into());
-        if self.envs == 0 || self.rollout_steps < self.envs || self.fc_hidden == 0 {
-            return bad("need envs >= 1, rollout_steps >= envs and fc_hidden > 0");
-        }
-        if !(self.max_kl > 0.0 && self.max_kl.is_finite()) || self.cg_iters == 0 {
-            return bad("max_kl must be positive and cg_iters >= 1");
-        }
-        if self.cg_damping < 0.0 || !(0.0..1.0).contains(&self.backtrack_coef) {
-            return bad("cg_damping >= 0 and backtrack_coef in [0, 1)");
-        }
-        if self.vf_lr.is_nan()
-            || self.vf_lr <= 0.0
-            || self.vf_minibatch == 0
-            || self.reward_scale <= 0.0
-        {
-            return bad("vf_lr, vf_minibatch and reward_scale must be positive");
-        }
-        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
-            return bad("gamma and gae_lambda must lie in [0, 1]");
-        }
-        if let Some(d) = &self.demos {
-            d.validate("trpo")?;
-        }
-        self.world
-            .validate()
-            .map_err(|e| crate::config::ConfigError::Invalid(format!("trpo: {e}")))?;
-        Ok(())
-    }
-
-    pub fn steps_per_env(&self) -> usize {
-        config::steps_per_env(self.rollout_steps, self.envs)
-    }
-
-    pub fn sim_config(&self, scene: Scene) -> SimConfig {
-        self.world.on(scene)
-    }
-}
+pub use auv_policy::config::TrpoConfig;
 
 /// The policy: observation -> 3 tanh layers -> logits over the six actions (small initial
 /// logits: a near-uniform start).
@@ -325,7 +216,7 @@ impl Trpo {
         seed: u64,
         rng: &mut impl Rng,
     ) -> Result<(f64, f64)> {
-        let demos = d.record(sim, seed, self.cfg.envs)?;
+        let demos = baseline::record_demos(d, sim, seed, self.cfg.envs)?;
         let (loss, acc) =
             baseline::clone_policy(&self.pi, &self.pi_vs, &demos, d.pretrain, d.lr, rng)?;
         let (mut obs, mut ret) = (Vec::new(), Vec::new());

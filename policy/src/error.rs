@@ -1,5 +1,5 @@
-//! Why a checkpoint could not be loaded. Every error names the file it is about, and tensor
-//! errors name the tensor.
+//! Why a checkpoint could not be loaded or evaluated. Every error about a file names it, and
+//! tensor errors name the tensor.
 
 use std::path::PathBuf;
 
@@ -29,6 +29,13 @@ pub enum PolicyError {
         dtype: String,
         want: Vec<usize>,
     },
+    /// The configuration in `meta.json` (or given to a learner) is invalid.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    #[error("scene: {0}")]
+    Scene(String),
+    #[error("environment: {0}")]
+    Env(#[from] auv_bridge::env::EnvError),
 }
 
 pub type Result<T, E = PolicyError> = std::result::Result<T, E>;

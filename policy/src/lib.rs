@@ -12,15 +12,20 @@
 //! ```no_run
 //! use auv_bridge::eval::run_episodes;
 //! use auv_bridge::env::InProcessEnv;
-//! # fn sim() -> auv_bridge::SimConfig { unimplemented!() }
-//! let ck = auv_policy::Checkpoint::load("models/cpm-lstm-ppo-plus_multi-dynamic".as_ref())?;
+//! let ck = auv_policy::Trained::load("models/cpm-lstm-ppo-plus_multi-dynamic".as_ref())?;
 //! // The world the checkpoint was trained for (its observation, shield and reward settings).
-//! let mut env = InProcessEnv::new(sim(), 8);
+//! let sim = ck.sim_config(auv_policy::eval::load_scene(&ck.scene)?);
+//! let mut env = InProcessEnv::new(sim, 8);
 //! let mut policy = ck.into_policy(8, false);
 //! let results = run_episodes(&mut env, policy.as_mut(), 100, 1_000_003, |_| {})?;
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 //!
+//! - [`checkpoint`]: the checkpoint format (`meta.json` of every algorithm, its versions and
+//!   their migration), read without any learner; [`config`]: every algorithm's configuration
+//!   and presets; [`normalize`]: the normalisers a checkpoint stores.
+//! - [`eval`]: a checkpoint on a scene in the world it was trained for ([`Trained`]), and its
+//!   evaluation (`auv eval --checkpoint`).
 //! - [`Checkpoint`]: loads a checkpoint directory; [`Checkpoint::into_policy`] gives the
 //!   evaluation policy ([`RecurrentPolicy`] for PPO, [`FeedForwardPolicy`] for DQN and TRPO).
 //! - [`net`]: the forward passes, over a batch of environments, with the LSTM state kept per
@@ -31,12 +36,18 @@
 
 pub mod act;
 pub mod arch;
+pub mod checkpoint;
+pub mod config;
 mod error;
+pub mod eval;
 mod kernel;
 pub mod net;
+pub mod normalize;
 mod policy;
 pub mod weights;
 
-pub use arch::{Algo, Arch, Heads};
+pub use arch::{Algo, Arch};
+pub use config::Heads;
+pub use eval::Trained;
 pub use error::{PolicyError, Result};
 pub use policy::{Checkpoint, FeedForwardPolicy, Network, Pick, RecurrentPolicy};

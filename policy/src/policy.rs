@@ -6,7 +6,9 @@
 
 pub use crate::act::Pick;
 use crate::act::{argmax, choose, mask_outputs, probs_from_logits, sample, softmax};
-use crate::arch::{Algo, Arch, ObsNorm, META, WEIGHTS};
+use crate::arch::{Algo, Arch};
+use crate::checkpoint::{resolve, AnyMeta, WEIGHTS};
+use crate::normalize::RunningMeanStd;
 use crate::error::{PolicyError, Result};
 use crate::net::{FeedForwardNet, FeedForwardScratch, RecurrentNet, RecurrentState};
 use crate::weights::Weights;
@@ -27,19 +29,21 @@ pub enum Network {
 /// A checkpoint directory (`meta.json` and `model.safetensors`), loaded without libtorch.
 pub struct Checkpoint {
     pub dir: PathBuf,
+    pub meta: AnyMeta,
     pub arch: Arch,
     pub net: Network,
 }
 
 impl Checkpoint {
-    pub fn load(dir: &Path) -> Result<Self> {
-        if !dir.join(META).is_file() {
-            return Err(PolicyError::Meta {
-                path: dir.join(META),
-                msg: "missing: not a checkpoint directory".into(),
-            });
-        }
-        let arch = Arch::read(dir)?;
+    /// Loads the checkpoint at `path`, a checkpoint or a run directory
+    /// ([`crate::checkpoint::resolve`]).
+    pub fn load(path: &Path) -> Result<Self> {
+        let dir = resolve(path)?;
+        let (meta_path, meta) = AnyMeta::parse(&dir)?;
+        let arch = Arch::of(&meta).map_err(|msg| PolicyError::Meta {
+            path: meta_path,
+            msg,
+        })?;
         let weights = Weights::read(&dir.join(WEIGHTS))?;
         let net = match arch.algo {
             Algo::Ppo => Network::Recurrent(RecurrentNet::load(&arch, &weights)?),
@@ -47,7 +51,8 @@ impl Checkpoint {
             Algo::Trpo => Network::FeedForward(FeedForwardNet::load(&arch, &weights, "pi")?),
         };
         Ok(Self {
-            dir: dir.to_path_buf(),
+            dir,
+            meta,
             arch,
             net,
         })
@@ -84,7 +89,7 @@ fn fresh_rngs(n: usize) -> Vec<ChaCha8Rng> {
 /// it at [`Policy::begin`].
 pub struct RecurrentPolicy {
     net: RecurrentNet,
-    obs_norm: Option<ObsNorm>,
+    obs_norm: Option<RunningMeanStd>,
     obs_clip: f64,
     state: RecurrentState,
     starts: Vec<bool>,
@@ -97,7 +102,7 @@ pub struct RecurrentPolicy {
 impl RecurrentPolicy {
     pub fn new(
         net: RecurrentNet,
-        obs_norm: Option<ObsNorm>,
+        obs_norm: Option<RunningMeanStd>,
         obs_clip: f64,
         num_envs: usize,
         stochastic: bool,

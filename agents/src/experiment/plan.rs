@@ -4,6 +4,7 @@
 use super::spec::{resolve_config, Experiment, InitSpec, SonarCondition};
 use super::{io, slug, Result, DEFAULT_EVAL_SEED, STEP_FORMAT};
 use crate::checkpoint;
+use crate::error::AgentError;
 use auv_plugins::cpm::Tracker;
 use serde::Serialize;
 use std::collections::HashMap;
@@ -405,7 +406,9 @@ fn order_trains(train: &mut Vec<Step>) {
 
 /// The hash of a checkpoint's `meta.json` text: which model it is.
 fn meta_hash(path: &Path) -> Result<String> {
-    let p = checkpoint::resolve(path)?.join(checkpoint::META);
+    let p = checkpoint::resolve(path)
+        .map_err(AgentError::from)?
+        .join(checkpoint::META);
     let meta = std::fs::read_to_string(&p).map_err(|e| io(&p, e))?;
     Ok(config_hash(&serde_json::Value::String(meta)))
 }

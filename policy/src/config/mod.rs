@@ -1,9 +1,11 @@
-//! Training configuration: the named algorithm presets (SPEC §8) and every hyper-parameter,
-//! serialisable so that the effective configuration is written next to each run.
+//! Training configuration of every algorithm: the named presets (SPEC §8) and every
+//! hyper-parameter, serialisable so that the effective configuration is written next to each
+//! run and read back from each checkpoint. No learner is needed to read one.
 
+mod baseline;
 pub mod format1;
 
-use crate::model::Heads;
+pub use baseline::{plus_preset, DemoConfig, DqnConfig, TrpoConfig};
 use auv_bridge::SimConfig;
 use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
@@ -12,6 +14,16 @@ use auv_schemas::ObsMode;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+
+/// The network after the LSTM: one tanh stack for the logits and the value, or one each.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Heads {
+    /// One tanh stack, one output layer of the logits and the value.
+    Shared,
+    /// A tanh stack each for the actor and the critic.
+    Separate,
+}
 
 fn legacy_heads() -> Heads {
     Heads::Separate
