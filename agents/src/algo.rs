@@ -1,6 +1,7 @@
 //! The algorithms by name, for the command line and the experiment runner alike: resolving a
 //! configuration (preset, TOML file, `--set` overrides, environment count), training it, and
-//! loading any checkpoint as an evaluation policy.
+//! loading any checkpoint as an evaluation policy through tch: the reference that
+//! `auv_policy::eval` (what `auv eval --checkpoint` runs) is checked against.
 
 use crate::baseline::{FfPolicy, Pick};
 use crate::checkpoint::{self, BaselineConfig, Checkpoint, Kind};
@@ -10,8 +11,7 @@ use crate::error::{AgentError, Result};
 use crate::run::{load_scene, TrainOptions, TrainReport};
 use crate::train;
 use crate::trpo::{self, TrpoConfig};
-use auv_bridge::env::InProcessEnv;
-use auv_bridge::eval::{run_episodes, EpisodeResult, EvalSummary, Policy};
+use auv_bridge::eval::{EpisodeResult, EvalSummary};
 use auv_bridge::SimConfig;
 use auv_plugins::scene::Scene;
 use std::path::Path;
@@ -142,19 +142,12 @@ impl AlgoConfig {
     }
 }
 
-/// A checkpoint as an evaluation policy, with the environment it is evaluated in.
-pub struct EvalSetup {
-    pub sim: SimConfig,
-    pub policy: Box<dyn Policy>,
-    /// The algorithm that trained the checkpoint.
-    pub algo: String,
-    /// The scene `sim` is built on.
-    pub scene: String,
-}
+pub use auv_policy::eval::{evaluate, EvalSetup};
 
 /// The checkpoint at `path` (PPO or baseline; a checkpoint or run directory) with its own
 /// observation, shield and reward settings on `scene` (default: the scene it was trained on),
-/// for `envs` environments; `stochastic` samples actions instead of taking the best.
+/// for `envs` environments, its network in tch; `stochastic` samples actions instead of taking
+/// the best.
 pub fn eval_setup(
     path: &Path,
     scene: Option<&str>,
@@ -187,8 +180,8 @@ pub fn eval_setup(
     }
 }
 
-/// Evaluates a checkpoint over `episodes` episodes with seeds `episode_seed(seed, j)`;
-/// `fixed_phase` starts every obstacle at the same phase.
+/// Evaluates a checkpoint through tch over `episodes` episodes with seeds
+/// `episode_seed(seed, j)`; `fixed_phase` starts every obstacle at the same phase.
 pub fn eval_checkpoint(
     path: &Path,
     scene: Option<&str>,
@@ -199,22 +192,7 @@ pub fn eval_checkpoint(
     fixed_phase: bool,
 ) -> Result<(EvalSummary, Vec<EpisodeResult>)> {
     let setup = eval_setup(path, scene, envs, stochastic)?;
-    evaluate(setup, episodes, seed, envs, fixed_phase)
-}
-
-/// Runs `setup`'s policy over `episodes` episodes of `envs` environments.
-pub fn evaluate(
-    mut setup: EvalSetup,
-    episodes: u64,
-    seed: u64,
-    envs: usize,
-    fixed_phase: bool,
-) -> Result<(EvalSummary, Vec<EpisodeResult>)> {
-    setup.sim.scene.fixed_phase |= fixed_phase;
-    let min_steps = setup.sim.scene.min_steps();
-    let mut env = InProcessEnv::new(setup.sim, envs.max(1));
-    let results = run_episodes(&mut env, setup.policy.as_mut(), episodes, seed, |_| {})?;
-    Ok((EvalSummary::from_results(&results, min_steps), results))
+    Ok(evaluate(setup, episodes, seed, envs, fixed_phase)?)
 }
 
 type SimOf = Box<dyn Fn(Scene) -> SimConfig>;

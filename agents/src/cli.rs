@@ -227,7 +227,8 @@ fn bench_baseline(cfg: &AlgoConfig, args: &BenchTrainArgs) -> Result<train::Benc
 
 pub use crate::algo::eval_checkpoint;
 
-/// Arguments of an evaluation of a checkpoint (for `auv eval --checkpoint`).
+/// Arguments of an evaluation through tch (the `agents` example; `auv eval --checkpoint` runs
+/// `auv_policy::eval` instead).
 #[derive(Debug, Clone, Args)]
 pub struct EvalCheckpointArgs {
     #[arg(long, required_unless_present = "policy")]

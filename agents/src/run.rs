@@ -112,7 +112,7 @@ pub struct TrainReport {
 }
 
 pub fn load_scene(name: &str) -> Result<Scene> {
-    Scene::load(name).map_err(|e| AgentError::Scene(e.to_string()))
+    Ok(auv_policy::eval::load_scene(name)?)
 }
 
 /// Seed of training episode `n` of a run with `seed` (disjoint in practice from evaluation

@@ -82,7 +82,8 @@ impl Arch {
             None => fc_default,
             Some(v) => v
                 .as_u64()
-                .ok_or_else(|| format!("bad config: fc_hidden is {v}"))? as usize,
+                .ok_or_else(|| format!("bad config: fc_hidden is {v}"))?
+                as usize,
         };
         let eps_end = match key("eps_end") {
             None => DqnConfig::default().eps_end,

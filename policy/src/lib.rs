@@ -48,6 +48,6 @@ pub mod weights;
 
 pub use arch::{Algo, Arch};
 pub use config::Heads;
-pub use eval::Trained;
 pub use error::{PolicyError, Result};
+pub use eval::Trained;
 pub use policy::{Checkpoint, FeedForwardPolicy, Network, Pick, RecurrentPolicy};

@@ -6,7 +6,7 @@ use super::plan::{plan, EvalSource, Options, Step, StepKind};
 use super::report::{loadavg, write_report, RunSummary, StepOutcome};
 use super::spec::{Experiment, SonarCondition};
 use super::{io, slug, ExperimentError, Result, STEP_FORMAT};
-use crate::algo::{self, AlgoConfig};
+use crate::algo::AlgoConfig;
 use crate::error::AgentError;
 use crate::plot::{self, PathFigure, PathSource};
 use crate::run::{self, load_scene, TrainOptions};
@@ -232,7 +232,8 @@ fn eval_policy(
 ) -> Result<(SimConfig, Box<dyn Policy>), AgentError> {
     match source {
         EvalSource::Run(ck) | EvalSource::Checkpoint(ck) => {
-            let setup = algo::eval_setup(ck, Some(scene), envs, stochastic)?;
+            // Without libtorch, like `auv eval --checkpoint`.
+            let setup = auv_policy::eval::eval_setup(ck, Some(scene), envs, stochastic)?;
             Ok((setup.sim, setup.policy))
         }
         EvalSource::Policy(name) => {

@@ -26,10 +26,10 @@ pub fn run(a: AgentCmd) -> Result<()> {
     if a.base.policy.is_some() {
         bail!("give either --policy or --checkpoint");
     }
-    let ck = auv_agents::Checkpoint::load(ck)?;
-    let mut scene = Scene::load(a.base.world.scene_or(&ck.meta.scene))?;
+    let ck = auv_policy::Trained::load(ck)?;
+    let mut scene = Scene::load(a.base.world.scene_or(&ck.scene))?;
     scene.fixed_phase |= a.base.world.fixed_phase;
     let config = ck.sim_config(scene);
     let mut policy = ck.into_policy(a.base.envs.max(1), a.stochastic);
-    auv_bridge::cli::agent_with(&a.base, &config, &mut policy, false)
+    auv_bridge::cli::agent_with(&a.base, &config, policy.as_mut(), false)
 }

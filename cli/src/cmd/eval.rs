@@ -68,7 +68,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let protocol = a.protocol.unwrap_or_default();
     if let Some(ck) = &a.checkpoint {
         reject_world_flags_for_checkpoint(&a.world)?;
-        let (summary, results) = auv_agents::cli::eval_checkpoint(
+        let (summary, results) = auv_policy::eval::eval_checkpoint(
             ck,
             a.world.scene.as_deref(),
             a.episodes,

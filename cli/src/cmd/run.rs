@@ -44,11 +44,8 @@ pub struct RunArgs {
 }
 
 /// The checkpoint's world on the scene of `world`, and the flags that give it to the peers.
-fn checkpoint_world(
-    ck: &auv_agents::Checkpoint,
-    world: &WorldArgs,
-) -> Result<(SimConfig, WorldArgs)> {
-    let scene_name = world.scene_or(&ck.meta.scene).to_string();
+fn checkpoint_world(ck: &auv_policy::Trained, world: &WorldArgs) -> Result<(SimConfig, WorldArgs)> {
+    let scene_name = world.scene_or(&ck.scene).to_string();
     let mut scene = Scene::load(&scene_name)?;
     scene.fixed_phase |= world.fixed_phase;
     let config = ck.sim_config(scene);
@@ -86,7 +83,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let ck = a
         .checkpoint
         .as_deref()
-        .map(auv_agents::Checkpoint::load)
+        .map(auv_policy::Trained::load)
         .transpose()?;
     // With an external agent the world is exactly what the flags say (`--action-conditioned`
     // for a cpm-greedy agent).
@@ -109,7 +106,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     };
     let mut policy: Option<Box<dyn Policy>> = match (ck, external) {
         (_, true) => None,
-        (Some(ck), _) => Some(Box::new(ck.into_policy(1, a.stochastic))),
+        (Some(ck), _) => Some(ck.into_policy(1, a.stochastic)),
         (None, _) => Some(policy_by_name(a.policy.as_str(), &config, 1)?),
     };
     let hosting = if a.join {

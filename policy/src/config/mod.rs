@@ -5,12 +5,12 @@
 mod baseline;
 pub mod format1;
 
-pub use baseline::{plus_preset, DemoConfig, DqnConfig, TrpoConfig};
 use auv_bridge::SimConfig;
 use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
 use auv_plugins::world::WorldSettings;
 use auv_schemas::ObsMode;
+pub use baseline::{plus_preset, DemoConfig, DqnConfig, TrpoConfig};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
