@@ -1,16 +1,19 @@
 //! # auv-agents: recurrent PPO in tch
 //!
 //! - [`config`]: the named presets (`cpm-lstm-ppo`, `lstm-ppo`, `cpm-lstm-ppo+`) and every
-//!   hyper-parameter.
+//!   hyper-parameter (defined in `auv_policy::config`, which reads checkpoints without tch).
 //! - [`model`]: the LSTM actor-critic and masked categorical distribution.
 //! - [`ppo`]: the clipped loss, rollout collection and the update, in one file.
 //! - [`advantage`]: GAE and discounted returns (PPO, TRPO, demonstrations).
 //! - [`optim`]: Adam over one flat parameter buffer (few kernels per step; state checkpointed).
-//! - [`normalize`]: observation and reward normalisers (saved with checkpoints).
+//! - [`normalize`]: observation and reward normalisers (saved with checkpoints; defined in
+//!   `auv_policy::normalize`).
 //! - [`run`]: a training run's directory and logs, the same for every algorithm.
 //! - [`train`]: a PPO run's checkpoints, resume and transfer; throughput bench.
-//! - [`checkpoint`]: every algorithm's checkpoint format; PPO's evaluation policy.
-//! - [`algo`]: the algorithms by name: configuration, training, checkpoint evaluation.
+//! - [`checkpoint`]: writing checkpoints and loading them into tch; the format and its reader
+//!   are `auv_policy::checkpoint`'s.
+//! - [`algo`]: the algorithms by name: configuration, training, checkpoint evaluation through
+//!   tch (the reference for `auv_policy::eval`).
 //! - [`plot`]: figures from run logs and recorded episodes.
 //! - [`dqn`], [`trpo`]: the paper's feed-forward baselines; [`baseline`]: what they share
 //!   (run setup, evaluation policy, demonstrations).

@@ -105,7 +105,7 @@ pub enum Kind {
 /// The `meta.json` of either learner.
 #[derive(Debug, Clone)]
 pub enum AnyMeta {
-    Ppo(Meta),
+    Ppo(Box<Meta>),
     Baseline(BaselineMeta),
 }
 
@@ -314,7 +314,7 @@ impl AnyMeta {
     pub fn parse(dir: &Path) -> Result<(PathBuf, Self)> {
         let p = dir.join(META);
         Ok(match kind(dir)? {
-            Kind::Ppo => (p, Self::Ppo(parse_meta(dir)?.1)),
+            Kind::Ppo => (p, Self::Ppo(Box::new(parse_meta(dir)?.1))),
             Kind::Baseline => (p, Self::Baseline(read_baseline_meta(dir)?)),
         })
     }
