@@ -12,11 +12,9 @@ use auv_bridge::env::{InProcessEnv, StepBatch};
 use auv_bridge::eval::Policy;
 use auv_bridge::SimConfig;
 use auv_plugins::observation::OBS_LAYOUT_VERSION;
-use auv_plugins::seed::{self, Stream};
-use auv_policy::act::choose;
+use auv_policy::act::{choose, EpisodeRngs};
 use auv_schemas::{Outcome, NUM_ACTIONS};
 use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::path::Path;
 use tch::nn::{self, Module};
@@ -175,7 +173,7 @@ pub struct FfPolicy {
     net: nn::Sequential,
     obs_len: usize,
     pick: Pick,
-    rngs: Vec<ChaCha8Rng>,
+    rngs: EpisodeRngs,
 }
 
 impl FfPolicy {
@@ -185,18 +183,14 @@ impl FfPolicy {
             net,
             obs_len,
             pick,
-            rngs: Vec::new(),
+            rngs: EpisodeRngs::default(),
         }
     }
 }
 
 impl Policy for FfPolicy {
     fn begin(&mut self, env: usize, seed: u64) {
-        if self.rngs.len() <= env {
-            self.rngs
-                .resize_with(env + 1, || seed::rng(0, Stream::Policy));
-        }
-        self.rngs[env] = seed::rng(seed, Stream::Policy);
+        self.rngs.begin(env, seed);
     }
 
     fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
@@ -207,9 +201,7 @@ impl Policy for FfPolicy {
         if n == 0 {
             return;
         }
-        if self.rngs.len() < n {
-            self.rngs.resize_with(n, || seed::rng(0, Stream::Policy));
-        }
+        self.rngs.grow(n);
         let out = tch::no_grad(|| {
             let x = rows_tensor(&batch.obs[..n * self.obs_len], self.obs_len);
             let y = masked(&self.net.forward(&x), &batch.action_mask[..n]);
@@ -222,7 +214,7 @@ impl Policy for FfPolicy {
         });
         for i in 0..n {
             let row = &out[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS];
-            actions[i] = choose(self.pick, row, batch.action_mask[i], &mut self.rngs[i]) as u8;
+            actions[i] = choose(self.pick, row, batch.action_mask[i], self.rngs.get(i)) as u8;
         }
     }
 }

@@ -13,7 +13,7 @@ use auv_bridge::env::StepBatch;
 use auv_bridge::eval::Policy;
 use auv_bridge::SimConfig;
 use auv_plugins::scene::Scene;
-use auv_plugins::seed::{self, Stream};
+use auv_policy::act::EpisodeRngs;
 pub use auv_policy::checkpoint::{
     kind, latest, read_baseline_meta, read_meta, resolve, upgrade, AnyMeta, BaselineConfig,
     BaselineMeta, Kind, Meta, BASELINE_FORMAT, BASELINE_FORMAT_VERSION, FORMAT, FORMAT_VERSION,
@@ -21,7 +21,6 @@ pub use auv_policy::checkpoint::{
 };
 use auv_schemas::NUM_ACTIONS;
 use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -151,15 +150,13 @@ pub struct CheckpointPolicy {
     state: model::State,
     starts: Vec<f32>,
     stochastic: bool,
-    rngs: Vec<ChaCha8Rng>,
+    rngs: EpisodeRngs,
 }
 
 impl CheckpointPolicy {
     pub fn new(agent: Agent, obs_clip: f64, num_envs: usize, stochastic: bool) -> Self {
         let state = agent.net.zero_state(num_envs as i64);
-        let rngs = (0..num_envs)
-            .map(|_| seed::rng(0, Stream::Policy))
-            .collect();
+        let rngs = EpisodeRngs::new(num_envs);
         Self {
             agent,
             obs_clip,
@@ -175,7 +172,7 @@ impl Policy for CheckpointPolicy {
     fn begin(&mut self, env: usize, seed: u64) {
         if env < self.starts.len() {
             self.starts[env] = 1.0;
-            self.rngs[env] = seed::rng(seed, Stream::Policy);
+            self.rngs.begin(env, seed);
         }
     }
 
@@ -189,7 +186,7 @@ impl Policy for CheckpointPolicy {
             // A batch of another size than the policy was built for: fall back to zero state.
             self.state = self.agent.net.zero_state(n as i64);
             self.starts = vec![1.0; n];
-            self.rngs = (0..n).map(|_| seed::rng(0, Stream::Policy)).collect();
+            self.rngs = EpisodeRngs::new(n);
         }
         self.state = model::reset_state(&self.state, &Tensor::from_slice(&self.starts));
         self.starts.iter_mut().for_each(|s| *s = 0.0);
@@ -207,7 +204,7 @@ impl Policy for CheckpointPolicy {
         for i in 0..n {
             let pi = &p[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS];
             let a = if self.stochastic {
-                sample(pi, self.rngs[i].random::<f32>())
+                sample(pi, self.rngs.get(i).random::<f32>())
             } else {
                 argmax(pi)
             };

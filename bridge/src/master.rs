@@ -125,6 +125,8 @@ pub struct BusEnv {
     _alive: Token,
     log: DropLog,
     ticks: Vec<Option<Tick>>,
+    /// [`crate::sim::kind_slots`] of the graph, shared by every tick.
+    by_kind: Arc<[Option<usize>]>,
     stamps: Vec<Stamp>,
     episodes: Vec<u64>,
     started: Vec<bool>,
@@ -204,6 +206,7 @@ impl BusEnv {
             ctl,
             act,
             agent_act,
+            by_kind: crate::sim::kind_slots(&graph),
             graph,
             outputs,
             presence,
@@ -627,19 +630,27 @@ impl BusEnv {
         self.aborted = None;
         self.first_round = false;
         self.rounds += 1;
-        // One tick per environment of the round, one message per node.
-        let mut rows: Vec<Vec<Option<AnyMessage>>> = vec![vec![None; k]; all.len()];
+        // One tick per environment of the round, one message per node; each env's previous
+        // tick is cleared and refilled.
+        let mut ticks: Vec<Tick> = Vec::with_capacity(all.len());
+        for s in &all {
+            let mut t = match self.ticks[s.env as usize].take() {
+                Some(t) => t,
+                None => Tick::blank(k, self.by_kind.clone()),
+            };
+            t.clear();
+            ticks.push(t);
+        }
         for (i, b) in got.into_iter().enumerate() {
             for m in b.items {
                 let env = m.stamp().env;
                 if let Some(r) = all.iter().position(|s| s.env == env) {
-                    rows[r][i] = Some(m);
+                    ticks[r].set(i, m);
                 }
             }
         }
-        for (stamp, messages) in all.iter().zip(rows) {
+        for (stamp, t) in all.iter().zip(ticks) {
             let i = stamp.env as usize;
-            let t = Tick::new(messages);
             self.batch.write_row(i, &t);
             self.ticks[i] = Some(t);
         }

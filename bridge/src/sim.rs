@@ -45,13 +45,12 @@ pub struct Tick {
 /// Slots before the first node's: the master's action and control.
 const MASTER_SLOTS: usize = 2;
 
-/// The slot of the first producer of each kind among `kinds` (one per node, in order).
-fn first_of_kind(kinds: impl Iterator<Item = Option<MessageKind>>) -> Arc<[Option<usize>]> {
+/// The tick slot of the first node of `graph` publishing each kind, by [`MessageKind`] index:
+/// computed once per graph, shared by its ticks.
+pub(crate) fn kind_slots(graph: &Graph) -> Arc<[Option<usize>]> {
     let mut by_kind = vec![None; MessageKind::ALL.len()];
-    for (i, k) in kinds.enumerate() {
-        if let Some(k) = k {
-            by_kind[k as usize].get_or_insert(MASTER_SLOTS + i);
-        }
+    for (i, n) in graph.nodes().iter().enumerate() {
+        by_kind[n.output.kind as usize].get_or_insert(MASTER_SLOTS + i);
     }
     by_kind.into()
 }
@@ -72,13 +71,23 @@ impl std::fmt::Debug for Tick {
 }
 
 impl Tick {
-    /// The tick of one message per node (in graph order; `None` where a node published
-    /// nothing).
-    pub fn new(messages: Vec<Option<AnyMessage>>) -> Self {
-        let by_kind = first_of_kind(messages.iter().map(|m| m.as_ref().map(AnyMessage::kind)));
-        let mut slots = vec![None; MASTER_SLOTS];
-        slots.extend(messages);
-        Self { slots, by_kind }
+    /// A tick of `nodes` nodes with nothing published; `by_kind` is [`kind_slots`] of their
+    /// graph.
+    pub(crate) fn blank(nodes: usize, by_kind: Arc<[Option<usize>]>) -> Self {
+        Self {
+            slots: vec![None; MASTER_SLOTS + nodes],
+            by_kind,
+        }
+    }
+
+    /// Node `node`'s message of this tick.
+    pub(crate) fn set(&mut self, node: usize, m: AnyMessage) {
+        self.slots[MASTER_SLOTS + node] = Some(m);
+    }
+
+    /// Drops every message, so that the tick can hold the next one.
+    pub(crate) fn clear(&mut self) {
+        self.slots.iter_mut().for_each(|s| *s = None);
     }
 
     /// One message per node, in graph order.
@@ -202,7 +211,7 @@ impl Sim {
             plugins: nodes.iter().map(|n| n.instantiate()).collect(),
             wiring: wiring.into(),
             inputs: inputs.into(),
-            by_kind: first_of_kind(nodes.iter().map(|n| Some(n.output.kind))),
+            by_kind: kind_slots(&graph),
             graph,
             last: None,
         })
@@ -266,12 +275,9 @@ impl Sim {
 
     /// The tick the nodes write into: last tick's, whose messages they overwrite in place.
     fn tick_slots(&mut self) -> &mut Tick {
-        let n = MASTER_SLOTS + self.plugins.len();
-        let by_kind = &self.by_kind;
-        self.last.get_or_insert_with(|| Tick {
-            slots: vec![None; n],
-            by_kind: by_kind.clone(),
-        })
+        let (n, by_kind) = (self.plugins.len(), &self.by_kind);
+        self.last
+            .get_or_insert_with(|| Tick::blank(n, by_kind.clone()))
     }
 
     /// Steps every node in graph order; `seed` for a reset.

@@ -141,3 +141,36 @@ mod tests {
         assert!(seen[1] > 50 && seen[3] > 50, "{seen:?}");
     }
 }
+
+/// One sampling stream per environment, restarted from each episode's seed
+/// (`seed::rng(seed, Stream::Policy)`); an environment not begun yet draws from seed 0.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeRngs(Vec<rand_chacha::ChaCha8Rng>);
+
+impl EpisodeRngs {
+    /// `n` environments, none begun.
+    pub fn new(n: usize) -> Self {
+        let mut r = Self::default();
+        r.grow(n);
+        r
+    }
+
+    /// At least `n` environments; the ones added are not begun.
+    pub fn grow(&mut self, n: usize) {
+        use auv_plugins::seed::{rng, Stream};
+        if self.0.len() < n {
+            self.0.resize_with(n, || rng(0, Stream::Policy));
+        }
+    }
+
+    /// Environment `env` starts an episode from `seed` (growing to hold it).
+    pub fn begin(&mut self, env: usize, seed: u64) {
+        self.grow(env + 1);
+        self.0[env] = auv_plugins::seed::rng(seed, auv_plugins::seed::Stream::Policy);
+    }
+
+    /// The stream of environment `env`, which must exist.
+    pub fn get(&mut self, env: usize) -> &mut rand_chacha::ChaCha8Rng {
+        &mut self.0[env]
+    }
+}

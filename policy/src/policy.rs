@@ -5,7 +5,7 @@
 //! (`auv_plugins::seed::rng(seed, Stream::Policy)`).
 
 pub use crate::act::Pick;
-use crate::act::{argmax, choose, mask_outputs, probs_from_logits, sample, softmax};
+use crate::act::{argmax, choose, mask_outputs, probs_from_logits, sample, softmax, EpisodeRngs};
 use crate::arch::{Algo, Arch};
 use crate::checkpoint::{resolve, AnyMeta, WEIGHTS};
 use crate::error::{PolicyError, Result};
@@ -14,10 +14,8 @@ use crate::normalize::RunningMeanStd;
 use crate::weights::Weights;
 use auv_bridge::env::StepBatch;
 use auv_bridge::eval::Policy;
-use auv_plugins::seed::{self, Stream};
 use auv_schemas::NUM_ACTIONS;
 use rand::Rng;
-use rand_chacha::ChaCha8Rng;
 use std::path::{Path, PathBuf};
 
 /// A checkpoint's network, loaded.
@@ -81,10 +79,6 @@ impl Checkpoint {
     }
 }
 
-fn fresh_rngs(n: usize) -> Vec<ChaCha8Rng> {
-    (0..n).map(|_| seed::rng(0, Stream::Policy)).collect()
-}
-
 /// A PPO checkpoint as a policy: keeps each environment's LSTM state across steps and zeroes
 /// it at [`Policy::begin`].
 pub struct RecurrentPolicy {
@@ -94,7 +88,7 @@ pub struct RecurrentPolicy {
     state: RecurrentState,
     starts: Vec<bool>,
     stochastic: bool,
-    rngs: Vec<ChaCha8Rng>,
+    rngs: EpisodeRngs,
     obs: Vec<f32>,
     probs: Vec<f32>,
 }
@@ -116,7 +110,7 @@ impl RecurrentPolicy {
             state,
             starts: vec![true; num_envs],
             stochastic,
-            rngs: fresh_rngs(num_envs),
+            rngs: EpisodeRngs::new(num_envs),
             obs,
             probs: vec![0.0; num_envs * NUM_ACTIONS],
         }
@@ -157,7 +151,7 @@ impl RecurrentPolicy {
     fn resize(&mut self, n: usize) {
         self.state = self.net.state(n);
         self.starts = vec![true; n];
-        self.rngs = fresh_rngs(n);
+        self.rngs = EpisodeRngs::new(n);
         self.obs = vec![0.0; n * self.net.obs_len()];
         self.probs = vec![0.0; n * NUM_ACTIONS];
     }
@@ -167,7 +161,7 @@ impl Policy for RecurrentPolicy {
     fn begin(&mut self, env: usize, seed: u64) {
         if env < self.starts.len() {
             self.starts[env] = true;
-            self.rngs[env] = seed::rng(seed, Stream::Policy);
+            self.rngs.begin(env, seed);
         }
     }
 
@@ -191,7 +185,7 @@ impl Policy for RecurrentPolicy {
             .enumerate()
         {
             let choice = if self.stochastic {
-                sample(p, self.rngs[i].random::<f32>())
+                sample(p, self.rngs.get(i).random::<f32>())
             } else {
                 argmax(p)
             };
@@ -205,7 +199,7 @@ impl Policy for RecurrentPolicy {
 pub struct FeedForwardPolicy {
     net: FeedForwardNet,
     pick: Pick,
-    rngs: Vec<ChaCha8Rng>,
+    rngs: EpisodeRngs,
     scratch: FeedForwardScratch,
     rows: usize,
     out: Vec<f32>,
@@ -217,7 +211,7 @@ impl FeedForwardPolicy {
         Self {
             net,
             pick,
-            rngs: Vec::new(),
+            rngs: EpisodeRngs::default(),
             scratch,
             rows: 0,
             out: Vec::new(),
@@ -252,11 +246,7 @@ impl FeedForwardPolicy {
 
 impl Policy for FeedForwardPolicy {
     fn begin(&mut self, env: usize, seed: u64) {
-        if self.rngs.len() <= env {
-            self.rngs
-                .resize_with(env + 1, || seed::rng(0, Stream::Policy));
-        }
-        self.rngs[env] = seed::rng(seed, Stream::Policy);
+        self.rngs.begin(env, seed);
     }
 
     fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
@@ -267,12 +257,10 @@ impl Policy for FeedForwardPolicy {
         if n == 0 {
             return;
         }
-        if self.rngs.len() < n {
-            self.rngs.resize_with(n, || seed::rng(0, Stream::Policy));
-        }
+        self.rngs.grow(n);
         self.forward(&batch.obs, &batch.action_mask, n);
         for (i, row) in self.out.chunks_exact(NUM_ACTIONS).enumerate() {
-            actions[i] = choose(self.pick, row, batch.action_mask[i], &mut self.rngs[i]) as u8;
+            actions[i] = choose(self.pick, row, batch.action_mask[i], self.rngs.get(i)) as u8;
         }
     }
 }
