@@ -44,20 +44,26 @@ struct Pub {
 }
 
 impl Pub {
+    /// Queues the payload for every subscriber, then notifies them outside every lock of the
+    /// hub: a notification may run a subscriber's hook, which steps a plugin and publishes
+    /// right here, on the publishing thread (see [`Transport::notifies_from_io_threads`]).
     fn deliver(&self, make: impl Fn() -> Payload) {
-        let mut subs = lock(&self.hub.subs);
-        let Some(list) = subs.get_mut(&self.key) else {
-            return;
+        let queues: Vec<Arc<Queue>> = {
+            let mut subs = lock(&self.hub.subs);
+            let Some(list) = subs.get_mut(&self.key) else {
+                return;
+            };
+            list.retain(|w| w.strong_count() > 0);
+            list.iter().filter_map(Weak::upgrade).collect()
         };
-        list.retain(|w| w.strong_count() > 0);
-        for q in list.iter().filter_map(Weak::upgrade) {
-            {
-                let mut items = lock(&q.items);
-                if q.newest {
-                    items.clear();
-                }
-                items.push_back(make());
+        for q in &queues {
+            let mut items = lock(&q.items);
+            if q.newest {
+                items.clear();
             }
+            items.push_back(make());
+        }
+        for q in &queues {
             q.signal.notify();
         }
     }
@@ -134,6 +140,12 @@ impl Transport for InProcess {
     }
 
     fn carries_values(&self) -> bool {
+        true
+    }
+
+    /// The publisher's thread delivers: a peer with a hook steps on it, so a tick runs as one
+    /// chain of calls instead of a hand-over between threads per hop.
+    fn notifies_from_io_threads(&self) -> bool {
         true
     }
 
