@@ -735,7 +735,8 @@ fn pass(cores: &mut [Core], control: &mut Option<Subscriber<Control>>) -> Result
 /// Runs the nodes of `group` (nodes of `graph`) on `bus` until `stop` is set. Declares `@alive/<name>` for each
 /// once subscribed, `@ready/<name>` once everyone in `opts.wait_for` is alive.
 ///
-/// On transports that notify from their I/O threads (Zenoh), the plugins step and publish
+/// On transports that notify from their I/O threads (Zenoh, and the in-process bus, whose
+/// "I/O thread" is the publisher's), the plugins step and publish
 /// right on the thread that delivered the last input ([`Bus::with_hook`]): one thread
 /// hand-over less per hop of the tick. The peer's own thread then only watches for the master
 /// and `stop`.

@@ -260,7 +260,7 @@ pub trait Transport: Send + Sync {
     /// True when arrivals are notified from the transport's own I/O threads, outside any lock
     /// of the transport, so that a subscriber may do its work there ([`Bus::with_hook`]): a
     /// peer then steps and publishes on the thread that received its last input, without a
-    /// hand-over to a waiting thread (Zenoh).
+    /// hand-over to a waiting thread (Zenoh; in process, the publishing thread).
     fn notifies_from_io_threads(&self) -> bool {
         false
     }
