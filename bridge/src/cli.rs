@@ -572,6 +572,8 @@ pub enum PeerCommand {
     /// Tick latency and throughput over each bus, beside its raw round trip.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// A Zenoh router for set-ups across hosts (TLS and access control from its config).
+    Router(crate::router::RouterArgs),
 }
 
 #[derive(Subcommand)]
@@ -620,6 +622,7 @@ pub fn peer_main() -> std::process::ExitCode {
         PeerCommand::Replay(a) => replay(a),
         PeerCommand::Agent(a) => agent(a),
         PeerCommand::Bench(BenchCommand::Bus(a)) => crate::bench::run(a),
+        PeerCommand::Router(a) => crate::router::run(&a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

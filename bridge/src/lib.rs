@@ -94,6 +94,7 @@ pub mod hil;
 pub mod master;
 pub mod peer;
 pub mod record;
+pub mod router;
 pub mod sim;
 pub mod stoppable;
 pub mod world_args;

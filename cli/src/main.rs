@@ -44,6 +44,9 @@ enum Command {
     Replay(auv_bridge::cli::ReplayArgs),
     /// Host a policy (scripted or a checkpoint) as the agent peer of `auv run --agent external`.
     Agent(cmd::agent::AgentCmd),
+    /// A Zenoh router for set-ups across hosts; TLS and access control come from its config
+    /// (bridge/zenoh-router.json5).
+    Router(auv_bridge::router::RouterArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -68,6 +71,7 @@ fn main() -> std::process::ExitCode {
         Command::Plugin(a) => auv_bridge::cli::plugin(a),
         Command::Replay(a) => auv_bridge::cli::replay(a),
         Command::Agent(a) => cmd::agent::run(a),
+        Command::Router(a) => auv_bridge::router::run(&a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
