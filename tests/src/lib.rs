@@ -7,6 +7,8 @@ use auv_bridge::bus::{Bus, BusKind, Transport};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Arc;
 
+pub mod pki;
+
 /// A simulation name no other test (or test process) uses, so that keys and iceoryx2 services
 /// never collide under a parallel runner.
 pub fn unique_sim(tag: &str) -> String {

@@ -12,100 +12,11 @@
 use auv_bridge::bus::zenoh_bus::{reserve_port, ZenohOptions, ZenohTransport};
 use auv_bridge::bus::{Payload, Qos, RawSubscriber, Signal, Transport};
 use auv_bridge::router::{Router, RouterArgs};
+use auv_tests::pki::{path, shipped, temp_dir, Pki};
 use auv_tests::unique_sim;
-use rcgen::{
-    BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair,
-    KeyUsagePurpose,
-};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-
-const REPO: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
-
-/// A certificate authority and the certificates it signed, as PEM files in a directory of
-/// their own (removed on drop).
-struct Pki {
-    dir: PathBuf,
-    issuer: Issuer<'static, KeyPair>,
-    name: String,
-}
-
-impl Pki {
-    fn new(dir: &Path, name: &str) -> Self {
-        std::fs::create_dir_all(dir).unwrap();
-        let key = KeyPair::generate().unwrap();
-        let mut p = CertificateParams::new(Vec::<String>::new()).unwrap();
-        p.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-        p.distinguished_name
-            .push(DnType::CommonName, format!("{name} CA"));
-        p.key_usages = vec![
-            KeyUsagePurpose::KeyCertSign,
-            KeyUsagePurpose::CrlSign,
-            KeyUsagePurpose::DigitalSignature,
-        ];
-        let cert = p.self_signed(&key).unwrap();
-        std::fs::write(dir.join(format!("{name}-ca.pem")), cert.pem()).unwrap();
-        Self {
-            dir: dir.to_path_buf(),
-            issuer: Issuer::new(p, key),
-            name: name.into(),
-        }
-    }
-
-    fn ca(&self) -> PathBuf {
-        self.dir.join(format!("{}-ca.pem", self.name))
-    }
-
-    /// A certificate for host `localhost` with common name `cn`: (certificate, key).
-    fn issue(&self, cn: &str) -> (PathBuf, PathBuf) {
-        let key = KeyPair::generate().unwrap();
-        let mut p = CertificateParams::new(vec!["localhost".to_string()]).unwrap();
-        p.distinguished_name.push(DnType::CommonName, cn);
-        p.use_authority_key_identifier_extension = true;
-        p.key_usages = vec![KeyUsagePurpose::DigitalSignature];
-        p.extended_key_usages = vec![
-            ExtendedKeyUsagePurpose::ServerAuth,
-            ExtendedKeyUsagePurpose::ClientAuth,
-        ];
-        let cert = p.signed_by(&key, &self.issuer).unwrap();
-        let c = self.dir.join(format!("{}-{cn}-cert.pem", self.name));
-        let k = self.dir.join(format!("{}-{cn}-key.pem", self.name));
-        std::fs::write(&c, cert.pem()).unwrap();
-        std::fs::write(&k, key.serialize_pem()).unwrap();
-        (c, k)
-    }
-}
-
-struct TempDir(PathBuf);
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-fn temp_dir(tag: &str) -> TempDir {
-    let d = std::env::temp_dir().join(unique_sim(tag));
-    std::fs::create_dir_all(&d).unwrap();
-    TempDir(d)
-}
-
-/// A shipped config with `(from, to)` replaced, written into `dir` as `name`.
-fn shipped(file: &str, subst: &[(&str, String)], dir: &Path, name: &str) -> PathBuf {
-    let mut text = std::fs::read_to_string(Path::new(REPO).join(file)).unwrap();
-    for (from, to) in subst {
-        assert!(text.contains(from), "{file} no longer contains {from}");
-        text = text.replace(from, to);
-    }
-    let out = dir.join(name);
-    std::fs::write(&out, text).unwrap();
-    out
-}
-
-fn path(p: &Path) -> String {
-    p.to_str().unwrap().to_string()
-}
 
 /// The reference router on an ephemeral TLS port, with certificates of `pki`: (router, port).
 fn router(pki: &Pki, dir: &Path) -> (Router, u16) {
