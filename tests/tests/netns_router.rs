@@ -23,14 +23,18 @@ fn ip(args: &[&str]) -> std::io::Result<Output> {
     Command::new("ip").args(args).stdin(Stdio::null()).output()
 }
 
-fn must(args: &[&str]) {
-    let out = ip(args).unwrap();
-    assert!(
-        out.status.success(),
-        "ip {}: {}",
-        args.join(" "),
-        String::from_utf8_lossy(&out.stderr)
-    );
+/// `ip args...`, or what it said when it failed.
+fn must(args: &[&str]) -> Result<(), String> {
+    let out = ip(args).map_err(|e| format!("ip {}: {e}", args.join(" ")))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "ip {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
 }
 
 /// The namespaces and the processes in them; all removed on drop, pass or fail.
@@ -42,8 +46,8 @@ struct Hosts {
 }
 
 impl Hosts {
-    /// `n` client namespaces, each on its own /30 to the router's namespace. None when this
-    /// machine does not let us create namespaces.
+    /// `n` client namespaces, each on its own /30 to the router's namespace. None, with a
+    /// message, when this machine does not let us create namespaces and links.
     fn create(n: usize) -> Option<Self> {
         let tag = format!("auvt{}", std::process::id() % 100_000);
         let router = format!("{tag}r");
@@ -66,12 +70,29 @@ impl Hosts {
             clients: Vec::new(),
             children: Vec::new(),
         };
-        must(&["-n", &hosts.router, "link", "set", "lo", "up"]);
+        match hosts.link(n, &tag) {
+            Ok(()) => Some(hosts),
+            Err(e) => {
+                eprintln!("SKIPPED: cannot set up the namespaces' links: {e}");
+                None
+            }
+        }
+    }
+
+    fn link(&mut self, n: usize, tag: &str) -> Result<(), String> {
+        let hosts = self;
+        must(&["-n", &hosts.router, "link", "set", "lo", "up"])?;
         // 10.77.<pid-derived>.<4i+1> on the router's side, .<4i+2> on the client's.
         let net = 16 + std::process::id() % 200;
         for i in 0..n {
             let ns = format!("{tag}c{i}");
-            must(&["netns", "add", &ns]);
+            let (r_ip, c_ip) = (
+                format!("10.77.{net}.{}", 4 * i + 1),
+                format!("10.77.{net}.{}", 4 * i + 2),
+            );
+            must(&["netns", "add", &ns])?;
+            // Owned from here on: removed on drop even if the rest fails.
+            hosts.clients.push((ns.clone(), r_ip.clone(), c_ip.clone()));
             let (outer, inner) = (format!("{tag}r{i}"), format!("{tag}c{i}"));
             must(&[
                 "link",
@@ -86,11 +107,7 @@ impl Hosts {
                 &inner,
                 "netns",
                 &ns,
-            ]);
-            let (r_ip, c_ip) = (
-                format!("10.77.{net}.{}", 4 * i + 1),
-                format!("10.77.{net}.{}", 4 * i + 2),
-            );
+            ])?;
             must(&[
                 "-n",
                 &hosts.router,
@@ -99,8 +116,8 @@ impl Hosts {
                 &format!("{r_ip}/30"),
                 "dev",
                 &outer,
-            ]);
-            must(&["-n", &hosts.router, "link", "set", &outer, "up"]);
+            ])?;
+            must(&["-n", &hosts.router, "link", "set", &outer, "up"])?;
             must(&[
                 "-n",
                 &ns,
@@ -109,12 +126,11 @@ impl Hosts {
                 &format!("{c_ip}/30"),
                 "dev",
                 &inner,
-            ]);
-            must(&["-n", &ns, "link", "set", &inner, "up"]);
-            must(&["-n", &ns, "link", "set", "lo", "up"]);
-            hosts.clients.push((ns, r_ip, c_ip));
+            ])?;
+            must(&["-n", &ns, "link", "set", &inner, "up"])?;
+            must(&["-n", &ns, "link", "set", "lo", "up"])?;
         }
-        Some(hosts)
+        Ok(())
     }
 
     /// `auv-test-peer args...` inside namespace `ns`.
