@@ -7,9 +7,9 @@
 //! (mutual TLS, and access control by certificate common name); `bridge/zenoh-client.json5`
 //! is its client side. The router is zenoh's own; `zenohd` with the same file works too.
 
+use crate::bus::zenoh_bus::ZenohTransport;
 use crate::bus::BusError;
 use std::path::PathBuf;
-use zenoh::Wait;
 
 /// Where a router listens when neither the command line nor its config says.
 pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
@@ -66,40 +66,8 @@ impl RouterArgs {
     }
 }
 
-/// A running router; dropping it closes it.
-pub struct Router {
-    session: zenoh::Session,
-    _rt: tokio::runtime::Runtime,
-}
-
-impl Router {
-    pub fn open(config: zenoh::Config) -> Result<Self, BusError> {
-        let err = |detail: String| BusError::Open {
-            transport: "zenoh",
-            detail,
-        };
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .enable_all()
-            .thread_name("auv-router")
-            .build()
-            .map_err(|e| err(e.to_string()))?;
-        let session = rt
-            .block_on(async { zenoh::open(config).await })
-            .map_err(|e| err(format!("opening the router: {e}")))?;
-        Ok(Self { session, _rt: rt })
-    }
-
-    pub fn session(&self) -> &zenoh::Session {
-        &self.session
-    }
-}
-
-impl Drop for Router {
-    fn drop(&mut self) {
-        let _ = self.session.close().wait();
-    }
-}
+/// A running router: a Zenoh session in router mode; dropping it closes it.
+pub type Router = ZenohTransport;
 
 /// `auv router`: opens the router, says where it listens, and serves until killed.
 pub fn run(args: &RouterArgs) -> anyhow::Result<()> {
@@ -107,7 +75,7 @@ pub fn run(args: &RouterArgs) -> anyhow::Result<()> {
     let at = config
         .get_json("listen/endpoints")
         .unwrap_or_else(|_| "[]".into());
-    let _router = Router::open(config)?;
+    let _router = Router::open_config(config)?;
     eprintln!("auv router listening on {at}");
     loop {
         std::thread::park();

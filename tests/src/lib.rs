@@ -59,3 +59,14 @@ pub fn handles(kind: BusKind, sim: &str, n: usize) -> Vec<Bus> {
     }
     out
 }
+
+/// A child's output once it exits, waiting at most `limit` (on a thread; no polling sleeps).
+pub fn wait_output(c: std::process::Child, limit: std::time::Duration) -> std::process::Output {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(c.wait_with_output());
+    });
+    rx.recv_timeout(limit)
+        .expect("the process did not finish in time")
+        .unwrap()
+}

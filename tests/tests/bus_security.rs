@@ -38,7 +38,7 @@ fn router(pki: &Pki, dir: &Path) -> (Router, u16) {
         listen: vec![format!("tls/localhost:{}", port.port())],
         connect: vec![],
     };
-    let router = Router::open(args.config().unwrap()).expect("the reference router opens");
+    let router = Router::open_config(args.config().unwrap()).expect("the reference router opens");
     (router, port.port())
 }
 

@@ -8,7 +8,7 @@
 //! Needs root (`ip netns`); skips with a message where namespaces cannot be created.
 
 use auv_tests::pki::{path, shipped, temp_dir, Pki};
-use auv_tests::unique_sim;
+use auv_tests::{unique_sim, wait_output};
 use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -216,17 +216,6 @@ fn client_config(pki: &Pki, cn: &str, router_ip: &str, dir: &Path, name: &str) -
         dir,
         &format!("{name}.json5"),
     ))
-}
-
-/// Waits for a child's exit for at most `limit`, on a thread.
-fn wait_output(c: Child, limit: Duration) -> Output {
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let _ = tx.send(c.wait_with_output());
-    });
-    rx.recv_timeout(limit)
-        .expect("the master did not finish in time")
-        .unwrap()
 }
 
 #[test]

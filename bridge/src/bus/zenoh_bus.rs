@@ -149,11 +149,15 @@ pub struct ZenohTransport {
 
 impl ZenohTransport {
     pub fn open(opts: &ZenohOptions) -> Result<Self, BusError> {
+        Self::open_config(opts.config()?)
+    }
+
+    /// A session from a zenoh config as it is (a router's, say: [`crate::router`]).
+    pub fn open_config(config: zenoh::Config) -> Result<Self, BusError> {
         let err = |detail: String| BusError::Open {
             transport: T,
             detail,
         };
-        let config = opts.config()?;
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .enable_all()
