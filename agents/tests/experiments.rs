@@ -499,8 +499,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("exp3-random", true, "164fe58a3dc219fc"),
         ("hard-dense-sonar", false, "d3e6a3094cdb1d99"),
         ("hard-dense-sonar", true, "8fb73bf1fa5fab00"),
-        ("paper-readings", false, "231586b0571fbad5"),
-        ("paper-readings", true, "e03c6eb417e7d318"),
+        ("paper-readings", false, "09764557f82126ce"),
+        ("paper-readings", true, "098e76358ce50920"),
         ("paper-table2", false, "e7b4c6577ad35949"),
         ("paper-table2", true, "16e97a7abba93a6e"),
     ];
@@ -560,7 +560,7 @@ fn the_paper_protocol_fixes_the_scene_and_samples_actions() {
             _ => {}
         }
     }
-    assert!(trains == 11 && evals == 12, "{trains} {evals}");
+    assert!(trains == 13 && evals == 14, "{trains} {evals}");
     // The readings reach the trained world.
     let cum = steps
         .iter()
