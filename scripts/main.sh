@@ -6,7 +6,8 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 scripts/setup-libtorch.sh
-cargo build --release -p auv-cli
+# auv, and auv-train beside it for the training (the one that links libtorch).
+cargo build --release -p auv-cli -p auv-train-cli
 AUV=target/release/auv
 OUT="${OUT:-runs/main}"
 STEPS="${STEPS:-4000000}"

@@ -1,5 +1,5 @@
 //! Stand-alone driver of the agents' commands (the same Args as `auv train|plot|bench train`,
-//! plus checkpoint evaluation), for working on the agents crate without the full CLI.
+//! plus checkpoint evaluation through tch), for working on the agents crate without the CLIs.
 
 use auv_agents::cli;
 use clap::{Parser, Subcommand};
@@ -14,7 +14,7 @@ struct Cli {
 enum Command {
     Train(cli::TrainArgs),
     Eval(cli::EvalCheckpointArgs),
-    Plot(cli::PlotArgs),
+    Plot(auv_plot::cli::PlotArgs),
     BenchTrain(cli::BenchTrainArgs),
 }
 
@@ -22,7 +22,7 @@ fn main() -> std::process::ExitCode {
     let r = match Cli::parse().command {
         Command::Train(a) => cli::train(&a).map(|_| ()),
         Command::Eval(a) => cli::eval(&a).map(|_| ()),
-        Command::Plot(a) => cli::plot(&a).map(|_| ()),
+        Command::Plot(a) => auv_plot::cli::plot(&a).map(|_| ()).map_err(Into::into),
         Command::BenchTrain(a) => cli::bench_train(&a).map(|_| ()),
     };
     match r {

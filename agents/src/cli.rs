@@ -1,15 +1,16 @@
-//! The agents' part of the `auv` command line: clap argument structs and their entry points,
-//! so the binary only dispatches.
+//! The entry points of the commands that train (`auv-train`'s), and a checkpoint evaluation
+//! through tch. Their argument structs are `auv-train-args`', which `auv` parses without
+//! libtorch.
 
 use crate::algo::{self, AlgoConfig};
 use crate::error::{AgentError, Result};
-use crate::plot::{self, PathSource};
 use crate::run::{load_scene, TrainOptions};
 use crate::train;
 use auv_bridge::env::InProcessEnv;
 use auv_bridge::eval::{policy_by_name, prepare_world, run_episodes, EvalSummary};
 use auv_bridge::SimConfig;
-use clap::{Args, Subcommand};
+pub use auv_train_args::{BenchTrainArgs, ConfigArgs, TrainArgs};
+use clap::Args;
 use serde::Serialize;
 use std::path::PathBuf;
 
@@ -20,83 +21,17 @@ fn write_stdout_json(v: &impl Serialize) -> Result<()> {
     Ok(())
 }
 
-/// Hyper-parameter overrides shared by `train` and `bench train`.
-#[derive(Debug, Clone, Args)]
-pub struct ConfigArgs {
-    /// Algorithm preset: cpm-lstm-ppo, lstm-ppo or cpm-lstm-ppo+; or a baseline: dqn, trpo
-    /// (the paper's), dqn+ or trpo+ (with the rich observation, the shield and demonstrations).
-    #[arg(long, default_value = "cpm-lstm-ppo+")]
-    pub algo: String,
-    /// TOML file of hyper-parameter overrides (keys as in the run's config.json).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// One override, `key=value` (TOML value syntax); repeatable, applied after --config.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
-    /// Number of environments stepped together.
-    #[arg(long)]
-    pub envs: Option<usize>,
-    /// `paper`: train in the paper's one fixed scene (`world.fixed_phase = true`, before the
-    /// --set overrides); `held-out` (default): obstacle phases seeded per episode.
-    #[arg(long, value_enum, default_value_t = auv_bridge::eval::Protocol::HeldOut)]
-    pub protocol: auv_bridge::eval::Protocol,
-}
-
-impl ConfigArgs {
-    pub fn resolve(&self) -> Result<AlgoConfig> {
-        let mut sets: Vec<String> = self
-            .protocol
-            .train_sets()
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        sets.extend(self.set.iter().cloned());
-        AlgoConfig::resolve(&self.algo, self.config.as_deref(), &sets, self.envs)
-    }
-}
-
-/// `auv train`: recurrent PPO on a scene.
-#[derive(Debug, Clone, Args)]
-pub struct TrainArgs {
-    #[command(flatten)]
-    pub cfg: ConfigArgs,
-    /// Scene name or path to a scene file.
-    #[arg(long, default_value = "multi-dynamic")]
-    pub scene: String,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Run directory (logs, checkpoints, config).
-    #[arg(long, required_unless_present = "resume")]
-    pub out: Option<PathBuf>,
-    /// Total environment steps.
-    #[arg(long, default_value_t = 1_000_000)]
-    pub steps: u64,
-    /// Continue the interrupted run in this directory from its newest checkpoint.
-    #[arg(long, conflicts_with_all = ["init", "out"])]
-    pub resume: Option<PathBuf>,
-    /// Initialise weights from this checkpoint or run directory (transfer learning).
-    #[arg(long)]
-    pub init: Option<PathBuf>,
-    /// Print the final report as JSON.
-    #[arg(long)]
-    pub json: bool,
-    /// No progress bar.
-    #[arg(long)]
-    pub quiet: bool,
-    /// Step the environments over this bus (iceoryx2, zenoh or in-process): the plugins run as
-    /// peers (see `--peers`) and the learner is the lockstep master. The same seed trains the
-    /// same policy as without it. PPO only.
-    #[arg(long)]
-    pub bus: Option<auv_bridge::bus::BusKind>,
-    /// With --bus: the plugins' grouping into peers, `per-plugin`, `sim-group` or explicit
-    /// (`vehicle+obstacles+sonar,cpm,reward,observation`).
-    #[arg(long, default_value = "sim-group", value_parser = auv_bridge::cli::parse_peers, requires = "bus")]
-    pub peers: auv_bridge::peer::Layout,
-    /// With --bus: host the peers as threads of this process, each with its own session or
-    /// node, instead of as processes (both take any configuration: processes get it as
-    /// `--world-json`).
-    #[arg(long, requires = "bus")]
-    pub peer_threads: bool,
+/// The configuration `args` name: the preset, then the protocol's settings, then --config and
+/// the --set overrides.
+pub fn resolve(args: &ConfigArgs) -> Result<AlgoConfig> {
+    let mut sets: Vec<String> = args
+        .protocol
+        .train_sets()
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    sets.extend(args.set.iter().cloned());
+    AlgoConfig::resolve(&args.algo, args.config.as_deref(), &sets, args.envs)
 }
 
 pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
@@ -120,7 +55,7 @@ pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
             exe: None,
         }),
     };
-    let report = args.cfg.resolve()?.train(&opts)?;
+    let report = resolve(&args.cfg)?.train(&opts)?;
     if args.json {
         write_stdout_json(&report)?;
     } else {
@@ -137,28 +72,8 @@ pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
     Ok(report)
 }
 
-/// `auv bench train`: end-to-end training throughput.
-#[derive(Debug, Clone, Args)]
-pub struct BenchTrainArgs {
-    #[command(flatten)]
-    pub cfg: ConfigArgs,
-    #[arg(long, default_value = "multi-dynamic")]
-    pub scene: String,
-    /// PPO updates to time (each = one rollout + its epochs).
-    #[arg(long, default_value_t = 3)]
-    pub updates: usize,
-    /// dqn and trpo: environment steps to time (a real training run into a temporary folder,
-    /// past DQN's learning start).
-    #[arg(long, default_value_t = 40_960)]
-    pub baseline_steps: u64,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    #[arg(long)]
-    pub json: bool,
-}
-
 pub fn bench_train(args: &BenchTrainArgs) -> Result<train::BenchReport> {
-    let r = match args.cfg.resolve()? {
+    let r = match resolve(&args.cfg)? {
         AlgoConfig::Ppo(cfg) => train::bench(cfg, &args.scene, args.seed, args.updates)?,
         baseline => bench_baseline(&baseline, args)?,
     };
@@ -331,85 +246,4 @@ pub fn eval(args: &EvalCheckpointArgs) -> Result<EvalReport> {
         );
     }
     Ok(report)
-}
-
-/// `auv plot RUN_DIR... --out DIR` or `auv plot path ...`.
-#[derive(Debug, Clone, Args)]
-#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
-pub struct PlotArgs {
-    #[command(subcommand)]
-    pub command: Option<PlotCommand>,
-    /// Run directories to overlay (each holds episodes.jsonl).
-    #[arg(required = true)]
-    pub runs: Vec<PathBuf>,
-    #[arg(long, default_value = "plots")]
-    pub out: PathBuf,
-}
-
-#[derive(Debug, Clone, Subcommand)]
-pub enum PlotCommand {
-    /// 3D path diagram of one episode with the obstacles' tracks.
-    Path(PlotPathArgs),
-}
-
-#[derive(Debug, Clone, Args)]
-pub struct PlotPathArgs {
-    /// Policy from a checkpoint (or run directory)...
-    #[arg(long, conflicts_with_all = ["policy", "record"])]
-    pub checkpoint: Option<PathBuf>,
-    /// ...or a scripted policy (greedy, cpm-greedy, random, shield-greedy, cpm-lookahead or
-    /// oracle)...
-    #[arg(long, conflicts_with = "record")]
-    pub policy: Option<String>,
-    /// ...or an episode recorded as JSON (`EpisodeRecord`).
-    #[arg(long)]
-    pub record: Option<PathBuf>,
-    /// Scene (default: the checkpoint's; required with --policy or --record).
-    #[arg(long)]
-    pub scene: Option<String>,
-    /// Base seed and episode index: the episode seed is `episode_seed(seed, episode)`.
-    #[arg(long, default_value_t = 1_000_003)]
-    pub seed: u64,
-    #[arg(long, default_value_t = 0)]
-    pub episode: u64,
-    #[arg(long)]
-    pub stochastic: bool,
-    #[arg(long, default_value = "plots")]
-    pub out: PathBuf,
-    /// File stem of the figure.
-    #[arg(long, default_value = "path")]
-    pub name: String,
-}
-
-pub fn plot(args: &PlotArgs) -> Result<Vec<PathBuf>> {
-    let files = match &args.command {
-        Some(PlotCommand::Path(p)) => plot_path(p)?,
-        None => plot::plot_runs(&args.runs, &args.out)?,
-    };
-    for f in &files {
-        println!("{}", f.display());
-    }
-    Ok(files)
-}
-
-fn plot_path(a: &PlotPathArgs) -> Result<Vec<PathBuf>> {
-    let source = match (&a.checkpoint, &a.policy, &a.record) {
-        (Some(ck), _, _) => PathSource::Checkpoint(ck),
-        (_, Some(p), _) => PathSource::Policy(p),
-        (_, _, Some(r)) => PathSource::Record(r),
-        _ => {
-            return Err(AgentError::Other(
-                "give --checkpoint, --policy or --record".into(),
-            ))
-        }
-    };
-    plot::plot_episode_path(&plot::PathFigure {
-        source,
-        scene: a.scene.as_deref(),
-        seed: a.seed,
-        episode: a.episode,
-        stochastic: a.stochastic,
-        out: &a.out,
-        name: &a.name,
-    })
 }

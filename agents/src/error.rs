@@ -27,6 +27,8 @@ pub enum AgentError {
         what: &'static str,
         source: auv_bridge::eval::PolicyError,
     },
+    #[error(transparent)]
+    Plot(#[from] auv_plot::PlotError),
     #[error("checkpoint {path}: {msg}")]
     Checkpoint { path: String, msg: String },
     #[error("{0}")]

@@ -14,11 +14,11 @@
 //!   are `auv_policy::checkpoint`'s.
 //! - [`algo`]: the algorithms by name: configuration, training, checkpoint evaluation through
 //!   tch (the reference for `auv_policy::eval`).
-//! - [`plot`]: figures from run logs and recorded episodes.
 //! - [`dqn`], [`trpo`]: the paper's feed-forward baselines; [`baseline`]: what they share
 //!   (run setup, evaluation policy, demonstrations).
 //! - [`experiment`]: experiment files, planned, cached, run and reported.
-//! - [`cli`]: clap argument structs and entry points for the `auv` binary.
+//! - [`cli`]: the entry points of `auv-train`, the companion binary that serves `auv train`,
+//!   `auv experiment` and `auv bench train|policy` (figures are `auv-plot`'s, without tch).
 
 pub mod advantage;
 pub mod algo;
@@ -33,7 +33,6 @@ pub mod experiment;
 pub mod model;
 pub mod normalize;
 pub mod optim;
-pub mod plot;
 pub mod ppo;
 pub mod run;
 pub mod train;

@@ -3,7 +3,7 @@
 //! learning on small scenes.
 
 use auv_agents::cli::{self, eval_checkpoint, TrainArgs};
-use auv_agents::plot;
+use auv_plot as plot;
 use clap::Parser;
 use std::path::{Path, PathBuf};
 

@@ -1,4 +1,6 @@
-//! `auv`: train, evaluate, run and inspect the AUV obstacle-avoidance co-simulation.
+//! `auv`: train, evaluate, run and inspect the AUV obstacle-avoidance co-simulation. It does
+//! not link libtorch: `train`, `experiment` and `bench train|policy` are parsed here (for
+//! `--help` and argument errors) and then run by the `auv-train` companion.
 
 mod cmd;
 
@@ -28,13 +30,13 @@ enum Command {
     /// Run one episode and print its outcome and path.
     Run(cmd::run::RunArgs),
     /// Train a recurrent PPO agent (cpm-lstm-ppo, lstm-ppo, cpm-lstm-ppo+).
-    Train(auv_agents::cli::TrainArgs),
+    Train(auv_train_args::TrainArgs),
     /// Evaluate a policy over many seeded episodes.
     Eval(cmd::eval::EvalArgs),
     /// Figures from training runs (`plot RUN_DIR...`) or a 3D path diagram (`plot path`).
-    Plot(auv_agents::cli::PlotArgs),
+    Plot(auv_plot::cli::PlotArgs),
     /// Run an experiment file (experiments/NAME.toml): training, evaluations, figures, table.
-    Experiment(cmd::experiment::ExperimentArgs),
+    Experiment(auv_train_args::ExperimentArgs),
     /// Measure speed; prints JSON.
     #[command(subcommand)]
     Bench(cmd::bench::BenchCommand),
@@ -43,7 +45,7 @@ enum Command {
     /// Republish an MCAP recording on a bus, whole or only its sonar frames.
     Replay(auv_bridge::cli::ReplayArgs),
     /// Host a policy (scripted or a checkpoint) as the agent peer of `auv run --agent external`.
-    Agent(cmd::agent::AgentCmd),
+    Agent(auv_agent_cli::AgentCmd),
 }
 
 fn main() -> std::process::ExitCode {
@@ -60,14 +62,13 @@ fn main() -> std::process::ExitCode {
         Command::Scene(c) => cmd::scene::run(c),
         Command::Cpm(a) => cmd::cpm::run(a),
         Command::Run(a) => cmd::run::run(a),
-        Command::Train(a) => auv_agents::cli::train(&a).map(|_| ()).map_err(Into::into),
+        Command::Train(_) | Command::Experiment(_) => cmd::companion::exec(),
         Command::Eval(a) => cmd::eval::run(a),
-        Command::Plot(a) => auv_agents::cli::plot(&a).map(|_| ()).map_err(Into::into),
-        Command::Experiment(a) => cmd::experiment::run(a),
+        Command::Plot(a) => auv_plot::cli::plot(&a).map(|_| ()).map_err(Into::into),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Plugin(a) => auv_bridge::cli::plugin(a),
         Command::Replay(a) => auv_bridge::cli::replay(a),
-        Command::Agent(a) => cmd::agent::run(a),
+        Command::Agent(a) => auv_agent_cli::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -8,11 +8,11 @@ use super::spec::{Experiment, SonarCondition};
 use super::{io, slug, ExperimentError, Result, STEP_FORMAT};
 use crate::algo::AlgoConfig;
 use crate::error::AgentError;
-use crate::plot::{self, PathFigure, PathSource};
 use crate::run::{self, load_scene, TrainOptions};
 use auv_bridge::env::InProcessEnv;
 use auv_bridge::eval::{policy_by_name, prepare_world, run_episodes, EvalSummary, Policy};
 use auv_bridge::SimConfig;
+use auv_plot::{self as plot, PathFigure, PathSource};
 use std::path::PathBuf;
 use std::time::Instant;
 

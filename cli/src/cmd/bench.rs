@@ -1,5 +1,5 @@
-//! `auv bench env`: environment stepping speed on one thread, JSON out. `auv bench policy`
-//! is in [`super::bench_policy`].
+//! `auv bench env`: environment stepping speed on one thread, JSON out. `auv bench bus` is the
+//! bridge's; `auv bench train|policy` run `auv-train` ([`super::companion`]).
 
 use super::common::{print_json, WorldArgs};
 use anyhow::{bail, Result};
@@ -18,10 +18,10 @@ pub enum BenchCommand {
     /// peer processes, beside each transport's raw round trip.
     Bus(auv_bridge::bench::BenchBusArgs),
     /// End-to-end training env-steps/s (rollout + update) and its split.
-    Train(auv_agents::cli::BenchTrainArgs),
+    Train(auv_train_args::BenchTrainArgs),
     /// A trained policy's decision through auv-policy (no libtorch) and through tch: latency
     /// at batch 1 (p50, p99) and decisions/s at larger batches, in one run.
-    Policy(super::bench_policy::PolicyBenchArgs),
+    Policy(auv_train_args::PolicyBenchArgs),
 }
 
 #[derive(Args)]
@@ -42,10 +42,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(a) => env(a),
         BenchCommand::Bus(a) => auv_bridge::bench::run(a),
-        BenchCommand::Train(a) => auv_agents::cli::bench_train(&a)
-            .map(|_| ())
-            .map_err(Into::into),
-        BenchCommand::Policy(a) => super::bench_policy::run(a),
+        BenchCommand::Train(_) | BenchCommand::Policy(_) => super::companion::exec(),
     }
 }
 

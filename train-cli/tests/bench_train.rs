@@ -5,7 +5,7 @@ use std::process::{Command, Stdio};
 #[test]
 fn bench_train_reports_the_baselines() {
     for algo in ["dqn", "trpo"] {
-        let out = Command::new(env!("CARGO_BIN_EXE_auv"))
+        let out = Command::new(env!("CARGO_BIN_EXE_auv-train"))
             .args(["bench", "train", "--algo", algo, "--baseline-steps", "3000"])
             .args(["--scene", "corridor", "--json"])
             .stdin(Stdio::null())

@@ -12,7 +12,7 @@ fn train(name: &str, bus: &[&str]) -> PathBuf {
 fn train_with(name: &str, bus: &[&str], world: &[&str]) -> PathBuf {
     let out = std::env::temp_dir().join(format!("auv-train-bus-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    let o = Command::new(env!("CARGO_BIN_EXE_auv"))
+    let o = Command::new(env!("CARGO_BIN_EXE_auv-train"))
         .args(["train", "--algo", "cpm-lstm-ppo", "--scene", "corridor"])
         .args(["--steps", "8192", "--seed", "3", "--quiet", "--out"])
         .arg(&out)
@@ -96,7 +96,7 @@ fn training_with_the_tracker_over_the_bus_trains_the_in_process_policy() {
 #[test]
 fn bus_flags_are_checked() {
     let run = |args: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_auv"))
+        Command::new(env!("CARGO_BIN_EXE_auv-train"))
             .args(["train", "--scene", "corridor", "--steps", "100", "--quiet"])
             .args(args)
             .stdin(Stdio::null())

@@ -3,47 +3,8 @@
 
 use anyhow::Result;
 use auv_agents::experiment::{self, Experiment, Options, SmokeSpec, StepStatus};
-use clap::{Args, Subcommand};
+use auv_train_args::{ExperimentArgs, ExperimentCommand};
 use std::path::PathBuf;
-
-#[derive(Args)]
-#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
-pub struct ExperimentArgs {
-    #[command(subcommand)]
-    pub command: Option<ExperimentCommand>,
-    /// Experiment name (a file `experiments/NAME.toml`) or a path to an experiment file.
-    #[arg(required = true)]
-    pub name: Option<String>,
-    /// The tiny budget of the file's [smoke] section (what CI runs).
-    #[arg(long, conflicts_with_all = ["seeds", "steps", "eval_episodes"])]
-    pub smoke: bool,
-    /// A reduced budget: these training seeds instead of the file's (e.g. 0 or 0,1).
-    #[arg(long, value_delimiter = ',')]
-    pub seeds: Option<Vec<u64>>,
-    /// A reduced budget: training steps per run instead of the file's.
-    #[arg(long)]
-    pub steps: Option<u64>,
-    /// A reduced budget: episodes per evaluation instead of the file's.
-    #[arg(long)]
-    pub eval_episodes: Option<u64>,
-    /// Output root; the experiment writes to OUT/NAME (default runs/experiments,
-    /// runs/experiments-smoke with --smoke, runs/experiments-budget/<budget> with a reduced
-    /// budget).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Print the steps and whether each would run, resume or be skipped; run nothing.
-    #[arg(long)]
-    pub dry_run: bool,
-    /// No progress display.
-    #[arg(long)]
-    pub quiet: bool,
-}
-
-#[derive(Subcommand)]
-pub enum ExperimentCommand {
-    /// The experiment files shipped in experiments/.
-    List,
-}
 
 pub fn run(a: ExperimentArgs) -> Result<()> {
     let dir = experiment::default_dir();

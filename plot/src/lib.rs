@@ -1,13 +1,18 @@
 //! Figures with plotters, regenerated from run logs (PNG and SVG): average return per 10
 //! episodes, steps per successful episode (several runs overlaid), and a 3D path diagram of one
-//! episode with the obstacles' tracks.
+//! episode with the obstacles' tracks. Checkpoints run through `auv-policy`, so plotting needs
+//! no libtorch. [`cli`] holds `auv plot`'s arguments and entry point.
 
-use crate::error::{AgentError, Result};
-use crate::run::load_scene;
+pub mod cli;
+pub mod error;
+
+pub use error::{PlotError, Result};
+
 use auv_bridge::episode::record_episode;
 use auv_bridge::eval::{policy_by_name, prepare_world, Policy};
 use auv_bridge::SimConfig;
 use auv_plugins::seed::episode_seed;
+use auv_policy::eval::load_scene;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde::Deserialize;
@@ -29,7 +34,7 @@ pub struct RunLog {
 
 pub fn read_run(dir: &Path) -> Result<RunLog> {
     let p = dir.join("episodes.jsonl");
-    let text = std::fs::read_to_string(&p).map_err(|e| AgentError::io(&p, e))?;
+    let text = std::fs::read_to_string(&p).map_err(|e| PlotError::io(&p, e))?;
     let mut episodes = Vec::new();
     for (i, line) in text
         .lines()
@@ -37,7 +42,7 @@ pub fn read_run(dir: &Path) -> Result<RunLog> {
         .filter(|(_, l)| !l.trim().is_empty())
     {
         let e: EpisodeLine = serde_json::from_str(line)
-            .map_err(|e| AgentError::Other(format!("{}:{}: {e}", p.display(), i + 1)))?;
+            .map_err(|e| PlotError::Other(format!("{}:{}: {e}", p.display(), i + 1)))?;
         episodes.push(e);
     }
     // Label: the algorithm from config.json if present, else the directory name.
@@ -49,11 +54,11 @@ pub fn read_run(dir: &Path) -> Result<RunLog> {
     let algo = match std::fs::read_to_string(&cfg_path) {
         Ok(t) => {
             let v: serde_json::Value =
-                serde_json::from_str(&t).map_err(|e| AgentError::json(&cfg_path, e))?;
+                serde_json::from_str(&t).map_err(|e| PlotError::json(&cfg_path, e))?;
             v.get("algo").and_then(|a| a.as_str()).map(str::to_string)
         }
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-        Err(e) => return Err(AgentError::io(&cfg_path, e)),
+        Err(e) => return Err(PlotError::io(&cfg_path, e)),
     };
     let label = match algo {
         Some(a) if a != name => format!("{name} ({a})"),
@@ -85,8 +90,8 @@ pub fn success_lengths(eps: &[EpisodeLine]) -> Vec<(f64, f64)> {
         .collect()
 }
 
-fn err<E: std::fmt::Display>(e: E) -> AgentError {
-    AgentError::Other(format!("plot: {e}"))
+fn err<E: std::fmt::Display>(e: E) -> PlotError {
+    PlotError::Other(format!("plot: {e}"))
 }
 
 type Series = (String, Vec<(f64, f64)>);
@@ -175,7 +180,7 @@ macro_rules! render {
 
 /// Learning-curve figures for one or more runs; returns the files written.
 pub fn plot_runs(runs: &[PathBuf], out: &Path) -> Result<Vec<PathBuf>> {
-    std::fs::create_dir_all(out).map_err(|e| AgentError::io(out, e))?;
+    std::fs::create_dir_all(out).map_err(|e| PlotError::io(out, e))?;
     let logs = runs
         .iter()
         .map(|r| read_run(r))
@@ -321,9 +326,9 @@ pub fn plot_path(
     stem: &str,
     title: &str,
 ) -> Result<Vec<PathBuf>> {
-    std::fs::create_dir_all(out).map_err(|e| AgentError::io(out, e))?;
+    std::fs::create_dir_all(out).map_err(|e| PlotError::io(out, e))?;
     if rec.path.is_empty() {
-        return Err(AgentError::Other("the episode has no path".into()));
+        return Err(PlotError::Other("the episode has no path".into()));
     }
     Ok(render!(out, stem, 900, 800, |root| path_chart(
         root, rec, world, title
@@ -361,28 +366,28 @@ pub fn plot_episode_path(fig: &PathFigure) -> Result<Vec<PathBuf>> {
     let scene_for = |what: &str| {
         let name = fig
             .scene
-            .ok_or_else(|| AgentError::Other(format!("{what} needs a scene (--scene)")))?;
-        load_scene(name)
+            .ok_or_else(|| PlotError::Other(format!("{what} needs a scene (--scene)")))?;
+        Ok::<_, PlotError>(load_scene(name)?)
     };
     let (rec, world, label) = match fig.source {
         PathSource::Record(path) => {
             let scene = scene_for("a recorded episode")?;
-            let text = std::fs::read_to_string(path).map_err(|e| AgentError::io(path, e))?;
+            let text = std::fs::read_to_string(path).map_err(|e| PlotError::io(path, e))?;
             let rec: RecordFile =
-                serde_json::from_str(&text).map_err(|e| AgentError::json(path, e))?;
+                serde_json::from_str(&text).map_err(|e| PlotError::json(path, e))?;
             (rec, scene.world, path.display().to_string())
         }
         PathSource::Checkpoint(ck) => {
-            let mut setup = crate::algo::eval_setup(ck, fig.scene, 1, fig.stochastic)?;
+            let mut setup = auv_policy::eval::eval_setup(ck, fig.scene, 1, fig.stochastic)?;
             let rec = record(&setup.sim, fig, setup.policy.as_mut())?;
             (rec, setup.sim.scene.world, ck.display().to_string())
         }
         PathSource::Policy(name) => {
             let mut sim = SimConfig::new(scene_for("a scripted policy")?);
             sim.cpm.action_conditioned = true;
-            prepare_world(name, &mut sim).map_err(AgentError::policy("path policy"))?;
+            prepare_world(name, &mut sim).map_err(PlotError::policy("path policy"))?;
             let mut policy =
-                policy_by_name(name, &sim, 1).map_err(AgentError::policy("path policy"))?;
+                policy_by_name(name, &sim, 1).map_err(PlotError::policy("path policy"))?;
             let rec = record(&sim, fig, policy.as_mut())?;
             (rec, sim.scene.world, name.to_string())
         }
@@ -397,8 +402,8 @@ pub fn plot_episode_path(fig: &PathFigure) -> Result<Vec<PathBuf>> {
 fn record(sim: &SimConfig, fig: &PathFigure, policy: &mut dyn Policy) -> Result<RecordFile> {
     let seed = episode_seed(fig.seed, fig.episode);
     let r = record_episode(sim, seed, policy, true)?;
-    let v = serde_json::to_value(&r).map_err(|e| AgentError::json("recorded episode", e))?;
-    serde_json::from_value(v).map_err(|e| AgentError::json("recorded episode", e))
+    let v = serde_json::to_value(&r).map_err(|e| PlotError::json("recorded episode", e))?;
+    serde_json::from_value(v).map_err(|e| PlotError::json("recorded episode", e))
 }
 
 #[cfg(test)]

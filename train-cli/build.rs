@@ -1,4 +1,4 @@
-// Embeds libtorch's lib dir as an rpath in the `auv` binary, so it runs without
+// Embeds libtorch's lib dir as an rpath in the `auv-train` binary (and its tests), so it runs without
 // LD_LIBRARY_PATH. LIBTORCH comes from the environment or .cargo/config.toml.
 fn main() {
     println!("cargo:rerun-if-env-changed=LIBTORCH");

@@ -5,7 +5,7 @@ use std::process::{Command, Stdio};
 #[test]
 fn bench_policy_reports_both_paths() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let out = Command::new(env!("CARGO_BIN_EXE_auv"))
+    let out = Command::new(env!("CARGO_BIN_EXE_auv-train"))
         .current_dir(&root)
         .args(["bench", "policy", "--json", "--decisions", "300"])
         .args(["--batches", "3,8", "--seconds", "0.05"])

@@ -1,4 +1,6 @@
 //! `auv agent`: the policy as its own bus peer; scripted (`--policy`) or trained (`--checkpoint`).
+//! The same command is the slim `auv-agent` binary (no plotting, no libtorch), the one to put on
+//! a vehicle's computer.
 
 use anyhow::{bail, Result};
 use auv_bridge::cli::AgentArgs;
@@ -6,7 +8,7 @@ use auv_plugins::scene::Scene;
 use clap::Args;
 use std::path::PathBuf;
 
-#[derive(Args)]
+#[derive(Args, Clone, Debug)]
 pub struct AgentCmd {
     #[command(flatten)]
     pub base: AgentArgs,

@@ -2,37 +2,15 @@
 //! through tch, in the same run on the same recorded observations: latency at batch 1 (p50,
 //! p99) and decisions per second at larger batches. One thread each.
 
-use super::common::print_json;
+use crate::print_json;
 use anyhow::{bail, Context, Result};
 use auv_bridge::env::{InProcessEnv, StepBatch, VecEnv};
 use auv_bridge::eval::Policy;
 use auv_plugins::seed::episode_seed;
-use clap::Args;
+use auv_train_args::PolicyBenchArgs;
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
-
-#[derive(Args)]
-pub struct PolicyBenchArgs {
-    /// Checkpoint directories to time (any algorithm).
-    #[arg(
-        long = "checkpoint",
-        value_name = "DIR",
-        default_values = ["models/cpm-lstm-ppo-plus_multi-dynamic", "models/dqn_multi-dynamic_seed0"]
-    )]
-    pub checkpoints: Vec<PathBuf>,
-    /// Decisions timed one by one at batch 1.
-    #[arg(long, default_value_t = 20_000)]
-    pub decisions: usize,
-    /// Batch sizes whose throughput is measured.
-    #[arg(long, value_delimiter = ',', default_values_t = [16, 64])]
-    pub batches: Vec<usize>,
-    /// Seconds of stepping per path and batch size for the throughput.
-    #[arg(long, default_value_t = 1.0)]
-    pub seconds: f64,
-    #[arg(long)]
-    pub json: bool,
-}
 
 #[derive(Serialize)]
 struct Latency {
