@@ -63,7 +63,7 @@ fn the_binary_links_no_libtorch() {
     let o = Command::new("ldd").arg(AUV).output().expect("ldd runs");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let libs = String::from_utf8_lossy(&o.stdout);
-    for lib in ["torch", "c10", "not found"] {
+    for lib in ["libtorch", "libc10", "not found"] {
         assert!(!libs.contains(lib), "auv needs {lib}:\n{libs}");
     }
 }
