@@ -27,8 +27,6 @@ pub enum AgentError {
         what: &'static str,
         source: auv_bridge::eval::PolicyError,
     },
-    #[error(transparent)]
-    Plot(#[from] auv_plot::PlotError),
     #[error("checkpoint {path}: {msg}")]
     Checkpoint { path: String, msg: String },
     #[error("{0}")]
@@ -76,6 +74,21 @@ impl From<auv_policy::PolicyError> for AgentError {
             e @ (P::Weights { .. } | P::MissingTensor { .. } | P::Shape { .. }) => {
                 AgentError::Other(e.to_string())
             }
+        }
+    }
+}
+
+/// The figures' errors, as the variants `auv-agents` has always given them (and as small).
+impl From<auv_plot::PlotError> for AgentError {
+    fn from(e: auv_plot::PlotError) -> Self {
+        use auv_plot::PlotError as P;
+        match e {
+            P::Io { path, source } => AgentError::Io { path, source },
+            P::Json { what, source } => AgentError::Json { what, source },
+            P::Policy { what, source } => AgentError::Policy { what, source },
+            P::Checkpoint(e) => e.into(),
+            P::Env(e) => AgentError::Env(e),
+            P::Other(msg) => AgentError::Other(msg),
         }
     }
 }

@@ -29,13 +29,13 @@ enum Command {
     Cpm(cmd::cpm::CpmArgs),
     /// Run one episode and print its outcome and path.
     Run(cmd::run::RunArgs),
-    /// Train a recurrent PPO agent (cpm-lstm-ppo, lstm-ppo, cpm-lstm-ppo+).
+    /// Train a recurrent PPO agent (cpm-lstm-ppo, lstm-ppo, cpm-lstm-ppo+) or a baseline; runs auv-train (libtorch).
     Train(auv_train_args::TrainArgs),
     /// Evaluate a policy over many seeded episodes.
     Eval(cmd::eval::EvalArgs),
     /// Figures from training runs (`plot RUN_DIR...`) or a 3D path diagram (`plot path`).
     Plot(auv_plot::cli::PlotArgs),
-    /// Run an experiment file (experiments/NAME.toml): training, evaluations, figures, table.
+    /// Run an experiment file (experiments/NAME.toml): training, evaluations, figures, table; runs auv-train.
     Experiment(auv_train_args::ExperimentArgs),
     /// Measure speed; prints JSON.
     #[command(subcommand)]

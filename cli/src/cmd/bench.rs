@@ -17,10 +17,10 @@ pub enum BenchCommand {
     /// Lockstep tick latency and throughput over in-process, iceoryx2 and Zenoh with plugin
     /// peer processes, beside each transport's raw round trip.
     Bus(auv_bridge::bench::BenchBusArgs),
-    /// End-to-end training env-steps/s (rollout + update) and its split.
+    /// End-to-end training env-steps/s (rollout + update) and its split; runs auv-train.
     Train(auv_train_args::BenchTrainArgs),
     /// A trained policy's decision through auv-policy (no libtorch) and through tch: latency
-    /// at batch 1 (p50, p99) and decisions/s at larger batches, in one run.
+    /// at batch 1 (p50, p99) and decisions/s at larger batches, in one run; runs auv-train.
     Policy(auv_train_args::PolicyBenchArgs),
 }
 
