@@ -15,7 +15,13 @@ fn links_no_libtorch_and_no_plotting() {
     if !o.status.success() {
         return;
     }
-    for lib in ["libtorch", "libc10", "libfontconfig", "libfreetype", "not found"] {
+    for lib in [
+        "libtorch",
+        "libc10",
+        "libfontconfig",
+        "libfreetype",
+        "not found",
+    ] {
         assert!(!libs.contains(lib), "auv-agent needs {lib}:\n{libs}");
     }
 }
@@ -29,7 +35,10 @@ fn help_and_a_missing_checkpoint() {
         .unwrap();
     assert!(o.status.success());
     let help = String::from_utf8_lossy(&o.stdout);
-    assert!(help.contains("--checkpoint") && help.contains("--bus"), "{help}");
+    assert!(
+        help.contains("--checkpoint") && help.contains("--bus"),
+        "{help}"
+    );
 
     let o = Command::new(AGENT)
         .args(["--checkpoint", "/nonexistent/model", "--bus", "zenoh"])
