@@ -113,8 +113,9 @@ impl Waits {
                 return true;
             }
         }
+        // `as _`: the field's own type; naming `libc::time_t` is deprecated on musl.
         let ts = libc::timespec {
-            tv_sec: timeout.as_secs() as libc::time_t,
+            tv_sec: timeout.as_secs() as _,
             tv_nsec: timeout.subsec_nanos() as libc::c_long,
         };
         // SAFETY: `fds` is a valid array of `fds.len()` pollfd. A subscriber dropped meanwhile by
