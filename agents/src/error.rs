@@ -78,4 +78,19 @@ impl From<auv_policy::PolicyError> for AgentError {
     }
 }
 
+/// The figures' errors, as the variants `auv-agents` has always given them (and as small).
+impl From<auv_plot::PlotError> for AgentError {
+    fn from(e: auv_plot::PlotError) -> Self {
+        use auv_plot::PlotError as P;
+        match e {
+            P::Io { path, source } => AgentError::Io { path, source },
+            P::Json { what, source } => AgentError::Json { what, source },
+            P::Policy { what, source } => AgentError::Policy { what, source },
+            P::Checkpoint(e) => e.into(),
+            P::Env(e) => AgentError::Env(e),
+            P::Other(msg) => AgentError::Other(msg),
+        }
+    }
+}
+
 pub type Result<T, E = AgentError> = std::result::Result<T, E>;
