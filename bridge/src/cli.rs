@@ -49,18 +49,28 @@ pub struct BusArgs {
     /// and the master relays the newest one into the lockstep.
     #[arg(long, default_value = "emulated")]
     pub sonar: SonarSource,
-    /// With `--sonar external`: the longest wait for a frame of the current tick, ms; a tick
-    /// without its frame then follows --on-missing.
+    /// `external` (HIL): no vehicle peer; poses come from outside on `auv/<sim>/vehicle/pose`
+    /// (a real vehicle's navigation, driver token `auv/<sim>/@alive/vehicle-driver`).
+    #[arg(long, default_value = "emulated")]
+    pub vehicle: SonarSource,
+    /// Any node of the graph fed from outside (repeatable): its driver publishes the node's
+    /// channel and announces `auv/<sim>/@alive/<NODE>-driver`. `--external sonar` is
+    /// `--sonar external`.
+    #[arg(long, value_name = "NODE")]
+    pub external: Vec<String>,
+    /// With an external source: the longest wait for its input of the current tick, ms (in
+    /// wall-clock mode at most 3/4 of the period); a tick without it then follows
+    /// --on-missing.
     #[arg(long, default_value_t = 1000)]
     pub staleness_ms: u64,
-    /// With `--sonar external`: seconds to wait before the first tick for the driver's
-    /// liveliness token `auv/<sim>/@alive/sonar-driver` (and, on Zenoh, for the vehicle and
-    /// obstacles peers to see it); then fail naming the driver and the endpoints.
+    /// With an external source: seconds to wait before the first tick for the driver's
+    /// liveliness token `auv/<sim>/@alive/<node>-driver` (and, on Zenoh, for the peers whose
+    /// outputs it reads to see it); then fail naming the driver and the endpoints.
     #[arg(long, default_value_t = 10.0)]
     pub source_timeout: f64,
-    /// With `--sonar external`: what a tick without its frame does. `abort` ends the episode
+    /// With an external source: what a tick without its input does. `abort` ends the episode
     /// with outcome sensor_fault and a non-zero exit; `hold` keeps the vehicle on station
-    /// (counted, toward the time limit) until frames come back. Never an empty or old frame.
+    /// (counted, toward the time limit) until input comes back. Never an empty or old input.
     #[arg(long, value_enum, default_value_t = crate::hil::OnMissing::Abort)]
     pub on_missing: crate::hil::OnMissing,
     /// How `run` groups the plugins into peers it spawns: comma-separated groups, members
@@ -69,11 +79,59 @@ pub struct BusArgs {
     /// (`vehicle+obstacles+sonar,cpm,reward,observation`, 4 peers) name the two usual ones.
     #[arg(long, default_value = "per-plugin", value_parser = parse_peers)]
     pub peers: Layout,
+    /// `lockstep`: each tick as soon as the last one is complete (simulation). `wall`: ticks
+    /// on the wall clock at --rate (a real vehicle cannot be paused); a late agent gets the
+    /// hold fallback, late data is dropped and counted (docs/guide/hil.md).
+    #[arg(long, value_enum, default_value_t = ClockMode::Lockstep)]
+    pub clock: ClockMode,
+    /// With --clock wall: ticks per second.
+    #[arg(long, default_value_t = 10.0)]
+    pub rate: f64,
+    /// With --clock wall: `run` exits non-zero when more rounds than this end after the next
+    /// tick's deadline (the count is in the JSON either way).
+    #[arg(long, default_value_t = 0)]
+    pub max_missed: u64,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq, Default)]
+pub enum ClockMode {
+    #[default]
+    Lockstep,
+    Wall,
 }
 
 impl BusArgs {
     pub fn sonar_key(&self) -> String {
         auv_schemas::keys::key(&self.sim, auv_schemas::keys::SONAR)
+    }
+
+    /// The nodes of `graph` (the world's) fed from outside: `--sonar external`, `--vehicle
+    /// external` and every `--external NODE`, each once, in that order.
+    pub fn externals(&self, graph: &auv_plugins::graph::Graph) -> Result<Vec<String>> {
+        let mut v: Vec<String> = Vec::new();
+        if self.sonar == SonarSource::External {
+            v.push(crate::cosim::external_node(graph)?);
+        }
+        if self.vehicle == SonarSource::External {
+            v.push(crate::cosim::producer_of(graph, auv_schemas::keys::POSE)?);
+        }
+        for n in &self.external {
+            graph.node(n)?;
+            v.push(n.clone());
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        v.retain(|n| seen.insert(n.clone()));
+        Ok(v)
+    }
+
+    /// The wall clock of `--clock wall --rate HZ`; `None` in lockstep.
+    pub fn wall_clock(&self) -> Result<Option<crate::clock::WallClock>> {
+        match self.clock {
+            ClockMode::Lockstep => Ok(None),
+            ClockMode::Wall => Ok(Some(
+                crate::clock::WallClock::from_rate(self.rate).map_err(anyhow::Error::msg)?,
+            )),
+        }
     }
 
     pub fn zenoh(&self) -> ZenohOptions {
@@ -168,7 +226,9 @@ pub fn plugin(a: PluginArgs) -> Result<()> {
         }
         PeerRole::Plugins(names) => names,
     };
-    let graph = crate::cosim::hosted_graph(&config, a.bus.sonar == SonarSource::External)?;
+    let externals = a.bus.externals(&auv_plugins::graph::from_world(&config))?;
+    let graph =
+        crate::cosim::hosted_graph(&config, &externals, a.bus.clock == ClockMode::Wall)?;
     let names: Vec<&str> = group.iter().map(String::as_str).collect();
     let group = PeerGroup::of(&names, &graph, &group.join("+"))?;
     let mut opts = PeerOptions {
@@ -248,36 +308,72 @@ pub fn episode_json(rec: &EpisodeRecord, tracks: bool) -> Result<serde_json::Val
     Ok(v)
 }
 
-/// One episode over a bus, with the external source's relay report (HIL).
+/// One episode over a bus, with the external sources' relay reports (HIL) and the clock's
+/// (wall-clock mode).
 #[derive(Debug, Clone)]
 pub struct BusEpisode {
     pub rec: EpisodeRecord,
-    pub relay: Option<crate::hil::RelayReport>,
+    /// One per node fed from outside, by node.
+    pub relays: Vec<(String, crate::hil::RelayReport)>,
+    pub clock: Option<crate::clock::ClockReport>,
+    /// With the clock: how many missed deadlines `check` lets pass.
+    pub max_missed: u64,
 }
 
 impl BusEpisode {
-    /// [`episode_json`], plus `relay` with an external source.
+    /// [`episode_json`], plus `relay` with one external source (`relays`, by node, with
+    /// several) and `clock` in wall-clock mode.
     pub fn json(&self, tracks: bool) -> Result<serde_json::Value> {
         let mut v = episode_json(&self.rec, tracks)?;
-        if let Some(r) = &self.relay {
-            v["relay"] = serde_json::to_value(r)?;
+        match self.relays.as_slice() {
+            [] => {}
+            [(_, r)] => v["relay"] = serde_json::to_value(r)?,
+            many => {
+                let mut m = serde_json::Map::new();
+                for (n, r) in many {
+                    m.insert(n.clone(), serde_json::to_value(r)?);
+                }
+                v["relays"] = serde_json::Value::Object(m);
+            }
+        }
+        if let Some(c) = &self.clock {
+            v["clock"] = serde_json::to_value(c)?;
         }
         Ok(v)
     }
 
-    /// An error when an external source ended the episode (policy `abort`): `auv run`
-    /// exits non-zero after printing the result.
+    /// An error when an external source ended the episode (policy `abort`), or when more
+    /// rounds than allowed missed their deadline: `auv run` exits non-zero after printing
+    /// the result.
     pub fn check(&self) -> Result<()> {
         if self.rec.outcome == auv_schemas::Outcome::SensorFault {
-            let r = self.relay.clone().unwrap_or_default();
+            let reports: Vec<String> = self
+                .relays
+                .iter()
+                .map(|(n, r)| {
+                    format!(
+                        "{n}: {} fresh, {} stale, {} missing",
+                        r.fresh, r.stale, r.missing
+                    )
+                })
+                .collect();
             bail!(
-                "the external source left tick {} without input (sensor_fault; relay: {} \
-                 fresh, {} stale, {} missing)",
+                "an external source left tick {} without input (sensor_fault; relay {})",
                 self.rec.steps,
-                r.fresh,
-                r.stale,
-                r.missing
+                reports.join("; ")
             );
+        }
+        if let Some(c) = &self.clock {
+            if c.missed_deadlines > self.max_missed {
+                bail!(
+                    "wall clock at {} Hz: {} of {} rounds ended after the next tick's deadline \
+                     (allowed: {}, --max-missed)",
+                    c.rate_hz,
+                    c.missed_deadlines,
+                    c.ticks,
+                    self.max_missed
+                );
+            }
         }
         Ok(())
     }
@@ -334,10 +430,15 @@ pub fn record_over_bus_with(
     if external && bus.bus == BusKind::InProcess {
         bail!("--agent external needs a bus another process can join (--bus zenoh or iceoryx2)");
     }
-    if bus.bus == BusKind::InProcess && bus.record.is_none() && bus.sonar == SonarSource::Emulated {
+    let externals = bus.externals(&auv_plugins::graph::from_world(config))?;
+    let clock = bus.wall_clock()?;
+    if bus.bus == BusKind::InProcess && bus.record.is_none() && externals.is_empty() && clock.is_none()
+    {
         return Ok(BusEpisode {
             rec: record_episode(config, seed, policy, tracks)?,
-            relay: None,
+            relays: Vec::new(),
+            clock: None,
+            max_missed: bus.max_missed,
         });
     }
     let hosting = match hosting {
@@ -357,19 +458,21 @@ pub fn record_over_bus_with(
         o.master.external_agent = true;
         o.master.ready_timeout = agent_timeout;
     }
-    if bus.sonar == SonarSource::External {
-        o.external_sonar = Some(Duration::from_millis(bus.staleness_ms));
-        o.source.timeout = Duration::from_secs_f64(bus.source_timeout);
-        o.source.on_missing = bus.on_missing;
-    }
+    o.master.clock = clock;
+    o.external = externals.clone();
+    o.source.staleness = Duration::from_millis(bus.staleness_ms);
+    o.source.timeout = Duration::from_secs_f64(bus.source_timeout);
+    o.source.on_missing = bus.on_missing;
     let mut cosim = Cosim::start(config, o)?;
-    if bus.sonar == SonarSource::External {
+    let graph = cosim.env.graph().clone();
+    for n in &externals {
+        let channel = crate::bus::source_channel(&graph.node(n)?.output.channel).to_string();
         eprintln!(
-            "waiting up to {}s for the external sonar driver (token {}), frames on {} \
+            "waiting up to {}s for the external {n} driver (token {}), input on {} \
              (zenoh endpoints: {})",
             bus.source_timeout,
-            auv_schemas::keys::alive(&bus.sim, &crate::hil::driver_name("sonar")),
-            bus.sonar_key(),
+            auv_schemas::keys::alive(&bus.sim, &crate::hil::driver_name(n)),
+            auv_schemas::keys::key(&bus.sim, &channel),
             cosim.mesh.join(" ")
         );
     }
@@ -383,8 +486,14 @@ pub fn record_over_bus_with(
         let n = r.finish()?;
         tracing::info!(batches = n, "recorded");
     }
-    let relay = cosim.stop_relay().transpose()?;
-    Ok(BusEpisode { rec, relay })
+    let clock = cosim.env.clock_report();
+    let relays = cosim.stop_relays()?;
+    Ok(BusEpisode {
+        rec,
+        relays,
+        clock,
+        max_missed: bus.max_missed,
+    })
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
@@ -473,6 +582,33 @@ pub struct AgentArgs {
     /// Keep running after the master's token goes (default: exit).
     #[arg(long)]
     pub stay: bool,
+    /// Fault injection (tests of wall-clock mode): sleep this many ms before answering the
+    /// steps to the ticks of --delay-ticks.
+    #[arg(long, hide = true, default_value_t = 0)]
+    pub delay_ms: u64,
+    #[arg(long, hide = true, value_delimiter = ',')]
+    pub delay_ticks: Vec<u32>,
+}
+
+/// A policy that answers late on chosen ticks (fault injection, [`AgentArgs::delay_ms`]).
+struct Delayed<'a> {
+    inner: &'a mut dyn Policy,
+    delay: Duration,
+    /// Ticks still to delay (each once).
+    ticks: std::collections::BTreeSet<u32>,
+}
+
+impl Policy for Delayed<'_> {
+    fn begin(&mut self, env: usize, seed: u64) {
+        self.inner.begin(env, seed);
+    }
+    fn act(&mut self, batch: &crate::env::StepBatch, actions: &mut [u8]) {
+        // The step answers the tick after the row's.
+        if batch.info.iter().any(|i| self.ticks.remove(&(i.tick + 1))) {
+            std::thread::sleep(self.delay);
+        }
+        self.inner.act(batch, actions);
+    }
 }
 
 impl AgentArgs {
@@ -514,10 +650,15 @@ pub fn agent_with(
         bail!("an agent peer needs a bus another process can join (--bus zenoh or iceoryx2)");
     }
     let bus = Bus::new(a.bus.open()?, &a.bus.sim)?;
+    let mut delayed = Delayed {
+        inner: policy,
+        delay: Duration::from_millis(a.delay_ms),
+        ticks: a.delay_ticks.iter().copied().collect(),
+    };
     let report = run_agent(
         &bus,
         config,
-        policy,
+        &mut delayed,
         &a.options(needs_action_g),
         &AtomicBool::new(false),
     )
@@ -578,6 +719,9 @@ pub enum PeerCommand {
 pub enum BenchCommand {
     /// Lockstep ticks over in-process, iceoryx2 and Zenoh with peer processes; JSON out.
     Bus(crate::bench::BenchBusArgs),
+    /// Wall-clock mode: tick jitter and deadline misses per rate and bus, with an external
+    /// sonar driver; `--soak SECS` for the long run with a faulty driver.
+    Wall(crate::bench_wall::BenchWallArgs),
 }
 
 #[derive(Parser)]
@@ -620,6 +764,7 @@ pub fn peer_main() -> std::process::ExitCode {
         PeerCommand::Replay(a) => replay(a),
         PeerCommand::Agent(a) => agent(a),
         PeerCommand::Bench(BenchCommand::Bus(a)) => crate::bench::run(a),
+        PeerCommand::Bench(BenchCommand::Wall(a)) => crate::bench_wall::run(a),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

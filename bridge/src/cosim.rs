@@ -45,10 +45,13 @@ pub struct CosimOptions {
     /// comes).
     pub unhosted: Vec<String>,
     /// HIL: the node publishing `sonar/frame` is not run; a relay takes external frames with
-    /// this staleness bound.
+    /// this staleness bound (a shorthand for `external` with the sonar's node).
     pub external_sonar: Option<std::time::Duration>,
-    /// HIL: how long the master waits for the driver, and what a tick without its input
-    /// does (the staleness bound is `external_sonar`'s).
+    /// HIL: nodes of the graph fed from outside (e.g. `vehicle`): none is run, a relay per
+    /// node takes the driver's batches (staleness bound `source.staleness`).
+    pub external: Vec<String>,
+    /// HIL: how long the master waits for the drivers, and what a tick without its input
+    /// does.
     pub source: SourceOptions,
     /// A graph of your own instead of the world's ([`hosted_graph`]): nodes added by a user
     /// crate run as thread peers, or in any process that calls [`crate::peer::run_group`]
@@ -68,6 +71,7 @@ impl CosimOptions {
             layout: Layout::PerPlugin,
             unhosted: Vec::new(),
             external_sonar: None,
+            external: Vec::new(),
             source: SourceOptions::default(),
             graph: None,
         }
@@ -79,8 +83,9 @@ pub struct Cosim {
     pub env: BusEnv,
     threads: Vec<PeerThread>,
     pub children: Vec<(PeerGroup, Child)>,
-    /// The external-sonar relay, with `--sonar external`.
-    pub relay: Option<crate::hil::RelayThread>,
+    /// The relays of the nodes fed from outside (`--sonar external`, `--external NODE`), in
+    /// the order given.
+    pub relays: Vec<(String, crate::hil::RelayThread)>,
     /// Zenoh endpoint the peers connect to, if any.
     pub endpoint: Option<String>,
     /// Spawns (and re-spawns) peer processes, with [`Hosting::Processes`].
@@ -197,28 +202,50 @@ pub fn peer_transport(
     })
 }
 
-/// The graph a co-simulation of `config` runs: the world's, with the node publishing
-/// `sonar/frame` rerouted to its relay's lockstep channel when the sonar is external. Master,
-/// thread peers and peer processes (`auv plugin ... --sonar external`) all build it here.
-pub fn hosted_graph(config: &SimConfig, external_sonar: bool) -> Result<Graph, GraphError> {
-    with_external_sonar(graph::from_world(config), external_sonar)
+/// The graph a co-simulation of `config` runs: the world's, with each node fed from outside
+/// (`external`, node names) rerouted to its relay's lockstep channel, and in wall-clock mode
+/// (`wall`) the readers of `action` reading the master's decision on `action/lockstep`.
+/// Master, thread peers and peer processes (`auv plugin ... --external NODE --clock wall`) all
+/// build it here.
+pub fn hosted_graph(config: &SimConfig, external: &[String], wall: bool) -> Result<Graph, GraphError> {
+    reroute(graph::from_world(config), external, wall)
 }
 
-/// `g`, with the sonar's node rerouted to its relay when the sonar is external.
-fn with_external_sonar(g: Graph, external: bool) -> Result<Graph, GraphError> {
-    if !external {
-        return Ok(g);
+/// `g` with `external` rerouted to their relays, and the actions relayed when `wall`.
+pub fn reroute(mut g: Graph, external: &[String], wall: bool) -> Result<Graph, GraphError> {
+    for node in external {
+        let channel = g.node(node)?.output.channel.clone();
+        if crate::bus::source_channel(&channel) != channel {
+            continue; // already rerouted
+        }
+        g = g.rerouted(node, &crate::bus::lockstep_channel(&channel))?;
     }
-    let node = external_node(&g)?;
-    g.rerouted(&node, &crate::bus::lockstep_channel(keys::SONAR))
+    if wall {
+        let relayed = crate::bus::lockstep_channel(keys::ACTION);
+        let mut nodes = g.nodes().to_vec();
+        for n in &mut nodes {
+            for p in &mut n.inputs {
+                if p.channel == keys::ACTION {
+                    p.channel = relayed.clone();
+                }
+            }
+        }
+        g = Graph::new(nodes)?;
+    }
+    Ok(g)
 }
 
 /// The node an external sonar replaces: the one publishing `sonar/frame`.
 pub fn external_node(g: &Graph) -> Result<String, GraphError> {
-    g.producer(keys::SONAR)
-        .or_else(|| g.producer(&crate::bus::lockstep_channel(keys::SONAR)))
+    producer_of(g, keys::SONAR)
+}
+
+/// The node publishing `channel` (or its relay's lockstep channel).
+pub fn producer_of(g: &Graph, channel: &str) -> Result<String, GraphError> {
+    g.producer(channel)
+        .or_else(|| g.producer(&crate::bus::lockstep_channel(channel)))
         .map(|n| n.name.clone())
-        .ok_or_else(|| GraphError::UnknownNode(keys::SONAR.into(), g.names().join(", ")))
+        .ok_or_else(|| GraphError::UnknownNode(channel.into(), g.names().join(", ")))
 }
 
 /// The nodes (not the master) whose outputs node `node` reads.
@@ -273,7 +300,22 @@ impl Cosim {
         let spawning = !matches!(o.hosting, Hosting::Join);
         // An external driver may connect to the master alone: gossip then tells it the
         // peers whose outputs it reads (Zenoh peers route only their own data).
-        let gossip = o.external_sonar.is_some();
+        if o.external_sonar.is_some() {
+            let sonar = external_node(&match &o.graph {
+                Some(g) => (**g).clone(),
+                None => graph::from_world(config),
+            })?;
+            if !o.external.contains(&sonar) {
+                o.external.insert(0, sonar);
+            }
+            o.source.staleness = o.external_sonar.expect("checked");
+        }
+        let wall = o.master.clock.is_some();
+        if let Some(c) = o.master.clock {
+            // An external source must answer within the period.
+            o.source.staleness = c.staleness(o.source.staleness);
+        }
+        let gossip = !o.external.is_empty();
         // Spawned Zenoh peers form an explicit full mesh on loopback: the master listens first,
         // peer i listens on its own port and connects to the master and to peers 0..i.
         let mut mesh: Vec<String> = Vec::new();
@@ -304,7 +346,7 @@ impl Cosim {
             Some(g) => (**g).clone(),
             None => graph::from_world(config),
         };
-        let graph = Arc::new(with_external_sonar(base, o.external_sonar.is_some())?);
+        let graph = Arc::new(reroute(base, &o.external, wall)?);
         let mut groups = o.layout.groups(&graph)?;
         let mut mo = o.master.clone();
         for n in &o.unhosted {
@@ -321,37 +363,48 @@ impl Cosim {
         let mut threads = Vec::new();
         let mut spawner: Option<PeerSpawner> = None;
         let mut children = Vec::new();
-        let mut relay = None;
+        let mut relays = Vec::new();
         let mut hosting = o.hosting.clone();
-        if let Some(staleness) = o.external_sonar {
+        for node in &o.external {
             // The relay answers for the replaced node and runs in this process.
-            let node = external_node(&graph)?;
-            groups = groups.iter().filter_map(|g| g.without(&node)).collect();
-            let opts = SourceOptions {
-                staleness,
-                ..o.source
-            };
+            groups = groups.iter().filter_map(|g| g.without(node)).collect();
+            let relayed = crate::hil::RelayedNode::of(&graph, node)?;
             let r = crate::hil::RelayThread::spawn(
                 master_bus.fork(),
-                node.clone(),
+                relayed.clone(),
                 peer_opts.clone(),
-                opts,
+                o.source,
             );
+            let mut up = upstream(&graph, node)?;
+            if mo.external_agent
+                && !wall
+                && graph.node(node)?.inputs.iter().any(|p| p.channel == keys::ACTION)
+            {
+                // The agent publishes the actions this driver reads.
+                up.push(crate::agent::AGENT.to_string());
+            }
             mo.sources.push(ExternalSource {
-                driver: crate::hil::driver_name(&node),
-                upstream: upstream(&graph, &node)?,
-                key: master_bus.key(keys::SONAR),
+                driver: crate::hil::driver_name(node),
+                upstream: up,
+                key: master_bus.key(&relayed.channel),
                 endpoints: endpoints(o.kind, &o.zenoh),
-                node,
-                opts,
+                node: node.clone(),
+                opts: o.source,
                 state: r.state.clone(),
             });
-            // The relay gives up on a tick after `staleness`: its lapse, not a timeout,
-            // must reach the master first.
-            mo.tick_timeout += staleness;
-            relay = Some(r);
+            relays.push((node.clone(), r));
             if let Hosting::Processes { extra, .. } = &mut hosting {
-                extra.extend(["--sonar".to_string(), "external".to_string()]);
+                extra.extend(["--external".to_string(), node.clone()]);
+            }
+        }
+        if !o.external.is_empty() {
+            // A relay gives up on a tick after `staleness`: its lapse, not a timeout, must
+            // reach the master first.
+            mo.tick_timeout += o.source.staleness;
+        }
+        if wall {
+            if let Hosting::Processes { extra, .. } = &mut hosting {
+                extra.extend(["--clock".to_string(), "wall".to_string()]);
             }
         }
         match &hosting {
@@ -423,16 +476,28 @@ impl Cosim {
             env,
             threads,
             children,
-            relay,
+            relays,
             endpoint,
             spawner,
             mesh,
         })
     }
 
-    /// Stops the external-sonar relay and returns its report.
+    /// Stops the first relay (the external sonar's with `--sonar external`) and returns its
+    /// report.
     pub fn stop_relay(&mut self) -> Option<Result<crate::hil::RelayReport, BusError>> {
-        self.relay.take().map(|r| r.stop())
+        if self.relays.is_empty() {
+            return None;
+        }
+        Some(self.relays.remove(0).1.stop())
+    }
+
+    /// Stops every relay and returns their reports by node.
+    pub fn stop_relays(&mut self) -> Result<Vec<(String, crate::hil::RelayReport)>, BusError> {
+        self.relays
+            .drain(..)
+            .map(|(n, r)| r.stop().map(|rep| (n, rep)))
+            .collect()
     }
 
     /// Stops thread peers and returns their reports.

@@ -1,11 +1,13 @@
-//! Hardware in the loop: a node of the tick graph fed from outside (today `--sonar external`:
-//! the sonar emulator is replaced by frames of a driver; the contract is `docs/drivers.md`).
+//! Hardware in the loop: a node of the tick graph fed from outside (`--external NODE`, e.g.
+//! `--sonar external`: the sonar emulator is replaced by frames of a driver, or `--vehicle
+//! external`: the poses come from a real vehicle's navigation; the contract is
+//! `docs/drivers.md`).
 //!
-//! The driver publishes `SonarFrame` batches on `auv/<sim>/sonar/frame`, each item stamped
-//! with the stamp of the tick it belongs to (the pose's). The relay below stands in the
+//! The driver publishes the node's batches on the node's channel (`auv/<sim>/sonar/frame`,
+//! `auv/<sim>/vehicle/pose`), each item stamped with the stamp of the tick it belongs to. The relay below stands in the
 //! replaced node's place in the lockstep (it announces itself under that node's name): for each
 //! tick it waits at most `staleness` for frames stamped with this tick's stamps and passes them
-//! on to the node's readers on `sonar/frame/lockstep` ([`crate::bus::lockstep_channel`]).
+//! on to the node's readers on `<channel>/lockstep` ([`crate::bus::lockstep_channel`]).
 //!
 //! Fail safe: a tick without its frames is never served an empty or an older frame. The relay
 //! reports the lapse to the master ([`SourceState`]), which applies the declared policy
@@ -14,10 +16,11 @@
 //! with the liveliness token `auv/<sim>/@alive/<node>-driver` ([`driver_name`]); the master
 //! waits for it before the first tick, up to [`SourceOptions::timeout`].
 
-use crate::bus::{lockstep_channel, Backoff, Bus, BusError, Qos};
+use crate::bus::{lockstep_channel, AnyBatch, AnySubscriber, Backoff, Bus, BusError, Qos};
 use crate::peer::PeerOptions;
 use crate::stoppable::StoppableThread;
-use auv_schemas::{Batch, Control, ControlKind, SonarFrame, Stamp};
+use auv_plugins::graph::{Graph, GraphError};
+use auv_schemas::{AnyMessage, Control, ControlKind, MessageKind, Stamp};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -163,26 +166,51 @@ pub struct ExternalSource {
     pub state: Arc<SourceState>,
 }
 
-/// Runs the relay for node `node` until `stop`. Announces `@alive/<node>` and `@ready/<node>`.
-pub fn run_sonar_relay(
+/// What a relay stands in for: a node of the graph whose data comes from outside.
+#[derive(Debug, Clone)]
+pub struct RelayedNode {
+    pub name: String,
+    /// The channel the driver publishes on (the node's own, e.g. `sonar/frame`); the relay
+    /// passes it on to `<channel>/lockstep`.
+    pub channel: String,
+    pub kind: MessageKind,
+    /// The node publishes nothing at a reset: the relay answers a reset with an empty batch.
+    pub silent_at_reset: bool,
+}
+
+impl RelayedNode {
+    /// Node `name` of `graph` (already rerouted or not).
+    pub fn of(graph: &Graph, name: &str) -> Result<Self, GraphError> {
+        let n = graph.node(name)?;
+        Ok(Self {
+            name: n.name.clone(),
+            channel: crate::bus::source_channel(&n.output.channel).to_string(),
+            kind: n.output.kind,
+            silent_at_reset: n.silent_at_reset,
+        })
+    }
+}
+
+/// Runs the relay for `node` until `stop`. Announces `@alive/<node>` and `@ready/<node>`.
+pub fn run_relay(
     bus: &Bus,
-    node: &str,
+    node: &RelayedNode,
     opts: &PeerOptions,
     staleness: Duration,
     state: &SourceState,
     stop: &AtomicBool,
 ) -> Result<(), BusError> {
+    let name = node.name.as_str();
     let mut control = bus.subscriber::<Control>()?;
-    let mut external = bus.subscriber_with::<SonarFrame>(Qos::Newest)?;
-    let mut out =
-        bus.publisher_on::<SonarFrame>(&lockstep_channel(auv_schemas::keys::SONAR), Qos::Reliable)?;
-    let _alive = bus.alive_token(node)?;
-    let _acks = bus.acknowledge(node)?;
+    let mut external = bus.any_subscriber(&node.channel, node.kind, Qos::Newest)?;
+    let mut out = bus.any_publisher(&lockstep_channel(&node.channel), node.kind, Qos::Reliable)?;
+    let _alive = bus.alive_token(name)?;
+    let _acks = bus.acknowledge(name)?;
     let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
-    let _ready = bus.ready_token(node)?;
-    // The newest frame of each environment; a newer batch replaces an environment's frame.
-    let mut latest: HashMap<u32, SonarFrame> = HashMap::new();
+    let _ready = bus.ready_token(name)?;
+    // The newest message of each environment; a newer batch replaces an environment's.
+    let mut latest: HashMap<u32, AnyMessage> = HashMap::new();
     let mut received = false;
     let mut idle = Backoff::default();
     let mut warned = false;
@@ -204,9 +232,14 @@ pub fn run_sonar_relay(
             .items
             .iter()
             .filter(|i| i.kind != ControlKind::Close)
+            .filter(|i| !(node.silent_at_reset && i.kind == ControlKind::Reset))
             .map(|i| i.stamp)
             .collect();
         if want.is_empty() {
+            if c.items.iter().any(|i| i.kind != ControlKind::Close) {
+                // A reset round of a node silent at resets: its empty batch.
+                out.publish(AnyBatch::new(node.kind, Vec::new()))?;
+            }
             continue;
         }
         let repeat = last.as_ref().filter(|(s, _)| *s == want).map(|(_, a)| *a);
@@ -214,9 +247,9 @@ pub fn run_sonar_relay(
             out.republish()?;
             continue;
         }
-        let fresh = |latest: &HashMap<u32, SonarFrame>| {
+        let fresh = |latest: &HashMap<u32, AnyMessage>| {
             want.iter()
-                .all(|s| latest.get(&s.env).is_some_and(|f| f.stamp == *s))
+                .all(|s| latest.get(&s.env).is_some_and(|f| f.stamp() == *s))
         };
         let deadline = Instant::now() + staleness;
         while !fresh(&latest) && Instant::now() < deadline && !stop.load(Ordering::Relaxed) {
@@ -238,7 +271,7 @@ pub fn run_sonar_relay(
         let counted = repeat.is_none();
         if fresh(&latest) {
             let items = want.iter().map(|s| latest[&s.env].clone()).collect();
-            out.publish(Batch::new(items))?;
+            out.publish(AnyBatch::new(node.kind, items))?;
             let mut st = state.lock();
             st.0.fresh += counted as u64;
             st.1 = None;
@@ -263,7 +296,7 @@ pub fn run_sonar_relay(
         if !warned {
             warned = true;
             tracing::warn!(
-                node,
+                node = name,
                 tick = want[0].tick,
                 ?staleness,
                 "external source: {lapse} within the staleness bound (further lapses are only counted)"
@@ -274,10 +307,12 @@ pub fn run_sonar_relay(
     Ok(())
 }
 
-/// Takes every queued external batch into `latest`; true when one came.
+/// Takes every queued external batch into `latest`; true when one came. Data stamped for a
+/// tick already given up on is never passed on later: `latest` only serves a tick whose
+/// stamps it carries.
 fn drain(
-    external: &mut crate::bus::Subscriber<SonarFrame>,
-    latest: &mut HashMap<u32, SonarFrame>,
+    external: &mut AnySubscriber,
+    latest: &mut HashMap<u32, AnyMessage>,
     state: &SourceState,
 ) -> Result<bool, BusError> {
     let mut any = false;
@@ -285,7 +320,7 @@ fn drain(
         state.lock().0.frames_in += 1;
         any = true;
         for f in b.items {
-            latest.insert(f.stamp.env, f);
+            latest.insert(f.stamp().env, f);
         }
     }
     Ok(any)
@@ -298,14 +333,14 @@ pub struct RelayThread {
 }
 
 impl RelayThread {
-    pub fn spawn(bus: Bus, node: String, opts: PeerOptions, source: SourceOptions) -> Self {
+    pub fn spawn(bus: Bus, node: RelayedNode, opts: PeerOptions, source: SourceOptions) -> Self {
         let state = Arc::new(SourceState::default());
         state.lock().0.policy = source.on_missing;
         let staleness = source.staleness;
         let s = state.clone();
         Self {
-            thread: StoppableThread::spawn(format!("{node}-relay"), move |stop| {
-                run_sonar_relay(&bus, &node, &opts, staleness, &s, stop)
+            thread: StoppableThread::spawn(format!("{}-relay", node.name), move |stop| {
+                run_relay(&bus, &node, &opts, staleness, &s, stop)
             }),
             state,
         }
@@ -315,7 +350,7 @@ impl RelayThread {
         let state = self.state.clone();
         self.thread.stop().unwrap_or_else(|| {
             Err(BusError::Receive {
-                key: "sonar relay".into(),
+                key: "relay".into(),
                 detail: "thread panicked".into(),
             })
         })?;

@@ -84,8 +84,10 @@
 
 pub mod agent;
 pub mod bench;
+pub mod bench_wall;
 pub mod bus;
 pub mod cli;
+pub mod clock;
 pub mod cosim;
 pub mod env;
 pub mod episode;

@@ -93,6 +93,9 @@ pub struct MasterOptions {
     /// Nodes fed from outside (HIL): their drivers must announce themselves before each
     /// episode, and a tick they leave without input follows their policy.
     pub sources: Vec<crate::hil::ExternalSource>,
+    /// Wall-clock mode ([`crate::clock`]); `None`: lockstep, as fast as the peers answer. The
+    /// graph's readers of `action` must read `action/lockstep` ([`crate::cosim::reroute`]).
+    pub clock: Option<crate::clock::WallClock>,
 }
 
 impl Default for MasterOptions {
@@ -104,6 +107,7 @@ impl Default for MasterOptions {
             external_agent: false,
             absent: Vec::new(),
             sources: Vec::new(),
+            clock: None,
         }
     }
 }
@@ -149,7 +153,17 @@ pub struct BusEnv {
     step_limit: u32,
     /// Ticks the vehicle held station for, over all environments.
     pub held: u64,
+    /// Wall-clock mode: the clock and its counts.
+    clock: Option<crate::clock::ClockState>,
+    /// Wall-clock mode with an external agent: the master's decision (the agent's actions, or
+    /// none on a held tick) on `action/lockstep`, the only actions the vehicle reads.
+    relay_act: Option<Publisher<ActionMsg>>,
+    /// Stamps of the agent's steps given up on (late), to tell their answers from strays.
+    abandoned: std::collections::VecDeque<Vec<Stamp>>,
 }
+
+/// How many given-up agent ticks are remembered to recognise their late answers.
+const ABANDONED_KEPT: usize = 64;
 
 /// When the first round after readiness re-sends its action and control batches (then at
 /// twice the previous wait, until `tick_timeout`).
@@ -182,6 +196,15 @@ impl BusEnv {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let ctl = bus.publisher()?;
+        // In wall-clock mode the vehicle reads only what the master decides.
+        let relayed = crate::bus::lockstep_channel(keys::ACTION);
+        let act_publisher = |bus: &Bus| -> Result<Publisher<ActionMsg>, BusError> {
+            if opts.clock.is_some() {
+                bus.publisher_on(&relayed, Qos::for_channel(&relayed))
+            } else {
+                bus.publisher()
+            }
+        };
         let (act, agent_act) = if opts.external_agent {
             (
                 None,
@@ -192,8 +215,11 @@ impl BusEnv {
                 )?),
             )
         } else {
-            (Some(bus.publisher()?), None)
+            (Some(act_publisher(&bus)?), None)
         };
+        let relay_act = (opts.external_agent && opts.clock.is_some())
+            .then(|| act_publisher(&bus))
+            .transpose()?;
         let presence = bus.presence(false)?;
         let alive = bus.alive_token(MASTER)?;
         let peers = peers(&graph, &opts);
@@ -227,6 +253,9 @@ impl BusEnv {
             resent: false,
             step_limit: config.scene.step_limit,
             held: 0,
+            clock: opts.clock.map(crate::clock::ClockState::new),
+            relay_act,
+            abandoned: Default::default(),
             opts,
         };
         env.snapshot(ready_timeout)?;
@@ -235,6 +264,11 @@ impl BusEnv {
 
     pub fn bus(&self) -> &Bus {
         &self.bus
+    }
+
+    /// Wall-clock mode: what the clock saw so far.
+    pub fn clock_report(&self) -> Option<crate::clock::ClockReport> {
+        self.clock.as_ref().map(|c| c.report())
     }
 
     /// Records every batch of every later tick (see [`crate::record`]).
@@ -450,25 +484,16 @@ impl BusEnv {
 
     /// One lockstep round: publish, then collect every output of these stamps.
     fn round(&mut self, items: Vec<Control>, actions: Vec<ActionMsg>) -> Result<(), MasterError> {
+        // Wall-clock mode: the round starts on its slot.
+        let slot = self.clock.as_mut().map(|c| c.wait_slot());
         let all: Vec<Stamp> = items.iter().map(|c| c.stamp).collect();
-        let steps: Vec<Stamp> = items
+        let mut steps: Vec<Stamp> = items
             .iter()
             .filter(|c| c.kind == ControlKind::Step)
             .map(|c| c.stamp)
             .collect();
         let tick = all.iter().map(|s| s.tick).max().unwrap_or(0);
-        // Nodes silent at resets answer held ticks too (no allocation on plain steps).
-        let evaluated: std::borrow::Cow<[Stamp]> =
-            if items.iter().any(|c| c.kind == ControlKind::Hold) {
-                items
-                    .iter()
-                    .filter(|c| c.kind != ControlKind::Reset)
-                    .map(|c| c.stamp)
-                    .collect()
-            } else {
-                std::borrow::Cow::Borrowed(&steps)
-            };
-        let (actions, items) = (Batch::new(actions), Batch::new(items));
+        let (actions, mut items) = (Batch::new(actions), Batch::new(items));
         let tick_deadline = Instant::now() + self.opts.tick_timeout;
         let period = self.opts.presence_period;
         let done = std::mem::take(&mut self.last_done);
@@ -510,15 +535,56 @@ impl BusEnv {
                 r
             }};
         }
-        if self.act.is_some() {
+        if let (Some(slot), true) = (slot, self.relay_act.is_some()) {
+            // Wall-clock mode with an external agent: the agent's actions within its budget,
+            // or the hold fallback; the vehicle gets the master's decision only.
+            let record = self.recorder.is_some().then(|| items.clone());
+            self.ctl.publish(items.clone())?;
+            let budget = self.clock.as_ref().expect("slot").clock.agent_budget();
+            let answer = if steps.is_empty() {
+                Some(Batch::new(Vec::new()))
+            } else {
+                self.agent_in_time(&steps, slot + budget)?
+            };
+            let decided = match answer {
+                Some(a) => a,
+                None => {
+                    tracing::debug!(tick, "agent late: the vehicle holds station");
+                    let c = self.clock.as_mut().expect("slot");
+                    c.report.late_agent += 1;
+                    self.abandoned.push_back(steps.clone());
+                    if self.abandoned.len() > ABANDONED_KEPT {
+                        self.abandoned.pop_front();
+                    }
+                    for i in items.items.iter_mut() {
+                        if i.kind == ControlKind::Step {
+                            i.kind = ControlKind::Hold;
+                        }
+                    }
+                    // Supersedes the step control of the same stamps.
+                    self.ctl.publish(items.clone())?;
+                    steps.clear();
+                    Batch::new(Vec::new())
+                }
+            };
+            self.relay_act
+                .as_mut()
+                .expect("checked")
+                .publish(decided.clone())?;
+            self.record(keys::ACTION, &decided)?;
+            if record.is_some() {
+                let c = items.clone();
+                self.record(keys::CONTROL, &c)?;
+            }
+        } else if self.act.is_some() {
             self.record(keys::ACTION, &actions)?;
             self.record(keys::CONTROL, &items)?;
             self.act.as_mut().expect("checked").publish(actions)?;
-            self.ctl.publish(items)?;
+            self.ctl.publish(items.clone())?;
         } else {
             // The agent answers the control; record in the same order as above.
             let record = self.recorder.is_some().then(|| items.clone());
-            self.ctl.publish(items)?;
+            self.ctl.publish(items.clone())?;
             // The agent answers every control, with an empty batch when nothing steps.
             let _ = actions;
             let actions = get!(
@@ -548,6 +614,18 @@ impl BusEnv {
                 self.record(keys::CONTROL, &items)?;
             }
         }
+        // Nodes silent at resets answer held ticks too (no allocation on plain steps).
+        let evaluated: std::borrow::Cow<[Stamp]> =
+            if items.items.iter().any(|c| c.kind == ControlKind::Hold) {
+                items
+                    .items
+                    .iter()
+                    .filter(|c| c.kind != ControlKind::Reset)
+                    .map(|c| c.stamp)
+                    .collect()
+            } else {
+                std::borrow::Cow::Borrowed(&steps)
+            };
         // Every output as it arrives, so that decoding the early ones (the sources') overlaps
         // the later nodes' work.
         let mut wait = RESEND_FIRST;
@@ -630,6 +708,9 @@ impl BusEnv {
         self.aborted = None;
         self.first_round = false;
         self.rounds += 1;
+        if let Some(c) = self.clock.as_mut() {
+            c.round_done();
+        }
         // One tick per environment of the round, one message per node; each env's previous
         // tick is cleared and refilled.
         let mut ticks: Vec<Tick> = Vec::with_capacity(all.len());
@@ -655,6 +736,69 @@ impl BusEnv {
             self.ticks[i] = Some(t);
         }
         Ok(())
+    }
+}
+
+impl BusEnv {
+    /// Wall-clock mode: the external agent's batch for `want` if it comes by `deadline`,
+    /// else `None`. Late answers to ticks given up on are dropped and counted; the agent's
+    /// empty answers to resets and held ticks (which the master does not wait for) are
+    /// dropped silently.
+    fn agent_in_time(
+        &mut self,
+        want: &[Stamp],
+        deadline: Instant,
+    ) -> Result<Option<Batch<ActionMsg>>, MasterError> {
+        let period = self.opts.presence_period;
+        let mut next_check = Instant::now() + period;
+        let mut idle = Backoff::default();
+        loop {
+            let epoch = self.bus.epoch();
+            let sub = self.agent_act.as_mut().expect("external agent");
+            while let Some(b) = sub.try_recv()? {
+                if b.has_stamps(want) {
+                    let a = Batch::new(
+                        b.items
+                            .into_iter()
+                            .filter_map(|m| ActionMsg::from_any_owned(m).ok())
+                            .collect::<Vec<_>>(),
+                    );
+                    if let Some(x) = a
+                        .items
+                        .iter()
+                        .find(|a| Action::from_index(a.action).is_none())
+                    {
+                        return Err(MasterError::BadAgentAction {
+                            env: x.stamp.env,
+                            action: x.action,
+                        });
+                    }
+                    return Ok(Some(a));
+                }
+                if b.items.is_empty() {
+                    continue;
+                }
+                if self.abandoned.iter().any(|s| b.has_stamps(s)) {
+                    self.clock.as_mut().expect("wall").report.late_dropped += 1;
+                } else {
+                    sub.note_wrong_stamp(&format!(
+                        "{:?} while waiting for the agent's {:?}",
+                        b.items.first().map(AnyMessage::stamp),
+                        want.first()
+                    ));
+                }
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            if now >= next_check {
+                self.check_presence()?;
+                next_check = now + period;
+            }
+            self.bus
+                .wait(epoch, (deadline - now).min(period), &mut idle);
+        }
     }
 }
 

@@ -75,7 +75,7 @@ impl Graph {
             for p in &n.inputs {
                 let (producer, found) = if p.channel == keys::CONTROL {
                     ("master".to_string(), Control::KIND)
-                } else if p.channel == keys::ACTION {
+                } else if p.channel == keys::ACTION || p.channel == keys::ACTION_LOCKSTEP {
                     ("master".to_string(), ActionMsg::KIND)
                 } else {
                     match earlier.iter().find(|m| m.output.channel == p.channel) {

@@ -23,6 +23,9 @@
 
 pub const CONTROL: &str = "control";
 pub const ACTION: &str = "action";
+/// Wall-clock mode: the actions the master decided (the agent's in time, or none on a held
+/// tick), the only actions the vehicle then reads.
+pub const ACTION_LOCKSTEP: &str = "action/lockstep";
 pub const POSE: &str = "vehicle/pose";
 pub const TRUTH: &str = "obstacles/truth";
 pub const SONAR: &str = "sonar/frame";

@@ -17,6 +17,9 @@ pub enum BenchCommand {
     /// Lockstep tick latency and throughput over in-process, iceoryx2 and Zenoh with plugin
     /// peer processes, beside each transport's raw round trip.
     Bus(auv_bridge::bench::BenchBusArgs),
+    /// Wall-clock mode: tick jitter p50/p99 and deadline misses at each rate over Zenoh and
+    /// iceoryx2, with an external sonar driver (`--soak SECS`: a long run with a faulty one).
+    Wall(auv_bridge::bench_wall::BenchWallArgs),
     /// End-to-end training env-steps/s (rollout + update) and its split.
     Train(auv_agents::cli::BenchTrainArgs),
     /// A trained policy's decision through auv-policy (no libtorch) and through tch: latency
@@ -42,6 +45,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Env(a) => env(a),
         BenchCommand::Bus(a) => auv_bridge::bench::run(a),
+        BenchCommand::Wall(a) => auv_bridge::bench_wall::run(a),
         BenchCommand::Train(a) => auv_agents::cli::bench_train(&a)
             .map(|_| ())
             .map_err(Into::into),

@@ -2,11 +2,15 @@
 
 - `auv_driver.frames`: the wire types of schemas/schema.cddl and their CBOR batches;
 - `auv_driver.bus`: a Zenoh session, the keys, the readiness token and stamp pairing;
-- `auv_driver.exact_sonar`: a reference driver that reproduces the built-in exact sonar.
+- `auv_driver.exact_sonar`: a reference driver that reproduces the built-in exact sonar;
+- `auv_driver.vehicle`: a reference vehicle (pose) driver that reproduces the built-in
+  lattice kinematics.
 """
 
 from .frames import (
     SCHEMA_VERSION,
+    ActionMsg,
+    Control,
     Detection,
     ObstacleState,
     ObstacleTruth,
@@ -20,6 +24,8 @@ from .bus import Driver, StampPairer, key, open_session
 
 __all__ = [
     "SCHEMA_VERSION",
+    "ActionMsg",
+    "Control",
     "Detection",
     "Driver",
     "ObstacleState",

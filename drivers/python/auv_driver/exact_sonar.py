@@ -8,6 +8,7 @@ episode bit for bit.
 """
 
 import argparse
+import random
 import signal
 import sys
 import threading
@@ -45,6 +46,9 @@ def main(argv=None):
     ap.add_argument("--range", type=float, default=15.0, help="range to the obstacle surface, m (inclusive)")
     ap.add_argument("--stop-after", type=int, default=None, help="fault injection: answer this many ticks, then none (the token stays)")
     ap.add_argument("--skip", type=int, default=None, help="with --stop-after: answer again after skipping this many ticks")
+    ap.add_argument("--jitter-ms", type=float, default=0.0, help="soak: delay each frame by a uniform 0..J ms")
+    ap.add_argument("--drop", type=float, default=0.0, help="soak: drop this fraction of the frames (0..1)")
+    ap.add_argument("--seed", type=int, default=0, help="soak: seed of the jitter and the drops")
     ap.add_argument("--stay", action="store_true", help="keep running when the master goes (default: exit)")
     ap.add_argument("--max-seconds", type=float, default=600.0, help="exit after this long")
     args = ap.parse_args(argv)
@@ -54,6 +58,8 @@ def main(argv=None):
     out = driver.publisher("sonar/frame")
     pairs = StampPairer(2)
     sent = [0]
+    dropped = [0]
+    rng = random.Random(args.seed)
     answered = set()
     skipped = set()
     lock = threading.Lock()
@@ -81,8 +87,16 @@ def main(argv=None):
                             skipped.add(stamps)
                             return
                     answered.add(stamps)
-                out.put(encode_batch([frame(p, t, args.range) for p, t in zip(poses, truths)]))
+                payload = encode_batch([frame(p, t, args.range) for p, t in zip(poses, truths)])
+                if args.drop > 0 and rng.random() < args.drop:
+                    dropped[0] += 1
+                    return
+                delay = rng.uniform(0.0, args.jitter_ms) / 1000.0 if args.jitter_ms > 0 else 0.0
                 sent[0] += 1
+            if delay > 0:
+                threading.Timer(delay, out.put, (payload,)).start()
+            else:
+                out.put(payload)
 
         return cb
 
@@ -95,7 +109,7 @@ def main(argv=None):
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     signal.signal(signal.SIGINT, lambda *_: done.set())
     done.wait(args.max_seconds)
-    print(f"exact_sonar: sent {sent[0]} frames", file=sys.stderr)
+    print(f"exact_sonar: sent {sent[0]} frames, dropped {dropped[0]}", file=sys.stderr)
     session.close()
 
 

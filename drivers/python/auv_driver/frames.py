@@ -67,6 +67,53 @@ class Pose:
         except (KeyError, TypeError) as e:
             raise SchemaError(f"bad pose {m!r}") from e
 
+    def to_wire(self) -> dict:
+        return {
+            "stamp": self.stamp.to_wire(),
+            "lattice": list(self.lattice),
+            "position": list(self.position),
+            "last_action": self.last_action,
+        }
+
+
+@dataclass(frozen=True)
+class Control:
+    """The master's command for one environment and tick: "reset" (tick 0, with the episode
+    seed), "step" (apply the agent's action of the same stamp), "hold" (keep station: no
+    action) or "close"."""
+
+    stamp: Stamp
+    kind: str
+    seed: int
+
+    @staticmethod
+    def from_wire(m) -> "Control":
+        try:
+            kind = str(m["kind"])
+            if kind not in ("reset", "step", "hold", "close"):
+                raise SchemaError(f"unknown control kind {kind!r}")
+            return Control(Stamp.from_wire(m["stamp"]), kind, int(m.get("seed", 0)))
+        except (KeyError, TypeError, ValueError) as e:
+            raise SchemaError(f"bad control {m!r}") from e
+
+
+@dataclass(frozen=True)
+class ActionMsg:
+    """The agent's action for one stamp: 0:+x 1:-x 2:+y 3:-y 4:+z 5:-z, one lattice step."""
+
+    stamp: Stamp
+    action: int
+
+    @staticmethod
+    def from_wire(m) -> "ActionMsg":
+        try:
+            a = int(m["action"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise SchemaError(f"bad action {m!r}") from e
+        if not 0 <= a <= 5:
+            raise SchemaError(f"action {a} out of 0..5")
+        return ActionMsg(Stamp.from_wire(m["stamp"]), a)
+
 
 @dataclass(frozen=True)
 class ObstacleState:
