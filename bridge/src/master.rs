@@ -494,6 +494,7 @@ impl BusEnv {
             .collect();
         let tick = all.iter().map(|s| s.tick).max().unwrap_or(0);
         let (actions, mut items) = (Batch::new(actions), Batch::new(items));
+        let mut fell_back = false;
         let tick_deadline = Instant::now() + self.opts.tick_timeout;
         let period = self.opts.presence_period;
         let done = std::mem::take(&mut self.last_done);
@@ -564,6 +565,7 @@ impl BusEnv {
                     // Supersedes the step control of the same stamps.
                     self.ctl.publish(items.clone())?;
                     steps.clear();
+                    fell_back = true;
                     Batch::new(Vec::new())
                 }
             };
@@ -711,6 +713,8 @@ impl BusEnv {
         if let Some(c) = self.clock.as_mut() {
             c.round_done();
         }
+        // Sources that answered the superseded step answer the hold again: expected repeats.
+        self.resent |= fell_back;
         // One tick per environment of the round, one message per node; each env's previous
         // tick is cleared and refilled.
         let mut ticks: Vec<Tick> = Vec::with_capacity(all.len());
