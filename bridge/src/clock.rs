@@ -3,7 +3,7 @@
 //!
 //! Round `k` of a run (a reset, step or hold round) starts at `start + k·period`, an absolute
 //! deadline from the first round, so sleep errors never accumulate. The master sleeps until
-//! shortly before the deadline and spins the rest (sleep alone overshoots by the timer slack).
+//! 0.3 ms before the deadline and spins the rest (sleep alone overshoots by the timer slack).
 //! Within the period:
 //! - the agent (an external agent peer) must answer by `start of round + agent budget` (half
 //!   the period); a late agent gets the declared fallback, a `hold` control: the vehicle keeps
@@ -51,8 +51,10 @@ impl WallClock {
     }
 }
 
-/// Spin this long before a deadline instead of sleeping.
-const SPIN: Duration = Duration::from_micros(1500);
+/// Spin this long before a deadline instead of sleeping (the OS sleep overshoots by its timer
+/// slack). The spin does not yield: on a loaded machine a yield hands the core to a busy
+/// process for a whole time slice (milliseconds).
+const SPIN: Duration = Duration::from_micros(300);
 
 /// The state of the clock over a run.
 #[derive(Debug, Clone)]
@@ -65,6 +67,9 @@ pub struct ClockState {
     end: Option<Instant>,
     pub report: ClockReport,
     jitter_us: Vec<u32>,
+    /// When the current round started.
+    began: Option<Instant>,
+    round_us: Vec<u32>,
 }
 
 /// What the clock saw, as in `auv run --json`'s `clock`.
@@ -84,6 +89,9 @@ pub struct ClockReport {
     pub skipped_slots: u64,
     /// How late each round started after its deadline, µs.
     pub jitter_us: Jitter,
+    /// How long each complete round took from its deadline to its last output, µs (the
+    /// margin to the next deadline is the period minus this).
+    pub round_us: Jitter,
 }
 
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
@@ -123,6 +131,8 @@ impl ClockState {
                 ..ClockReport::default()
             },
             jitter_us: Vec::new(),
+            began: None,
+            round_us: Vec::new(),
         }
     }
 
@@ -148,31 +158,38 @@ impl ClockState {
             .push(late.as_micros().min(u32::MAX as u128) as u32);
         self.report.ticks += 1;
         self.end = Some(at + p);
+        self.began = Some(at);
         at
     }
 
     /// The round has all its outputs: counts a missed deadline when it ended too late.
     pub fn round_done(&mut self) {
-        if self.end.is_some_and(|e| Instant::now() > e) {
+        let now = Instant::now();
+        if self.end.is_some_and(|e| now > e) {
             self.report.missed_deadlines += 1;
+        }
+        if let Some(b) = self.began.take() {
+            let d = now.saturating_duration_since(b).as_micros();
+            self.round_us.push(d.min(u32::MAX as u128) as u32);
         }
     }
 
     pub fn report(&self) -> ClockReport {
         let mut r = self.report.clone();
         r.jitter_us = Jitter::of(&self.jitter_us);
+        r.round_us = Jitter::of(&self.round_us);
         r
     }
 }
 
-/// Sleeps until `at`: the OS sleep up to [`SPIN`] before, then a spin with yields.
+/// Sleeps until `at`: the OS sleep up to [`SPIN`] before, then a spin.
 pub fn sleep_until(at: Instant) {
     let now = Instant::now();
     if at > now + SPIN {
         std::thread::sleep(at - now - SPIN);
     }
     while Instant::now() < at {
-        std::thread::yield_now();
+        std::hint::spin_loop();
     }
 }
 

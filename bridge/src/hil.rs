@@ -243,6 +243,11 @@ pub fn run_relay(
             continue;
         }
         let repeat = last.as_ref().filter(|(s, _)| *s == want).map(|(_, a)| *a);
+        if repeat == Some(true) && c.items.iter().any(|i| i.kind == ControlKind::Hold) {
+            // A hold superseding the step just answered (wall-clock fallback): the input
+            // stands, and a repeat would reach every reader as a duplicate.
+            continue;
+        }
         if repeat == Some(true) {
             out.republish()?;
             continue;

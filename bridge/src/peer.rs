@@ -479,6 +479,17 @@ impl Core {
                 // the older one was abandoned (peer loss), so only the newest counts.
                 while let Some(c) = control.pending.pop_front() {
                     let s = crate::bus::stamps(&c);
+                    if s == self.done
+                        && self.answered
+                        && c.items.iter().any(|i| i.kind == ControlKind::Hold)
+                    {
+                        // Wall-clock fallback: a hold superseding a step this node already
+                        // answered; the step's output stands (only the vehicle holds otherwise,
+                        // and it cannot have stepped without the action). No repeat: it would
+                        // reach every reader as a duplicate.
+                        tracing::debug!(plugin = self.node.name, "hold after the step: output stands");
+                        continue;
+                    }
                     if s == self.done {
                         // The master re-sends a control whose outputs it lacks (the first tick
                         // after readiness, see `crate::master`): answer with the same outputs.
