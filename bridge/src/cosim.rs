@@ -300,7 +300,7 @@ impl Cosim {
         let spawning = !matches!(o.hosting, Hosting::Join);
         // An external driver may connect to the master alone: gossip then tells it the
         // peers whose outputs it reads (Zenoh peers route only their own data).
-        if o.external_sonar.is_some() {
+        if let Some(staleness) = o.external_sonar {
             let sonar = external_node(&match &o.graph {
                 Some(g) => (**g).clone(),
                 None => graph::from_world(config),
@@ -308,7 +308,7 @@ impl Cosim {
             if !o.external.contains(&sonar) {
                 o.external.insert(0, sonar);
             }
-            o.source.staleness = o.external_sonar.expect("checked");
+            o.source.staleness = staleness;
         }
         let wall = o.master.clock.is_some();
         if let Some(c) = o.master.clock {
