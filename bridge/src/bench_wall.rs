@@ -311,6 +311,7 @@ fn measure(
         "skipped_slots": clock_report.skipped_slots,
         "late_agent": clock_report.late_agent,
         "jitter_us": j,
+        "round_us": clock_report.round_us,
         "p99_jitter_pct_of_period": j.p99 as f64 / period_us * 100.0,
         "episodes_done": outcomes.values().sum::<u64>(),
         "outcomes": outcomes,

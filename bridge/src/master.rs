@@ -633,6 +633,7 @@ impl BusEnv {
         let mut wait = RESEND_FIRST;
         let mut resend_at = (self.first_round && self.act.is_some()).then(|| Instant::now() + wait);
         let k = self.outputs.len();
+        let wall_sources = self.clock.is_some() && !self.opts.sources.is_empty();
         let mut got: Vec<Option<AnyBatch>> = vec![None; k];
         let mut idle = Backoff::default();
         let mut next_check = Instant::now() + period;
@@ -656,6 +657,11 @@ impl BusEnv {
                 break;
             }
             let now = Instant::now();
+            if wall_sources {
+                // A lapse must be seen at once, not on the presence period: the hold round
+                // has to start on the next slot.
+                self.check_sources(&all)?;
+            }
             if now >= next_check {
                 self.check_presence()?;
                 self.check_sources(&all)?;
@@ -688,11 +694,13 @@ impl BusEnv {
                 resend_at = Some(now + wait);
             }
             let until = resend_at.map_or(tick_deadline, |r| r.min(tick_deadline));
-            self.bus.wait(
-                epoch,
-                until.saturating_duration_since(now).min(period),
-                &mut idle,
-            );
+            let nap = if wall_sources {
+                period.min(Duration::from_millis(2))
+            } else {
+                period
+            };
+            self.bus
+                .wait(epoch, until.saturating_duration_since(now).min(nap), &mut idle);
         }
         let got: Vec<AnyBatch> = got.into_iter().map(|b| b.expect("complete")).collect();
         if self.recorder.is_some() {
