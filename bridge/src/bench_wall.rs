@@ -54,7 +54,10 @@ pub struct BenchWallArgs {
 /// The driver on the other side of one measurement.
 enum Driver {
     Python(Child),
-    Thread(std::thread::JoinHandle<Result<DriverCounts>>, std::sync::Arc<AtomicBool>),
+    Thread(
+        std::thread::JoinHandle<Result<DriverCounts>>,
+        std::sync::Arc<AtomicBool>,
+    ),
 }
 
 impl Driver {
@@ -233,13 +236,23 @@ fn measure(
     let mut cosim = Cosim::start(&config, o).context("starting the co-simulation")?;
     let driver = match kind {
         BusKind::Zenoh => {
-            let e = cosim.endpoint.clone().context("the master's zenoh endpoint")?;
+            let e = cosim
+                .endpoint
+                .clone()
+                .context("the master's zenoh endpoint")?;
             let mut cmd = Command::new("python3");
-            cmd.args(["-m", "auv_driver.exact_sonar", "--sim", &sim, "--connect", &e])
-                .args(["--max-seconds", "100000"])
-                .env("PYTHONPATH", &a.drivers)
-                .stdin(Stdio::null())
-                .stdout(Stdio::null());
+            cmd.args([
+                "-m",
+                "auv_driver.exact_sonar",
+                "--sim",
+                &sim,
+                "--connect",
+                &e,
+            ])
+            .args(["--max-seconds", "100000"])
+            .env("PYTHONPATH", &a.drivers)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null());
             if faults.drop > 0.0 || faults.jitter > Duration::ZERO {
                 cmd.args([
                     "--drop",
@@ -327,7 +340,8 @@ fn measure(
         v["master_rss_kib"] = json!({"before": rss_before, "after": rss_kib()});
     }
     if (rate - 10.0).abs() < 1e-9 {
-        v["goal_10hz_met"] = json!(clock_report.missed_deadlines == 0 && (j.p99 as f64) < period_us * 0.1);
+        v["goal_10hz_met"] =
+            json!(clock_report.missed_deadlines == 0 && (j.p99 as f64) < period_us * 0.1);
     }
     Ok(v)
 }

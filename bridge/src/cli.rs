@@ -227,8 +227,7 @@ pub fn plugin(a: PluginArgs) -> Result<()> {
         PeerRole::Plugins(names) => names,
     };
     let externals = a.bus.externals(&auv_plugins::graph::from_world(&config))?;
-    let graph =
-        crate::cosim::hosted_graph(&config, &externals, a.bus.clock == ClockMode::Wall)?;
+    let graph = crate::cosim::hosted_graph(&config, &externals, a.bus.clock == ClockMode::Wall)?;
     let names: Vec<&str> = group.iter().map(String::as_str).collect();
     let group = PeerGroup::of(&names, &graph, &group.join("+"))?;
     let mut opts = PeerOptions {
@@ -432,7 +431,10 @@ pub fn record_over_bus_with(
     }
     let externals = bus.externals(&auv_plugins::graph::from_world(config))?;
     let clock = bus.wall_clock()?;
-    if bus.bus == BusKind::InProcess && bus.record.is_none() && externals.is_empty() && clock.is_none()
+    if bus.bus == BusKind::InProcess
+        && bus.record.is_none()
+        && externals.is_empty()
+        && clock.is_none()
     {
         return Ok(BusEpisode {
             rec: record_episode(config, seed, policy, tracks)?,

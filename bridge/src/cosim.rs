@@ -207,7 +207,11 @@ pub fn peer_transport(
 /// (`wall`) the readers of `action` reading the master's decision on `action/lockstep`.
 /// Master, thread peers and peer processes (`auv plugin ... --external NODE --clock wall`) all
 /// build it here.
-pub fn hosted_graph(config: &SimConfig, external: &[String], wall: bool) -> Result<Graph, GraphError> {
+pub fn hosted_graph(
+    config: &SimConfig,
+    external: &[String],
+    wall: bool,
+) -> Result<Graph, GraphError> {
     reroute(graph::from_world(config), external, wall)
 }
 
@@ -378,7 +382,11 @@ impl Cosim {
             let mut up = upstream(&graph, node)?;
             if mo.external_agent
                 && !wall
-                && graph.node(node)?.inputs.iter().any(|p| p.channel == keys::ACTION)
+                && graph
+                    .node(node)?
+                    .inputs
+                    .iter()
+                    .any(|p| p.channel == keys::ACTION)
             {
                 // The agent publishes the actions this driver reads.
                 up.push(crate::agent::AGENT.to_string());

@@ -699,8 +699,11 @@ impl BusEnv {
             } else {
                 period
             };
-            self.bus
-                .wait(epoch, until.saturating_duration_since(now).min(nap), &mut idle);
+            self.bus.wait(
+                epoch,
+                until.saturating_duration_since(now).min(nap),
+                &mut idle,
+            );
         }
         let got: Vec<AnyBatch> = got.into_iter().map(|b| b.expect("complete")).collect();
         if self.recorder.is_some() {

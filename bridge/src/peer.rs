@@ -487,7 +487,10 @@ impl Core {
                         // answered; the step's output stands (only the vehicle holds otherwise,
                         // and it cannot have stepped without the action). No repeat: it would
                         // reach every reader as a duplicate.
-                        tracing::debug!(plugin = self.node.name, "hold after the step: output stands");
+                        tracing::debug!(
+                            plugin = self.node.name,
+                            "hold after the step: output stands"
+                        );
                         continue;
                     }
                     if s == self.done {

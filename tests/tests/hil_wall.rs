@@ -215,7 +215,10 @@ fn wall_clock_with_the_python_sonar_driver_is_the_in_process_episode() {
     let o = got.as_object_mut().unwrap();
     let relay = o.remove("relay").expect("relay report");
     let clock = o.remove("clock").expect("clock report");
-    assert_eq!(got, want, "the wall-clock episode differs from the in-process one");
+    assert_eq!(
+        got, want,
+        "the wall-clock episode differs from the in-process one"
+    );
     let steps = got["steps"].as_u64().unwrap();
     assert_eq!(relay["fresh"].as_u64(), Some(steps + 1), "{relay}");
     assert_eq!(relay["stale"].as_u64(), Some(0), "{relay}");
