@@ -7,6 +7,7 @@ use auv_bridge::bus::{Bus, BusKind, Transport};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Arc;
 
+pub mod hil;
 pub mod pki;
 
 /// A simulation name no other test (or test process) uses, so that keys and iceoryx2 services

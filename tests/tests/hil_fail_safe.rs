@@ -10,50 +10,19 @@
 //! Assertions are on outcomes and counts; waits are generous. Needs eclipse-zenoh and cbor2
 //! (`scripts/setup-python.sh`); skips with a message when they are missing.
 
-use auv_bridge::bus::zenoh_bus::{reserve_port, PortReservation};
+use auv_tests::hil::{finish, json, port, python, python_ready};
 use auv_tests::unique_sim;
 use serde_json::Value;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::Duration;
 
 const PEER: &str = env!("CARGO_BIN_EXE_auv-test-peer");
-const DRIVERS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../drivers/python");
 const SCENE: &str = "multi-dynamic";
 const SEED: &str = "4";
 
-fn python_ready() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import zenoh, cbor2"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if !ok {
-        eprintln!(
-            "SKIPPED: python3 with eclipse-zenoh and cbor2 is needed: scripts/setup-python.sh"
-        );
-    }
-    ok
-}
-
 /// The reference exact sonar driver with `args`.
 fn driver(sim: &str, args: &[&str]) -> Child {
-    Command::new("python3")
-        .args([
-            "-m",
-            "auv_driver.exact_sonar",
-            "--sim",
-            sim,
-            "--max-seconds",
-            "300",
-        ])
-        .args(args)
-        .env("PYTHONPATH", DRIVERS)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("python3 runs")
+    python("auv_driver.exact_sonar", sim, args)
 }
 
 /// `run` over Zenoh with the external sonar (the master's process), not yet waited for.
@@ -74,19 +43,6 @@ fn master_on(scene: &str, seed: &str, sim: &str, args: &[&str]) -> Child {
         .unwrap()
 }
 
-fn finish(mut driver: Child, master: Child) -> Output {
-    let out = master.wait_with_output().unwrap();
-    let _ = driver.kill();
-    let _ = driver.wait();
-    out
-}
-
-fn port() -> (PortReservation, String) {
-    let p = reserve_port().unwrap();
-    let e = p.endpoint();
-    (p, e)
-}
-
 /// The in-process episode's JSON.
 fn in_process() -> Value {
     let out = Command::new(PEER)
@@ -100,16 +56,6 @@ fn in_process() -> Value {
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_slice(&out.stdout).unwrap()
-}
-
-fn json(out: &Output) -> Value {
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "{e}: stdout {:?}, stderr {}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        )
-    })
 }
 
 /// The run's JSON equals the in-process one (but for the relay report), and every tick had

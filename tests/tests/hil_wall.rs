@@ -11,13 +11,12 @@
 //! loaded machine may miss one; the timing goals live in `auv bench wall`. Needs eclipse-zenoh
 //! and cbor2 for the Python drivers (`scripts/setup-python.sh`); those tests skip without them.
 
-use auv_bridge::bus::zenoh_bus::{reserve_port, PortReservation};
+use auv_tests::hil::{finish, port, python, python_ready};
 use auv_tests::unique_sim;
 use serde_json::Value;
 use std::process::{Child, Command, Output, Stdio};
 
 const PEER: &str = env!("CARGO_BIN_EXE_auv-test-peer");
-const DRIVERS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../drivers/python");
 
 /// 50 steps to the target, a pillar beside the straight line (the sonar sees it), a step
 /// limit of 100.
@@ -43,33 +42,6 @@ fn scene() -> String {
     p.to_str().unwrap().to_string()
 }
 
-fn python_ready() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import zenoh, cbor2"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if !ok {
-        eprintln!(
-            "SKIPPED: python3 with eclipse-zenoh and cbor2 is needed: scripts/setup-python.sh"
-        );
-    }
-    ok
-}
-
-fn python(module: &str, sim: &str, args: &[&str]) -> Child {
-    Command::new("python3")
-        .args(["-m", module, "--sim", sim, "--max-seconds", "300"])
-        .args(args)
-        .env("PYTHONPATH", DRIVERS)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("python3 runs")
-}
-
 fn master(args: &[&str]) -> Child {
     Command::new(PEER)
         .arg("run")
@@ -82,19 +54,6 @@ fn master(args: &[&str]) -> Child {
         .unwrap()
 }
 
-fn finish(mut other: Child, master: Child) -> Output {
-    let out = master.wait_with_output().unwrap();
-    let _ = other.kill();
-    let _ = other.wait();
-    out
-}
-
-fn port() -> (PortReservation, String) {
-    let p = reserve_port().unwrap();
-    let e = p.endpoint();
-    (p, e)
-}
-
 fn json(out: &Output) -> Value {
     assert!(
         out.status.success(),
@@ -102,13 +61,7 @@ fn json(out: &Output) -> Value {
         out.status,
         String::from_utf8_lossy(&out.stderr)
     );
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "{e}: stdout {:?}, stderr {}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        )
-    })
+    auv_tests::hil::json(out)
 }
 
 /// The in-process episode's JSON.
