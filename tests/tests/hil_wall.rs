@@ -6,7 +6,7 @@
 //! - the reference Python vehicle driver in place of the vehicle reproduces the in-process
 //!   episode in lockstep.
 //!
-//! Behaviour, not timing: the margins are large (a 100 ms period against a driver answering in
+//! Behaviour, not timing: the margins are large (a 100–200 ms period against a driver answering in
 //! milliseconds, an agent 500 ms late), and missed deadlines are allowed (`--max-missed`), as a
 //! loaded machine may miss one; the timing goals live in `auv bench wall`. Needs eclipse-zenoh
 //! and cbor2 for the Python drivers (`scripts/setup-python.sh`); those tests skip without them.
@@ -159,8 +159,9 @@ fn wall_clock_with_the_python_sonar_driver_is_the_in_process_episode() {
         "120",
         "--clock",
         "wall",
+        // 5 Hz: the driver's frame may take up to 150 ms (3/4 of the period) on a busy machine.
         "--rate",
-        "10",
+        "5",
         "--max-missed",
         "20",
     ]);
