@@ -494,6 +494,21 @@ impl BusEnv {
             .collect();
         let tick = all.iter().map(|s| s.tick).max().unwrap_or(0);
         let (actions, mut items) = (Batch::new(actions), Batch::new(items));
+        // Nodes silent at resets answer held ticks too: with a hold in the round they are
+        // evaluated at every stamp but the resets (decided before the batch is sent away).
+        let answering = |items: &Batch<Control>| -> Vec<Stamp> {
+            items
+                .items
+                .iter()
+                .filter(|c| c.kind != ControlKind::Reset)
+                .map(|c| c.stamp)
+                .collect()
+        };
+        let mut held = items
+            .items
+            .iter()
+            .any(|c| c.kind == ControlKind::Hold)
+            .then(|| answering(&items));
         let mut fell_back = false;
         let tick_deadline = Instant::now() + self.opts.tick_timeout;
         let period = self.opts.presence_period;
@@ -539,7 +554,6 @@ impl BusEnv {
         if let (Some(slot), true) = (slot, self.relay_act.is_some()) {
             // Wall-clock mode with an external agent: the agent's actions within its budget,
             // or the hold fallback; the vehicle gets the master's decision only.
-            let record = self.recorder.is_some().then(|| items.clone());
             self.ctl.publish(items.clone())?;
             let budget = self.clock.as_ref().expect("slot").clock.agent_budget();
             let answer = if steps.is_empty() {
@@ -564,6 +578,7 @@ impl BusEnv {
                     }
                     // Supersedes the step control of the same stamps.
                     self.ctl.publish(items.clone())?;
+                    held = Some(answering(&items));
                     steps.clear();
                     fell_back = true;
                     Batch::new(Vec::new())
@@ -574,19 +589,16 @@ impl BusEnv {
                 .expect("checked")
                 .publish(decided.clone())?;
             self.record(keys::ACTION, &decided)?;
-            if record.is_some() {
-                let c = items.clone();
-                self.record(keys::CONTROL, &c)?;
-            }
+            self.record(keys::CONTROL, &items)?;
         } else if self.act.is_some() {
             self.record(keys::ACTION, &actions)?;
             self.record(keys::CONTROL, &items)?;
             self.act.as_mut().expect("checked").publish(actions)?;
-            self.ctl.publish(items.clone())?;
+            self.ctl.publish(items)?;
         } else {
             // The agent answers the control; record in the same order as above.
             let record = self.recorder.is_some().then(|| items.clone());
-            self.ctl.publish(items.clone())?;
+            self.ctl.publish(items)?;
             // The agent answers every control, with an empty batch when nothing steps.
             let _ = actions;
             let actions = get!(
@@ -616,18 +628,11 @@ impl BusEnv {
                 self.record(keys::CONTROL, &items)?;
             }
         }
-        // Nodes silent at resets answer held ticks too (no allocation on plain steps).
-        let evaluated: std::borrow::Cow<[Stamp]> =
-            if items.items.iter().any(|c| c.kind == ControlKind::Hold) {
-                items
-                    .items
-                    .iter()
-                    .filter(|c| c.kind != ControlKind::Reset)
-                    .map(|c| c.stamp)
-                    .collect()
-            } else {
-                std::borrow::Cow::Borrowed(&steps)
-            };
+        // No allocation on plain steps.
+        let evaluated: std::borrow::Cow<[Stamp]> = match held {
+            Some(stamps) => std::borrow::Cow::Owned(stamps),
+            None => std::borrow::Cow::Borrowed(&steps),
+        };
         // Every output as it arrives, so that decoding the early ones (the sources') overlaps
         // the later nodes' work.
         let mut wait = RESEND_FIRST;

@@ -41,29 +41,31 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 struct Pub {
     hub: Arc<Hub>,
     key: String,
+    /// The live subscribers of one delivery, kept to reuse its allocation.
+    queues: Vec<Arc<Queue>>,
 }
 
 impl Pub {
     /// Queues the payload for every subscriber, then notifies them outside every lock of the
     /// hub: a notification may run a subscriber's hook, which steps a plugin and publishes
     /// right here, on the publishing thread (see [`Transport::notifies_from_io_threads`]).
-    fn deliver(&self, make: impl Fn() -> Payload) {
-        let queues: Vec<Arc<Queue>> = {
+    fn deliver(&mut self, make: impl Fn() -> Payload) {
+        {
             let mut subs = lock(&self.hub.subs);
             let Some(list) = subs.get_mut(&self.key) else {
                 return;
             };
             list.retain(|w| w.strong_count() > 0);
-            list.iter().filter_map(Weak::upgrade).collect()
-        };
-        for q in &queues {
+            self.queues.extend(list.iter().filter_map(Weak::upgrade));
+        }
+        for q in &self.queues {
             let mut items = lock(&q.items);
             if q.newest {
                 items.clear();
             }
             items.push_back(make());
         }
-        for q in &queues {
+        for q in self.queues.drain(..) {
             q.signal.notify();
         }
     }
@@ -153,6 +155,7 @@ impl Transport for InProcess {
         Ok(Box::new(Pub {
             hub: self.hub.clone(),
             key: key.into(),
+            queues: Vec::new(),
         }))
     }
 
