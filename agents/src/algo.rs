@@ -128,6 +128,12 @@ impl AlgoConfig {
     /// Trains into `opts.out` (PPO: ignored on resume, where the run's own configuration is
     /// used).
     pub fn train(&self, opts: &TrainOptions) -> Result<TrainReport> {
+        if self.is_baseline() && opts.distributed.is_some() {
+            return Err(AgentError::Other(format!(
+                "distributed training (--workers, auv learner) is PPO only; {} trains in process",
+                self.algo()
+            )));
+        }
         if self.is_baseline() && opts.bus.is_some() {
             return Err(AgentError::Other(format!(
                 "--bus trains PPO only; {} steps its environments in process",

@@ -154,6 +154,7 @@ impl RunSetup {
             rollout_s,
             update_s,
             final_checkpoint: opts.out.join("final"),
+            workers: None,
             recent_success_rate: sr,
             recent_mean_return: mr,
         }

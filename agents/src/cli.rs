@@ -9,7 +9,7 @@ use crate::train;
 use auv_bridge::env::InProcessEnv;
 use auv_bridge::eval::{policy_by_name, prepare_world, run_episodes, EvalSummary};
 use auv_bridge::SimConfig;
-pub use auv_train_args::{BenchTrainArgs, ConfigArgs, TrainArgs};
+pub use auv_train_args::{BenchTrainArgs, ConfigArgs, LearnerArgs, TrainArgs};
 use clap::Args;
 use serde::Serialize;
 use std::path::PathBuf;
@@ -35,6 +35,63 @@ pub fn resolve(args: &ConfigArgs) -> Result<AlgoConfig> {
 }
 
 pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
+    let distributed = args.workers.map(|n| crate::run::Distributed {
+        pool: auv_rollout::link::PoolOptions {
+            name: format!("train-{}", std::process::id()),
+            zenoh: Default::default(),
+            workers_min: n as usize,
+            deadline: std::time::Duration::from_secs(600),
+            verbose: !args.quiet,
+        },
+        spawn: n as usize,
+        worker_exe: None,
+    });
+    train_with(args, distributed)
+}
+
+/// Where `auv learner` listens when given no endpoint: this host only.
+pub const DEFAULT_LEARNER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// `auv learner`: `train` with its rollouts from workers that join over Zenoh.
+pub fn learner(args: &LearnerArgs) -> Result<train::TrainReport> {
+    if !(args.deadline.is_finite() && args.deadline > 0.0) {
+        return Err(AgentError::Other(format!(
+            "--deadline {}: give a positive number of seconds",
+            args.deadline
+        )));
+    }
+    let mut zenoh = args.mesh.zenoh();
+    if zenoh.listen.is_empty() && zenoh.connect.is_empty() && zenoh.config_file.is_none() {
+        zenoh.listen = vec![DEFAULT_LEARNER_ENDPOINT.to_string()];
+        eprintln!(
+            "learner: listening on {DEFAULT_LEARNER_ENDPOINT} (give --listen for other hosts)"
+        );
+    }
+    let distributed = crate::run::Distributed {
+        pool: auv_rollout::link::PoolOptions {
+            name: args.mesh.name.clone(),
+            zenoh,
+            workers_min: args.workers_min as usize,
+            deadline: std::time::Duration::from_secs_f64(args.deadline),
+            // Joins, departures and waits are rare and matter: said even with --quiet.
+            verbose: true,
+        },
+        spawn: args.train.workers.unwrap_or(0) as usize,
+        worker_exe: None,
+    };
+    train_with(&args.train, Some(distributed))
+}
+
+fn train_with(
+    args: &TrainArgs,
+    distributed: Option<crate::run::Distributed>,
+) -> Result<train::TrainReport> {
+    if !(args.env_step_delay_ms.is_finite() && args.env_step_delay_ms >= 0.0) {
+        return Err(AgentError::Other(format!(
+            "--env-step-delay-ms {}: give a number of milliseconds ≥ 0",
+            args.env_step_delay_ms
+        )));
+    }
     let out = args
         .resume
         .clone()
@@ -54,6 +111,8 @@ pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
             threads: args.peer_threads,
             exe: None,
         }),
+        distributed,
+        step_delay: std::time::Duration::from_secs_f64(args.env_step_delay_ms / 1000.0),
     };
     let report = resolve(&args.cfg)?.train(&opts)?;
     if args.json {
@@ -70,6 +129,57 @@ pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
         );
     }
     Ok(report)
+}
+
+pub fn bench_distributed(
+    args: &auv_train_args::BenchDistributedArgs,
+) -> Result<train::DistributedBenchReport> {
+    let AlgoConfig::Ppo(cfg) = resolve(&args.cfg)? else {
+        return Err(AgentError::Other(
+            "bench distributed measures PPO; choose a PPO --algo".into(),
+        ));
+    };
+    if !(args.env_step_delay_ms.is_finite() && args.env_step_delay_ms >= 0.0) {
+        return Err(AgentError::Other(format!(
+            "--env-step-delay-ms {}: give a number of milliseconds ≥ 0",
+            args.env_step_delay_ms
+        )));
+    }
+    if let Some(w) = args.workers.iter().find(|&&w| w == 0 || w > cfg.envs) {
+        return Err(AgentError::Other(format!(
+            "--workers {w}: each worker needs at least one of the {} environments",
+            cfg.envs
+        )));
+    }
+    let r = train::bench_distributed(
+        cfg,
+        &args.scene,
+        args.seed,
+        args.updates,
+        &args.workers,
+        std::time::Duration::from_secs_f64(args.env_step_delay_ms / 1000.0),
+    )?;
+    if args.json {
+        write_stdout_json(&r)?;
+    } else {
+        println!(
+            "{} on {}, {} envs, step delay {} ms",
+            r.algo, r.scene, r.envs, r.env_step_delay_ms
+        );
+        for row in &r.rows {
+            println!(
+                "{:>10} {:>2} workers: {:>8.0} env-steps/s end to end ({:.2} x in process), \
+                 collection {:>8.0}/s, update {:>8.0}/s",
+                row.mode,
+                row.workers,
+                row.env_steps_per_s,
+                row.vs_in_process,
+                row.collect_env_steps_per_s,
+                row.update_env_steps_per_s
+            );
+        }
+    }
+    Ok(r)
 }
 
 pub fn bench_train(args: &BenchTrainArgs) -> Result<train::BenchReport> {
@@ -114,6 +224,8 @@ fn bench_baseline(cfg: &AlgoConfig, args: &BenchTrainArgs) -> Result<train::Benc
         init: None,
         progress: false,
         bus: None,
+        distributed: None,
+        step_delay: std::time::Duration::ZERO,
     };
     let report = cfg.train(&opts);
     // The run directory is scratch; a failed run's error is the one to report.

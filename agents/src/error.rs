@@ -29,6 +29,8 @@ pub enum AgentError {
     },
     #[error("checkpoint {path}: {msg}")]
     Checkpoint { path: String, msg: String },
+    #[error(transparent)]
+    Rollout(#[from] auv_rollout::Error),
     #[error("{0}")]
     Other(String),
 }

@@ -18,18 +18,41 @@ use crate::error::Result;
 use crate::model::{self, Net, State};
 use crate::normalize::{RewardScaler, RunningMeanStd};
 use crate::optim::FlatAdam;
-use crate::run::Episodes;
-pub use crate::run::{train_episode_seed, EpisodeLog};
+pub use crate::run::EpisodeLog;
 use auv_bridge::env::{StepBatch, VecEnv};
 use auv_plugins::seed::mix;
 /// The action choices of evaluation and rollouts, shared with the libtorch-free policies.
 pub use auv_policy::act::{argmax, sample};
-use auv_schemas::NUM_ACTIONS;
+pub use auv_rollout::sequences;
+use auv_rollout::{LocalEnvs, PolicyWeights, RolloutSource, Shard};
 use rand::seq::SliceRandom;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tch::nn;
 use tch::{Device, Kind, Tensor};
+
+/// The network's weights as `model.safetensors` bytes, named as a checkpoint names them.
+pub fn weights_bytes(vs: &nn::VarStore) -> Result<Vec<u8>> {
+    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut data = Vec::with_capacity(vars.len());
+    for (name, t) in &vars {
+        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+        let v = Vec::<f32>::try_from(t.detach().to_kind(Kind::Float).reshape([-1]))?;
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        data.push((name.clone(), shape, bytes));
+    }
+    let views = data
+        .iter()
+        .map(|(n, shape, bytes)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)
+                .map(|v| (n.as_str(), v))
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| crate::error::AgentError::Other(format!("weights: {e}")))?;
+    safetensors::serialize(views, None)
+        .map_err(|e| crate::error::AgentError::Other(format!("weights: {e}")))
+}
 
 /// Scalars of one minibatch's loss.
 pub struct LossParts {
@@ -153,9 +176,10 @@ pub struct Rollout {
     pub transitions: Transitions,
     /// Step t is the first of an episode.
     pub starts: Vec<bool>,
-    /// LSTM state before each step, `[layers, B, H]` per step.
-    pub h: Vec<Tensor>,
-    pub c: Vec<Tensor>,
+    /// LSTM state before each row, `[T][layers][B][H]`, filled at sequence starts (the only rows
+    /// the update reads).
+    pub h: Vec<f32>,
+    pub c: Vec<f32>,
 }
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -234,26 +258,25 @@ impl Agent {
     }
 }
 
-/// Rollout collection plus the update, over an in-process batched env.
+/// The optimiser, its network and normalisers, fed by a [`RolloutSource`]: environments in
+/// this process ([`LocalEnvs`]) or rollout workers.
 pub struct Learner {
     pub cfg: PpoConfig,
     pub agent: Agent,
     pub opt: FlatAdam,
-    /// In process, or over a bus ([`auv_bridge::cosim::Cosim`]).
-    pub env: Box<dyn VecEnv>,
+    pub source: Box<dyn RolloutSource>,
     pub seed: u64,
-    state: State,
     pub reward_scaler: Option<RewardScaler>,
     /// The rollout no longer updates the observation statistics.
     pub obs_norm_frozen: bool,
-    /// Training episodes started (the next episode's seed index) and finished, their returns.
-    pub episodes: Episodes,
+    pub episodes_started: u64,
+    pub episodes_done: u64,
     pub global_step: u64,
     pub updates: u64,
-    starts: Vec<bool>,
 }
 
 impl Learner {
+    /// A learner over `env` in this process (in process, or a bus whose master is here).
     pub fn new(
         cfg: PpoConfig,
         agent: Agent,
@@ -265,136 +288,145 @@ impl Learner {
 
     /// [`Learner::new`] for an environment chosen at run time (in process or over a bus).
     pub fn with_env(cfg: PpoConfig, agent: Agent, env: Box<dyn VecEnv>, seed: u64) -> Result<Self> {
+        let source = LocalEnvs::new(env, cfg.clone(), seed);
+        Ok(Self::with_source(cfg, agent, Box::new(source), seed))
+    }
+
+    /// A learner whose rollouts come from `source`.
+    pub fn with_source(
+        cfg: PpoConfig,
+        agent: Agent,
+        source: Box<dyn RolloutSource>,
+        seed: u64,
+    ) -> Self {
         let opt = FlatAdam::new(&agent.vs, cfg.lr, 1e-5);
-        let b = env.num_envs();
-        let state = agent.net.zero_state(b as i64);
-        let reward_scaler = cfg.norm_reward.then(|| RewardScaler::new(b, cfg.gamma));
-        Ok(Self {
+        let reward_scaler = cfg
+            .norm_reward
+            .then(|| RewardScaler::new(cfg.envs, cfg.gamma));
+        Self {
             cfg,
             agent,
             opt,
-            env,
+            source,
             seed,
-            state,
             reward_scaler,
             obs_norm_frozen: false,
-            episodes: Episodes::new(seed, b),
+            episodes_started: 0,
+            episodes_done: 0,
             global_step: 0,
             updates: 0,
-            starts: vec![true; b],
-        })
+        }
     }
 
     /// Starts fresh episodes in every env (also after a resume).
     pub fn reset_envs(&mut self) -> Result<()> {
-        self.episodes.start_all(self.env.as_mut())?;
-        self.starts.fill(true);
-        self.state = self.agent.net.zero_state(self.env.num_envs() as i64);
-        Ok(())
+        Ok(self.source.reset(self.updates)?)
     }
 
     fn rng(&self, salt: u64) -> ChaCha8Rng {
         ChaCha8Rng::seed_from_u64(mix(mix(self.seed) ^ mix(self.updates) ^ salt))
     }
 
-    /// Collects `steps_per_env` steps from every env.
+    /// The policy of the current version as workers receive it.
+    pub fn policy_weights(&self) -> Result<PolicyWeights> {
+        Ok(PolicyWeights {
+            version: self.updates,
+            obs_norm: self.agent.obs_norm.clone(),
+            safetensors: weights_bytes(&self.agent.vs)?,
+        })
+    }
+
+    /// Collects one rollout with the current weights, logging the episodes it ends.
     pub fn collect(
         &mut self,
         on_episode: &mut dyn FnMut(&EpisodeLog) -> Result<()>,
     ) -> Result<Rollout> {
-        let b = self.env.num_envs();
-        let t_len = self.cfg.steps_per_env();
-        let l = self.agent.obs_len;
-        let mut rng = self.rng(1);
-        let mut ro = Rollout {
+        let w = self.policy_weights()?;
+        let shards = self.source.collect(&w, self.updates)?;
+        let shard = Shard::join(&shards).map_err(auv_rollout::Error::from)?;
+        self.absorb(&shard, w.obs_norm.as_ref(), on_episode)
+    }
+
+    /// Takes in one joined shard collected with observation statistics `norm`: logs its
+    /// episodes, scales its rewards, and moves the observation statistics on.
+    fn absorb(
+        &mut self,
+        sh: &Shard,
+        norm: Option<&RunningMeanStd>,
+        on_episode: &mut dyn FnMut(&EpisodeLog) -> Result<()>,
+    ) -> Result<Rollout> {
+        let (t_len, b, l) = (sh.steps as usize, sh.envs as usize, sh.obs_len as usize);
+        let rows = t_len * b;
+        let mut obs = sh.obs.clone();
+        if let Some(n) = norm {
+            obs.chunks_exact_mut(l)
+                .for_each(|r| n.apply(r, self.cfg.obs_clip));
+        }
+        let mut rewards = Vec::with_capacity(rows);
+        for t in 0..t_len {
+            let r = t * b..(t + 1) * b;
+            let raw = &sh.rewards[r.clone()];
+            let learn = match &mut self.reward_scaler {
+                Some(s) => {
+                    let done: Vec<bool> = sh.terminated[r.clone()]
+                        .iter()
+                        .zip(&sh.truncated[r])
+                        .map(|(&a, &b)| a || b)
+                        .collect();
+                    s.scale(raw, &done, self.cfg.reward_clip)
+                }
+                None => raw.to_vec(),
+            };
+            rewards.extend(learn.iter().map(|r| (r * self.cfg.reward_scale) as f32));
+        }
+        let start_step = self.global_step;
+        for e in &sh.episodes {
+            self.episodes_done += 1;
+            on_episode(&EpisodeLog {
+                episode: self.episodes_done - 1,
+                global_step: start_step + (e.t as u64 + 1) * b as u64,
+                ret: e.ret,
+                length: e.length,
+                outcome: e.outcome,
+                seed: e.seed,
+            })?;
+        }
+        self.episodes_started += sh.episodes_started as u64;
+        self.global_step += rows as u64;
+        if let (Some(n), false) = (&mut self.agent.obs_norm, self.obs_norm_frozen) {
+            n.update(&sh.obs);
+        }
+        let (layers, hidden) = (sh.layers as usize, sh.hidden as usize);
+        let width = layers * b * hidden;
+        let (mut h, mut c) = (vec![0f32; t_len * width], vec![0f32; t_len * width]);
+        for s in &sh.seq_states {
+            let (t, e) = (s.row as usize / b, s.row as usize % b);
+            for k in 0..layers {
+                let at = t * width + (k * b + e) * hidden;
+                h[at..at + hidden].copy_from_slice(&s.h[k * hidden..(k + 1) * hidden]);
+                c[at..at + hidden].copy_from_slice(&s.c[k * hidden..(k + 1) * hidden]);
+            }
+        }
+        Ok(Rollout {
             steps: t_len,
             envs: b,
             obs_len: l,
-            obs: Vec::with_capacity(t_len * b * l),
-            mask: Vec::with_capacity(t_len * b),
-            actions: Vec::with_capacity(t_len * b),
-            logp: Vec::with_capacity(t_len * b),
-            transitions: Transitions::with_capacity(t_len, b),
-            starts: Vec::with_capacity(t_len * b),
-            h: Vec::with_capacity(t_len),
-            c: Vec::with_capacity(t_len),
-        };
-        let mut actions = vec![0u8; b];
-        for t in 0..t_len {
-            if let (Some(norm), false) = (&mut self.agent.obs_norm, self.obs_norm_frozen) {
-                norm.update(&self.env.batch().obs);
-            }
-            let obs = self.agent.prepare_obs(self.env.batch(), self.cfg.obs_clip);
-            let mask = self.env.batch().action_mask.clone();
-            ro.h.push(self.state.0 .0.shallow_clone());
-            ro.c.push(self.state.0 .1.shallow_clone());
-            let (p, v, state) = self.agent.step(&obs, &mask, &self.state)?;
-            for i in 0..b {
-                let pi = &p[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS];
-                let a = sample(pi, rng.random::<f32>());
-                actions[i] = a as u8;
-                ro.actions.push(a as i64);
-                ro.logp.push(pi[a].max(1e-30).ln());
-            }
-            ro.obs.extend_from_slice(&obs);
-            ro.mask.extend_from_slice(&mask);
-            ro.transitions.values.extend_from_slice(&v);
-            ro.starts.extend_from_slice(&self.starts);
-            self.state = state;
-
-            let batch = self.env.step(&actions)?;
-            self.global_step += b as u64;
-            let raw = batch.reward.clone();
-            let done: Vec<bool> = (0..b).map(|i| batch.done(i)).collect();
-            let learn_r = match &mut self.reward_scaler {
-                Some(s) => s.scale(&raw, &done, self.cfg.reward_clip),
-                None => raw.clone(),
-            };
-            for i in 0..b {
-                ro.transitions
-                    .rewards
-                    .push((learn_r[i] * self.cfg.reward_scale) as f32);
-                ro.transitions.terminated.push(batch.terminated[i]);
-                ro.transitions.truncated.push(batch.truncated[i]);
-            }
-            // Time limit: bootstrap from the value of the final observation, before the reset.
-            let trunc: Vec<usize> = (0..b).filter(|&i| batch.truncated[i]).collect();
-            if !trunc.is_empty() {
-                let idx = Tensor::from_slice(&trunc.iter().map(|&i| i as i64).collect::<Vec<_>>());
-                let mut fobs = Vec::with_capacity(trunc.len() * l);
-                let full = self.agent.prepare_obs(batch, self.cfg.obs_clip);
-                let fmask: Vec<u8> = trunc.iter().map(|&i| batch.action_mask[i]).collect();
-                for &i in &trunc {
-                    fobs.extend_from_slice(&full[i * l..(i + 1) * l]);
-                }
-                let s = nn::LSTMState((
-                    self.state.0 .0.index_select(1, &idx),
-                    self.state.0 .1.index_select(1, &idx),
-                ));
-                let (_, fv, _) = self.agent.step(&fobs, &fmask, &s)?;
-                for (k, &i) in trunc.iter().enumerate() {
-                    ro.transitions.trunc_value[t * b + i] = fv[k];
-                }
-            }
-            let ended = self.episodes.record(batch, self.global_step, on_episode)?;
-            self.starts.copy_from_slice(&done);
-            self.episodes.restart(self.env.as_mut(), &ended)?;
-            // A new episode starts from a zero LSTM state.
-            let starts_t = Tensor::from_slice(
-                &self
-                    .starts
-                    .iter()
-                    .map(|&s| s as u8 as f32)
-                    .collect::<Vec<_>>(),
-            );
-            self.state = model::reset_state(&self.state, &starts_t);
-        }
-        let obs = self.agent.prepare_obs(self.env.batch(), self.cfg.obs_clip);
-        let (_, v, _) =
-            self.agent
-                .step(&obs, &self.env.batch().action_mask.clone(), &self.state)?;
-        ro.transitions.last_value = v;
-        Ok(ro)
+            obs,
+            mask: sh.mask.clone(),
+            actions: sh.actions.iter().map(|&a| a as i64).collect(),
+            logp: sh.logp.clone(),
+            transitions: Transitions {
+                values: sh.values.clone(),
+                rewards,
+                terminated: sh.terminated.clone(),
+                truncated: sh.truncated.clone(),
+                trunc_value: sh.trunc_value.clone(),
+                last_value: sh.last_value.clone(),
+            },
+            starts: sh.starts.clone(),
+            h,
+            c,
+        })
     }
 
     /// The clipped PPO update on one rollout.
@@ -412,9 +444,8 @@ impl Learner {
             self.agent.net.layers as usize,
             self.agent.net.hidden as usize,
         );
-        // Host copies of the recorded LSTM states, row-major [T, layers, B, H].
-        let host = |v: &[Tensor]| Vec::<f32>::try_from(Tensor::stack(v, 0).reshape([-1]));
-        let (h_all, c_all) = (host(&ro.h)?, host(&ro.c)?);
+        // The recorded LSTM states, row-major [T, layers, B, H].
+        let (h_all, c_all) = (&ro.h, &ro.c);
 
         let n_mb = (n_rows / cfg.minibatch).max(1);
         let per_mb = chunks.len().div_ceil(n_mb);
@@ -587,26 +618,6 @@ impl Minibatch {
     }
 }
 
-/// Cuts each env's column of rows `t * envs + e` into sequences that begin at episode starts and
-/// are at most `seq` long, so no sequence crosses an episode boundary.
-pub fn sequences(starts: &[bool], steps: usize, envs: usize, seq: usize) -> Vec<Vec<usize>> {
-    let mut chunks = Vec::new();
-    for e in 0..envs {
-        let mut cur: Vec<usize> = Vec::new();
-        for t in 0..steps {
-            let row = t * envs + e;
-            if !cur.is_empty() && (starts[row] || cur.len() == seq) {
-                chunks.push(std::mem::take(&mut cur));
-            }
-            cur.push(row);
-        }
-        if !cur.is_empty() {
-            chunks.push(cur);
-        }
-    }
-    chunks
-}
-
 /// 1 - Var(returns - values) / Var(returns); NaN when the returns are constant.
 pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
     let n = returns.len() as f64;
@@ -727,29 +738,6 @@ mod tests {
         for (got, want) in adv.iter().zip([-2.0 / s, 0.0, 100.0, 2.0 / s]) {
             assert!((got - want).abs() < 1e-5, "{adv:?}");
         }
-    }
-
-    #[test]
-    fn sequences_start_at_episode_starts() {
-        // Two envs, rows t * 2 + e. Env 0 starts episodes at t=0 and t=3, env 1 only at t=0.
-        let mut starts = vec![false; 14];
-        starts[0] = true;
-        starts[1] = true;
-        starts[6] = true;
-        let ch = sequences(&starts, 7, 2, 2);
-        assert_eq!(
-            ch,
-            vec![
-                vec![0, 2],
-                vec![4],
-                vec![6, 8],
-                vec![10, 12],
-                vec![1, 3],
-                vec![5, 7],
-                vec![9, 11],
-                vec![13]
-            ]
-        );
     }
 }
 

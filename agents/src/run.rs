@@ -46,6 +46,67 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Step the environments over a bus instead of in process (PPO only).
     pub bus: Option<TrainBus>,
+    /// Collect the rollouts in workers over Zenoh instead (PPO only).
+    pub distributed: Option<Distributed>,
+    /// Each environment's step takes at least this long (a stand-in for a slow simulator).
+    pub step_delay: std::time::Duration,
+}
+
+/// `auv learner` and `auv train --workers N`: rollouts come from workers.
+#[derive(Debug, Clone)]
+pub struct Distributed {
+    pub pool: auv_rollout::link::PoolOptions,
+    /// Worker processes to start on this host, splitting the configuration's environments.
+    pub spawn: usize,
+    /// The executable whose `worker` subcommand hosts them; default: `auv` beside this
+    /// executable, then `$AUV_EXE`, then this executable.
+    pub worker_exe: Option<PathBuf>,
+}
+
+impl Distributed {
+    pub fn worker_exe(&self) -> Result<PathBuf> {
+        if let Some(e) = &self.worker_exe {
+            return Ok(e.clone());
+        }
+        let me = std::env::current_exe().map_err(|e| AgentError::io("current executable", e))?;
+        let beside = me.with_file_name("auv");
+        if beside.is_file() {
+            return Ok(beside);
+        }
+        if let Some(e) = std::env::var_os("AUV_EXE") {
+            return Ok(PathBuf::from(e));
+        }
+        Ok(me)
+    }
+}
+
+/// Worker processes of `auv train --workers N`, killed if the learner stops early.
+pub struct LocalWorkers(pub Vec<std::process::Child>);
+
+impl LocalWorkers {
+    /// Waits up to `grace` for the workers to exit on their own, then kills the rest.
+    pub fn wait(mut self, grace: std::time::Duration) {
+        let until = std::time::Instant::now() + grace;
+        for c in &mut self.0 {
+            while std::time::Instant::now() < until {
+                if matches!(c.try_wait(), Ok(Some(_))) {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+        }
+    }
+}
+
+impl Drop for LocalWorkers {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            if matches!(c.try_wait(), Ok(None)) {
+                let _ = c.kill();
+            }
+            let _ = c.wait();
+        }
+    }
 }
 
 /// `auv train --bus`: the learner is the lockstep master, the plugins are bus peers.
@@ -109,6 +170,17 @@ pub struct TrainReport {
     pub final_checkpoint: PathBuf,
     pub recent_success_rate: Option<f64>,
     pub recent_mean_return: Option<f64>,
+    /// Distributed runs: the workers and the exchange's counters.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub workers: Option<auv_rollout::wire::Status>,
+}
+
+/// The text of scene `name` (built in, or a file), as workers receive it.
+pub fn scene_text(name: &str) -> Result<String> {
+    if let Some((_, t)) = auv_plugins::scene::BUILTIN.iter().find(|(n, _)| *n == name) {
+        return Ok(t.to_string());
+    }
+    std::fs::read_to_string(name).map_err(|e| AgentError::io(name, e))
 }
 
 pub fn load_scene(name: &str) -> Result<Scene> {

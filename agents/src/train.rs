@@ -5,10 +5,14 @@ use crate::checkpoint::{self, Meta};
 use crate::config::PpoConfig;
 use crate::error::{AgentError, Result};
 use crate::ppo::{Agent, Learner, UpdateStats};
-use crate::run::{self, RunLogs, UpdateLine};
+use crate::run::{self, Distributed, LocalWorkers, RunLogs, UpdateLine};
 pub use crate::run::{load_scene, TrainBus, TrainOptions, TrainReport};
-use auv_bridge::env::{InProcessEnv, VecEnv};
+use auv_bridge::env::InProcessEnv;
 use auv_plugins::observation::OBS_LAYOUT_VERSION;
+use auv_rollout::link::WorkerPool;
+use auv_rollout::slow::SlowEnv;
+use auv_rollout::wire::RunSpec;
+use auv_rollout::{LocalEnvs, RolloutSource};
 use serde::Serialize;
 use std::time::Instant;
 
@@ -52,9 +56,22 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     } else if let Some(init) = &opts.init {
         checkpoint::init_from(&mut agent, init)?;
     }
-    let env: Box<dyn VecEnv> = match &opts.bus {
-        None => Box::new(InProcessEnv::new(sim.clone(), cfg.envs)),
-        Some(bus) => {
+    let mut local_workers = None;
+    let source: Box<dyn RolloutSource> = match (&opts.distributed, &opts.bus) {
+        (Some(d), _) => {
+            let (pool, workers) = start_distributed(d, &cfg, &scene_name, seed, obs_len, opts)?;
+            local_workers = workers;
+            Box::new(pool)
+        }
+        (None, None) => Box::new(LocalEnvs::new(
+            SlowEnv::wrap(
+                Box::new(InProcessEnv::new(sim.clone(), cfg.envs)),
+                opts.step_delay,
+            ),
+            cfg.clone(),
+            seed,
+        )),
+        (None, Some(bus)) => {
             if opts.progress {
                 eprintln!(
                     "environments over {}: peers {} as {}",
@@ -67,10 +84,11 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
                     }
                 );
             }
-            Box::new(bus.start(&sim, cfg.envs)?)
+            let env = SlowEnv::wrap(Box::new(bus.start(&sim, cfg.envs)?), opts.step_delay);
+            Box::new(LocalEnvs::new(env, cfg.clone(), seed))
         }
     };
-    let mut learner = Learner::with_env(cfg.clone(), agent, env, seed)?;
+    let mut learner = Learner::with_source(cfg.clone(), agent, source, seed);
     let mut prior_seconds = 0.0;
     let start = Instant::now();
     if meta.is_none() && opts.init.is_none() && cfg.bc_episodes > 0 {
@@ -134,8 +152,8 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     if let Some(m) = &meta {
         learner.global_step = m.global_step;
         learner.updates = m.updates;
-        learner.episodes.started = m.episodes_started;
-        learner.episodes.done = m.episodes_done;
+        learner.episodes_started = m.episodes_started;
+        learner.episodes_done = m.episodes_done;
         learner.reward_scaler = m.reward_scaler.clone();
         prior_seconds = m.train_seconds;
         // Checkpoints from before the optimiser state was saved resume with fresh moments.
@@ -189,8 +207,8 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         reward_scaler: l.reward_scaler.clone(),
         global_step: l.global_step,
         updates: l.updates,
-        episodes_started: l.episodes.started,
-        episodes_done: l.episodes.done,
+        episodes_started: l.episodes_started,
+        episodes_done: l.episodes_done,
         train_seconds: secs,
     };
     while learner.global_step < opts.total_steps {
@@ -212,7 +230,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         let log = UpdateLog {
             update: learner.updates,
             global_step: learner.global_step,
-            episodes: learner.episodes.done,
+            episodes: learner.episodes_done,
             lr,
             stats,
             env_steps_per_s: (ro.steps * ro.envs) as f64 / (rs + us),
@@ -227,7 +245,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         bar.set_message(format!(
             "{:.0} steps/s, {} episodes, success {:.1} %, return {:.0}, len {:.0}",
             log.env_steps_per_s,
-            learner.episodes.done,
+            learner.episodes_done,
             100.0 * sr.unwrap_or(0.0),
             mr.unwrap_or(0.0),
             ml.unwrap_or(0.0)
@@ -242,6 +260,10 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         }
     }
     bar.finish();
+    learner.source.finish(learner.global_step);
+    if let Some(w) = local_workers {
+        w.wait(std::time::Duration::from_secs(10));
+    }
     let wall = start.elapsed().as_secs_f64();
     let final_dir = out.join("final");
     checkpoint::save(
@@ -258,7 +280,7 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         seed,
         global_step: learner.global_step,
         updates: learner.updates,
-        episodes: learner.episodes.done,
+        episodes: learner.episodes_done,
         wall_s: wall,
         env_steps_per_s: (learner.global_step - steps_at_start) as f64 / wall.max(1e-9),
         rollout_s: rollout_total,
@@ -266,7 +288,76 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
         final_checkpoint: final_dir,
         recent_success_rate: sr,
         recent_mean_return: mr,
+        workers: learner.source.status(),
     })
+}
+
+/// Opens the learner's side of a distributed run and, for `auv train --workers N`, starts the
+/// worker processes on this host (environments split over them in id order).
+fn start_distributed(
+    d: &Distributed,
+    cfg: &PpoConfig,
+    scene: &str,
+    seed: u64,
+    obs_len: usize,
+    opts: &TrainOptions,
+) -> Result<(WorkerPool, Option<LocalWorkers>)> {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    let spec = RunSpec {
+        run: format!("{}-{nanos:x}", std::process::id()),
+        seed,
+        scene: scene.to_string(),
+        scene_toml: run::scene_text(scene)?,
+        config: cfg.clone(),
+        obs_len: obs_len as u32,
+        step_delay_us: opts.step_delay.as_micros() as u64,
+    };
+    let mut pool_opts = d.pool.clone();
+    let mut port = None;
+    if d.spawn > 0 && pool_opts.zenoh.listen.is_empty() && pool_opts.zenoh.config_file.is_none() {
+        let p = auv_bridge::bus::zenoh_bus::reserve_port()
+            .map_err(|e| AgentError::io("reserving a loopback port", e))?;
+        pool_opts.zenoh.listen = vec![p.endpoint()];
+        port = Some(p);
+    }
+    let endpoint = pool_opts.zenoh.listen.first().cloned();
+    let pool = WorkerPool::open(pool_opts, spec)?;
+    drop(port);
+    if d.spawn == 0 {
+        return Ok((pool, None));
+    }
+    if cfg.envs < d.spawn {
+        return Err(AgentError::Other(format!(
+            "--workers {} needs at least as many environments (--envs {})",
+            d.spawn, cfg.envs
+        )));
+    }
+    let exe = d.worker_exe()?;
+    let endpoint = endpoint.ok_or_else(|| {
+        AgentError::Other("--workers: the learner listens on no endpoint to give them".into())
+    })?;
+    let mut children = LocalWorkers(Vec::new());
+    for k in 0..d.spawn {
+        let envs = cfg.envs / d.spawn + usize::from(k < cfg.envs % d.spawn);
+        let child = std::process::Command::new(&exe)
+            .args([
+                "worker",
+                "--quiet",
+                "--name",
+                &d.pool.name,
+                "--connect",
+                &endpoint,
+            ])
+            .args(["--envs", &envs.to_string(), "--id", &format!("w{k:03}")])
+            .stdin(std::process::Stdio::null())
+            .spawn()
+            .map_err(|e| AgentError::io(exe.display().to_string(), e))?;
+        children.0.push(child);
+    }
+    Ok((pool, Some(children)))
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -331,5 +422,159 @@ pub fn bench(cfg: PpoConfig, scene_name: &str, seed: u64, updates: usize) -> Res
         rollout_fraction: rs / (rs + us),
         rollout_env_steps_per_s: steps as f64 / rs,
         torch_threads: cfg.torch_threads,
+    })
+}
+
+/// One row of `auv bench distributed`.
+#[derive(Debug, Clone, Serialize)]
+pub struct DistributedBenchRow {
+    /// `in-process` or `workers`.
+    pub mode: &'static str,
+    pub workers: usize,
+    pub envs: usize,
+    pub updates: usize,
+    pub env_steps: u64,
+    pub wall_s: f64,
+    /// End to end: rollouts collected and learned from per second.
+    pub env_steps_per_s: f64,
+    /// Collection alone: the rollout's env-steps over the time the learner waited for it.
+    pub collect_env_steps_per_s: f64,
+    /// The learner's update alone: env-steps of rollouts it consumes per second.
+    pub update_env_steps_per_s: f64,
+    /// `env_steps_per_s` over the in-process row's.
+    pub vs_in_process: f64,
+    /// `collect_env_steps_per_s` over the one-worker row's.
+    pub collect_vs_one_worker: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct DistributedBenchReport {
+    pub algo: String,
+    pub scene: String,
+    pub envs: usize,
+    pub rollout_steps: usize,
+    pub env_step_delay_ms: f64,
+    pub torch_threads: usize,
+    pub rows: Vec<DistributedBenchRow>,
+}
+
+/// In-process training beside training with each worker count of `workers` (processes on
+/// this host over Zenoh on loopback), `updates` timed updates each, after one warm-up.
+pub fn bench_distributed(
+    cfg: PpoConfig,
+    scene_name: &str,
+    seed: u64,
+    updates: usize,
+    workers: &[usize],
+    step_delay: std::time::Duration,
+) -> Result<DistributedBenchReport> {
+    cfg.validate()?;
+    tch::set_num_threads(cfg.torch_threads as i32);
+    let sim = cfg.sim_config(load_scene(scene_name)?);
+    let obs_len = sim.obs.len();
+    let updates = updates.max(1);
+    let time = |learner: &mut Learner| -> Result<(u64, f64, f64, f64)> {
+        learner.reset_envs()?;
+        let ro = learner.collect(&mut |_| Ok(()))?;
+        learner.update(&ro, cfg.lr)?;
+        let (steps0, t0) = (learner.global_step, Instant::now());
+        let (mut rs, mut us) = (0.0, 0.0);
+        for _ in 0..updates {
+            let a = Instant::now();
+            let ro = learner.collect(&mut |_| Ok(()))?;
+            let b = Instant::now();
+            learner.update(&ro, cfg.lr)?;
+            rs += (b - a).as_secs_f64();
+            us += b.elapsed().as_secs_f64();
+        }
+        Ok((
+            learner.global_step - steps0,
+            t0.elapsed().as_secs_f64(),
+            rs,
+            us,
+        ))
+    };
+    let row = |mode, w, (steps, wall, rs, us): (u64, f64, f64, f64)| DistributedBenchRow {
+        mode,
+        workers: w,
+        envs: cfg.envs,
+        updates,
+        env_steps: steps,
+        wall_s: wall,
+        env_steps_per_s: steps as f64 / wall,
+        collect_env_steps_per_s: steps as f64 / rs,
+        update_env_steps_per_s: steps as f64 / us,
+        vs_in_process: 1.0,
+        collect_vs_one_worker: None,
+    };
+    let env = SlowEnv::wrap(
+        Box::new(InProcessEnv::new(sim.clone(), cfg.envs)),
+        step_delay,
+    );
+    let mut learner = Learner::with_source(
+        cfg.clone(),
+        Agent::new(&cfg, obs_len, seed),
+        Box::new(LocalEnvs::new(env, cfg.clone(), seed)),
+        seed,
+    );
+    let mut rows = vec![row("in-process", 0, time(&mut learner)?)];
+    drop(learner);
+    let opts = TrainOptions {
+        scene: scene_name.to_string(),
+        seed,
+        out: std::env::temp_dir(),
+        total_steps: 0,
+        resume: false,
+        init: None,
+        progress: false,
+        bus: None,
+        distributed: None,
+        step_delay,
+    };
+    for &w in workers {
+        let d = Distributed {
+            pool: auv_rollout::link::PoolOptions {
+                name: format!("bench-{}-{w}", std::process::id()),
+                zenoh: Default::default(),
+                workers_min: w,
+                deadline: std::time::Duration::from_secs(600),
+                verbose: false,
+            },
+            spawn: w,
+            worker_exe: None,
+        };
+        let (pool, kids) = start_distributed(&d, &cfg, scene_name, seed, obs_len, &opts)?;
+        let mut learner = Learner::with_source(
+            cfg.clone(),
+            Agent::new(&cfg, obs_len, seed),
+            Box::new(pool),
+            seed,
+        );
+        rows.push(row("workers", w, time(&mut learner)?));
+        learner.source.finish(learner.global_step);
+        drop(learner);
+        if let Some(k) = kids {
+            k.wait(std::time::Duration::from_secs(10));
+        }
+    }
+    let base = rows[0].env_steps_per_s;
+    let one = rows
+        .iter()
+        .find(|r| r.workers == 1)
+        .map(|r| r.collect_env_steps_per_s);
+    for r in &mut rows {
+        r.vs_in_process = r.env_steps_per_s / base;
+        if r.mode == "workers" {
+            r.collect_vs_one_worker = one.map(|o| r.collect_env_steps_per_s / o);
+        }
+    }
+    Ok(DistributedBenchReport {
+        algo: cfg.algo.clone(),
+        scene: scene_name.to_string(),
+        envs: cfg.envs,
+        rollout_steps: cfg.steps_per_env() * cfg.envs,
+        env_step_delay_ms: step_delay.as_secs_f64() * 1000.0,
+        torch_threads: cfg.torch_threads,
+        rows,
     })
 }

@@ -30,6 +30,8 @@ fn opts(out: &PathBuf, steps: u64, seed: u64) -> TrainOptions {
         init: None,
         progress: false,
         bus: None,
+        distributed: None,
+        step_delay: std::time::Duration::ZERO,
     }
 }
 

@@ -31,6 +31,12 @@ enum Command {
     Run(cmd::run::RunArgs),
     /// Train a recurrent PPO agent (cpm-lstm-ppo, lstm-ppo, cpm-lstm-ppo+) or a baseline; runs auv-train (libtorch).
     Train(auv_train_args::TrainArgs),
+    /// The learner of a distributed run: trains as `train` does, on rollouts from `auv worker`s
+    /// that join over Zenoh (on any host); runs auv-train (libtorch).
+    Learner(auv_train_args::LearnerArgs),
+    /// A rollout worker of a distributed run: hosts environments and collects rollouts for the
+    /// learner with the newest weights (no libtorch).
+    Worker(auv_train_args::WorkerArgs),
     /// Evaluate a policy over many seeded episodes.
     Eval(cmd::eval::EvalArgs),
     /// Figures from training runs (`plot RUN_DIR...`) or a 3D path diagram (`plot path`).
@@ -65,7 +71,10 @@ fn main() -> std::process::ExitCode {
         Command::Scene(c) => cmd::scene::run(c),
         Command::Cpm(a) => cmd::cpm::run(a),
         Command::Run(a) => cmd::run::run(a),
-        Command::Train(_) | Command::Experiment(_) => cmd::companion::exec(),
+        Command::Train(_) | Command::Learner(_) | Command::Experiment(_) => cmd::companion::exec(),
+        Command::Worker(a) => auv_train_args::run_worker(&a)
+            .map(|_| ())
+            .map_err(Into::into),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Plot(a) => auv_plot::cli::plot(&a).map(|_| ()).map_err(Into::into),
         Command::Bench(c) => cmd::bench::run(c),

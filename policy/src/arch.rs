@@ -54,17 +54,21 @@ impl Arch {
     }
 
     fn of_ppo(m: &Meta) -> Self {
-        let c = &m.config;
+        Self::of_ppo_config(&m.config, m.obs_len, m.obs_norm.clone())
+    }
+
+    /// The network a PPO configuration trains, for observations of `obs_len`.
+    pub fn of_ppo_config(c: &PpoConfig, obs_len: usize, obs_norm: Option<RunningMeanStd>) -> Self {
         Arch {
             algo: Algo::Ppo,
             name: c.algo.clone(),
-            obs_len: m.obs_len,
+            obs_len,
             lstm_hidden: c.lstm_hidden,
             lstm_layers: c.lstm_layers,
             fc_hidden: c.fc_hidden,
             heads: c.heads,
             obs_clip: c.obs_clip,
-            obs_norm: m.obs_norm.clone(),
+            obs_norm,
             eps_end: DqnConfig::default().eps_end,
         }
     }

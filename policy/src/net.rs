@@ -108,6 +108,7 @@ enum HeadNets {
 
 /// The LSTM state of `n` environments and the step's scratch buffers, so that a step
 /// allocates nothing.
+#[derive(Clone)]
 pub struct RecurrentState {
     n: usize,
     layers: usize,
@@ -137,6 +138,21 @@ impl RecurrentState {
             let at = (layer * self.n + row) * hid;
             self.h[at..at + hid].fill(0.0);
             self.c[at..at + hid].fill(0.0);
+        }
+    }
+
+    /// The whole state, `h` and `c`, each `[layers][n][hidden]`.
+    pub fn hc(&self) -> (&[f32], &[f32]) {
+        (&self.h, &self.c)
+    }
+
+    /// Copies environment `from`'s state of `src` into row `row` (same layers and width).
+    pub fn copy_row(&mut self, row: usize, src: &RecurrentState, from: usize) {
+        let hid = self.hidden;
+        for layer in 0..self.layers.min(src.layers) {
+            let (at, sat) = ((layer * self.n + row) * hid, (layer * src.n + from) * hid);
+            self.h[at..at + hid].copy_from_slice(&src.h[sat..sat + hid]);
+            self.c[at..at + hid].copy_from_slice(&src.c[sat..sat + hid]);
         }
     }
 

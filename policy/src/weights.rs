@@ -26,6 +26,16 @@ impl Weights {
         Ok(w)
     }
 
+    /// Weights received as bytes (a learner's update, say); `label` names them in errors.
+    pub fn from_bytes(label: &str, bytes: Vec<u8>) -> Result<Self> {
+        let w = Self {
+            path: PathBuf::from(label),
+            bytes,
+        };
+        w.parsed()?;
+        Ok(w)
+    }
+
     fn parsed(&self) -> Result<SafeTensors<'_>> {
         SafeTensors::deserialize(&self.bytes).map_err(|e| PolicyError::Weights {
             path: self.path.clone(),

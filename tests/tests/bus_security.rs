@@ -3,6 +3,8 @@
 //! - only the agent's actions reach the vehicle side; the master, a sensor driver and a node
 //!   whose certificate names no role put actions that nobody receives, and a node without a
 //!   role receives nothing either;
+//! - only the learner's jobs reach the workers of a distributed run, only the workers'
+//!   rollouts reach the learner, and the simulation's roles see no training traffic;
 //! - a node without a certificate of the project's CA cannot join at all.
 //!
 //! Certificates are generated here (rcgen) into a directory the test removes. A denied put
@@ -159,6 +161,106 @@ fn only_the_agent_puts_actions_and_a_node_without_a_role_sees_nothing() {
     assert!(
         leaked.is_empty(),
         "a node whose certificate names no role receives nothing: {leaked:?}"
+    );
+}
+
+/// Distributed training behind the router: only the learner's jobs reach the workers, only
+/// the workers' rollouts reach the learner, and the simulation's roles get neither.
+#[test]
+fn only_the_learner_puts_jobs_and_only_workers_put_rollouts() {
+    let tmp = temp_dir("acl-train");
+    let pki = Pki::new(&tmp.0, "auv");
+    let (_router, port) = router(&pki, &tmp.0);
+    let run = unique_sim("acl-train");
+    let job = auv_rollout::wire::job_key(&run);
+    let rollout = auv_rollout::wire::rollout_key(&run, "w1");
+    let open = |cn: &str| {
+        client(&pki.ca(), &pki.issue(cn), port, &tmp.0, cn)
+            .unwrap_or_else(|e| panic!("a `{cn}` client with a CA certificate joins: {e}"))
+    };
+    // Senders and receivers are separate sessions: a session's own puts reach its own
+    // subscribers without passing the router.
+    let (learner, worker, rogue_worker) = (open("learner"), open("worker"), open("worker"));
+    let (rogue_learner, sim, agent, sim_listener) =
+        (open("learner"), open("sim"), open("agent"), open("sim"));
+
+    let signal = Arc::new(Signal::default());
+    let sub = |t: &ZenohTransport, key: &str| t.subscriber(key, Qos::Lockstep, signal.clone());
+    let mut worker_jobs = sub(&worker, &job).unwrap();
+    let mut learner_rollouts = sub(&learner, &rollout).unwrap();
+    let mut sim_jobs = sub(&sim_listener, &job).unwrap();
+
+    let mut job_senders: Vec<(&str, Box<dyn auv_bridge::bus::RawPublisher>)> = vec![
+        (
+            "rogue-worker",
+            rogue_worker.publisher(&job, Qos::Lockstep).unwrap(),
+        ),
+        ("sim", sim.publisher(&job, Qos::Lockstep).unwrap()),
+        ("agent", agent.publisher(&job, Qos::Lockstep).unwrap()),
+        ("learner", learner.publisher(&job, Qos::Lockstep).unwrap()),
+    ];
+    let mut rollout_senders: Vec<(&str, Box<dyn auv_bridge::bus::RawPublisher>)> = vec![
+        (
+            "learner",
+            rogue_learner.publisher(&rollout, Qos::Lockstep).unwrap(),
+        ),
+        ("sim", sim.publisher(&rollout, Qos::Lockstep).unwrap()),
+        (
+            "worker",
+            rogue_worker.publisher(&rollout, Qos::Lockstep).unwrap(),
+        ),
+    ];
+    let (mut jobs, mut rollouts, mut sim_saw) = (Vec::new(), Vec::new(), Vec::new());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut after = None;
+    while after.is_none_or(|n| n < 10) {
+        assert!(
+            Instant::now() < deadline,
+            "no job of the learner (or rollout of a worker) arrived in 20 s: jobs {jobs:?}, \
+             rollouts {rollouts:?}"
+        );
+        for (who, p) in job_senders.iter_mut().chain(rollout_senders.iter_mut()) {
+            p.put_bytes(who.as_bytes()).unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(50));
+        drain(&mut worker_jobs, &mut jobs);
+        drain(&mut learner_rollouts, &mut rollouts);
+        drain(&mut sim_jobs, &mut sim_saw);
+        if after.is_none() && !jobs.is_empty() && !rollouts.is_empty() {
+            after = Some(0);
+        }
+        after = after.map(|n| n + 1);
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    drain(&mut worker_jobs, &mut jobs);
+    drain(&mut learner_rollouts, &mut rollouts);
+    drain(&mut sim_jobs, &mut sim_saw);
+    let count = |v: &[String], who: &str| v.iter().filter(|g| *g == who).count();
+    assert!(
+        count(&jobs, "learner") >= 10,
+        "the learner's jobs arrive: {jobs:?}"
+    );
+    for denied in ["rogue-worker", "sim", "agent"] {
+        assert_eq!(
+            count(&jobs, denied),
+            0,
+            "jobs from {denied} are denied: {jobs:?}"
+        );
+    }
+    assert!(
+        count(&rollouts, "worker") >= 10,
+        "workers' rollouts arrive: {rollouts:?}"
+    );
+    for denied in ["learner", "sim"] {
+        assert_eq!(
+            count(&rollouts, denied),
+            0,
+            "rollouts from {denied} are denied: {rollouts:?}"
+        );
+    }
+    assert!(
+        sim_saw.is_empty(),
+        "the sim sees no training traffic: {sim_saw:?}"
     );
 }
 

@@ -70,6 +70,148 @@ pub struct TrainArgs {
     /// `--world-json`).
     #[arg(long, requires = "bus")]
     pub peer_threads: bool,
+    /// Collect the rollouts in this many `auv worker` processes on this host instead of in
+    /// process (the learner and workers meet over Zenoh on loopback). `--envs` stays the total:
+    /// `--envs 4 --workers 2` trains the same bytes as `--envs 4`. PPO only.
+    #[arg(long, conflicts_with = "bus", value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub workers: Option<u32>,
+    /// Each environment's step takes at least this long (milliseconds): a stand-in for a heavy
+    /// simulator or a vehicle in the loop, to measure distributed collection. PPO only.
+    #[arg(long, default_value_t = 0.0)]
+    pub env_step_delay_ms: f64,
+}
+
+/// `auv bench distributed`: PPO training with rollouts from 1, 2, 4 ... worker processes on
+/// this host, beside in-process training, on the same configuration.
+#[derive(Debug, Clone, Args)]
+pub struct BenchDistributedArgs {
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    #[arg(long, default_value = "multi-dynamic")]
+    pub scene: String,
+    /// Worker counts to measure (comma-separated); each splits the `--envs` environments.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
+    pub workers: Vec<usize>,
+    /// Timed updates per row (after one untimed warm-up update).
+    #[arg(long, default_value_t = 4)]
+    pub updates: usize,
+    /// Each environment's step takes at least this long (ms): a slow simulator or vehicle.
+    #[arg(long, default_value_t = 0.0)]
+    pub env_step_delay_ms: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Where the learner and the workers of a distributed run meet: Zenoh endpoints, or a config
+/// file (a client of a router, with TLS: `bridge/zenoh-client.json5`).
+#[derive(Debug, Clone, Args)]
+pub struct MeshArgs {
+    /// The run's name: its keys are `auv/<NAME>/train/...`. Learner and workers must agree.
+    #[arg(long, default_value = "train")]
+    pub name: String,
+    /// Zenoh endpoints to listen on, e.g. `tcp/0.0.0.0:7447` (repeatable).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Zenoh endpoints to connect to: a router, or the learner (repeatable).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// A Zenoh JSON5 config (mode, TLS, ...); --listen and --connect apply on top of it.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+impl MeshArgs {
+    pub fn zenoh(&self) -> auv_bridge::bus::zenoh_bus::ZenohOptions {
+        auv_bridge::bus::zenoh_bus::ZenohOptions {
+            config_file: self.zenoh_config.clone(),
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            no_gossip: false,
+        }
+    }
+}
+
+/// `auv learner`: the optimiser of a distributed run; rollouts come from `auv worker`s.
+#[derive(Debug, Clone, Args)]
+pub struct LearnerArgs {
+    #[command(flatten)]
+    pub train: TrainArgs,
+    #[command(flatten)]
+    pub mesh: MeshArgs,
+    /// Wait for this many workers before each update.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub workers_min: u64,
+    /// Seconds a worker has to deliver its rollout once a job is out; one that misses it is
+    /// left out of that update.
+    #[arg(long, default_value_t = 600.0)]
+    pub deadline: f64,
+}
+
+/// `auv worker`: hosts environments and collects rollouts for a learner.
+#[derive(Debug, Clone, Args)]
+pub struct WorkerArgs {
+    #[command(flatten)]
+    pub mesh: MeshArgs,
+    /// Environments this worker hosts.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u64).range(1..=4096))]
+    pub envs: u64,
+    /// The worker's id (letters, digits, `-`, `_`, `.`); environments are assigned in id
+    /// order. Default: `<hostname>-<pid>`.
+    #[arg(long)]
+    pub id: Option<String>,
+    /// Keep serving after the run finishes (until interrupted).
+    #[arg(long)]
+    pub stay: bool,
+    /// No progress lines on stderr.
+    #[arg(long)]
+    pub quiet: bool,
+    /// Print the worker's report as JSON when it stops.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl WorkerArgs {
+    /// The options of [`auv_rollout::worker::run`].
+    pub fn options(&self) -> auv_rollout::worker::WorkerOptions {
+        let id = self.id.clone().unwrap_or_else(|| {
+            let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .map(|h| h.trim().to_string())
+                .unwrap_or_else(|_| "worker".into());
+            let host: String = host
+                .chars()
+                .map(|c| {
+                    if c.is_ascii_alphanumeric() || c == '-' {
+                        c
+                    } else {
+                        '-'
+                    }
+                })
+                .collect();
+            format!("{host}-{}", std::process::id())
+        });
+        auv_rollout::worker::WorkerOptions {
+            name: self.mesh.name.clone(),
+            id,
+            envs: self.envs as usize,
+            zenoh: self.mesh.zenoh(),
+            stay: self.stay,
+            verbose: !self.quiet,
+        }
+    }
+}
+
+/// Runs `auv worker` until the run it serves finishes (or Ctrl-C).
+pub fn run_worker(
+    args: &WorkerArgs,
+) -> Result<auv_rollout::worker::WorkerReport, auv_rollout::Error> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let report = auv_rollout::worker::run(&args.options(), stop)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report).unwrap_or_default());
+    }
+    Ok(report)
 }
 
 /// `auv bench train`: end-to-end training throughput.

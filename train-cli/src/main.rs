@@ -27,6 +27,11 @@ struct Cli {
 enum Command {
     /// Train a recurrent PPO agent (cpm-lstm-ppo, lstm-ppo, cpm-lstm-ppo+) or a baseline.
     Train(TrainArgs),
+    /// The learner of a distributed run (`auv learner`).
+    Learner(auv_train_args::LearnerArgs),
+    /// A rollout worker (`auv worker`), for hosts with only this binary.
+    #[command(hide = true)]
+    Worker(auv_train_args::WorkerArgs),
     /// Run an experiment file (experiments/NAME.toml): training, evaluations, figures, table.
     Experiment(ExperimentArgs),
     /// Measure speed; prints JSON.
@@ -41,6 +46,8 @@ enum Command {
 enum BenchCommand {
     /// End-to-end training env-steps/s (rollout + update) and its split.
     Train(BenchTrainArgs),
+    /// Training with rollouts from 1, 2, 4 worker processes beside in-process training.
+    Distributed(auv_train_args::BenchDistributedArgs),
     /// A trained policy's decision through auv-policy (no libtorch) and through tch: latency
     /// at batch 1 (p50, p99) and decisions/s at larger batches, in one run.
     Policy(PolicyBenchArgs),
@@ -66,11 +73,18 @@ fn main() -> std::process::ExitCode {
         .init();
     let result = match Cli::parse().command {
         Command::Train(a) => auv_agents::cli::train(&a).map(|_| ()).map_err(Into::into),
+        Command::Learner(a) => auv_agents::cli::learner(&a).map(|_| ()).map_err(Into::into),
+        Command::Worker(a) => auv_train_args::run_worker(&a)
+            .map(|_| ())
+            .map_err(Into::into),
         Command::Experiment(a) => experiment::run(a),
         Command::Bench(BenchCommand::Train(a)) => auv_agents::cli::bench_train(&a)
             .map(|_| ())
             .map_err(Into::into),
         Command::Bench(BenchCommand::Policy(a)) => bench_policy::run(a),
+        Command::Bench(BenchCommand::Distributed(a)) => auv_agents::cli::bench_distributed(&a)
+            .map(|_| ())
+            .map_err(Into::into),
         Command::Plugin(a) => auv_bridge::cli::plugin(a),
     };
     match result {

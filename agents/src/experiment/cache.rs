@@ -21,9 +21,17 @@ pub enum StepStatus {
     Pending,
 }
 
+/// The version of what PPO training computes from its configuration. A PPO train step whose
+/// marker names another version reruns: its hash is of the configuration, which is the same,
+/// but the bytes it would train are not.
+pub const PPO_TRAINING: u32 = 2;
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Marker {
     pub format: u32,
+    /// [`PPO_TRAINING`] when the step was written (markers without it are version 1).
+    #[serde(default = "first_training")]
+    pub training: u32,
     pub id: String,
     pub hash: String,
     /// `running` or `done`.
@@ -34,6 +42,16 @@ pub struct Marker {
 }
 
 const MARKER: &str = "step.json";
+
+fn first_training() -> u32 {
+    1
+}
+
+/// A marker of a PPO train step written by other training code than this build's.
+fn other_training(step: &Step, m: &Marker) -> bool {
+    matches!(&step.kind, StepKind::Train { algo, .. } if !is_baseline_algo(algo))
+        && m.training != PPO_TRAINING
+}
 
 /// The step marker in `dir`: none when the step never started, or when the marker is of a
 /// shape this build does not read (a stale step, rerun like one whose hash differs).
@@ -76,6 +94,7 @@ fn outputs_exist(step: &Step, m: &Marker) -> bool {
 /// What a step would do now: skip, resume or (re)run.
 pub fn status(step: &Step) -> Result<StepStatus> {
     Ok(match read_marker(&step.dir)? {
+        Some(m) if other_training(step, &m) => StepStatus::Ran,
         Some(m) if m.hash == step.hash && m.status == "done" && outputs_exist(step, &m) => {
             StepStatus::Skipped
         }

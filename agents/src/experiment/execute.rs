@@ -67,6 +67,7 @@ pub fn run(exp: &Experiment, opts: &Options) -> Result<RunSummary> {
         }
         let mut marker = Marker {
             format: STEP_FORMAT,
+            training: super::cache::PPO_TRAINING,
             id: step.id.clone(),
             hash: step.hash.clone(),
             status: "running".into(),
@@ -127,6 +128,8 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
                 init: init.clone(),
                 progress: opts.progress,
                 bus: None,
+                distributed: None,
+                step_delay: std::time::Duration::ZERO,
             };
             let report = AlgoConfig::resolve(algo, None, sets, None)?.train(&topts)?;
             serde_json::to_value(&report).map_err(|e| AgentError::json("train report", e))

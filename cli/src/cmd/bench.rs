@@ -25,6 +25,9 @@ pub enum BenchCommand {
     /// A trained policy's decision through auv-policy (no libtorch) and through tch: latency
     /// at batch 1 (p50, p99) and decisions/s at larger batches, in one run; runs auv-train.
     Policy(auv_train_args::PolicyBenchArgs),
+    /// Training with rollouts from 1, 2, 4 `auv worker` processes beside in-process training,
+    /// optionally with slow environments (`--env-step-delay-ms`); runs auv-train.
+    Distributed(auv_train_args::BenchDistributedArgs),
 }
 
 #[derive(Args)]
@@ -46,7 +49,9 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::Env(a) => env(a),
         BenchCommand::Bus(a) => auv_bridge::bench::run(a),
         BenchCommand::Wall(a) => auv_bridge::bench_wall::run(a),
-        BenchCommand::Train(_) | BenchCommand::Policy(_) => super::companion::exec(),
+        BenchCommand::Train(_) | BenchCommand::Policy(_) | BenchCommand::Distributed(_) => {
+            super::companion::exec()
+        }
     }
 }
 
