@@ -204,3 +204,65 @@ fn weights_bytes_give_the_checkpoint_policy() {
     bad.safetensors.truncate(100);
     assert!(bad.snapshot(&cfg, obs_len).is_err());
 }
+
+/// The messages as encoded match `schemas/schema.cddl`, which a non-Rust worker can follow.
+#[test]
+fn messages_match_the_published_cddl() {
+    let (shard, _) = a_shard();
+    let (cfg, obs_len, _, bytes) = model();
+    let cddl = |rule: &str| {
+        format!(
+            "root = {rule}\n{}",
+            include_str!("../../schemas/schema.cddl")
+        )
+    };
+    let weights = PolicyWeights {
+        version: 3,
+        obs_norm: read_meta(Path::new(MODEL)).unwrap().obs_norm,
+        safetensors: bytes,
+    };
+    let job = wire::Job {
+        protocol: PROTOCOL,
+        spec: wire::RunSpec {
+            run: "r".into(),
+            seed: 1,
+            scene: "multi-dynamic".into(),
+            scene_toml: "name = \"x\"".into(),
+            config: cfg,
+            obs_len: obs_len as u32,
+            step_delay_us: 0,
+        },
+        update: 3,
+        reset: true,
+        assignments: vec![wire::Assignment {
+            worker: "a".into(),
+            first_env: 2,
+            envs: 2,
+        }],
+        weights,
+    };
+    let rollout = Rollout {
+        protocol: PROTOCOL,
+        run: "r".into(),
+        worker: "a".into(),
+        update: 3,
+        shard,
+    };
+    let status = wire::Status {
+        protocol: PROTOCOL,
+        workers: vec!["a".into()],
+        ..wire::Status::default()
+    };
+    for (rule, bytes) in [
+        ("train-job", wire::encode(&job)),
+        ("train-rollout", wire::encode(&rollout)),
+        ("train-status", wire::encode(&status)),
+    ] {
+        cddl::validate_cbor_from_slice(&cddl(rule), &bytes, None)
+            .unwrap_or_else(|e| panic!("{rule} does not match schema.cddl: {e}"));
+    }
+    assert!(
+        cddl::validate_cbor_from_slice(&cddl("train-rollout"), &wire::encode(&status), None)
+            .is_err()
+    );
+}

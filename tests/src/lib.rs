@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Arc;
 
 pub mod hil;
+pub mod netns;
 pub mod pki;
 
 /// A simulation name no other test (or test process) uses, so that keys and iceoryx2 services

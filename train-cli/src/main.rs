@@ -32,6 +32,9 @@ enum Command {
     /// A rollout worker (`auv worker`), for hosts with only this binary.
     #[command(hide = true)]
     Worker(auv_train_args::WorkerArgs),
+    /// A Zenoh router (`auv router`), for hosts with only this binary.
+    #[command(hide = true)]
+    Router(auv_bridge::router::RouterArgs),
     /// Run an experiment file (experiments/NAME.toml): training, evaluations, figures, table.
     Experiment(ExperimentArgs),
     /// Measure speed; prints JSON.
@@ -77,6 +80,7 @@ fn main() -> std::process::ExitCode {
         Command::Worker(a) => auv_train_args::run_worker(&a)
             .map(|_| ())
             .map_err(Into::into),
+        Command::Router(a) => auv_bridge::router::run(&a),
         Command::Experiment(a) => experiment::run(a),
         Command::Bench(BenchCommand::Train(a)) => auv_agents::cli::bench_train(&a)
             .map(|_| ())

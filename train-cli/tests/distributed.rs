@@ -143,15 +143,6 @@ fn wait_or(what: &str, limit: Duration, mut ok: impl FnMut() -> bool, log: impl 
     }
 }
 
-fn stderr_of(mut c: Child) -> String {
-    let mut s = String::new();
-    if let Some(mut e) = c.stderr.take() {
-        let _ = e.read_to_string(&mut s);
-    }
-    let _ = c.wait();
-    s
-}
-
 #[test]
 fn workers_train_the_in_process_bytes() {
     let steps = ["--steps", "2048"];
