@@ -7,10 +7,9 @@
 //!
 //! Needs root (`ip netns`); skips with a message where namespaces cannot be created.
 
-use auv_tests::netns::{Hosts, PORT};
-use auv_tests::pki::{path, shipped, temp_dir, Pki};
+use auv_tests::netns::{client_config, Hosts};
+use auv_tests::pki::{temp_dir, Pki};
 use auv_tests::{unique_sim, wait_output};
-use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -19,21 +18,6 @@ const SCENE: &str = "multi-dynamic";
 const POLICY: &str = "cpm-greedy";
 const SEED: &str = "3";
 
-fn client_config(pki: &Pki, cn: &str, router_ip: &str, dir: &Path, name: &str) -> String {
-    let (cert, key) = pki.issue(cn);
-    path(&shipped(
-        "bridge/zenoh-client.json5",
-        &[
-            ("/etc/auv/tls/ca.pem", path(&pki.ca())),
-            ("/etc/auv/tls/agent-key.pem", path(&key)),
-            ("/etc/auv/tls/agent-cert.pem", path(&cert)),
-            ("tls/localhost:7447", format!("tls/{router_ip}:{PORT}")),
-        ],
-        dir,
-        &format!("{name}.json5"),
-    ))
-}
-
 #[test]
 fn an_episode_across_four_namespaces_through_the_secured_router_is_the_in_process_one() {
     let Some(mut hosts) = Hosts::create(3) else {
@@ -41,34 +25,7 @@ fn an_episode_across_four_namespaces_through_the_secured_router_is_the_in_proces
     };
     let tmp = temp_dir("netns");
     let pki = Pki::new(&tmp.0, "auv");
-    let router_ips: Vec<&str> = hosts.clients.iter().map(|(_, r, _)| r.as_str()).collect();
-    let (cert, key) = pki.issue_for("router", &router_ips);
-    let router_cfg = shipped(
-        "bridge/zenoh-router.json5",
-        &[
-            ("/etc/auv/tls/ca.pem", path(&pki.ca())),
-            ("/etc/auv/tls/router-key.pem", path(&key)),
-            ("/etc/auv/tls/router-cert.pem", path(&cert)),
-        ],
-        &tmp.0,
-        "router.json5",
-    );
-    let router_ns = hosts.router.clone();
-    hosts.spawn(
-        PEER,
-        &router_ns,
-        &[
-            "router",
-            "--zenoh-config",
-            &path(&router_cfg),
-            "--listen",
-            &format!("tls/0.0.0.0:{PORT}"),
-        ],
-        Stdio::null(),
-    );
-    for i in 0..3 {
-        hosts.wait_router(i);
-    }
+    hosts.start_router(PEER, &pki, &tmp.0);
 
     let sim = unique_sim("netns");
     let [(plugins_ns, plugins_r, _), (agent_ns, agent_r, _), (master_ns, master_r, _)] =

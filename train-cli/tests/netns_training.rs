@@ -8,8 +8,8 @@
 //!
 //! Needs root (`ip netns`); skips with a message where namespaces cannot be created.
 
-use auv_tests::netns::{Hosts, PORT};
-use auv_tests::pki::{path, shipped, temp_dir, Pki};
+use auv_tests::netns::{client_config, Hosts};
+use auv_tests::pki::{path, temp_dir, Pki};
 use auv_tests::wait_output;
 use std::process::Stdio;
 use std::time::Duration;
@@ -23,49 +23,9 @@ fn training_across_four_namespaces_through_the_secured_router_learns_the_corrido
     };
     let tmp = temp_dir("netns-train");
     let pki = Pki::new(&tmp.0, "auv");
-    let router_ips: Vec<&str> = hosts.clients.iter().map(|(_, r, _)| r.as_str()).collect();
-    let (cert, key) = pki.issue_for("router", &router_ips);
-    let router_cfg = shipped(
-        "bridge/zenoh-router.json5",
-        &[
-            ("/etc/auv/tls/ca.pem", path(&pki.ca())),
-            ("/etc/auv/tls/router-key.pem", path(&key)),
-            ("/etc/auv/tls/router-cert.pem", path(&cert)),
-        ],
-        &tmp.0,
-        "router.json5",
-    );
-    let router_ns = hosts.router.clone();
-    let listen = format!("tls/0.0.0.0:{PORT}");
-    hosts.spawn(
-        EXE,
-        &router_ns,
-        &[
-            "router",
-            "--zenoh-config",
-            &path(&router_cfg),
-            "--listen",
-            &listen,
-        ],
-        Stdio::null(),
-    );
-    for i in 0..3 {
-        hosts.wait_router(i);
-    }
-    let client = |cn: &str, router_ip: &str, name: &str| {
-        let (cert, key) = pki.issue(cn);
-        path(&shipped(
-            "bridge/zenoh-client.json5",
-            &[
-                ("/etc/auv/tls/ca.pem", path(&pki.ca())),
-                ("/etc/auv/tls/agent-key.pem", path(&key)),
-                ("/etc/auv/tls/agent-cert.pem", path(&cert)),
-                ("tls/localhost:7447", format!("tls/{router_ip}:{PORT}")),
-            ],
-            &tmp.0,
-            &format!("{name}.json5"),
-        ))
-    };
+    hosts.start_router(EXE, &pki, &tmp.0);
+    let client =
+        |cn: &str, router_ip: &str, name: &str| client_config(&pki, cn, router_ip, &tmp.0, name);
     let [(learner_ns, learner_r, _), (w1_ns, w1_r, _), (w2_ns, w2_r, _)] =
         <[_; 3]>::try_from(hosts.clients.clone()).unwrap();
     let name = format!("netns-{}", std::process::id());
