@@ -218,6 +218,181 @@ pub fn plot_runs(runs: &[PathBuf], out: &Path) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
+/// One point of a robustness curve: the pooled counts of the evaluations at `x`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RatePoint {
+    pub x: f64,
+    pub episodes: u64,
+    pub success: u64,
+    pub collision: u64,
+}
+
+/// One policy's robustness curve.
+#[derive(Debug, Clone)]
+pub struct RateSeries {
+    pub label: String,
+    pub points: Vec<RatePoint>,
+}
+
+/// One panel of [`plot_rate_curves`]: a rate in percent with its Wilson 95 % interval.
+fn rate_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    title: &str,
+    x_label: &str,
+    series: &[RateSeries],
+    count: fn(&RatePoint) -> u64,
+    legend: bool,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let pct = |k: u64, n: u64| 100.0 * k as f64 / n.max(1) as f64;
+    let ci = |p: &RatePoint| {
+        let [lo, hi] = auv_bridge::eval::wilson95(count(p), p.episodes);
+        (100.0 * lo, 100.0 * hi)
+    };
+    let pts = || series.iter().flat_map(|s| s.points.iter());
+    let (mut x0, mut x1) = (f64::MAX, f64::MIN);
+    let (mut y0, mut y1) = (f64::MAX, f64::MIN);
+    for p in pts() {
+        let (lo, hi) = ci(p);
+        x0 = x0.min(p.x);
+        x1 = x1.max(p.x);
+        y0 = y0.min(lo);
+        y1 = y1.max(hi);
+    }
+    if x0 > x1 {
+        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 100.0);
+    }
+    let xpad = ((x1 - x0) * 0.06).max(1e-3);
+    let ypad = ((y1 - y0) * 0.05).max(0.5);
+    let (y0, y1) = ((y0 - ypad).max(0.0), (y1 + ypad).min(100.0));
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d((x0 - xpad)..(x1 + xpad), y0..y1.max(y0 + 1.0))
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc("% of episodes (Wilson 95 % CI)")
+        .draw()
+        .map_err(err)?;
+    let n = series.len() as f64;
+    for (i, s) in series.iter().enumerate() {
+        let color = CURVE_COLORS[i % CURVE_COLORS.len()];
+        // Each series is shifted a little along x so that the intervals do not hide each other.
+        let dx = (x1 - x0).max(1e-3) * 0.008 * (i as f64 - (n - 1.0) / 2.0);
+        let mut pts: Vec<&RatePoint> = s.points.iter().collect();
+        pts.sort_by(|a, b| a.x.total_cmp(&b.x));
+        chart
+            .draw_series(LineSeries::new(
+                pts.iter().map(|p| (p.x + dx, pct(count(p), p.episodes))),
+                color.stroke_width(2),
+            ))
+            .map_err(err)?
+            .label(s.label.as_str())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        chart
+            .draw_series(pts.iter().map(|p| {
+                let (lo, hi) = ci(p);
+                ErrorBar::new_vertical(
+                    p.x + dx,
+                    lo,
+                    pct(count(p), p.episodes),
+                    hi,
+                    color.filled(),
+                    6,
+                )
+            }))
+            .map_err(err)?;
+    }
+    if legend {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
+    }
+    Ok(())
+}
+
+/// Colours of the robustness curves (Tableau 10): distinct on white, in print and on screen.
+const CURVE_COLORS: [RGBColor; 10] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+/// Success rate and collision rate against a sonar parameter, side by side, one line per
+/// series with the Wilson 95 % interval of each point: `stem.png` and `stem.svg` in `out`.
+pub fn plot_rate_curves(
+    out: &Path,
+    stem: &str,
+    title: &str,
+    x_label: &str,
+    series: &[RateSeries],
+) -> Result<Vec<PathBuf>> {
+    if series.iter().all(|s| s.points.is_empty()) {
+        return Err(PlotError::Other(format!("{stem}: no points to draw")));
+    }
+    std::fs::create_dir_all(out).map_err(|e| PlotError::io(out, e))?;
+    let png = out.join(format!("{stem}.png"));
+    let svg = out.join(format!("{stem}.svg"));
+    let size = (1400, 620);
+    draw_rates(
+        BitMapBackend::new(&png, size).into_drawing_area(),
+        title,
+        x_label,
+        series,
+    )?;
+    draw_rates(
+        SVGBackend::new(&svg, size).into_drawing_area(),
+        title,
+        x_label,
+        series,
+    )?;
+    Ok(vec![png, svg])
+}
+
+fn draw_rates<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    x_label: &str,
+    series: &[RateSeries],
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(err)?;
+    let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
+    let panels = root.split_evenly((1, 2));
+    // One legend, where the collision rates are low (the best sonar, on the left).
+    rate_panel(&panels[0], "success", x_label, series, |p| p.success, false)?;
+    rate_panel(
+        &panels[1],
+        "collision",
+        x_label,
+        series,
+        |p| p.collision,
+        true,
+    )?;
+    root.present().map_err(err)
+}
+
 /// A recorded episode as `auv_bridge::episode::EpisodeRecord` serialises it.
 #[derive(Debug, Clone, Deserialize)]
 pub struct RecordFile {
