@@ -63,7 +63,7 @@ fn outputs_exist(step: &Step, m: &Marker) -> bool {
     match &step.kind {
         StepKind::Train { .. } => step.dir.join("final").join(checkpoint::META).is_file(),
         StepKind::Eval { .. } => step.dir.join("eval.json").is_file(),
-        StepKind::Plot { .. } | StepKind::Path { .. } => {
+        StepKind::Plot { .. } | StepKind::Path { .. } | StepKind::Curve { .. } => {
             m.result["files"].as_array().is_some_and(|f| {
                 !f.is_empty()
                     && f.iter()

@@ -2,15 +2,17 @@
 //! as its marker says, through the library's own train, eval and plot functions.
 
 use super::cache::{status, upstream_ids, write_marker, Marker, StepStatus};
-use super::plan::{plan, EvalSource, Options, Step, StepKind};
+use super::plan::{plan, CurveMember, EvalSource, Options, Step, StepKind};
 use super::report::{loadavg, write_report, RunSummary, StepOutcome};
-use super::spec::{Experiment, SonarCondition};
+use super::spec::{Experiment, SonarCondition, SonarParam};
 use super::{io, slug, ExperimentError, Result, STEP_FORMAT};
 use crate::algo::AlgoConfig;
 use crate::error::AgentError;
 use crate::run::{self, load_scene, TrainOptions};
 use auv_bridge::env::InProcessEnv;
-use auv_bridge::eval::{policy_by_name, prepare_world, run_episodes, EvalSummary, Policy};
+use auv_bridge::eval::{
+    policy_by_name, prepare_world, run_episodes, wilson95, EvalSummary, Policy,
+};
 use auv_bridge::SimConfig;
 use auv_plot::{self as plot, PathFigure, PathSource};
 use std::path::PathBuf;
@@ -138,21 +140,12 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
             episodes,
             seed,
             sonar,
-            cpm_tracker,
             stochastic,
-            fixed_phase,
             envs,
             ..
         } => {
             let t = Instant::now();
-            let (mut sim, mut policy) = eval_policy(source, scene, *sonar, *envs, *stochastic)?;
-            sim.scene.fixed_phase |= *fixed_phase;
-            sonar.apply(&mut sim);
-            if let Some(t) = cpm_tracker {
-                sim.cpm.tracker = *t;
-            }
-            sim.validate()
-                .map_err(|e| AgentError::Other(e.to_string()))?;
+            let (sim, mut policy) = eval_world(&step.kind)?;
             let min_steps = sim.scene.min_steps();
             let mut env = InProcessEnv::new(sim, *envs);
             let bar = if opts.progress {
@@ -188,6 +181,12 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
             let files = plot::plot_runs(runs, &step.dir)?;
             Ok(serde_json::json!({ "files": files_json(&files)? }))
         }
+        StepKind::Curve {
+            name,
+            x,
+            sonar,
+            members,
+        } => curve(step, name, *x, sonar, members),
         StepKind::Path {
             name,
             checkpoint,
@@ -217,8 +216,130 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
     }
 }
 
+/// A robustness curve from the eval.json of its members: the figure, and its points as
+/// curve.json and as a Markdown table (curve.md).
+fn curve(
+    step: &Step,
+    name: &str,
+    x: SonarParam,
+    sonar: &str,
+    members: &[CurveMember],
+) -> Result<serde_json::Value, AgentError> {
+    let mut series: Vec<plot::RateSeries> = Vec::new();
+    let mut models: Vec<Vec<usize>> = Vec::new();
+    for m in members {
+        let p = m.dir.join("eval.json");
+        let text = std::fs::read_to_string(&p).map_err(|e| AgentError::io(&p, e))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| AgentError::json(&p, e))?;
+        let count = |k: &str| {
+            v["summary"][k]
+                .as_u64()
+                .ok_or_else(|| AgentError::Other(format!("{}: no summary.{k}", p.display())))
+        };
+        let (episodes, success, collision) =
+            (count("episodes")?, count("success")?, count("collision")?);
+        let si = match series.iter().position(|s| s.label == m.label) {
+            Some(i) => i,
+            None => {
+                series.push(plot::RateSeries {
+                    label: m.label.clone(),
+                    points: Vec::new(),
+                });
+                models.push(Vec::new());
+                series.len() - 1
+            }
+        };
+        let s = &mut series[si];
+        match s.points.iter().position(|pt| pt.x == m.x) {
+            Some(j) => {
+                let pt = &mut s.points[j];
+                pt.episodes += episodes;
+                pt.success += success;
+                pt.collision += collision;
+                models[si][j] += 1;
+            }
+            None => {
+                s.points.push(plot::RatePoint {
+                    x: m.x,
+                    episodes,
+                    success,
+                    collision,
+                });
+                models[si].push(1);
+            }
+        }
+    }
+    let title = format!("{name}: success and collisions ({sonar})");
+    let mut files = plot::plot_rate_curves(&step.dir, &slug(name), &title, x.axis(), &series)?;
+    let mut md = format!(
+        "| policy | {} | models × episodes | success | 95 % CI | collision | 95 % CI |\n|---|---|---|---|---|---|---|\n",
+        x.axis()
+    );
+    let mut points = Vec::new();
+    for (s, ms) in series.iter().zip(&models) {
+        for (pt, m) in s.points.iter().zip(ms) {
+            let pct = |k: u64| 100.0 * k as f64 / pt.episodes as f64;
+            let [slo, shi] = wilson95(pt.success, pt.episodes);
+            let [clo, chi] = wilson95(pt.collision, pt.episodes);
+            md.push_str(&format!(
+                "| {} | {} | {} × {} | {:.2} % | {:.2}–{:.2} % | {:.2} % | {:.2}–{:.2} % |\n",
+                s.label,
+                pt.x,
+                m,
+                pt.episodes / *m as u64,
+                pct(pt.success),
+                100.0 * slo,
+                100.0 * shi,
+                pct(pt.collision),
+                100.0 * clo,
+                100.0 * chi,
+            ));
+            points.push(serde_json::json!({
+                "label": s.label, "x": pt.x, "models": m, "episodes": pt.episodes,
+                "success": pt.success, "success_ci95": [slo, shi],
+                "collision": pt.collision, "collision_ci95": [clo, chi],
+            }));
+        }
+    }
+    let md_path = step.dir.join("curve.md");
+    std::fs::write(&md_path, &md).map_err(|e| AgentError::io(&md_path, e))?;
+    let value = serde_json::json!({ "name": name, "x": x, "sonar": sonar, "points": points });
+    let json_path = step.dir.join("curve.json");
+    run::write_json(&json_path, &value)?;
+    files.extend([md_path, json_path]);
+    Ok(serde_json::json!({ "files": files_json(&files)?, "points": value["points"] }))
+}
+
 fn files_json(files: &[PathBuf]) -> Result<serde_json::Value, AgentError> {
     serde_json::to_value(files).map_err(|e| AgentError::json("figure paths", e))
+}
+
+/// The world and the policy of an evaluation step: the source's world with the step's sonar,
+/// CPM tracker and phase protocol, checked.
+pub(super) fn eval_world(kind: &StepKind) -> Result<(SimConfig, Box<dyn Policy>), AgentError> {
+    let StepKind::Eval {
+        source,
+        scene,
+        sonar,
+        cpm_tracker,
+        stochastic,
+        fixed_phase,
+        envs,
+        ..
+    } = kind
+    else {
+        return Err(AgentError::Other("not an evaluation step".into()));
+    };
+    let (mut sim, policy) = eval_policy(source, scene, *sonar, *envs, *stochastic)?;
+    sim.scene.fixed_phase |= *fixed_phase;
+    sonar.apply(&mut sim);
+    if let Some(t) = cpm_tracker {
+        sim.cpm.tracker = *t;
+    }
+    sim.validate()
+        .map_err(|e| AgentError::Other(e.to_string()))?;
+    Ok((sim, policy))
 }
 
 /// The evaluated policy of an `[[eval]]` step and the environment it runs in: a checkpoint's
@@ -245,5 +366,68 @@ fn eval_policy(
                 policy_by_name(name, &sim, envs).map_err(AgentError::policy("eval policy"))?;
             Ok((sim, pol))
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use auv_plugins::sonar::SonarConfig;
+    use std::path::Path;
+
+    /// Every evaluation step of a parsed file runs in a world with the sonar its row names,
+    /// scripted policies and checkpoints alike (over a checkpoint's own realistic sonar).
+    #[test]
+    fn the_sonar_of_an_eval_row_reaches_the_simulation() {
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let text = r#"
+[defaults]
+scene = "dense"
+eval_episodes = 4
+[[eval]]
+name = "cpm-greedy"
+policy = "cpm-greedy"
+cpm_tracker = "filtered"
+sonars = [{ noise_std = 0.2, detection_probability = 0.9, occlusion = true }, "ideal", "realistic"]
+[[eval]]
+name = "dense model"
+checkpoint = "models/cpm-lstm-ppo-plus_dense_seed0"
+sonars = [{ noise_std = 0.25, detection_probability = 0.85 }, "ideal"]
+"#;
+        let exp = Experiment::parse(text, Path::new("experiments/t.toml"), &repo).unwrap();
+        assert_eq!(exp.spec.evals.len(), 5);
+        let opts = Options {
+            out: std::env::temp_dir().join("auv-sonar-reaches"),
+            smoke: false,
+            dry_run: true,
+            progress: false,
+        };
+        let steps = plan(&exp, &opts).unwrap();
+        let custom = |noise_std, detection_probability, occlusion| SonarConfig {
+            noise_std,
+            detection_probability,
+            occlusion,
+            ..SonarConfig::default()
+        };
+        let want = [
+            custom(0.2, 0.9, true),
+            SonarConfig::default(),
+            SonarConfig::realistic(),
+            custom(0.25, 0.85, false),
+            SonarConfig::default(),
+        ];
+        assert_eq!(steps.len(), want.len());
+        for (step, want) in steps.iter().zip(want) {
+            let (sim, _) = eval_world(&step.kind).unwrap();
+            assert_eq!(sim.sonar, want, "{}", step.id);
+        }
+        // The checkpoint keeps its own CPM tracker; the scripted rows get the one asked for.
+        let (sim, _) = eval_world(&steps[3].kind).unwrap();
+        assert_eq!(sim.cpm.tracker, auv_plugins::cpm::Tracker::FILTERED);
+        // Distinct sonars are distinct steps, each with its own hash.
+        let mut hashes: Vec<&str> = steps.iter().map(|s| s.hash.as_str()).collect();
+        hashes.sort();
+        hashes.dedup();
+        assert_eq!(hashes.len(), steps.len());
     }
 }

@@ -29,11 +29,11 @@ mod spec;
 
 pub use cache::{status, Marker, StepStatus};
 pub use execute::run;
-pub use plan::{config_hash, plan, EvalSource, Options, Step, StepKind};
+pub use plan::{config_hash, plan, CurveMember, EvalSource, Options, Step, StepKind};
 pub use report::{mean_sd, Row, RunSummary, StepOutcome, ThresholdRow};
 pub use spec::{
-    default_dir, find, list, Defaults, EvalSpec, Experiment, ExperimentFile, InitSpec, PathSpec,
-    PlotSpec, ReferenceSpec, ReportSpec, RunSpec, SmokeSpec, SonarCondition,
+    default_dir, find, list, CurveSpec, Defaults, EvalSpec, Experiment, ExperimentFile, InitSpec,
+    PathSpec, PlotSpec, ReferenceSpec, ReportSpec, RunSpec, SmokeSpec, SonarCondition, SonarParam,
 };
 
 use crate::error::AgentError;

@@ -1,7 +1,7 @@
 //! The plan: the steps an experiment consists of, each with the hash of what determines its
 //! output.
 
-use super::spec::{resolve_config, Experiment, InitSpec, SonarCondition};
+use super::spec::{resolve_config, Experiment, InitSpec, SonarCondition, SonarParam};
 use super::{io, slug, Result, DEFAULT_EVAL_SEED, STEP_FORMAT};
 use crate::checkpoint;
 use crate::error::AgentError;
@@ -40,6 +40,13 @@ pub enum StepKind {
         name: String,
         runs: Vec<PathBuf>,
     },
+    Curve {
+        name: String,
+        x: SonarParam,
+        /// The fixed sonar parameters, for the figure's title.
+        sonar: String,
+        members: Vec<CurveMember>,
+    },
     Path {
         name: String,
         checkpoint: Option<PathBuf>,
@@ -48,6 +55,15 @@ pub enum StepKind {
         seed: u64,
         episode: u64,
     },
+}
+
+/// One evaluation step on a robustness curve: its series (the row's label), its value of the
+/// varied sonar parameter and its directory (holding eval.json).
+#[derive(Debug, Clone)]
+pub struct CurveMember {
+    pub label: String,
+    pub x: f64,
+    pub dir: PathBuf,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -230,6 +246,8 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
         }
     }
     let dir = p.exp_dir(exp);
+    // (row, index of its step), for the curves.
+    let mut eval_steps: Vec<(usize, usize)> = Vec::new();
     for (row, e) in exp.spec.evals.iter().enumerate() {
         let label = Experiment::eval_label(e);
         let scene = exp.eval_scene(e).unwrap_or_default();
@@ -262,6 +280,7 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
                 let i = p.train_step(exp, run, s)?;
                 let t = &p.steps[i];
                 sources.push((
+                    Some(format!("seed{s}")),
                     Some(s),
                     EvalSource::Run(t.dir.join("final")),
                     serde_json::json!({"run": t.id, "hash": t.hash}),
@@ -270,26 +289,33 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
         } else if let Some(pol) = &e.policy {
             sources.push((
                 None,
+                None,
                 EvalSource::Policy(pol.clone()),
                 serde_json::json!({"policy": pol}),
             ));
-        } else if let Some(c) = &e.checkpoint {
-            let path = exp.resolve_path(c);
-            let meta = meta_hash(&path)
-                .map_err(|e| exp.err(format!("eval[{row}] (`{label}`).checkpoint: {e}")))?;
-            sources.push((
-                None,
-                EvalSource::Checkpoint(path.clone()),
-                serde_json::json!({"checkpoint": c, "meta": meta}),
-            ));
+        } else {
+            let many = !e.checkpoints.is_empty();
+            for (j, c) in e.checkpoint.iter().chain(&e.checkpoints).enumerate() {
+                let path = exp.resolve_path(c);
+                let meta = meta_hash(&path)
+                    .map_err(|e| exp.err(format!("eval[{row}] (`{label}`).checkpoint: {e}")))?;
+                sources.push((
+                    many.then(|| j.to_string()),
+                    None,
+                    EvalSource::Checkpoint(path.clone()),
+                    serde_json::json!({"checkpoint": c, "meta": meta}),
+                ));
+            }
         }
-        for (train_seed, source, src_id) in sources {
+        // (suffix of the step's directory, training seed, source, its identity): one per model.
+        for (suffix, train_seed, source, src_id) in sources {
             let mut id = base.clone();
             id["source"] = src_id;
-            let leaf = match train_seed {
-                Some(s) => format!("{slug}-seed{s}"),
+            let leaf = match suffix {
+                Some(x) => format!("{slug}-{x}"),
                 None => slug.clone(),
             };
+            eval_steps.push((row, p.steps.len()));
             p.push(
                 format!("{}/eval/{leaf}", exp.name),
                 dir.join("eval").join(&leaf),
@@ -310,6 +336,40 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
                 },
             );
         }
+    }
+    for c in &exp.spec.curves {
+        let mut members = Vec::new();
+        let mut ids = Vec::new();
+        for &(row, i) in &eval_steps {
+            let e = &exp.spec.evals[row];
+            let sonar = e.sonar.config();
+            let on_scene = c
+                .scene
+                .as_ref()
+                .is_none_or(|sc| exp.eval_scene(e).as_ref() == Some(sc));
+            if !(c.holds(&sonar) && on_scene) {
+                continue;
+            }
+            let st = &p.steps[i];
+            members.push(CurveMember {
+                label: Experiment::eval_label(e),
+                x: c.x.of(&sonar),
+                dir: st.dir.clone(),
+            });
+            ids.push(serde_json::json!({"run": st.id, "hash": st.hash}));
+        }
+        let fixed = c.fixed_label();
+        p.push(
+            format!("{}/plots/{}", exp.name, c.name),
+            dir.join("plots").join(slug(&c.name)),
+            serde_json::json!({"kind": "curve", "x": c.x, "evals": ids}),
+            StepKind::Curve {
+                name: c.name.clone(),
+                x: c.x,
+                sonar: fixed,
+                members,
+            },
+        );
     }
     for pl in &exp.spec.plots {
         let mut runs = Vec::new();

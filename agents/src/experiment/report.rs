@@ -151,7 +151,7 @@ pub(super) fn write_report(
         rows.push(Row {
             label: Experiment::eval_label(e),
             scene: exp.eval_scene(e).unwrap_or_default(),
-            sonar: e.sonar.name().into(),
+            sonar: e.sonar.name(),
             models: sums.len(),
             episodes_per_model: sums[0].episodes,
             success,
@@ -220,9 +220,27 @@ pub(super) fn write_report(
     }
     let plots: Vec<serde_json::Value> = markers
         .iter()
-        .filter(|(s, _)| matches!(s.kind, StepKind::Plot { .. } | StepKind::Path { .. }))
+        .filter(|(s, _)| {
+            matches!(
+                s.kind,
+                StepKind::Plot { .. } | StepKind::Path { .. } | StepKind::Curve { .. }
+            )
+        })
         .filter_map(|(_, m)| m.as_ref().map(|m| m.result["files"].clone()))
         .collect();
+    // (name, table) of every robustness curve drawn.
+    let mut curves: Vec<(String, String)> = Vec::new();
+    for (st, m) in &markers {
+        if let (StepKind::Curve { name, .. }, Some(m)) = (&st.kind, m) {
+            if m.status == "done" {
+                let p = st.dir.join("curve.md");
+                curves.push((
+                    name.clone(),
+                    std::fs::read_to_string(&p).map_err(|e| io(&p, e))?,
+                ));
+            }
+        }
+    }
     let machine = serde_json::json!({
         "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         "loadavg_start": load_start, "loadavg_end": loadavg(),
@@ -247,6 +265,7 @@ pub(super) fn write_report(
         train_rows: &train_rows,
         thresholds: &thresholds,
         plots: &plots,
+        curves: &curves,
         machine: &machine,
     };
     let p = out.join("table.md");
@@ -294,6 +313,7 @@ struct Markdown<'a> {
     train_rows: &'a [serde_json::Value],
     thresholds: &'a [ThresholdRow],
     plots: &'a [serde_json::Value],
+    curves: &'a [(String, String)],
     machine: &'a serde_json::Value,
 }
 
@@ -306,6 +326,7 @@ impl fmt::Display for Markdown<'_> {
             train_rows,
             thresholds,
             plots,
+            curves,
             machine,
         } = *self;
         // How the budget reads in the title and in the command line.
@@ -361,7 +382,11 @@ impl fmt::Display for Markdown<'_> {
             }
         }
         for (scene, sonar) in &groups {
-            writeln!(s, "## Evaluation: {scene}, {sonar} sonar\n")?;
+            if sonar.contains(' ') {
+                writeln!(s, "## Evaluation: {scene}, sonar {sonar}\n")?;
+            } else {
+                writeln!(s, "## Evaluation: {scene}, {sonar} sonar\n")?;
+            }
             writeln!(
             s,
             "Success, fail and the outcome split are pooled over the models (one per training seed); \
@@ -403,7 +428,7 @@ impl fmt::Display for Markdown<'_> {
                 .spec
                 .references
                 .iter()
-                .filter(|r| &r.scene == scene && r.sonar.name() == sonar)
+                .filter(|r| &r.scene == scene && &r.sonar.name() == sonar)
             {
                 writeln!(
                     s,
@@ -418,6 +443,12 @@ impl fmt::Display for Markdown<'_> {
                 )?;
             }
             writeln!(s)?;
+        }
+        for (name, table) in curves {
+            writeln!(
+                s,
+                "## Curve: {name}\n\nPooled over the models of each row; Wilson 95 % intervals.\n\n{table}"
+            )?;
         }
         if !thresholds.is_empty() {
             writeln!(

@@ -30,6 +30,8 @@ pub struct ExperimentFile {
     pub plots: Vec<PlotSpec>,
     #[serde(default, rename = "path")]
     pub paths: Vec<PathSpec>,
+    #[serde(default, rename = "curve")]
+    pub curves: Vec<CurveSpec>,
     #[serde(default)]
     pub report: ReportSpec,
     pub smoke: Option<SmokeSpec>,
@@ -93,30 +95,107 @@ pub struct InitSpec {
     pub checkpoint: Option<String>,
 }
 
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
+/// The sonar of an evaluation: `"ideal"`, `"realistic"`, or its parameters as a table of
+/// [`SonarConfig`]'s fields (`{ noise_std = 0.2, detection_probability = 0.9, occlusion = true }`;
+/// fields not given keep the ideal sonar's values).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub enum SonarCondition {
     /// The default sonar: exact positions, every obstacle in range detected.
     #[default]
     Ideal,
     /// `SonarConfig::realistic()`: σ = 0.1 m noise, detection probability 0.95, occlusion.
     Realistic,
+    /// A sonar given by its parameters.
+    Custom(SonarConfig),
 }
 
 impl SonarCondition {
-    pub(super) fn name(self) -> &'static str {
+    /// The label of this sonar in tables and `eval.json`.
+    pub fn name(&self) -> String {
         match self {
-            Self::Ideal => "ideal",
-            Self::Realistic => "realistic",
+            Self::Ideal => "ideal".into(),
+            Self::Realistic => "realistic".into(),
+            Self::Custom(c) => {
+                let mut s = format!(
+                    "σ {} m, detection {}, {}",
+                    c.noise_std,
+                    c.detection_probability,
+                    if c.occlusion {
+                        "occlusion"
+                    } else {
+                        "no occlusion"
+                    }
+                );
+                let d = SonarConfig::default();
+                if c.range != d.range {
+                    s.push_str(&format!(", range {} m", c.range));
+                }
+                if let Some(a) = c.fov_half_angle_deg {
+                    s.push_str(&format!(", field of view ±{a}°"));
+                }
+                s
+            }
         }
     }
-    /// Explicit both ways: a checkpoint trained with the realistic sonar still meets the ideal
-    /// one when the condition says so.
-    pub(super) fn apply(self, sim: &mut SimConfig) {
-        sim.sonar = match self {
+
+    /// The sonar this condition stands for.
+    pub fn config(&self) -> SonarConfig {
+        match self {
             Self::Ideal => SonarConfig::default(),
             Self::Realistic => SonarConfig::realistic(),
-        };
+            Self::Custom(c) => *c,
+        }
+    }
+
+    /// Explicit both ways: a checkpoint trained with the realistic sonar still meets the ideal
+    /// one when the condition says so.
+    pub(super) fn apply(&self, sim: &mut SimConfig) {
+        sim.sonar = self.config();
+    }
+}
+
+/// `"ideal"` and `"realistic"` serialise as before (the step hashes of existing evaluations
+/// do not move); a custom sonar as the table of its fields.
+impl Serialize for SonarCondition {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            Self::Ideal => s.serialize_str("ideal"),
+            Self::Realistic => s.serialize_str("realistic"),
+            Self::Custom(c) => c.serialize(s),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for SonarCondition {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = SonarCondition;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str(
+                    "\"ideal\", \"realistic\" or a table of sonar parameters (range, \
+                     fov_half_angle_deg, noise_std, detection_probability, occlusion)",
+                )
+            }
+            fn visit_str<E: serde::de::Error>(
+                self,
+                v: &str,
+            ) -> std::result::Result<Self::Value, E> {
+                match v {
+                    "ideal" => Ok(SonarCondition::Ideal),
+                    "realistic" => Ok(SonarCondition::Realistic),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
+                }
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                map: A,
+            ) -> std::result::Result<Self::Value, A::Error> {
+                SonarConfig::deserialize(serde::de::value::MapAccessDeserializer::new(map))
+                    .map(SonarCondition::Custom)
+            }
+        }
+        d.deserialize_any(V)
     }
 }
 
@@ -130,20 +209,98 @@ pub struct EvalSpec {
     /// ...a scripted policy (greedy, cpm-greedy, random, shield-greedy, cpm-lookahead,
     /// oracle)...
     pub policy: Option<String>,
-    /// ...or a checkpoint directory (e.g. a shipped model).
+    /// ...or a checkpoint directory (e.g. a shipped model)...
     pub checkpoint: Option<String>,
+    /// ...or several checkpoints (e.g. one per training seed), pooled into one row as a
+    /// run's seeds are.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub checkpoints: Vec<String>,
     /// Default: the run's scene, else `defaults.scene`.
     pub scene: Option<String>,
     pub episodes: Option<u64>,
     pub seed: Option<u64>,
     #[serde(default)]
     pub sonar: SonarCondition,
+    /// One evaluation row per sonar, in this order, in place of `sonar` (a sweep).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sonars: Vec<SonarCondition>,
     /// The CPM's velocity estimate for this evaluation (`paper`, `filtered`, ...), over the
     /// checkpoint's own. Default: the checkpoint's, or the paper's for a scripted policy.
     pub cpm_tracker: Option<Tracker>,
     #[serde(default)]
     pub stochastic: bool,
     pub envs: Option<usize>,
+}
+
+/// The sonar parameter a [`CurveSpec`] varies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SonarParam {
+    NoiseStd,
+    DetectionProbability,
+}
+
+impl SonarParam {
+    pub fn of(self, c: &SonarConfig) -> f64 {
+        match self {
+            Self::NoiseStd => c.noise_std,
+            Self::DetectionProbability => c.detection_probability,
+        }
+    }
+
+    /// `c` with this parameter set to `v`.
+    pub fn with(self, c: &SonarConfig, v: f64) -> SonarConfig {
+        let mut c = *c;
+        match self {
+            Self::NoiseStd => c.noise_std = v,
+            Self::DetectionProbability => c.detection_probability = v,
+        }
+        c
+    }
+
+    /// The axis label of a figure.
+    pub fn axis(self) -> &'static str {
+        match self {
+            Self::NoiseStd => "sonar position noise σ (m)",
+            Self::DetectionProbability => "sonar detection probability",
+        }
+    }
+}
+
+/// A robustness figure: success and collision rate of every evaluation row whose sonar differs
+/// from `sonar` only in `x`, one line per row label, against `x`, with Wilson 95 % intervals.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CurveSpec {
+    pub name: String,
+    /// The sonar parameter on the x axis.
+    pub x: SonarParam,
+    /// The other sonar parameters (its own value of `x` is ignored); default: the ideal sonar's.
+    #[serde(default)]
+    pub sonar: SonarConfig,
+    /// Only rows on this scene (default: every row that matches).
+    pub scene: Option<String>,
+}
+
+impl CurveSpec {
+    /// The sonar parameters held fixed along the curve, for its title.
+    pub fn fixed_label(&self) -> String {
+        let varied = match self.x {
+            SonarParam::NoiseStd => "σ ",
+            SonarParam::DetectionProbability => "detection ",
+        };
+        SonarCondition::Custom(self.sonar)
+            .name()
+            .split(", ")
+            .filter(|part| !part.starts_with(varied))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+
+    /// Whether a row with sonar `c` lies on this curve.
+    pub fn holds(&self, c: &SonarConfig) -> bool {
+        self.x.with(c, 0.0) == self.x.with(&self.sonar, 0.0)
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -278,9 +435,13 @@ impl Experiment {
     /// Parses and checks `text` as if read from `file`.
     pub fn parse(text: &str, file: &Path, base_dir: &Path) -> Result<Self> {
         let fname = file.display().to_string();
-        let spec: ExperimentFile = toml::from_str(text).map_err(|e| ExperimentError::File {
+        let mut spec: ExperimentFile = toml::from_str(text).map_err(|e| ExperimentError::File {
             file: fname.clone(),
             msg: e.to_string().trim_end().to_string(),
+        })?;
+        spec.evals = expand_sonars(spec.evals).map_err(|msg| ExperimentError::File {
+            file: fname.clone(),
+            msg,
         })?;
         let name = spec.name.clone().unwrap_or_else(|| {
             file.file_stem()
@@ -406,6 +567,7 @@ impl Experiment {
             .or_else(|| e.run.clone())
             .or_else(|| e.policy.clone())
             .or_else(|| e.checkpoint.clone())
+            .or_else(|| (!e.checkpoints.is_empty()).then(|| e.checkpoints.join(", ")))
             .unwrap_or_default()
     }
 
@@ -512,10 +674,11 @@ impl Experiment {
             let given = [&e.run, &e.policy, &e.checkpoint]
                 .iter()
                 .filter(|x| x.is_some())
-                .count();
+                .count()
+                + usize::from(!e.checkpoints.is_empty());
             if given != 1 {
                 return Err(self.err(format!(
-                    "{at}: give exactly one of `run`, `policy`, `checkpoint`"
+                    "{at}: give exactly one of `run`, `policy`, `checkpoint`, `checkpoints`"
                 )));
             }
             if let Some(run) = &e.run {
@@ -544,6 +707,40 @@ impl Experiment {
             }
             if e.envs == Some(0) {
                 return Err(self.err(format!("{at}.envs: must be at least 1")));
+            }
+            e.sonar
+                .config()
+                .validate()
+                .map_err(|m| self.err(format!("{at}.sonar: {m}")))?;
+        }
+        let mut curve_names = Vec::new();
+        for (i, c) in s.curves.iter().enumerate() {
+            let at = format!("curve[{i}] (`{}`)", c.name);
+            if c.name.is_empty() || curve_names.contains(&&c.name) {
+                return Err(self.err(format!("{at}.name: must be non-empty and unique")));
+            }
+            curve_names.push(&c.name);
+            c.sonar
+                .validate()
+                .map_err(|m| self.err(format!("{at}.sonar: {m}")))?;
+            let points = s
+                .evals
+                .iter()
+                .filter(|e| {
+                    c.holds(&e.sonar.config())
+                        && c.scene
+                            .as_ref()
+                            .is_none_or(|sc| self.eval_scene(e).as_ref() == Some(sc))
+                })
+                .count();
+            if points == 0 {
+                return Err(self.err(format!(
+                    "{at}: no [[eval]] row has this sonar (apart from `{}`)",
+                    serde_json::to_value(c.x)
+                        .ok()
+                        .and_then(|v| v.as_str().map(str::to_string))
+                        .unwrap_or_default()
+                )));
             }
         }
         for (i, p) in s.plots.iter().enumerate() {
@@ -575,6 +772,10 @@ impl Experiment {
             }
         }
         for (i, r) in s.references.iter().enumerate() {
+            r.sonar
+                .config()
+                .validate()
+                .map_err(|m| self.err(format!("reference[{i}] (`{}`).sonar: {m}", r.name)))?;
             if !(0.0..=1.0).contains(&r.success_rate) {
                 return Err(self.err(format!(
                     "reference[{i}] (`{}`).success_rate: {} must lie in [0, 1]",
@@ -600,6 +801,31 @@ impl Experiment {
     }
 }
 
+/// Each row with a `sonars` list becomes one row per sonar, in place.
+fn expand_sonars(evals: Vec<EvalSpec>) -> Result<Vec<EvalSpec>, String> {
+    let mut out = Vec::with_capacity(evals.len());
+    for (i, e) in evals.into_iter().enumerate() {
+        if e.sonars.is_empty() {
+            out.push(e);
+            continue;
+        }
+        if e.sonar != SonarCondition::default() {
+            return Err(format!(
+                "eval[{i}] (`{}`): give `sonar` or `sonars`, not both",
+                Experiment::eval_label(&e)
+            ));
+        }
+        for s in &e.sonars {
+            out.push(EvalSpec {
+                sonar: *s,
+                sonars: Vec::new(),
+                ..e.clone()
+            });
+        }
+    }
+    Ok(out)
+}
+
 /// A run's resolved hyper-parameters, as JSON (what the hash covers).
 pub(super) fn resolve_config(algo: &str, sets: &[String]) -> Result<serde_json::Value, AgentError> {
     AlgoConfig::resolve(algo, None, sets, None)?.hash_view()
@@ -620,5 +846,59 @@ mod tests {
         assert_eq!(sim.sonar, SonarConfig::realistic());
         SonarCondition::Ideal.apply(&mut sim);
         assert_eq!(sim.sonar, SonarConfig::default());
+        let c = SonarConfig {
+            noise_std: 0.2,
+            ..SonarConfig::default()
+        };
+        SonarCondition::Custom(c).apply(&mut sim);
+        assert_eq!(sim.sonar, c);
+    }
+
+    /// The named sonars serialise as before (what the step hashes of the shipped files cover);
+    /// a custom one as its parameters, which read back to the same sonar.
+    #[test]
+    fn sonar_conditions_serialise_by_name_or_by_parameters() {
+        let json = |c: &SonarCondition| serde_json::to_value(c).unwrap();
+        assert_eq!(json(&SonarCondition::Ideal), serde_json::json!("ideal"));
+        assert_eq!(
+            json(&SonarCondition::Realistic),
+            serde_json::json!("realistic")
+        );
+        #[derive(Deserialize)]
+        struct T {
+            sonar: SonarCondition,
+        }
+        let t: T = toml::from_str("sonar = { noise_std = 0.3, occlusion = true }").unwrap();
+        let want = SonarConfig {
+            noise_std: 0.3,
+            occlusion: true,
+            ..SonarConfig::default()
+        };
+        assert_eq!(t.sonar, SonarCondition::Custom(want));
+        assert_eq!(t.sonar.name(), "σ 0.3 m, detection 1, occlusion");
+        let back: SonarCondition = serde_json::from_value(json(&t.sonar)).unwrap();
+        assert_eq!(back, t.sonar);
+        let t: T = toml::from_str("sonar = \"realistic\"").unwrap();
+        assert_eq!(t.sonar, SonarCondition::Realistic);
+    }
+
+    #[test]
+    fn a_curve_holds_the_rows_that_differ_only_in_its_parameter() {
+        let c = CurveSpec {
+            name: "n".into(),
+            x: SonarParam::NoiseStd,
+            sonar: SonarConfig::realistic(),
+            scene: None,
+        };
+        let with = |n: f64, p: f64| SonarConfig {
+            noise_std: n,
+            detection_probability: p,
+            ..SonarConfig::realistic()
+        };
+        assert!(c.holds(&with(0.3, 0.95)));
+        assert!(c.holds(&with(0.0, 0.95)));
+        assert!(!c.holds(&with(0.1, 0.9)));
+        assert!(!c.holds(&SonarConfig::default()));
+        assert_eq!(c.fixed_label(), "detection 0.95, occlusion");
     }
 }
