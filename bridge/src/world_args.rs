@@ -44,14 +44,22 @@ pub struct PeerWorld {
     pub shield_g: Option<f64>,
     #[arg(long, value_enum, default_value = "surface")]
     pub distance: DistanceArg,
+    /// The realistic sonar: position noise 0.1 m, detection probability 0.95, occlusion. The
+    /// flags below change one of its parameters (or the ideal sonar's without this flag).
     #[arg(long)]
     pub realistic_sonar: bool,
+    /// Maximum range to the obstacle surface, metres (15).
     #[arg(long)]
     pub sonar_range: Option<f64>,
+    /// Standard deviation of the Gaussian noise on each measured centre coordinate, metres.
     #[arg(long)]
     pub sonar_noise: Option<f64>,
+    /// Probability that an obstacle in view is reported, in [0, 1].
     #[arg(long)]
     pub sonar_pd: Option<f64>,
+    /// Hide obstacles behind another obstacle (true or false).
+    #[arg(long, value_name = "BOOL")]
+    pub sonar_occlusion: Option<bool>,
     #[arg(long)]
     pub no_cpm_reward: bool,
     /// R2 per rating A, B, C, D instead of the paper's 0.2,0.1,-10,-30.
@@ -97,18 +105,7 @@ impl PeerWorld {
         if let Some(t) = self.cpm_tracker {
             c.cpm.tracker = t;
         }
-        if self.realistic_sonar {
-            c.sonar = SonarConfig::realistic();
-        }
-        if let Some(r) = self.sonar_range {
-            c.sonar.range = r;
-        }
-        if let Some(n) = self.sonar_noise {
-            c.sonar.noise_std = n;
-        }
-        if let Some(p) = self.sonar_pd {
-            c.sonar.detection_probability = p;
-        }
+        self.apply_sonar(&mut c.sonar);
         c.reward.use_cpm = !self.no_cpm_reward;
         if let Some(r) = &self.r2_ratings {
             c.reward.rating = r
@@ -120,6 +117,35 @@ impl PeerWorld {
             bail!("invalid configuration: {e}");
         }
         Ok(c)
+    }
+
+    /// Whether any sonar flag is given.
+    pub fn sets_sonar(&self) -> bool {
+        self.realistic_sonar
+            || self.sonar_range.is_some()
+            || self.sonar_noise.is_some()
+            || self.sonar_pd.is_some()
+            || self.sonar_occlusion.is_some()
+    }
+
+    /// The sonar flags over `sonar`: `--realistic-sonar` replaces it with the realistic sonar,
+    /// then each parameter flag sets its parameter. Checked by `SonarConfig::validate`.
+    pub fn apply_sonar(&self, sonar: &mut SonarConfig) {
+        if self.realistic_sonar {
+            *sonar = SonarConfig::realistic();
+        }
+        if let Some(r) = self.sonar_range {
+            sonar.range = r;
+        }
+        if let Some(n) = self.sonar_noise {
+            sonar.noise_std = n;
+        }
+        if let Some(p) = self.sonar_pd {
+            sonar.detection_probability = p;
+        }
+        if let Some(o) = self.sonar_occlusion {
+            sonar.occlusion = o;
+        }
     }
 
     /// The flags that reproduce this world in another process.
@@ -167,6 +193,9 @@ impl PeerWorld {
                 // `{:?}` prints the shortest string that parses back to the same f64.
                 a.extend([f.into(), format!("{v:?}")]);
             }
+        }
+        if let Some(o) = self.sonar_occlusion {
+            a.extend(["--sonar-occlusion".into(), o.to_string()]);
         }
         flag(&mut a, self.no_cpm_reward, "--no-cpm-reward");
         if let Some(r) = &self.r2_ratings {

@@ -1,5 +1,6 @@
 //! `auv eval --checkpoint` evaluates on the scene the checkpoint was trained on unless `--scene`
-//! says otherwise, and refuses world flags that the checkpoint already fixes.
+//! says otherwise, refuses world flags that the checkpoint already fixes, and takes the sonar
+//! flags over the checkpoint's own sonar.
 
 use std::path::PathBuf;
 use std::process::{Command, Output, Stdio};
@@ -69,19 +70,71 @@ fn checkpoint_eval_defaults_to_the_training_scene_and_rejects_fixed_flags() {
     // multi-dynamic's step limit (1386) and start differ: the same policy gives another result.
     assert_ne!(default, eval(&["--scene", "multi-dynamic"]));
 
-    let out = auv(&[
-        "eval",
-        "--checkpoint",
-        ck,
-        "--episodes",
-        "2",
-        "--realistic-sonar",
-    ]);
+    let out = auv(&["eval", "--checkpoint", ck, "--episodes", "2", "--shield"]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("--realistic-sonar cannot be combined with --checkpoint"),
+        err.contains("--shield cannot be combined with --checkpoint"),
         "{err}"
     );
     let _ = std::fs::remove_dir_all(ck);
+}
+
+fn shipped_dense_model() -> String {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../models/cpm-lstm-ppo-plus_dense_seed0")
+        .to_string_lossy()
+        .into_owned()
+}
+
+#[test]
+fn sonar_flags_change_the_checkpoints_own_sonar() {
+    let ck = shipped_dense_model();
+    let eval = |extra: &[&str]| {
+        let mut a = vec![
+            "eval",
+            "--checkpoint",
+            &ck,
+            "--episodes",
+            "12",
+            "--seed",
+            "1000003",
+            "--json",
+        ];
+        a.extend_from_slice(extra);
+        ok(&a)
+    };
+    // The model was trained under the realistic sonar and evaluates under it by default.
+    let own = eval(&[]);
+    assert_eq!(own, eval(&["--realistic-sonar"]));
+    assert_eq!(
+        own,
+        eval(&[
+            "--sonar-noise",
+            "0.1",
+            "--sonar-pd",
+            "0.95",
+            "--sonar-occlusion",
+            "true"
+        ])
+    );
+    // A much worse sonar is another evaluation.
+    let worse = eval(&["--sonar-noise", "0.3", "--sonar-pd", "0.8"]);
+    assert_ne!(own, worse);
+    let summary: serde_json::Value = serde_json::from_str(&worse).unwrap();
+    assert_eq!(summary["episodes"], 12);
+    // Out-of-range parameters are clear errors, not panics.
+    for (flag, says) in [
+        (
+            "--sonar-pd=1.5",
+            "detection probability 1.5 must be in [0, 1]",
+        ),
+        ("--sonar-noise=-0.1", "sonar noise -0.1 must be >= 0"),
+    ] {
+        let out = auv(&["eval", "--checkpoint", &ck, "--episodes", "2", flag]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(says), "{err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
 }

@@ -68,13 +68,25 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let protocol = a.protocol.unwrap_or_default();
     if let Some(ck) = &a.checkpoint {
         reject_world_flags_for_checkpoint(&a.world)?;
-        let (summary, results) = auv_policy::eval::eval_checkpoint(
+        let mut setup = auv_policy::eval::eval_setup(
             ck,
             a.world.scene.as_deref(),
+            a.envs,
+            a.stochastic || protocol.sampled_actions(),
+        )?;
+        // The sonar is the evaluation's condition: the flags change the checkpoint's own.
+        a.world.apply_sonar(&mut setup.sim.sonar);
+        if let Some(t) = a.world.cpm_tracker {
+            setup.sim.cpm.tracker = t;
+        }
+        if let Err(e) = setup.sim.validate() {
+            bail!("invalid configuration: {e}");
+        }
+        let (summary, results) = auv_policy::eval::evaluate(
+            setup,
             a.episodes,
             a.seed,
             a.envs,
-            a.stochastic || protocol.sampled_actions(),
             a.world.fixed_phase || protocol.fixed_phase(),
         )?;
         write_episodes(a.episodes_out.as_deref(), &results)?;
@@ -117,8 +129,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
     )
 }
 
-/// A checkpoint brings its own observation, shield, reward and sonar: say so rather than
-/// silently evaluate something other than what the flags ask for.
+/// A checkpoint brings its own observation, shield and reward: say so rather than silently
+/// evaluate something other than what the flags ask for. The sonar flags and `--cpm-tracker`
+/// are conditions of the evaluation and apply over the checkpoint's own.
 fn reject_world_flags_for_checkpoint(w: &WorldArgs) -> Result<()> {
     let given = [
         (w.shield, "--shield"),
@@ -126,18 +139,12 @@ fn reject_world_flags_for_checkpoint(w: &WorldArgs) -> Result<()> {
         (w.no_cpm_reward, "--no-cpm-reward"),
         (w.r2_ratings.is_some(), "--r2-ratings"),
         (w.action_conditioned, "--action-conditioned"),
-        (w.realistic_sonar, "--realistic-sonar"),
-        (w.sonar_range.is_some(), "--sonar-range"),
-        (w.sonar_noise.is_some(), "--sonar-noise"),
-        (w.sonar_pd.is_some(), "--sonar-pd"),
-        (w.cpm_tracker.is_some(), "--cpm-tracker"),
     ];
     let flags: Vec<&str> = given.iter().filter(|g| g.0).map(|g| g.1).collect();
     if !flags.is_empty() {
         bail!(
             "{} cannot be combined with --checkpoint: the checkpoint sets its own observation, \
-             shield and reward; for a sonar condition use an experiment file's \
-             `[[eval]] sonar = \"realistic\"` (see experiments/hard-dense-sonar.toml)",
+             shield and reward (the sonar flags and --cpm-tracker do apply to it)",
             flags.join(", ")
         );
     }
