@@ -59,6 +59,7 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
         "baselines-plus",
         "paper-readings",
         "paper-table2",
+        "sonar-robustness",
     ] {
         assert!(names.iter().any(|n| n == want), "missing {want}.toml");
     }
@@ -364,6 +365,168 @@ fn bad_experiment_files_name_the_file_and_the_field() {
     }
 }
 
+/// A sonar given by its parameters is checked when the file is read: out-of-range values,
+/// unknown names and fields are errors that name the file, the row and the field.
+#[test]
+fn bad_sonar_parameters_name_the_row_and_the_field() {
+    let base = "[defaults]\nscene = \"dense\"\n[[eval]]\npolicy = \"cpm-greedy\"\n";
+    let cases: &[(&str, &[&str])] = &[
+        (
+            "sonar = { noise_std = -0.1 }\n",
+            &[
+                "eval[0] (`cpm-greedy`).sonar",
+                "sonar noise -0.1 must be >= 0",
+            ],
+        ),
+        (
+            "sonar = { detection_probability = 1.2 }\n",
+            &[
+                "eval[0] (`cpm-greedy`).sonar",
+                "detection probability 1.2 must be in [0, 1]",
+            ],
+        ),
+        (
+            "sonars = [\"ideal\", { noise_std = 0.1, detection_probability = -0.5 }]\n",
+            &["eval[1] (`cpm-greedy`).sonar", "detection probability -0.5"],
+        ),
+        ("sonar = { range = 0.0 }\n", &["sonar range 0 must be > 0"]),
+        (
+            "sonar = \"foggy\"\n",
+            &["foggy", "\"ideal\", \"realistic\""],
+        ),
+        ("sonar = { noise = 0.1 }\n", &["unknown field `noise`"]),
+        ("sonar = { noise_std = \"lots\" }\n", &["noise_std"]),
+        (
+            "sonar = \"realistic\"\nsonars = [\"ideal\"]\n",
+            &["eval[0]", "give `sonar` or `sonars`, not both"],
+        ),
+        (
+            "[[curve]]\nname = \"c\"\nx = \"noise_std\"\nsonar = { detection_probability = 0.5 }\n",
+            &["curve[0] (`c`)", "no [[eval]] row has this sonar"],
+        ),
+        ("[[curve]]\nname = \"c\"\nx = \"range\"\n", &["x", "range"]),
+    ];
+    for (body, needles) in cases {
+        let msg = parse_err(&format!("{base}{body}"));
+        assert!(msg.starts_with("experiments/broken.toml: "), "{msg}");
+        for n in *needles {
+            assert!(msg.contains(n), "`{n}` not in: {msg}");
+        }
+    }
+}
+
+/// Sonar sweeps: one row per sonar, the rows of a sweep on the same episodes (greedy reads no
+/// sonar, so its counts do not move; cpm-greedy does), checkpoints pooled into one row, and a
+/// curve per swept parameter with every row's points, drawn as PNG and SVG. The shipped
+/// `sonar-robustness` file runs at its smoke budget with the others above.
+#[test]
+fn sonar_sweeps_make_one_row_per_sonar_and_their_curves() {
+    let sweep = r#"[
+    { noise_std = 0.0, detection_probability = 0.95, occlusion = true },
+    { noise_std = 0.3, detection_probability = 0.95, occlusion = true },
+    { noise_std = 0.1, detection_probability = 0.8, occlusion = true },
+    { noise_std = 0.1, detection_probability = 0.95, occlusion = true },
+]"#;
+    let text = format!(
+        r#"
+[defaults]
+scene = "dense"
+eval_episodes = 6
+[[eval]]
+name = "dense models"
+checkpoints = ["models/cpm-lstm-ppo-plus_dense_seed0", "models/cpm-lstm-ppo-plus_dense_seed1"]
+sonars = {sweep}
+[[eval]]
+name = "greedy"
+policy = "greedy"
+sonars = {sweep}
+[[eval]]
+name = "cpm-greedy"
+policy = "cpm-greedy"
+sonars = {sweep}
+[[curve]]
+name = "noise"
+x = "noise_std"
+sonar = {{ detection_probability = 0.95, occlusion = true }}
+[[curve]]
+name = "detection"
+x = "detection_probability"
+sonar = {{ noise_std = 0.1, occlusion = true }}
+"#
+    );
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let exp = Experiment::parse(&text, Path::new("experiments/sweep.toml"), &repo).unwrap();
+    let out = tmp("sonar-sweep");
+    let o = Options {
+        smoke: false,
+        ..opts(&out)
+    };
+    let s = experiment::run(&exp, &o).unwrap();
+    assert!(s.steps.iter().all(|o| o.status == StepStatus::Ran));
+    let dir = out.join("sweep");
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("experiment.json")).unwrap())
+            .unwrap();
+    let rows = doc["table"].as_array().unwrap();
+    assert_eq!(rows.len(), 3 * 4);
+    assert_eq!(rows[0]["sonar"], "σ 0 m, detection 0.95, occlusion");
+    assert_eq!(rows[2]["sonar"], "σ 0.1 m, detection 0.8, occlusion");
+    // The checkpoints pool into one row per sonar.
+    assert_eq!(rows[0]["models"], 2);
+    assert_eq!(rows[0]["episodes"], 12);
+    let of = |label: &str| -> Vec<&serde_json::Value> {
+        rows.iter().filter(|r| r["label"] == label).collect()
+    };
+    let greedy = of("greedy");
+    for r in &greedy {
+        for k in ["success", "collision", "time_limit", "avg_steps_mean"] {
+            assert_eq!(r[k], greedy[0][k], "{k}: {r}");
+        }
+    }
+    let cg = of("cpm-greedy");
+    assert_ne!(
+        (&cg[0]["success"], &cg[0]["avg_steps_mean"]),
+        (&cg[1]["success"], &cg[1]["avg_steps_mean"]),
+        "σ = 0 and σ = 0.3 m gave cpm-greedy the same episodes"
+    );
+    for (curve, xs) in [
+        ("noise", vec![0.0, 0.1, 0.3]),
+        ("detection", vec![0.8, 0.95]),
+    ] {
+        let d = dir.join("plots").join(curve);
+        assert!(d.join(format!("{curve}.png")).is_file());
+        assert!(d.join(format!("{curve}.svg")).is_file());
+        let c: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("curve.json")).unwrap()).unwrap();
+        let pts = c["points"].as_array().unwrap();
+        assert_eq!(pts.len(), 3 * xs.len(), "{curve}");
+        for label in ["dense models", "greedy", "cpm-greedy"] {
+            let mut got: Vec<f64> = pts
+                .iter()
+                .filter(|p| p["label"] == label)
+                .map(|p| p["x"].as_f64().unwrap())
+                .collect();
+            got.sort_by(f64::total_cmp);
+            assert_eq!(got, xs, "{curve}: {label}");
+        }
+        for p in pts {
+            let n = p["episodes"].as_u64().unwrap();
+            assert_eq!(n, 6 * p["models"].as_u64().unwrap());
+            for (k, ci) in [("success", "success_ci95"), ("collision", "collision_ci95")] {
+                let rate = p[k].as_u64().unwrap() as f64 / n as f64;
+                let ci = p[ci].as_array().unwrap();
+                assert!(ci[0].as_f64().unwrap() <= rate && rate <= ci[1].as_f64().unwrap());
+            }
+        }
+        let md = std::fs::read_to_string(dir.join("table.md")).unwrap();
+        assert!(md.contains(&format!("## Curve: {curve}")));
+    }
+    // A second invocation skips every step, curves included.
+    let s = experiment::run(&exp, &o).unwrap();
+    assert!(s.steps.iter().all(|o| o.status == StepStatus::Skipped));
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 /// `[[eval]]` and `[[path]]` take every scripted policy of the registry.
 #[test]
 fn every_scripted_policy_is_an_eval_and_a_path_policy() {
@@ -503,6 +666,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("paper-readings", true, "098e76358ce50920"),
         ("paper-table2", false, "e7b4c6577ad35949"),
         ("paper-table2", true, "16e97a7abba93a6e"),
+        ("sonar-robustness", false, "48acd4eda0e284f5"),
+        ("sonar-robustness", true, "b73ccfd53cb35061"),
     ];
     let out = tmp("pinned-hashes");
     let mut got = Vec::new();
