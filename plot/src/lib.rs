@@ -241,7 +241,6 @@ fn rate_panel<DB: DrawingBackend>(
     x_label: &str,
     series: &[RateSeries],
     count: fn(&RatePoint) -> u64,
-    legend: bool,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
@@ -292,11 +291,7 @@ where
                 pts.iter().map(|p| (p.x + dx, pct(count(p), p.episodes))),
                 color.stroke_width(2),
             ))
-            .map_err(err)?
-            .label(s.label.as_str())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-            });
+            .map_err(err)?;
         chart
             .draw_series(pts.iter().map(|p| {
                 let (lo, hi) = ci(p);
@@ -309,15 +304,6 @@ where
                     6,
                 )
             }))
-            .map_err(err)?;
-    }
-    if legend {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
             .map_err(err)?;
     }
     Ok(())
@@ -379,17 +365,32 @@ where
 {
     root.fill(&WHITE).map_err(err)?;
     let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
-    let panels = root.split_evenly((1, 2));
-    // One legend, where the collision rates are low (the best sonar, on the left).
-    rate_panel(&panels[0], "success", x_label, series, |p| p.success, false)?;
-    rate_panel(
-        &panels[1],
-        "collision",
-        x_label,
-        series,
-        |p| p.collision,
-        true,
-    )?;
+    // The legend below the panels, four entries a line, so that it hides no point.
+    let lines = series.len().div_ceil(4) as u32;
+    let (_, h) = root.dim_in_pixel();
+    let (charts, legend) = root.split_vertically(h.saturating_sub(12 + 26 * lines));
+    let panels = charts.split_evenly((1, 2));
+    rate_panel(&panels[0], "success", x_label, series, |p| p.success)?;
+    rate_panel(&panels[1], "collision", x_label, series, |p| p.collision)?;
+    let (w, _) = legend.dim_in_pixel();
+    let col = (w as i32 - 80) / 4;
+    for (i, s) in series.iter().enumerate() {
+        let color = CURVE_COLORS[i % CURVE_COLORS.len()];
+        let (x, y) = (70 + col * (i as i32 % 4), 14 + 26 * (i as i32 / 4));
+        legend
+            .draw(&PathElement::new(
+                vec![(x, y), (x + 28, y)],
+                color.stroke_width(3),
+            ))
+            .map_err(err)?;
+        legend
+            .draw(&Text::new(
+                s.label.as_str(),
+                (x + 36, y - 8),
+                ("sans-serif", 16),
+            ))
+            .map_err(err)?;
+    }
     root.present().map_err(err)
 }
 
