@@ -36,8 +36,8 @@ fn opts(out: &PathBuf, steps: u64, seed: u64) -> TrainOptions {
 }
 
 /// The improved configuration learns the corridor: >= 75 % success over 200 held-out episodes.
-/// Over training seeds 7-13 it scored 156-200 of 200 (docs/RESULTS.md, "Frozen observation
-/// statistics"): the bar sits below the worst seed, so that a CPU whose float kernels move
+/// Over training seeds 7-13 it scored 196-200 of 200 (docs/RESULTS.md, "Frozen observation
+/// statistics"): the bar sits far below the worst seed, so that a CPU whose float kernels move
 /// this seed's run elsewhere in that spread still passes.
 #[test]
 fn cpm_lstm_ppo_plus_learns_the_corridor() {
