@@ -90,7 +90,8 @@ fn a_shard() -> (Shard, Expect) {
 #[test]
 fn malformed_shards_are_refused() {
     let (good, want) = a_shard();
-    let cases: Vec<(&str, Box<dyn Fn(&mut Shard)>)> = vec![
+    type Corrupt = Box<dyn Fn(&mut Shard)>;
+    let cases: Vec<(&str, Corrupt)> = vec![
         ("stale", Box::new(|s| s.version = 6)),
         ("other envs", Box::new(|s| s.first_env = 0)),
         (
