@@ -17,6 +17,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
@@ -124,6 +125,11 @@ impl WorkerPool {
         }
     }
 
+    /// What changes an update (a worker lost, a rollout refused): said even when not verbose.
+    fn warn(&self, msg: impl AsRef<str>) {
+        eprintln!("learner: {}", msg.as_ref());
+    }
+
     fn publish_status(&mut self) {
         self.status.workers = self.alive.keys().cloned().collect();
         let _ = self
@@ -133,6 +139,7 @@ impl WorkerPool {
                 wire::status_key(&self.opts.name),
                 wire::encode(&self.status),
             )
+            .congestion_control(CongestionControl::Block)
             .wait();
     }
 
@@ -170,7 +177,7 @@ impl WorkerPool {
             match self.events.recv_timeout(Duration::from_millis(200)) {
                 Ok(ev) => {
                     if let Some(id) = self.membership(ev, &mut stray) {
-                        self.say(format!("worker {id} left"));
+                        self.warn(format!("worker {id} left"));
                     }
                 }
                 Err(RecvTimeoutError::Timeout) => {}
@@ -209,7 +216,7 @@ impl RolloutSource for WorkerPool {
             while let Ok(ev) = self.events.try_recv() {
                 let mut stray = Vec::new();
                 if let Some(id) = self.membership(ev, &mut stray) {
-                    self.say(format!("worker {id} left"));
+                    self.warn(format!("worker {id} left"));
                 }
                 self.status.stale += stray.len() as u64;
             }
@@ -229,6 +236,7 @@ impl RolloutSource for WorkerPool {
             self.session
                 .session()
                 .put(wire::job_key(&self.opts.name), bytes)
+                .congestion_control(CongestionControl::Block)
                 .wait()
                 .map_err(|e| Error::Protocol(format!("publishing the job: {e}")))?;
             self.last = assignments.clone();
@@ -248,7 +256,7 @@ impl RolloutSource for WorkerPool {
                 let left = deadline.saturating_duration_since(Instant::now());
                 if left.is_zero() {
                     for w in expected.keys() {
-                        self.say(format!(
+                        self.warn(format!(
                             "worker {w} missed the deadline of update {update}; going on without it"
                         ));
                         lost.insert(w.clone());
@@ -269,12 +277,12 @@ impl RolloutSource for WorkerPool {
                 let mut payloads = Vec::new();
                 if let Some(id) = self.membership(ev, &mut payloads) {
                     if expected.remove(&id).is_some() {
-                        self.say(format!(
+                        self.warn(format!(
                             "worker {id} left during update {update}; its rollout is discarded"
                         ));
                         lost.insert(id);
                     } else {
-                        self.say(format!("worker {id} left"));
+                        self.warn(format!("worker {id} left"));
                     }
                 }
                 for b in payloads {
@@ -282,7 +290,7 @@ impl RolloutSource for WorkerPool {
                         Ok(r) => r,
                         Err(e) => {
                             self.status.rejected += 1;
-                            self.say(format!("refused a rollout: {e}"));
+                            self.warn(format!("refused a rollout: {e}"));
                             continue;
                         }
                     };
@@ -310,7 +318,7 @@ impl RolloutSource for WorkerPool {
                         }
                         Err(e) => {
                             self.status.rejected += 1;
-                            self.say(format!("refused worker {}'s rollout: {e}", r.worker));
+                            self.warn(format!("refused worker {}'s rollout: {e}", r.worker));
                         }
                     }
                 }
@@ -323,7 +331,7 @@ impl RolloutSource for WorkerPool {
             if !got.is_empty() {
                 return Ok(got.into_values().collect());
             }
-            self.say(format!("no rollout for update {update}; asking again"));
+            self.warn(format!("no rollout for update {update}; asking again"));
         }
     }
 }

@@ -11,6 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::time::Duration;
+use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 #[derive(Debug, Clone)]
@@ -236,7 +237,9 @@ pub fn run(opts: &WorkerOptions, stop: Arc<AtomicBool>) -> Result<WorkerReport, 
             update: job.update,
             shard,
         };
+        // Block, never drop: a lost rollout would stall the update until its deadline.
         z.put(wire::rollout_key(&opts.name, &opts.id), wire::encode(&msg))
+            .congestion_control(CongestionControl::Block)
             .wait()
             .map_err(|e| zerr("publishing a rollout", e))?;
     }
