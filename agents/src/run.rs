@@ -13,11 +13,7 @@
 //! the training episodes' seeds and returns over a batched env ([`Episodes`]).
 
 use crate::error::{AgentError, Result};
-use auv_bridge::bus::BusKind;
-use auv_bridge::cosim::{Cosim, CosimOptions, Hosting};
 use auv_bridge::env::{StepBatch, VecEnv};
-use auv_bridge::peer::Layout;
-use auv_bridge::SimConfig;
 use auv_plugins::observation::OBS_LAYOUT_VERSION;
 use auv_plugins::scene::Scene;
 use auv_plugins::seed::{episode_seed, mix};
@@ -109,50 +105,7 @@ impl Drop for LocalWorkers {
     }
 }
 
-/// `auv train --bus`: the learner is the lockstep master, the plugins are bus peers.
-#[derive(Debug, Clone)]
-pub struct TrainBus {
-    pub kind: BusKind,
-    pub peers: Layout,
-    /// Peers as threads of this process (each with its own session or node), not processes.
-    pub threads: bool,
-    /// The executable that hosts peer processes (`plugin` subcommand); default: this one.
-    pub exe: Option<PathBuf>,
-}
-
-impl TrainBus {
-    /// Peers run as threads: when asked, and always on the in-process transport.
-    pub fn hosts_threads(&self) -> bool {
-        self.threads || self.kind == BusKind::InProcess
-    }
-
-    /// Starts the peers of `sim` and its master for `envs` environments. Peer processes get
-    /// the world as one value (`--world-json`), so any configuration runs over processes.
-    pub fn start(&self, sim: &SimConfig, envs: usize) -> Result<Cosim> {
-        let mut o = CosimOptions::new(self.kind, &format!("train-{}", std::process::id()), envs);
-        o.layout = self.peers.clone();
-        o.hosting = if self.hosts_threads() {
-            Hosting::Threads
-        } else {
-            let exe = match &self.exe {
-                Some(e) => e.clone(),
-                None => {
-                    std::env::current_exe().map_err(|e| AgentError::io("current executable", e))?
-                }
-            };
-            Hosting::Processes {
-                exe,
-                extra: Vec::new(),
-            }
-        };
-        Cosim::start(sim, o).map_err(|e| {
-            AgentError::Other(format!(
-                "starting the plugin peers over {}: {e}",
-                self.kind.name()
-            ))
-        })
-    }
-}
+pub use auv_rollout::bus::TrainBus;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainReport {

@@ -66,6 +66,7 @@
 //! - [`slow`]: an environment made slow on purpose, to measure distributed collection.
 //! - [`sequences`]: how a rollout is cut into the sequences the update replays.
 
+pub mod bus;
 pub mod collect;
 mod error;
 pub mod link;

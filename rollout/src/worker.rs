@@ -25,6 +25,8 @@ pub struct WorkerOptions {
     /// Keep serving after the run finishes (the next run with this name).
     pub stay: bool,
     pub verbose: bool,
+    /// Step the environments over a bus, the plugins as peers (default: in process).
+    pub bus: Option<crate::bus::TrainBus>,
 }
 
 /// What a worker did, when it stops.
@@ -192,10 +194,11 @@ pub fn run(opts: &WorkerOptions, stop: Arc<AtomicBool>) -> Result<WorkerReport, 
                     sim.obs.len()
                 )));
             }
-            let env: Box<dyn VecEnv> = crate::slow::SlowEnv::wrap(
-                Box::new(InProcessEnv::new(sim, opts.envs)),
-                Duration::from_micros(spec.step_delay_us),
-            );
+            let inner: Box<dyn VecEnv> = match &opts.bus {
+                Some(bus) => Box::new(bus.start(&sim, opts.envs)?),
+                None => Box::new(InProcessEnv::new(sim, opts.envs)),
+            };
+            let env = crate::slow::SlowEnv::wrap(inner, Duration::from_micros(spec.step_delay_us));
             hosted = Some(Hosted {
                 run: String::new(),
                 spec_config: cfg_key,

@@ -71,6 +71,7 @@ fn bad_rollouts_are_refused_and_counted_and_the_update_gets_the_real_one() {
         zenoh: ZenohOptions::connect_to(endpoint.rsplit(':').next().unwrap().parse().unwrap()),
         stay: true,
         verbose: false,
+        bus: None,
     };
     let w_stop = stop.clone();
     let w = std::thread::spawn(move || worker::run(&w_opts, w_stop));

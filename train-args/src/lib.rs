@@ -164,6 +164,17 @@ pub struct WorkerArgs {
     /// Keep serving after the run finishes (until interrupted).
     #[arg(long)]
     pub stay: bool,
+    /// Step this worker's environments over this bus (iceoryx2, zenoh or in-process): the
+    /// plugins run as peers (see `--peers`) and the worker is their lockstep master. The same
+    /// seed collects the same rollouts as without it.
+    #[arg(long)]
+    pub bus: Option<auv_bridge::bus::BusKind>,
+    /// With --bus: the plugins' grouping into peers (as for `auv train --bus`).
+    #[arg(long, default_value = "sim-group", value_parser = auv_bridge::cli::parse_peers, requires = "bus")]
+    pub peers: auv_bridge::peer::Layout,
+    /// With --bus: host the peers as threads of this process instead of as processes.
+    #[arg(long, requires = "bus")]
+    pub peer_threads: bool,
     /// No progress lines on stderr.
     #[arg(long)]
     pub quiet: bool,
@@ -198,6 +209,12 @@ impl WorkerArgs {
             zenoh: self.mesh.zenoh(),
             stay: self.stay,
             verbose: !self.quiet,
+            bus: self.bus.map(|kind| auv_rollout::bus::TrainBus {
+                kind,
+                peers: self.peers.clone(),
+                threads: self.peer_threads,
+                exe: None,
+            }),
         }
     }
 }

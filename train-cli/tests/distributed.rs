@@ -188,7 +188,8 @@ fn workers_train_the_in_process_bytes() {
     let name = format!("bytes-{}", std::process::id());
     let mut kids = Reap(vec![
         worker(&name, &endpoint, "b", "1", &[]),
-        worker(&name, &endpoint, "a", "3", &[]),
+        // Its environments' plugins as peer processes over iceoryx2.
+        worker(&name, &endpoint, "a", "3", &["--bus", "iceoryx2"]),
     ]);
     drop(_hold);
     let out = scratch("learner");
@@ -211,7 +212,10 @@ fn workers_train_the_in_process_bytes() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    same(&out, "auv learner with workers a (3 envs) and b (1 env)");
+    same(
+        &out,
+        "auv learner with workers a (3 envs over iceoryx2) and b (1 env)",
+    );
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(report["workers"]["workers"], serde_json::json!(["a", "b"]));
     assert_eq!(report["workers"]["lost"], 0);
