@@ -43,7 +43,9 @@ fn bad_rollouts_are_refused_and_counted_and_the_update_gets_the_real_one() {
             .into(),
         config: cfg.clone(),
         obs_len: meta.obs_len as u32,
-        step_delay_us: 0,
+        // Slow steps keep the update open for 2 envs × 24 steps × 3 ms, so the flood lands in
+        // it even on a loaded machine (what arrives between updates counts as stale).
+        step_delay_us: 3000,
     };
     let port = reserve_port().unwrap();
     let endpoint = port.endpoint();
