@@ -49,6 +49,16 @@ pub fn train(args: &TrainArgs) -> Result<train::TrainReport> {
     train_with(args, distributed)
 }
 
+/// `--env-step-delay-ms` as a duration.
+fn step_delay(ms: f64) -> Result<std::time::Duration> {
+    if !(ms.is_finite() && ms >= 0.0) {
+        return Err(AgentError::Other(format!(
+            "--env-step-delay-ms {ms}: give a number of milliseconds ≥ 0"
+        )));
+    }
+    Ok(std::time::Duration::from_secs_f64(ms / 1000.0))
+}
+
 /// Where `auv learner` listens when given no endpoint: this host only.
 pub const DEFAULT_LEARNER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 
@@ -86,12 +96,7 @@ fn train_with(
     args: &TrainArgs,
     distributed: Option<crate::run::Distributed>,
 ) -> Result<train::TrainReport> {
-    if !(args.env_step_delay_ms.is_finite() && args.env_step_delay_ms >= 0.0) {
-        return Err(AgentError::Other(format!(
-            "--env-step-delay-ms {}: give a number of milliseconds ≥ 0",
-            args.env_step_delay_ms
-        )));
-    }
+    let step_delay = step_delay(args.env_step_delay_ms)?;
     let out = args
         .resume
         .clone()
@@ -112,7 +117,7 @@ fn train_with(
             exe: None,
         }),
         distributed,
-        step_delay: std::time::Duration::from_secs_f64(args.env_step_delay_ms / 1000.0),
+        step_delay,
     };
     let report = resolve(&args.cfg)?.train(&opts)?;
     if args.json {
@@ -139,12 +144,7 @@ pub fn bench_distributed(
             "bench distributed measures PPO; choose a PPO --algo".into(),
         ));
     };
-    if !(args.env_step_delay_ms.is_finite() && args.env_step_delay_ms >= 0.0) {
-        return Err(AgentError::Other(format!(
-            "--env-step-delay-ms {}: give a number of milliseconds ≥ 0",
-            args.env_step_delay_ms
-        )));
-    }
+    let step_delay = step_delay(args.env_step_delay_ms)?;
     if let Some(w) = args.workers.iter().find(|&&w| w == 0 || w > cfg.envs) {
         return Err(AgentError::Other(format!(
             "--workers {w}: each worker needs at least one of the {} environments",
@@ -157,7 +157,7 @@ pub fn bench_distributed(
         args.seed,
         args.updates,
         &args.workers,
-        std::time::Duration::from_secs_f64(args.env_step_delay_ms / 1000.0),
+        step_delay,
     )?;
     if args.json {
         write_stdout_json(&r)?;

@@ -343,25 +343,20 @@ impl Learner {
     ) -> Result<Rollout> {
         let w = self.policy_weights()?;
         let shards = self.source.collect(&w, self.updates)?;
-        let shard = Shard::join(&shards).map_err(auv_rollout::Error::from)?;
-        self.absorb(&shard, w.obs_norm.as_ref(), on_episode)
+        let shard = Shard::join(shards).map_err(auv_rollout::Error::from)?;
+        self.absorb(shard, w.obs_norm.as_ref(), on_episode)
     }
 
     /// Takes in one joined shard collected with observation statistics `norm`: logs its
     /// episodes, scales its rewards, and moves the observation statistics on.
     fn absorb(
         &mut self,
-        sh: &Shard,
+        sh: Shard,
         norm: Option<&RunningMeanStd>,
         on_episode: &mut dyn FnMut(&EpisodeLog) -> Result<()>,
     ) -> Result<Rollout> {
         let (t_len, b, l) = (sh.steps as usize, sh.envs as usize, sh.obs_len as usize);
         let rows = t_len * b;
-        let mut obs = sh.obs.clone();
-        if let Some(n) = norm {
-            obs.chunks_exact_mut(l)
-                .for_each(|r| n.apply(r, self.cfg.obs_clip));
-        }
         let mut rewards = Vec::with_capacity(rows);
         for t in 0..t_len {
             let r = t * b..(t + 1) * b;
@@ -393,8 +388,15 @@ impl Learner {
         }
         self.episodes_started += sh.episodes_started as u64;
         self.global_step += rows as u64;
+        // The statistics take in the raw observations; the update sees them as the policy did,
+        // normalised with the statistics it acted with.
         if let (Some(n), false) = (&mut self.agent.obs_norm, self.obs_norm_frozen) {
             n.update(&sh.obs);
+        }
+        let mut obs = sh.obs;
+        if let Some(n) = norm {
+            obs.chunks_exact_mut(l)
+                .for_each(|r| n.apply(r, self.cfg.obs_clip));
         }
         let (layers, hidden) = (sh.layers as usize, sh.hidden as usize);
         let width = layers * b * hidden;
@@ -412,18 +414,18 @@ impl Learner {
             envs: b,
             obs_len: l,
             obs,
-            mask: sh.mask.clone(),
+            mask: sh.mask,
             actions: sh.actions.iter().map(|&a| a as i64).collect(),
-            logp: sh.logp.clone(),
+            logp: sh.logp,
             transitions: Transitions {
-                values: sh.values.clone(),
+                values: sh.values,
                 rewards,
-                terminated: sh.terminated.clone(),
-                truncated: sh.truncated.clone(),
-                trunc_value: sh.trunc_value.clone(),
-                last_value: sh.last_value.clone(),
+                terminated: sh.terminated,
+                truncated: sh.truncated,
+                trunc_value: sh.trunc_value,
+                last_value: sh.last_value,
             },
-            starts: sh.starts.clone(),
+            starts: sh.starts,
             h,
             c,
         })

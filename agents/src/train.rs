@@ -59,7 +59,8 @@ pub fn train(cfg: PpoConfig, opts: &TrainOptions) -> Result<TrainReport> {
     let mut local_workers = None;
     let source: Box<dyn RolloutSource> = match (&opts.distributed, &opts.bus) {
         (Some(d), _) => {
-            let (pool, workers) = start_distributed(d, &cfg, &scene_name, seed, obs_len, opts)?;
+            let (pool, workers) =
+                start_distributed(d, &cfg, &scene_name, seed, obs_len, opts.step_delay)?;
             local_workers = workers;
             Box::new(pool)
         }
@@ -300,7 +301,7 @@ fn start_distributed(
     scene: &str,
     seed: u64,
     obs_len: usize,
-    opts: &TrainOptions,
+    step_delay: std::time::Duration,
 ) -> Result<(WorkerPool, Option<LocalWorkers>)> {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -313,7 +314,7 @@ fn start_distributed(
         scene_toml: run::scene_text(scene)?,
         config: cfg.clone(),
         obs_len: obs_len as u32,
-        step_delay_us: opts.step_delay.as_micros() as u64,
+        step_delay_us: step_delay.as_micros() as u64,
     };
     let mut pool_opts = d.pool.clone();
     let mut port = None;
@@ -519,18 +520,6 @@ pub fn bench_distributed(
     );
     let mut rows = vec![row("in-process", 0, time(&mut learner)?)];
     drop(learner);
-    let opts = TrainOptions {
-        scene: scene_name.to_string(),
-        seed,
-        out: std::env::temp_dir(),
-        total_steps: 0,
-        resume: false,
-        init: None,
-        progress: false,
-        bus: None,
-        distributed: None,
-        step_delay,
-    };
     for &w in workers {
         let d = Distributed {
             pool: auv_rollout::link::PoolOptions {
@@ -543,7 +532,7 @@ pub fn bench_distributed(
             spawn: w,
             worker_exe: None,
         };
-        let (pool, kids) = start_distributed(&d, &cfg, scene_name, seed, obs_len, &opts)?;
+        let (pool, kids) = start_distributed(&d, &cfg, scene_name, seed, obs_len, step_delay)?;
         let mut learner = Learner::with_source(
             cfg.clone(),
             Agent::new(&cfg, obs_len, seed),

@@ -177,6 +177,7 @@ impl Collector {
         let mut out = vec![0f32; b * NUM_ACTIONS];
         let mut values = vec![0f32; b];
         let mut actions = vec![0u8; b];
+        let (mut trunc, mut ended) = (Vec::with_capacity(b), Vec::with_capacity(b));
         for t in 0..steps {
             let batch = self.env.batch();
             sh.obs.extend_from_slice(&batch.obs[..b * l]);
@@ -212,7 +213,8 @@ impl Collector {
             sh.terminated.extend_from_slice(&batch.terminated[..b]);
             sh.truncated.extend_from_slice(&batch.truncated[..b]);
             // Time limit: the value of the final observation, from the state after the step.
-            let trunc: Vec<usize> = (0..b).filter(|&i| batch.truncated[i]).collect();
+            trunc.clear();
+            trunc.extend((0..b).filter(|&i| batch.truncated[i]));
             if !trunc.is_empty() {
                 let mut s = snap.net.state(trunc.len());
                 let mut fobs = Vec::with_capacity(trunc.len() * l);
@@ -229,7 +231,7 @@ impl Collector {
                     sh.trunc_value[t * b + i] = fv[k];
                 }
             }
-            let mut ended = Vec::new();
+            ended.clear();
             for i in 0..b {
                 self.ret[i] += batch.reward[i];
                 if batch.done(i) {
@@ -244,7 +246,7 @@ impl Collector {
                     ended.push(i);
                 }
             }
-            for i in ended {
+            for &i in &ended {
                 self.begin(i, update)?;
             }
         }

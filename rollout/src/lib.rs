@@ -29,8 +29,8 @@
 //!     c.reset(0)?;
 //! }
 //! let whole = all.collect(&snap, 0, 64, 16)?;
-//! let parts = [low.collect(&snap, 0, 64, 16)?, high.collect(&snap, 0, 64, 16)?];
-//! assert_eq!(Shard::join(&parts)?, whole);
+//! let parts = vec![low.collect(&snap, 0, 64, 16)?, high.collect(&snap, 0, 64, 16)?];
+//! assert_eq!(Shard::join(parts)?, whole);
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 //!

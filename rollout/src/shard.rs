@@ -212,14 +212,14 @@ impl Shard {
     /// The shards of one update side by side, in the order given (each already checked): the
     /// environments of part `k` follow those of part `k - 1`. Rows are re-interleaved, the
     /// sequence states re-indexed and the episode ends ordered by step, then environment.
-    pub fn join(parts: &[Shard]) -> Result<Shard, ShardError> {
+    pub fn join(mut parts: Vec<Shard>) -> Result<Shard, ShardError> {
+        if parts.len() == 1 {
+            return Ok(parts.pop().expect("one part"));
+        }
         let Some(first) = parts.first() else {
             return Err(ShardError::Join("no shard".into()));
         };
-        if parts.len() == 1 {
-            return Ok(first.clone());
-        }
-        for p in parts {
+        for p in &parts {
             for (field, a, b) in [
                 ("version", p.version, first.version),
                 ("steps", p.steps as u64, first.steps as u64),
@@ -247,7 +247,7 @@ impl Shard {
         };
         out.obs.reserve(rows * l);
         for t in 0..t_len {
-            for p in parts {
+            for p in &parts {
                 let (pb, r0) = (p.envs as usize, t * p.envs as usize);
                 let r = r0..r0 + pb;
                 out.obs.extend_from_slice(&p.obs[r0 * l..(r0 + pb) * l]);
@@ -263,7 +263,7 @@ impl Shard {
             }
         }
         let mut offset = 0usize;
-        for p in parts {
+        for p in &parts {
             let pb = p.envs as usize;
             out.episode_seeds.extend_from_slice(&p.episode_seeds);
             out.last_value.extend_from_slice(&p.last_value);
@@ -284,7 +284,7 @@ impl Shard {
         });
         let pos = |env: u32| -> usize {
             let mut off = 0;
-            for p in parts {
+            for p in &parts {
                 if env >= p.first_env && env < p.first_env + p.envs {
                     return off + (env - p.first_env) as usize;
                 }

@@ -51,7 +51,7 @@ fn columns_are_the_same_whatever_the_split() {
             .iter_mut()
             .map(|c| c.collect(&snap, update, STEPS, SEQ).unwrap())
             .collect();
-        let joined = Shard::join(&shards).unwrap();
+        let joined = Shard::join(shards).unwrap();
         assert_eq!(joined, one, "update {update}");
         let want = Expect {
             version: 7,
@@ -174,7 +174,7 @@ fn rollout_decoding_survives_any_bytes() {
                 b.truncate(cut.max(1));
                 if let Ok(r) = wire::decode_versioned::<Rollout>(&b) {
                     let _ = r.shard.check(&want, SEQ);
-                    let _ = Shard::join(&[r.shard.clone(), r.shard]);
+                    let _ = Shard::join(vec![r.shard.clone(), r.shard]);
                 }
                 Ok(())
             },
