@@ -1,11 +1,13 @@
 //! The recurrent actor-critic: one LSTM, then three tanh layers, then the six action logits and
-//! the value. Two layouts ([`Heads`]):
+//! the value. Three layouts ([`Heads`]):
 //!
 //! - `shared` (the paper presets): the paper's network as drawn, LSTM, three tanh layers, one
 //!   output layer of six logits plus the value. Half the kernels of `separate`, which matters
 //!   because per-op overhead, not arithmetic, bounds the update at this size.
 //! - `separate` (`cpm-lstm-ppo+`): three tanh layers each for the actor and the critic, so the
 //!   value loss cannot pull on the policy features.
+//! - `detached`: `separate`'s weights, with the critic reading the LSTM's output through a
+//!   stopped gradient, so only the policy's loss shapes the LSTM (sb3-contrib's `shared_lstm`).
 
 use tch::nn::{self, Module, RNN};
 use tch::{Kind, Tensor};
@@ -21,6 +23,8 @@ enum HeadNets {
     Separate {
         actor: nn::Sequential,
         critic: nn::Sequential,
+        /// The critic reads the LSTM's output without a gradient into it.
+        detached: bool,
     },
 }
 
@@ -69,10 +73,11 @@ impl Net {
         let lstm = nn::lstm(p / "lstm", obs_len, lstm_hidden, rnn_cfg);
         let n_act = auv_schemas::NUM_ACTIONS as i64;
         let heads = match heads {
-            Heads::Separate => HeadNets::Separate {
+            Heads::Separate | Heads::Detached => HeadNets::Separate {
                 // Small initial logits: a near-uniform policy to start (CleanRL's 0.01 gain).
                 actor: mlp(p / "actor", lstm_hidden, fc_hidden, n_act, 0.01),
                 critic: mlp(p / "critic", lstm_hidden, fc_hidden, 1, 1.0),
+                detached: heads == Heads::Detached,
             },
             Heads::Shared => {
                 let net = mlp(p / "trunk", lstm_hidden, fc_hidden, n_act + 1, 1.0);
@@ -117,8 +122,20 @@ impl Net {
                 let n_act = auv_schemas::NUM_ACTIONS as i64;
                 (y.narrow(1, 0, n_act), y.select(1, n_act))
             }
-            HeadNets::Separate { actor, critic } => {
-                (actor.forward(&out), critic.forward(&out).squeeze_dim(1))
+            HeadNets::Separate {
+                actor,
+                critic,
+                detached,
+            } => {
+                let critic_in = if *detached {
+                    out.detach()
+                } else {
+                    out.shallow_clone()
+                };
+                (
+                    actor.forward(&out),
+                    critic.forward(&critic_in).squeeze_dim(1),
+                )
             }
         };
         (logits, value, state)
@@ -206,5 +223,46 @@ mod tests {
             f64::try_from((l1.narrow(0, 0, 1) - l2).abs().max()).unwrap() > 1e-6,
             "row 0 kept its state"
         );
+    }
+    /// `detached` has `separate`'s weights and outputs; only the critic's gradient differs: it
+    /// stops at the LSTM.
+    #[test]
+    fn a_detached_critic_sends_no_gradient_into_the_lstm() {
+        let x = Tensor::randn([2, 5, 3], (Kind::Float, Device::Cpu));
+        let first = nn::VarStore::new(Device::Cpu);
+        let _ = Net::new(&first.root(), 3, 4, 1, 8, Heads::Separate);
+        // (LSTM gradient, critic gradient, logits, values) of the value's loss.
+        let run = |heads: Heads| {
+            let mut vs = nn::VarStore::new(Device::Cpu);
+            let net = Net::new(&vs.root(), 3, 4, 1, 8, heads);
+            vs.copy(&first).unwrap();
+            let (logits, value, _) = net.forward_flat(&x, &net.zero_state(2));
+            value.square().sum(Kind::Float).backward();
+            // An undefined gradient is one that nothing sent.
+            let grad_sum = |name: &str| {
+                let g = vs.variables()[name].grad();
+                if g.defined() {
+                    f64::try_from(g.abs().sum(Kind::Float)).unwrap()
+                } else {
+                    0.0
+                }
+            };
+            (
+                grad_sum("lstm.weight_ih_l0"),
+                grad_sum("critic.l0.weight"),
+                Vec::<f32>::try_from(logits.detach().view([-1])).unwrap(),
+                Vec::<f32>::try_from(value.detach()).unwrap(),
+            )
+        };
+        let (g_sep, gc_sep, logits_sep, v_sep) = run(Heads::Separate);
+        let (g_det, gc_det, logits_det, v_det) = run(Heads::Detached);
+        assert!(g_sep > 0.0, "separate: the value trains the LSTM");
+        assert_eq!(g_det, 0.0, "detached: the value must not reach the LSTM");
+        assert!(
+            gc_sep > 0.0 && gc_det > 0.0,
+            "both train the critic's own layers"
+        );
+        assert_eq!(logits_sep, logits_det);
+        assert_eq!(v_sep, v_det);
     }
 }

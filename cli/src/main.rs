@@ -39,6 +39,9 @@ enum Command {
     Worker(auv_train_args::WorkerArgs),
     /// Evaluate a policy over many seeded episodes.
     Eval(cmd::eval::EvalArgs),
+    /// Serve a preset's training environments to another process (e.g. a Python learner) as
+    /// JSON lines over stdin/stdout.
+    Gym(cmd::gym::GymArgs),
     /// Figures from training runs (`plot RUN_DIR...`) or a 3D path diagram (`plot path`).
     Plot(auv_plot::cli::PlotArgs),
     /// Run an experiment file (experiments/NAME.toml): training, evaluations, figures, table; runs auv-train.
@@ -76,6 +79,7 @@ fn main() -> std::process::ExitCode {
             .map(|_| ())
             .map_err(Into::into),
         Command::Eval(a) => cmd::eval::run(a),
+        Command::Gym(a) => cmd::gym::run(a),
         Command::Plot(a) => auv_plot::cli::plot(&a).map(|_| ()).map_err(Into::into),
         Command::Bench(c) => cmd::bench::run(c),
         Command::Plugin(a) => auv_bridge::cli::plugin(a),

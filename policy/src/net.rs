@@ -187,7 +187,7 @@ impl RecurrentNet {
         }
         let heads = match arch.heads {
             Heads::Shared => HeadNets::Shared(Mlp::load(w, "trunk", h, fc, n_act + 1)?),
-            Heads::Separate => HeadNets::Separate {
+            Heads::Separate | Heads::Detached => HeadNets::Separate {
                 actor: Mlp::load(w, "actor", h, fc, n_act)?,
                 critic: Mlp::load(w, "critic", h, fc, 1)?,
             },

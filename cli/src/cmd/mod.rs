@@ -5,5 +5,6 @@ pub mod common;
 pub mod companion;
 pub mod cpm;
 pub mod eval;
+pub mod gym;
 pub mod run;
 pub mod scene;

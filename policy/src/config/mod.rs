@@ -23,6 +23,9 @@ pub enum Heads {
     Shared,
     /// A tanh stack each for the actor and the critic.
     Separate,
+    /// As `separate`, with the critic's gradient stopped at the LSTM: only the actor's loss
+    /// trains the LSTM (sb3-contrib RecurrentPPO's `shared_lstm`). The weights are `separate`'s.
+    Detached,
 }
 
 fn legacy_heads() -> Heads {
