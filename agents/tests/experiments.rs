@@ -662,8 +662,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("exp3-random", true, "164fe58a3dc219fc"),
         ("hard-dense-sonar", false, "d3e6a3094cdb1d99"),
         ("hard-dense-sonar", true, "8fb73bf1fa5fab00"),
-        ("paper-readings", false, "09764557f82126ce"),
-        ("paper-readings", true, "098e76358ce50920"),
+        ("paper-readings", false, "d82784083e6a6427"),
+        ("paper-readings", true, "e1e3b6742ac26e35"),
         ("paper-table2", false, "e7b4c6577ad35949"),
         ("paper-table2", true, "16e97a7abba93a6e"),
         ("sonar-robustness", false, "48acd4eda0e284f5"),
@@ -725,7 +725,7 @@ fn the_paper_protocol_fixes_the_scene_and_samples_actions() {
             _ => {}
         }
     }
-    assert!(trains == 13 && evals == 14, "{trains} {evals}");
+    assert!(trains == 15 && evals == 16, "{trains} {evals}");
     // The readings reach the trained world.
     let cum = steps
         .iter()
@@ -735,4 +735,9 @@ fn the_paper_protocol_fixes_the_scene_and_samples_actions() {
         cum.identity["step"]["config"]["world"]["reward"]["termination"],
         "cumulative"
     );
+    let det = steps
+        .iter()
+        .find(|s| s.id.contains("lstm-ppo-detached") && matches!(s.kind, StepKind::Train { .. }))
+        .unwrap();
+    assert_eq!(det.identity["step"]["config"]["heads"], "detached");
 }
