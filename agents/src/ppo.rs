@@ -13,7 +13,7 @@
 
 pub use crate::advantage::gae;
 use crate::advantage::Transitions;
-use crate::config::PpoConfig;
+use crate::config::{Heads, PpoConfig};
 use crate::error::Result;
 use crate::model::{self, Net, State};
 use crate::normalize::{RewardScaler, RunningMeanStd};
@@ -57,6 +57,8 @@ pub fn weights_bytes(vs: &nn::VarStore) -> Result<Vec<u8>> {
 /// Scalars of one minibatch's loss.
 pub struct LossParts {
     pub loss: Tensor,
+    /// The loss's value term alone (on the graph), for its gradient diagnostic.
+    pub value_term: Tensor,
     pub policy: f64,
     pub value: f64,
     pub entropy: f64,
@@ -142,8 +144,8 @@ pub fn ppo_loss(
     let old = Tensor::from_slice(x.old_logp);
     let ratio = (new_logp - old).exp();
     let err = new_value - Tensor::from_slice(x.returns);
-    let mut loss =
-        ratio.dot(&Tensor::from_slice(&w_pg)) + err.square().dot(&Tensor::from_slice(&w_vf));
+    let value_term = err.square().dot(&Tensor::from_slice(&w_vf));
+    let mut loss = ratio.dot(&Tensor::from_slice(&w_pg)) + &value_term;
     if let (Some(e), true) = (entropy_t, cfg.ent_coef != 0.0) {
         let w: Vec<f32> = x
             .valid
@@ -154,6 +156,7 @@ pub fn ppo_loss(
     }
     Ok(LossParts {
         loss,
+        value_term,
         policy: pg / n,
         value: vf / n,
         entropy: ent / n,
@@ -196,6 +199,11 @@ pub struct UpdateStats {
     /// must reproduce the rollout's log-probabilities (same states, masks and inputs), so this
     /// is ~1e-6 unless something is inconsistent.
     pub first_logp_drift: f64,
+    /// Gradient norms on the LSTM's weights of the first minibatch's loss without its value
+    /// term (`lstm_grad_policy`) and of the value term alone (`lstm_grad_value`, 0 with a
+    /// detached critic): how hard the actor and the critic pull on the features both read.
+    pub lstm_grad_policy: f64,
+    pub lstm_grad_value: f64,
 }
 
 /// The network, its optimiser and normalisers: what a checkpoint holds.
@@ -431,6 +439,33 @@ impl Learner {
         })
     }
 
+    /// [`UpdateStats::lstm_grad_policy`] and [`UpdateStats::lstm_grad_value`] of `parts`
+    /// (autograd's `grad`, so nothing accumulates into the weights' gradients).
+    fn lstm_gradient_norms(&self, parts: &LossParts) -> Result<(f64, f64)> {
+        let lstm: Vec<Tensor> = self
+            .agent
+            .vs
+            .variables()
+            .into_iter()
+            .filter(|(name, _)| name.starts_with("lstm."))
+            .map(|(_, t)| t)
+            .collect();
+        let norm = |t: &Tensor| -> Result<f64> {
+            let grads = Tensor::f_run_backward(&[t], &lstm, true, false)?;
+            Ok(grads
+                .iter()
+                .map(|g| f64::try_from(g.square().sum(Kind::Double)).unwrap_or(f64::NAN))
+                .sum::<f64>()
+                .sqrt())
+        };
+        let value = if self.cfg.heads == Heads::Detached {
+            0.0
+        } else {
+            norm(&parts.value_term)?
+        };
+        Ok((norm(&(&parts.loss - &parts.value_term))?, value))
+    }
+
     /// The clipped PPO update on one rollout.
     pub fn update(&mut self, ro: &Rollout, lr: f64) -> Result<UpdateStats> {
         let (t_len, b, l) = (ro.steps, ro.envs, ro.obs_len);
@@ -556,6 +591,10 @@ impl Learner {
                     },
                     &cfg,
                 )?;
+                if count == 0 {
+                    (stats.lstm_grad_policy, stats.lstm_grad_value) =
+                        self.lstm_gradient_norms(&parts)?;
+                }
                 self.opt.zero_grad();
                 parts.loss.backward();
                 self.opt.clip_grad_norm(cfg.max_grad_norm)?;
@@ -786,6 +825,30 @@ step_limit = 200
         );
         let stats = l.update(&ro, 1e-4).unwrap();
         assert!(stats.first_logp_drift < 1e-5, "{}", stats.first_logp_drift);
+        // Both losses reach the LSTM of `separate` heads.
+        assert!(stats.lstm_grad_policy > 0.0 && stats.lstm_grad_policy.is_finite());
+        assert!(stats.lstm_grad_value > 0.0 && stats.lstm_grad_value.is_finite());
+    }
+
+    /// The gradient diagnostic: with a detached critic the value sends nothing into the LSTM.
+    #[test]
+    fn a_detached_critic_reports_no_value_gradient_on_the_lstm() {
+        let scene = Scene::load("corridor").unwrap();
+        let cfg = PpoConfig {
+            envs: 2,
+            rollout_steps: 256,
+            epochs: 1,
+            heads: Heads::Detached,
+            ..PpoConfig::preset("cpm-lstm-ppo").unwrap()
+        };
+        let sim = cfg.sim_config(scene);
+        let agent = Agent::new(&cfg, sim.obs.len(), 5);
+        let mut l = Learner::new(cfg, agent, InProcessEnv::new(sim, 2), 5).unwrap();
+        l.reset_envs().unwrap();
+        let ro = l.collect(&mut |_| Ok(())).unwrap();
+        let stats = l.update(&ro, 1e-4).unwrap();
+        assert_eq!(stats.lstm_grad_value, 0.0);
+        assert!(stats.lstm_grad_policy > 0.0 && stats.lstm_grad_policy.is_finite());
     }
 
     /// A frozen normaliser keeps its statistics through a rollout; an unfrozen one takes them in.
