@@ -13,6 +13,12 @@ use std::path::{Path, PathBuf};
 struct Published {
     scene: String,
     seed: u64,
+    /// `argmax` (unset) or `sampled`: how the published evaluation chose actions.
+    #[serde(default)]
+    policy: Option<String>,
+    /// `held-out` (unset) or `paper`: the paper protocol evaluates in the fixed scene.
+    #[serde(default)]
+    protocol: Option<String>,
     /// What `auv eval --json` printed for the whole published evaluation.
     summary: serde_json::Value,
 }
@@ -52,7 +58,20 @@ fn outcome_name(r: &EpisodeResult) -> String {
 /// Re-evaluates every model with published episodes through `eval` (the model's directory,
 /// scene, episode count and base seed in; the episodes out) and checks them against the
 /// published ones.
-fn check_published(path: &str, eval: impl Fn(&Path, &str, u64, u64) -> Vec<EpisodeResult>) {
+impl Published {
+    fn sampled(&self) -> bool {
+        self.policy.as_deref() == Some("sampled")
+    }
+    fn fixed_phase(&self) -> bool {
+        self.protocol.as_deref() == Some("paper")
+    }
+}
+
+/// How a published evaluation is reproduced: its scene, episodes, base seed, and whether
+/// actions are sampled and the scene fixed.
+type EvalFn<'a> = dyn Fn(&Path, &Published, u64) -> Vec<EpisodeResult> + 'a;
+
+fn check_published(path: &str, eval: &EvalFn) {
     let mut checked = Vec::new();
     let dirs = models_with("published-episodes.jsonl");
     for dir in &dirs {
@@ -67,7 +86,7 @@ fn check_published(path: &str, eval: impl Fn(&Path, &str, u64, u64) -> Vec<Episo
             .lines()
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
-        let got = eval(dir, &p.scene, want.len() as u64, p.seed);
+        let got = eval(dir, &p, want.len() as u64);
         assert_eq!(got.len(), want.len(), "{name}");
         for (g, w) in got.iter().zip(&want) {
             let same = g.index == w.index
@@ -104,10 +123,17 @@ fn check_published(path: &str, eval: impl Fn(&Path, &str, u64, u64) -> Vec<Episo
 
 #[test]
 fn shipped_models_reproduce_their_published_episodes() {
-    check_published("tch", |dir, scene, episodes, seed| {
-        let (_, got) =
-            auv_agents::cli::eval_checkpoint(dir, Some(scene), episodes, seed, 8, false, false)
-                .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
+    check_published("tch", &|dir, p, episodes| {
+        let (_, got) = auv_agents::cli::eval_checkpoint(
+            dir,
+            Some(&p.scene),
+            episodes,
+            p.seed,
+            8,
+            p.sampled(),
+            p.fixed_phase(),
+        )
+        .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
         got
     });
 }
@@ -116,23 +142,22 @@ fn shipped_models_reproduce_their_published_episodes() {
 /// `auv-policy` choosing, in the world `auv-agents` builds for the checkpoint.
 fn eval_without_libtorch(
     dir: &Path,
-    scene: &str,
+    p: &Published,
     episodes: u64,
-    seed: u64,
 ) -> (EvalSummary, Vec<EpisodeResult>) {
-    let mut setup = auv_agents::algo::eval_setup(dir, Some(scene), 8, false)
+    let mut setup = auv_agents::algo::eval_setup(dir, Some(&p.scene), 8, p.sampled())
         .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
     setup.policy = auv_policy::Checkpoint::load(dir)
         .unwrap_or_else(|e| panic!("{e}"))
-        .into_policy(8, false);
-    auv_agents::algo::evaluate(setup, episodes, seed, 8, false).unwrap()
+        .into_policy(8, p.sampled());
+    auv_agents::algo::evaluate(setup, episodes, p.seed, 8, p.fixed_phase()).unwrap()
 }
 
 /// The same episodes with the libtorch-free forward pass of `auv-policy` choosing.
 #[test]
 fn shipped_models_reproduce_their_published_episodes_without_libtorch() {
-    check_published("auv-policy", |dir, scene, episodes, seed| {
-        eval_without_libtorch(dir, scene, episodes, seed).1
+    check_published("auv-policy", &|dir, p, episodes| {
+        eval_without_libtorch(dir, p, episodes).1
     });
 }
 
@@ -267,11 +292,16 @@ fn full_published_evaluations_come_out_identical_without_libtorch() {
             serde_json::from_str(&std::fs::read_to_string(dir.join("published.json")).unwrap())
                 .unwrap();
         let episodes = p.summary["episodes"].as_u64().expect("summary.episodes");
-        let (summary, _) = eval_without_libtorch(dir, &p.scene, episodes, p.seed);
+        let (summary, _) = eval_without_libtorch(dir, &p, episodes);
         let got = serde_json::to_value(&summary).unwrap();
         let fields = summary_differences(&got, &p.summary);
         if fields.is_empty() {
             eprintln!("{name}: the same");
+            continue;
+        }
+        if p.sampled() {
+            // Sampled actions have no argmax flips to explain a difference with.
+            unexplained.push(format!("{name} (sampled): {}", fields.join(", ")));
             continue;
         }
         let (decisions, gaps) = flipped_decisions(dir, &p.scene, episodes, p.seed);
@@ -288,16 +318,27 @@ fn full_published_evaluations_come_out_identical_without_libtorch() {
     assert!(unexplained.is_empty(), "{unexplained:#?}");
 }
 
-/// The shipped models are checkpoint format 1 (flat world keys). They load as format 2, with
-/// each flat key read as its `world` key, and a checkpoint written now is format 2.
+/// The shipped models written before format 2 are checkpoint format 1 (flat world keys). They
+/// load as format 2, with each flat key read as its `world` key, and a checkpoint written now
+/// is format 2.
 #[test]
 fn format_1_checkpoints_load_with_their_world_nested() {
     use auv_agents::checkpoint::{self, Kind};
+    let mut format_1 = 0;
     for entry in std::fs::read_dir(models_dir()).unwrap() {
         let dir = entry.unwrap().path();
         let text = std::fs::read_to_string(dir.join("meta.json")).unwrap();
         let v1: serde_json::Value = serde_json::from_str(&text).unwrap();
-        assert_eq!(v1["version"], 1, "{}", dir.display());
+        if v1["version"] != 1 {
+            assert_eq!(
+                v1["version"],
+                checkpoint::FORMAT_VERSION,
+                "{}",
+                dir.display()
+            );
+            continue;
+        }
+        format_1 += 1;
         let flat = &v1["config"];
         match checkpoint::kind(&dir).unwrap() {
             Kind::Ppo => {
@@ -348,4 +389,8 @@ fn format_1_checkpoints_load_with_their_world_nested() {
             }
         }
     }
+    assert!(
+        format_1 >= 20,
+        "only {format_1} format-1 models were checked"
+    );
 }
