@@ -56,8 +56,8 @@ def main() -> int:
     rows = ["| learner | seeds | success in the last window, per seed | mean | range | steps to half the final mean |",
             "|---|---|---|---|---|---|"]
     for g in a.group:
-        label, pattern = g.split("=", 1)
-        runs = sorted(glob.glob(pattern))
+        label, pattern = g.rsplit("=", 1)
+        runs = sorted(r for r in glob.glob(pattern) if os.path.isfile(os.path.join(r, "episodes.jsonl")))
         if not runs:
             raise SystemExit(f"--group {g}: no run matches {pattern}")
         curves = np.array([curve(r, a.window, a.steps) for r in runs])
@@ -65,7 +65,8 @@ def main() -> int:
         ax.plot(x, mean, label=f"{label} ({len(runs)} seeds)")
         ax.fill_between(x, np.nanmin(curves, axis=0), np.nanmax(curves, axis=0), alpha=0.2)
         last = curves[:, -1]
-        half = np.argmax(mean >= 0.5 * mean[-1]) if mean[-1] > 0 else None
+        # Only a curve that rises has a time to rise.
+        half = np.argmax(mean >= 0.5 * mean[-1]) if mean[-1] >= 0.05 else None
         rows.append(
             f"| {label} | {len(runs)} | {', '.join(f'{v:.2f}' for v in last)} | {np.nanmean(last):.2f} | "
             f"{np.nanmin(last):.2f}–{np.nanmax(last):.2f} | "
