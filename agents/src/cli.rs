@@ -24,13 +24,7 @@ fn write_stdout_json(v: &impl Serialize) -> Result<()> {
 /// The configuration `args` name: the preset, then the protocol's settings, then --config and
 /// the --set overrides.
 pub fn resolve(args: &ConfigArgs) -> Result<AlgoConfig> {
-    let mut sets: Vec<String> = args
-        .protocol
-        .train_sets()
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    sets.extend(args.set.iter().cloned());
+    let sets = args.protocol.with_sets(&args.set);
     AlgoConfig::resolve(&args.algo, args.config.as_deref(), &sets, args.envs)
 }
 

@@ -419,6 +419,13 @@ impl Protocol {
             Protocol::Paper => &["world.fixed_phase=true"],
         }
     }
+
+    /// This protocol's training overrides, then `sets` (which win).
+    pub fn with_sets(self, sets: &[String]) -> Vec<String> {
+        let mut all: Vec<String> = self.train_sets().iter().map(|s| s.to_string()).collect();
+        all.extend(sets.iter().cloned());
+        all
+    }
 }
 
 impl std::fmt::Display for Protocol {

@@ -519,13 +519,7 @@ impl Experiment {
     }
 
     pub(super) fn sets_of(&self, r: &RunSpec, smoke: bool) -> Vec<String> {
-        let mut v: Vec<String> = self
-            .protocol()
-            .train_sets()
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        v.extend(r.set.iter().cloned());
+        let mut v = self.protocol().with_sets(&r.set);
         if smoke {
             if let Some(extra) = self.spec.smoke.as_ref().and_then(|s| s.set.get(&r.algo)) {
                 v.extend(extra.iter().cloned());

@@ -19,7 +19,7 @@
 
 use super::common::print_json;
 use anyhow::{Context, Result};
-use auv_bridge::env::{EnvError, StepBatch};
+use auv_bridge::env::StepBatch;
 use auv_bridge::{InProcessEnv, VecEnv};
 use auv_policy::config::PpoConfig;
 use auv_schemas::{Outcome, NUM_ACTIONS};
@@ -104,13 +104,7 @@ impl<'a> Reply<'a> {
 }
 
 fn resolve(args: &GymArgs) -> Result<PpoConfig> {
-    let mut sets: Vec<String> = args
-        .protocol
-        .train_sets()
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    sets.extend(args.set.iter().cloned());
+    let sets = args.protocol.with_sets(&args.set);
     Ok(PpoConfig::resolve(
         &args.algo,
         args.config.as_deref(),
@@ -167,14 +161,10 @@ pub fn run(args: GymArgs) -> Result<()> {
         };
         match answer {
             Ok(reply) => write_line(&mut out, &reply)?,
-            Err(e) => write_line(&mut out, &error(describe(&e)))?,
+            Err(e) => write_line(&mut out, &error(e.to_string()))?,
         }
     }
     Ok(())
-}
-
-fn describe(e: &EnvError) -> String {
-    e.to_string()
 }
 
 fn error(msg: String) -> serde_json::Value {
