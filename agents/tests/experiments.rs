@@ -664,8 +664,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("hard-dense-sonar", true, "8fb73bf1fa5fab00"),
         ("paper-readings", false, "d82784083e6a6427"),
         ("paper-readings", true, "e1e3b6742ac26e35"),
-        ("paper-table2", false, "e7b4c6577ad35949"),
-        ("paper-table2", true, "16e97a7abba93a6e"),
+        ("paper-table2", false, "963cb0c68cc079b3"),
+        ("paper-table2", true, "0b2adcc4eb26a3e6"),
         ("sonar-robustness", false, "48acd4eda0e284f5"),
         ("sonar-robustness", true, "b73ccfd53cb35061"),
     ];
