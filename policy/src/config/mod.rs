@@ -169,8 +169,9 @@ pub struct PpoConfig {
     pub lstm_layers: usize,
     /// Width of each of the three tanh layers.
     pub fc_hidden: usize,
-    /// One tanh stack for both heads (`shared`) or one each (`separate`). Checkpoints written
-    /// before this option existed are `separate`.
+    /// One tanh stack for both heads (`shared`), one each (`separate`), or one each with the
+    /// critic's gradient stopped at the LSTM (`detached`). Checkpoints written before this
+    /// option existed are `separate`.
     #[serde(default = "legacy_heads")]
     pub heads: Heads,
     pub torch_threads: usize,
