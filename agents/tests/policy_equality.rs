@@ -122,6 +122,23 @@ impl Tally {
     }
 }
 
+/// The L1 norm of the value's output row and bias: a bound on the terms its last layer sums
+/// (its inputs are tanh outputs). f32 rounding grows with those terms, not with their sum, and
+/// a critic fitted to returns of ±30,000 sums large terms into small values.
+fn value_layer_l1(dir: &Path, fc: usize) -> f32 {
+    let w = auv_policy::weights::Weights::read(&dir.join("model.safetensors")).unwrap();
+    let (row, bias) = match w.take("critic.out.weight", &[1, fc]) {
+        Ok(row) => (row, w.take("critic.out.bias", &[1]).unwrap()[0]),
+        Err(_) => {
+            let n = auv_schemas::NUM_ACTIONS;
+            let all = w.take("trunk.out.weight", &[n + 1, fc]).unwrap();
+            let b = w.take("trunk.out.bias", &[n + 1]).unwrap();
+            (all[n * fc..].to_vec(), b[n])
+        }
+    };
+    row.iter().map(|x| x.abs()).sum::<f32>() + bias.abs()
+}
+
 fn compare_ppo(name: &str, dir: &Path, ck: Checkpoint, rec: &Recording, tally: &mut Tally) {
     let Network::Recurrent(net) = ck.net else {
         panic!("{name}: a PPO checkpoint loaded as feed-forward")
@@ -134,6 +151,7 @@ fn compare_ppo(name: &str, dir: &Path, ck: Checkpoint, rec: &Recording, tally: &
     let mut state = net.state(ENVS);
     let (mut logits, mut values) = (vec![0f32; ENVS * 6], vec![0f32; ENVS]);
     let mut obs_ours = vec![0f32; ENVS * l];
+    let value_terms = value_layer_l1(dir, tch_ck.meta.config.fc_hidden);
     for (t, ((obs, masks), starts)) in rec.obs.iter().zip(&rec.masks).zip(&rec.starts).enumerate() {
         // tch, as `CheckpointPolicy` steps it.
         let s: Vec<f32> = starts.iter().map(|&s| s as u8 as f32).collect();
@@ -168,7 +186,7 @@ fn compare_ppo(name: &str, dir: &Path, ck: Checkpoint, rec: &Recording, tally: &
             mask_outputs(p, masks[i]);
             probs_from_logits(p);
             tally.row(name, t, i, &p_t[i * 6..(i + 1) * 6], p, false);
-            let scale = v_t[i].abs().max(1.0);
+            let scale = v_t[i].abs().max(1.0).max(value_terms);
             assert!(
                 (v_t[i] - values[i]).abs() <= 1e-5 * scale,
                 "{name}, step {t}, env {i}: value {} vs {}",

@@ -13,6 +13,18 @@ struct Published {
     seed: u64,
     command: String,
     summary: serde_json::Value,
+    /// `argmax` (unset) or `sampled`.
+    #[serde(default)]
+    policy: Option<String>,
+    /// `held-out` (unset) or `paper`: the fixed scene, with sampled actions.
+    #[serde(default)]
+    protocol: Option<String>,
+}
+
+impl Published {
+    fn paper(&self) -> bool {
+        self.protocol.as_deref() == Some("paper")
+    }
 }
 
 #[derive(serde::Deserialize)]
@@ -42,7 +54,8 @@ fn models_with(file: &str) -> Vec<PathBuf> {
 fn published(dir: &Path) -> Published {
     let text = std::fs::read_to_string(dir.join("published.json")).unwrap();
     let p: Published = serde_json::from_str(&text).unwrap();
-    // The evaluation below is the command's: argmax, seeded phases, no other flag.
+    // The evaluation below is the command's: argmax and seeded phases, or the paper protocol
+    // (`--protocol paper`: the fixed scene, sampled actions); no other flag.
     assert!(
         p.command.ends_with(&format!(
             "--scene {} --episodes {} --seed {} --json",
@@ -51,6 +64,19 @@ fn published(dir: &Path) -> Published {
         "{}: {}",
         dir.display(),
         p.command
+    );
+    assert_eq!(
+        p.command.contains("--protocol paper"),
+        p.paper(),
+        "{}: {}",
+        dir.display(),
+        p.command
+    );
+    assert_eq!(
+        p.policy.as_deref() == Some("sampled"),
+        p.paper(),
+        "{}",
+        dir.display()
     );
     p
 }
@@ -62,8 +88,8 @@ fn eval(dir: &Path, p: &Published, episodes: u64) -> (serde_json::Value, Vec<Epi
         episodes,
         p.seed,
         ENVS,
-        false,
-        false,
+        p.paper(),
+        p.paper(),
     )
     .unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
     (serde_json::to_value(summary).unwrap(), results)
