@@ -127,15 +127,12 @@ impl Net {
                 critic,
                 detached,
             } => {
-                let critic_in = if *detached {
-                    out.detach()
+                let value = if *detached {
+                    critic.forward(&out.detach())
                 } else {
-                    out.shallow_clone()
+                    critic.forward(&out)
                 };
-                (
-                    actor.forward(&out),
-                    critic.forward(&critic_in).squeeze_dim(1),
-                )
+                (actor.forward(&out), value.squeeze_dim(1))
             }
         };
         (logits, value, state)

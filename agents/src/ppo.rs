@@ -13,7 +13,7 @@
 
 pub use crate::advantage::gae;
 use crate::advantage::Transitions;
-use crate::config::{Heads, PpoConfig};
+use crate::config::PpoConfig;
 use crate::error::Result;
 use crate::model::{self, Net, State};
 use crate::normalize::{RewardScaler, RunningMeanStd};
@@ -450,20 +450,19 @@ impl Learner {
             .filter(|(name, _)| name.starts_with("lstm."))
             .map(|(_, t)| t)
             .collect();
+        // A weight the term does not reach gets an undefined gradient: it contributes 0.
         let norm = |t: &Tensor| -> Result<f64> {
             let grads = Tensor::f_run_backward(&[t], &lstm, true, false)?;
-            Ok(grads
-                .iter()
-                .map(|g| f64::try_from(g.square().sum(Kind::Double)).unwrap_or(f64::NAN))
-                .sum::<f64>()
-                .sqrt())
+            let mut sq = 0.0;
+            for g in grads.iter().filter(|g| g.defined()) {
+                sq += f64::try_from(g.square().sum(Kind::Double))?;
+            }
+            Ok(sq.sqrt())
         };
-        let value = if self.cfg.heads == Heads::Detached {
-            0.0
-        } else {
-            norm(&parts.value_term)?
-        };
-        Ok((norm(&(&parts.loss - &parts.value_term))?, value))
+        Ok((
+            norm(&(&parts.loss - &parts.value_term))?,
+            norm(&parts.value_term)?,
+        ))
     }
 
     /// The clipped PPO update on one rollout.
@@ -785,6 +784,7 @@ mod tests {
 #[cfg(test)]
 mod env_tests {
     use super::*;
+    use crate::config::Heads;
     use auv_bridge::env::InProcessEnv;
     use auv_plugins::scene::Scene;
 

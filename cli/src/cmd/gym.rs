@@ -89,9 +89,9 @@ struct Reply<'a> {
 }
 
 impl<'a> Reply<'a> {
-    fn of(b: &'a StepBatch, n: usize) -> Self {
+    fn of(b: &'a StepBatch) -> Self {
         Reply {
-            obs: (0..n).map(|i| b.obs_row(i)).collect(),
+            obs: (0..b.reward.len()).map(|i| b.obs_row(i)).collect(),
             reward: &b.reward,
             terminated: &b.terminated,
             truncated: &b.truncated,
@@ -114,9 +114,6 @@ fn resolve(args: &GymArgs) -> Result<PpoConfig> {
 }
 
 pub fn run(args: GymArgs) -> Result<()> {
-    if args.envs == 0 {
-        anyhow::bail!("--envs 0: serve at least one environment");
-    }
     let cfg = resolve(&args)?;
     if args.print_config {
         return print_json(&cfg);
@@ -153,11 +150,9 @@ pub fn run(args: GymArgs) -> Result<()> {
         };
         let answer = match request {
             Request::Close => break,
-            Request::Reset { seeds } => env.reset(&seeds).map(|b| Reply::of(b, args.envs)),
-            Request::ResetOne { env: i, seed } => {
-                env.reset_one(i, seed).map(|b| Reply::of(b, args.envs))
-            }
-            Request::Step { actions } => env.step(&actions).map(|b| Reply::of(b, args.envs)),
+            Request::Reset { seeds } => env.reset(&seeds).map(Reply::of),
+            Request::ResetOne { env: i, seed } => env.reset_one(i, seed).map(Reply::of),
+            Request::Step { actions } => env.step(&actions).map(Reply::of),
         };
         match answer {
             Ok(reply) => write_line(&mut out, &reply)?,
