@@ -8,6 +8,9 @@
 //!   value loss cannot pull on the policy features.
 //! - `detached`: `separate`'s weights, with the critic reading the LSTM's output through a
 //!   stopped gradient, so only the policy's loss shapes the LSTM (sb3-contrib's `shared_lstm`).
+//! - `critic-lstm`: `separate`, and the critic reads the observations through an LSTM of its own
+//!   (`critic_lstm.*`, sb3-contrib's default). The state holds both LSTMs' layers, the actor's
+//!   first, so it is reset, stored and restored like one LSTM's of twice the layers.
 
 use tch::nn::{self, Module, RNN};
 use tch::{Kind, Tensor};
@@ -30,7 +33,10 @@ enum HeadNets {
 
 pub struct Net {
     lstm: nn::LSTM,
+    /// The critic's own LSTM (`critic-lstm` heads).
+    critic_lstm: Option<nn::LSTM>,
     heads: HeadNets,
+    /// The layers of the state: the actor's LSTM's, then the critic's if it has its own.
     pub layers: i64,
     pub hidden: i64,
 }
@@ -72,8 +78,9 @@ impl Net {
         };
         let lstm = nn::lstm(p / "lstm", obs_len, lstm_hidden, rnn_cfg);
         let n_act = auv_schemas::NUM_ACTIONS as i64;
-        let heads = match heads {
-            Heads::Separate | Heads::Detached => HeadNets::Separate {
+        let own_critic_lstm = heads == Heads::CriticLstm;
+        let head_nets = match heads {
+            Heads::Separate | Heads::Detached | Heads::CriticLstm => HeadNets::Separate {
                 // Small initial logits: a near-uniform policy to start (CleanRL's 0.01 gain).
                 actor: mlp(p / "actor", lstm_hidden, fc_hidden, n_act, 0.01),
                 critic: mlp(p / "critic", lstm_hidden, fc_hidden, 1, 1.0),
@@ -91,16 +98,34 @@ impl Net {
                 HeadNets::Shared(net)
             }
         };
+        // Made after the heads, so the other layouts draw their initial weights as before.
+        let critic_lstm =
+            own_critic_lstm.then(|| nn::lstm(p / "critic_lstm", obs_len, lstm_hidden, rnn_cfg));
         Self {
             lstm,
-            heads,
-            layers: lstm_layers,
+            critic_lstm,
+            heads: head_nets,
+            layers: if own_critic_lstm {
+                2 * lstm_layers
+            } else {
+                lstm_layers
+            },
             hidden: lstm_hidden,
         }
     }
 
     pub fn zero_state(&self, batch: i64) -> State {
-        self.lstm.zero_state(batch)
+        let actor = self.lstm.zero_state(batch);
+        match &self.critic_lstm {
+            None => actor,
+            Some(critic) => {
+                let critic = critic.zero_state(batch);
+                nn::LSTMState((
+                    Tensor::cat(&[&actor.0 .0, &critic.0 .0], 0),
+                    Tensor::cat(&[&actor.0 .1, &critic.0 .1], 0),
+                ))
+            }
+        }
     }
 
     /// A whole batch of sequences in one LSTM call. `x: [N, T, obs]`; returns logits `[N, T, 6]`,
@@ -114,11 +139,37 @@ impl Net {
     /// As [`Net::forward_seq`] with the steps flattened: logits `[N * T, 6]`, values `[N * T]`.
     /// The heads run on a 2-D input so each linear layer is one `addmm` in the autograd graph.
     pub fn forward_flat(&self, x: &Tensor, state: &State) -> (Tensor, Tensor, State) {
-        let (out, state) = self.lstm.seq_init(x, state);
-        let out = out.reshape([-1, self.hidden]);
-        let (logits, value) = match &self.heads {
+        let Some(critic_lstm) = &self.critic_lstm else {
+            let (out, state) = self.lstm.seq_init(x, state);
+            let (logits, value) = self.heads_of(&out.reshape([-1, self.hidden]), None);
+            return (logits, value, state);
+        };
+        // The actor's layers, then the critic's.
+        let half = self.layers / 2;
+        let part = |s: &Tensor, k: i64| s.narrow(0, k * half, half);
+        let (h, c) = (&state.0 .0, &state.0 .1);
+        let (out, actor_state) = self
+            .lstm
+            .seq_init(x, &nn::LSTMState((part(h, 0), part(c, 0))));
+        let (critic_out, critic_state) =
+            critic_lstm.seq_init(x, &nn::LSTMState((part(h, 1), part(c, 1))));
+        let (logits, value) = self.heads_of(
+            &out.reshape([-1, self.hidden]),
+            Some(&critic_out.reshape([-1, self.hidden])),
+        );
+        let state = nn::LSTMState((
+            Tensor::cat(&[&actor_state.0 .0, &critic_state.0 .0], 0),
+            Tensor::cat(&[&actor_state.0 .1, &critic_state.0 .1], 0),
+        ));
+        (logits, value, state)
+    }
+
+    /// The logits and values from the LSTM's output `out` (`[N * T, hidden]`), the critic
+    /// reading `critic_out` instead when it has an LSTM of its own.
+    fn heads_of(&self, out: &Tensor, critic_out: Option<&Tensor>) -> (Tensor, Tensor) {
+        match &self.heads {
             HeadNets::Shared(net) => {
-                let y = net.forward(&out);
+                let y = net.forward(out);
                 let n_act = auv_schemas::NUM_ACTIONS as i64;
                 (y.narrow(1, 0, n_act), y.select(1, n_act))
             }
@@ -127,15 +178,14 @@ impl Net {
                 critic,
                 detached,
             } => {
-                let value = if *detached {
-                    critic.forward(&out.detach())
-                } else {
-                    critic.forward(&out)
+                let value = match critic_out {
+                    Some(own) => critic.forward(own),
+                    None if *detached => critic.forward(&out.detach()),
+                    None => critic.forward(out),
                 };
-                (actor.forward(&out), value.squeeze_dim(1))
+                (actor.forward(out), value.squeeze_dim(1))
             }
-        };
-        (logits, value, state)
+        }
     }
 }
 
@@ -261,5 +311,61 @@ mod tests {
         );
         assert_eq!(logits_sep, logits_det);
         assert_eq!(v_sep, v_det);
+    }
+
+    /// With `critic-lstm` heads each loss trains only its own LSTM, and the state carries both
+    /// LSTMs: the critic's layers follow the actor's.
+    #[test]
+    fn a_critic_lstm_keeps_each_loss_on_its_own_lstm() {
+        let x = Tensor::randn([2, 5, 3], (Kind::Float, Device::Cpu));
+        let grads = |loss_of: &dyn Fn(&Tensor, &Tensor) -> Tensor| {
+            tch::manual_seed(3);
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net = Net::new(&vs.root(), 3, 4, 1, 8, Heads::CriticLstm);
+            let state = net.zero_state(2);
+            assert_eq!(state.0 .0.size(), [2, 2, 4], "actor's and critic's layer");
+            assert_eq!(net.layers, 2);
+            let (logits, value, next) = net.forward_flat(&x, &state);
+            assert_eq!(next.0 .1.size(), [2, 2, 4]);
+            loss_of(&logits, &value).backward();
+            let sum = |name: &str| {
+                let g = vs.variables()[name].grad();
+                if g.defined() {
+                    f64::try_from(g.abs().sum(Kind::Float)).unwrap()
+                } else {
+                    0.0
+                }
+            };
+            (sum("lstm.weight_ih_l0"), sum("critic_lstm.weight_ih_l0"))
+        };
+        let (actor, critic) = grads(&|_, v| v.square().sum(Kind::Float));
+        assert_eq!(actor, 0.0, "the value reached the actor's LSTM");
+        assert!(critic > 0.0, "the value must train the critic's LSTM");
+        let (actor, critic) = grads(&|l, _| l.square().sum(Kind::Float));
+        assert!(actor > 0.0, "the logits must train the actor's LSTM");
+        assert_eq!(critic, 0.0, "the logits reached the critic's LSTM");
+    }
+
+    /// Feeding a sequence in two halves, through the state, gives the outputs of one call: the
+    /// combined state carries both LSTMs from one call to the next.
+    #[test]
+    fn a_critic_lstm_state_carries_both_lstms_across_calls() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = Net::new(&vs.root(), 3, 4, 1, 8, Heads::CriticLstm);
+        let x = Tensor::randn([2, 6, 3], (Kind::Float, Device::Cpu));
+        let (l_all, v_all, _) = net.forward_seq(&x, &net.zero_state(2));
+        let (l1, v1, mid) = net.forward_seq(&x.narrow(1, 0, 3), &net.zero_state(2));
+        let (l2, v2, _) = net.forward_seq(&x.narrow(1, 3, 3), &mid);
+        let max_diff = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap();
+        assert!(max_diff(&l_all, &Tensor::cat(&[l1, l2], 1)) < 1e-6);
+        assert!(max_diff(&v_all, &Tensor::cat(&[v1, v2], 1)) < 1e-6);
+        // Zeroing the critic's half of the state changes the values, not the logits.
+        let (h, c) = (&mid.0 .0, &mid.0 .1);
+        let half =
+            |s: &Tensor| Tensor::cat(&[s.narrow(0, 0, 1), s.narrow(0, 1, 1).zeros_like()], 0);
+        let (l3, v3, _) = net.forward_seq(&x.narrow(1, 3, 3), &nn::LSTMState((half(h), half(c))));
+        let (l2, v2, _) = net.forward_seq(&x.narrow(1, 3, 3), &mid);
+        assert_eq!(max_diff(&l2, &l3), 0.0);
+        assert!(max_diff(&v2, &v3) > 1e-6);
     }
 }

@@ -199,6 +199,9 @@ pub struct UpdateStats {
     /// must reproduce the rollout's log-probabilities (same states, masks and inputs), so this
     /// is ~1e-6 unless something is inconsistent.
     pub first_logp_drift: f64,
+    /// As `first_logp_drift` for the values, relative to max(1, |v|): the critic must see the
+    /// rollout's states too (its own LSTM's with `critic-lstm` heads).
+    pub first_value_drift: f64,
     /// Gradient norms on the LSTM's weights of the first minibatch's loss without its value
     /// term (`lstm_grad_policy`) and of the value term alone (`lstm_grad_value`, 0 with a
     /// detached critic): how hard the actor and the critic pull on the features both read.
@@ -576,6 +579,21 @@ impl Learner {
                         .filter(|(_, &v)| v > 0.0)
                         .map(|((a, b), _)| (a - b).abs() as f64)
                         .fold(0.0, f64::max);
+                    let v = Vec::<f32>::try_from(value.detach())?;
+                    let rollout = &ro.transitions.values;
+                    stats.first_value_drift = mb
+                        .iter()
+                        .enumerate()
+                        .flat_map(|(i, &ci)| {
+                            chunks[ci]
+                                .iter()
+                                .enumerate()
+                                .map(move |(j, &r)| (i * seq + j, r))
+                        })
+                        .map(|(at, r)| {
+                            ((v[at] - rollout[r]).abs() / rollout[r].abs().max(1.0)) as f64
+                        })
+                        .fold(0.0, f64::max);
                 }
                 let parts = ppo_loss(
                     &new_logp,
@@ -825,6 +843,11 @@ step_limit = 200
         );
         let stats = l.update(&ro, 1e-4).unwrap();
         assert!(stats.first_logp_drift < 1e-5, "{}", stats.first_logp_drift);
+        assert!(
+            stats.first_value_drift < 1e-5,
+            "{}",
+            stats.first_value_drift
+        );
         // Both losses reach the LSTM of `separate` heads.
         assert!(stats.lstm_grad_policy > 0.0 && stats.lstm_grad_policy.is_finite());
         assert!(stats.lstm_grad_value > 0.0 && stats.lstm_grad_value.is_finite());
@@ -847,6 +870,39 @@ step_limit = 200
         l.reset_envs().unwrap();
         let ro = l.collect(&mut |_| Ok(())).unwrap();
         let stats = l.update(&ro, 1e-4).unwrap();
+        assert_eq!(stats.lstm_grad_value, 0.0);
+        assert!(stats.lstm_grad_policy > 0.0 && stats.lstm_grad_policy.is_finite());
+    }
+
+    /// With a critic LSTM the rollout's states hold both LSTMs' layers and the update restores
+    /// them: the log-probabilities are the rollout's, and the value's loss leaves the actor's
+    /// LSTM alone.
+    #[test]
+    fn a_critic_lstm_update_restores_the_rollouts_states() {
+        let scene = Scene::load("corridor").unwrap();
+        let cfg = PpoConfig {
+            envs: 4,
+            rollout_steps: 1024,
+            epochs: 1,
+            heads: Heads::CriticLstm,
+            ..PpoConfig::preset("lstm-ppo").unwrap()
+        };
+        let sim = cfg.sim_config(scene);
+        let agent = Agent::new(&cfg, sim.obs.len(), 5);
+        let mut l = Learner::new(cfg, agent, InProcessEnv::new(sim, 4), 5).unwrap();
+        l.reset_envs().unwrap();
+        let ro = l.collect(&mut |_| Ok(())).unwrap();
+        assert!(
+            ro.starts.iter().skip(4).any(|&s| s),
+            "no episode ended in the rollout"
+        );
+        let stats = l.update(&ro, 1e-4).unwrap();
+        assert!(stats.first_logp_drift < 1e-5, "{}", stats.first_logp_drift);
+        assert!(
+            stats.first_value_drift < 1e-5,
+            "{}",
+            stats.first_value_drift
+        );
         assert_eq!(stats.lstm_grad_value, 0.0);
         assert!(stats.lstm_grad_policy > 0.0 && stats.lstm_grad_policy.is_finite());
     }

@@ -244,6 +244,44 @@ fn compare_feed_forward(
     }
 }
 
+/// No shipped model has a critic with its own LSTM: one is trained here, for two updates on the
+/// corridor, and its probabilities and values must be tch's step for step, the state of both
+/// LSTMs carried across steps and reset at episode starts.
+#[test]
+fn a_critic_lstm_checkpoint_gives_tchs_outputs_without_libtorch() {
+    let out = std::env::temp_dir().join(format!("auv-critic-lstm-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let cfg = auv_agents::PpoConfig {
+        heads: auv_policy::config::Heads::CriticLstm,
+        envs: 4,
+        rollout_steps: 512,
+        checkpoint_every: 1,
+        ..auv_agents::PpoConfig::preset("lstm-ppo").unwrap()
+    };
+    let opts = auv_agents::train::TrainOptions {
+        scene: "corridor".into(),
+        seed: 4,
+        out: out.clone(),
+        total_steps: 1024,
+        resume: false,
+        init: None,
+        progress: false,
+        bus: None,
+        distributed: None,
+        step_delay: std::time::Duration::ZERO,
+    };
+    let dir = auv_agents::train::train(cfg, &opts)
+        .unwrap()
+        .final_checkpoint;
+    let ck = Checkpoint::load(&dir).unwrap();
+    assert_eq!(ck.arch.state_layers(), 2);
+    let rec = record(&dir);
+    let mut tally = Tally::default();
+    compare_ppo("critic-lstm", &dir, ck, &rec, &mut tally);
+    assert_eq!(tally.decisions, STEPS * ENVS);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 #[test]
 fn every_shipped_model_gives_tchs_probabilities_without_libtorch() {
     let dirs = model_dirs();

@@ -110,6 +110,11 @@ impl Arch {
         })
     }
 
+    /// The layers of the recurrent state ([`Heads::state_layers`]).
+    pub fn state_layers(&self) -> usize {
+        self.heads.state_layers(self.lstm_layers)
+    }
+
     fn validate(&self) -> Result<(), String> {
         let lstm = self.algo == Algo::Ppo;
         if self.obs_len == 0

@@ -3,7 +3,9 @@
 //! - [`RecurrentNet`]: PPO's LSTM (PyTorch's layout: gates i, f, g, o; `lstm.weight_ih_l{k}`,
 //!   `weight_hh_l{k}`, `bias_ih_l{k}`, `bias_hh_l{k}`) then the `shared` trunk (`trunk.*`, the
 //!   logits and the value in one output layer) or `separate` actor and critic (`actor.*`,
-//!   `critic.*`), each three tanh layers `l0`, `l1`, `l2` and an output layer `out`.
+//!   `critic.*`), each three tanh layers `l0`, `l1`, `l2` and an output layer `out`; with
+//!   `critic-lstm` heads the critic reads its own LSTM (`critic_lstm.*`), whose layers follow
+//!   the actor's in the state.
 //! - [`FeedForwardNet`]: DQN's Q-network (`q.*`) or TRPO's policy (`pi.*`), the same three
 //!   tanh layers without the LSTM.
 //!
@@ -95,6 +97,8 @@ struct LstmLayer {
 /// The recurrent actor-critic of PPO checkpoints.
 pub struct RecurrentNet {
     lstm: Vec<LstmLayer>,
+    /// The critic's own LSTM (`critic-lstm` heads), else empty.
+    critic_lstm: Vec<LstmLayer>,
     heads: HeadNets,
     obs_len: usize,
     hidden: usize,
@@ -155,45 +159,81 @@ impl RecurrentState {
             self.c[at..at + hid].copy_from_slice(&src.c[sat..sat + hid]);
         }
     }
+}
 
-    /// The hidden state `h` of the last layer, `[n][hidden]`.
-    pub fn h_last(&self) -> &[f32] {
-        &self.h[(self.layers - 1) * self.n * self.hidden..]
+impl LstmLayer {
+    fn load(w: &Weights, prefix: &str, k: usize, inp: usize, h: usize) -> Result<Self> {
+        Ok(Self {
+            ih: Linear::load_named(
+                w,
+                &format!("{prefix}.weight_ih_l{k}"),
+                &format!("{prefix}.bias_ih_l{k}"),
+                inp,
+                4 * h,
+            )?,
+            hh: Linear::load_named(
+                w,
+                &format!("{prefix}.weight_hh_l{k}"),
+                &format!("{prefix}.bias_hh_l{k}"),
+                h,
+                4 * h,
+            )?,
+        })
+    }
+}
+
+/// Steps the LSTM `layers` of `n` environments of width `hid` on `obs`. Their state is
+/// `(h, c)`, `[layers][n][hid]` each; `(gates, gates_hh)` are scratch of `n * 4 * hid`.
+fn lstm_step(
+    layers: &[LstmLayer],
+    obs: &[f32],
+    (n, hid): (usize, usize),
+    (h, c): (&mut [f32], &mut [f32]),
+    (gates, gates_hh): (&mut [f32], &mut [f32]),
+) {
+    for (k, layer) in layers.iter().enumerate() {
+        let (below, this) = h.split_at_mut(k * n * hid);
+        let h_k = &mut this[..n * hid];
+        let c_k = &mut c[k * n * hid..(k + 1) * n * hid];
+        let input = if k == 0 {
+            obs
+        } else {
+            &below[(k - 1) * n * hid..]
+        };
+        layer.ih.forward(input, gates);
+        layer.hh.forward(h_k, gates_hh);
+        // libtorch: gates = linear_hh(h) + linear_ih(x).
+        for (g, &ghh) in gates.iter_mut().zip(gates_hh.iter()) {
+            *g = ghh + *g;
+        }
+        lstm_cell(gates, c_k, h_k, hid);
     }
 }
 
 impl RecurrentNet {
     pub fn load(arch: &Arch, w: &Weights) -> Result<Self> {
         let (h, fc, n_act) = (arch.lstm_hidden, arch.fc_hidden, NUM_ACTIONS);
-        let mut lstm = Vec::with_capacity(arch.lstm_layers);
-        for k in 0..arch.lstm_layers {
-            let inp = if k == 0 { arch.obs_len } else { h };
-            lstm.push(LstmLayer {
-                ih: Linear::load_named(
-                    w,
-                    &format!("lstm.weight_ih_l{k}"),
-                    &format!("lstm.bias_ih_l{k}"),
-                    inp,
-                    4 * h,
-                )?,
-                hh: Linear::load_named(
-                    w,
-                    &format!("lstm.weight_hh_l{k}"),
-                    &format!("lstm.bias_hh_l{k}"),
-                    h,
-                    4 * h,
-                )?,
-            });
-        }
+        let lstm_of = |prefix: &str| {
+            (0..arch.lstm_layers)
+                .map(|k| LstmLayer::load(w, prefix, k, if k == 0 { arch.obs_len } else { h }, h))
+                .collect::<Result<Vec<_>>>()
+        };
+        let lstm = lstm_of("lstm")?;
+        let critic_lstm = if arch.heads == Heads::CriticLstm {
+            lstm_of("critic_lstm")?
+        } else {
+            Vec::new()
+        };
         let heads = match arch.heads {
             Heads::Shared => HeadNets::Shared(Mlp::load(w, "trunk", h, fc, n_act + 1)?),
-            Heads::Separate | Heads::Detached => HeadNets::Separate {
+            Heads::Separate | Heads::Detached | Heads::CriticLstm => HeadNets::Separate {
                 actor: Mlp::load(w, "actor", h, fc, n_act)?,
                 critic: Mlp::load(w, "critic", h, fc, 1)?,
             },
         };
         Ok(Self {
             lstm,
+            critic_lstm,
             heads,
             obs_len: arch.obs_len,
             hidden: h,
@@ -207,7 +247,7 @@ impl RecurrentNet {
 
     /// A zero state for `n` environments.
     pub fn state(&self, n: usize) -> RecurrentState {
-        let (h, layers) = (self.hidden, self.lstm.len());
+        let (h, layers) = (self.hidden, self.lstm.len() + self.critic_lstm.len());
         RecurrentState {
             n,
             layers,
@@ -243,24 +283,30 @@ impl RecurrentNet {
             head_out,
             ..
         } = state;
-        for (k, layer) in self.lstm.iter().enumerate() {
-            let (below, this) = h.split_at_mut(k * n * hid);
-            let h_k = &mut this[..n * hid];
-            let c_k = &mut c[k * n * hid..(k + 1) * n * hid];
-            let input = if k == 0 {
-                obs
-            } else {
-                &below[(k - 1) * n * hid..]
-            };
-            layer.ih.forward(input, gates);
-            layer.hh.forward(h_k, gates_hh);
-            // libtorch: gates = linear_hh(h) + linear_ih(x).
-            for (g, &ghh) in gates.iter_mut().zip(gates_hh.iter()) {
-                *g = ghh + *g;
-            }
-            lstm_cell(gates, c_k, h_k, hid);
-        }
-        let top = &h[(self.lstm.len() - 1) * n * hid..];
+        // The actor's layers, then the critic's: its state moves on even when no value is
+        // asked for, so a later step that asks reads the state the critic was trained with.
+        let split = self.lstm.len() * n * hid;
+        let (h_actor, h_critic) = h.split_at_mut(split);
+        let (c_actor, c_critic) = c.split_at_mut(split);
+        lstm_step(
+            &self.lstm,
+            obs,
+            (n, hid),
+            (h_actor, c_actor),
+            (gates, gates_hh),
+        );
+        lstm_step(
+            &self.critic_lstm,
+            obs,
+            (n, hid),
+            (h_critic, c_critic),
+            (gates, gates_hh),
+        );
+        let top = &h_actor[(self.lstm.len() - 1) * n * hid..];
+        let critic_top = match self.critic_lstm.len() {
+            0 => top,
+            k => &h_critic[(k - 1) * n * hid..],
+        };
         match &self.heads {
             HeadNets::Shared(trunk) => {
                 let out = &mut head_out[..n * (NUM_ACTIONS + 1)];
@@ -278,7 +324,7 @@ impl RecurrentNet {
             HeadNets::Separate { actor, critic } => {
                 actor.forward(top, &mut logits[..n * NUM_ACTIONS], a, b);
                 if let Some(v) = values {
-                    critic.forward(top, &mut v[..n], a, b);
+                    critic.forward(critic_top, &mut v[..n], a, b);
                 }
             }
         }

@@ -48,7 +48,7 @@ impl Snapshot {
             net: RecurrentNet::load(arch, w)?,
             obs_norm: arch.obs_norm.clone(),
             obs_clip: arch.obs_clip,
-            layers: arch.lstm_layers,
+            layers: arch.state_layers(),
             hidden: arch.lstm_hidden,
         })
     }

@@ -308,7 +308,7 @@ impl RolloutSource for WorkerPool {
                         envs: a.envs,
                         steps: cfg.steps_per_env() as u32,
                         obs_len: self.spec.obs_len,
-                        layers: cfg.lstm_layers as u32,
+                        layers: cfg.heads.state_layers(cfg.lstm_layers) as u32,
                         hidden: cfg.lstm_hidden as u32,
                     };
                     match r.shard.check(&want, cfg.seq_len) {

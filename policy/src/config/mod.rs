@@ -26,6 +26,21 @@ pub enum Heads {
     /// As `separate`, with the critic's gradient stopped at the LSTM: only the actor's loss
     /// trains the LSTM (sb3-contrib RecurrentPPO's `shared_lstm`). The weights are `separate`'s.
     Detached,
+    /// As `separate`, with an LSTM of the critic's own (`critic_lstm.*`) between the
+    /// observations and its tanh stack: neither loss reaches the other's LSTM (sb3-contrib
+    /// RecurrentPPO's default).
+    CriticLstm,
+}
+
+impl Heads {
+    /// The layers of the recurrent state: the actor's LSTM's, then as many of the critic's if
+    /// it has its own.
+    pub fn state_layers(self, lstm_layers: usize) -> usize {
+        match self {
+            Heads::CriticLstm => 2 * lstm_layers,
+            Heads::Shared | Heads::Separate | Heads::Detached => lstm_layers,
+        }
+    }
 }
 
 fn legacy_heads() -> Heads {
@@ -169,9 +184,10 @@ pub struct PpoConfig {
     pub lstm_layers: usize,
     /// Width of each of the three tanh layers.
     pub fc_hidden: usize,
-    /// One tanh stack for both heads (`shared`), one each (`separate`), or one each with the
-    /// critic's gradient stopped at the LSTM (`detached`). Checkpoints written before this
-    /// option existed are `separate`.
+    /// One tanh stack for both heads (`shared`), one each (`separate`), one each with the
+    /// critic's gradient stopped at the LSTM (`detached`), or one each with an LSTM of the
+    /// critic's own (`critic-lstm`). Checkpoints written before this option existed are
+    /// `separate`.
     #[serde(default = "legacy_heads")]
     pub heads: Heads,
     pub torch_threads: usize,
