@@ -60,6 +60,7 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
         "paper-readings",
         "paper-table2",
         "sonar-robustness",
+        "sonar-randomised",
     ] {
         assert!(names.iter().any(|n| n == want), "missing {want}.toml");
     }
@@ -666,6 +667,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("paper-readings", true, "e1e3b6742ac26e35"),
         ("paper-table2", false, "963cb0c68cc079b3"),
         ("paper-table2", true, "0b2adcc4eb26a3e6"),
+        ("sonar-randomised", false, "d28eeedffcec24b0"),
+        ("sonar-randomised", true, "fa8ffbdbc9c98b7a"),
         ("sonar-robustness", false, "48acd4eda0e284f5"),
         ("sonar-robustness", true, "b73ccfd53cb35061"),
     ];

@@ -7,7 +7,7 @@ use anyhow::{bail, Result};
 use auv_plugins::cpm::DistanceMode;
 use auv_plugins::observation::ObsConfig;
 use auv_plugins::scene::Scene;
-use auv_plugins::sonar::SonarConfig;
+use auv_plugins::sonar::{SonarConfig, SonarParam};
 use auv_schemas::ObsMode;
 use clap::{Args, ValueEnum};
 
@@ -129,7 +129,8 @@ impl PeerWorld {
     }
 
     /// The sonar flags over `sonar`: `--realistic-sonar` replaces it with the realistic sonar,
-    /// then each parameter flag sets its parameter. Checked by `SonarConfig::validate`.
+    /// then each parameter flag sets its parameter, fixed in every episode even where `sonar`
+    /// randomises it. Checked by `SonarConfig::validate`.
     pub fn apply_sonar(&self, sonar: &mut SonarConfig) {
         if self.realistic_sonar {
             *sonar = SonarConfig::realistic();
@@ -139,9 +140,11 @@ impl PeerWorld {
         }
         if let Some(n) = self.sonar_noise {
             sonar.noise_std = n;
+            sonar.fix(SonarParam::NoiseStd);
         }
         if let Some(p) = self.sonar_pd {
             sonar.detection_probability = p;
+            sonar.fix(SonarParam::DetectionProbability);
         }
         if let Some(o) = self.sonar_occlusion {
             sonar.occlusion = o;
@@ -213,4 +216,50 @@ impl PeerWorld {
 pub fn parse_peers(s: &str) -> Result<Layout, String> {
     s.parse()
         .map_err(|e: crate::peer::LayoutError| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use auv_plugins::sonar::SonarRanges;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        world: PeerWorld,
+    }
+
+    /// A parameter flag fixes that parameter in every episode of a randomised sonar and leaves
+    /// the other randomised; `--realistic-sonar` replaces the whole sonar.
+    #[test]
+    fn sonar_flags_fix_what_a_randomised_sonar_would_draw() {
+        let randomised = SonarConfig {
+            randomise: Some(SonarRanges {
+                noise_std: Some([0.0, 0.2]),
+                detection_probability: Some([0.85, 1.0]),
+            }),
+            ..SonarConfig::realistic()
+        };
+        let with = |args: &[&str]| {
+            let mut s = randomised;
+            let argv = std::iter::once("t").chain(args.iter().copied());
+            Cli::parse_from(argv).world.apply_sonar(&mut s);
+            s
+        };
+        assert_eq!(with(&[]), randomised);
+        let noise = with(&["--sonar-noise", "0.3"]);
+        assert_eq!(noise.of_episode(5).noise_std, 0.3);
+        assert_eq!(
+            noise.randomise,
+            Some(SonarRanges {
+                noise_std: None,
+                detection_probability: Some([0.85, 1.0]),
+            })
+        );
+        let both = with(&["--sonar-noise", "0.3", "--sonar-pd", "0.8"]);
+        assert_eq!(both.randomise, None);
+        assert_eq!(both.of_episode(5).detection_probability, 0.8);
+        assert_eq!(with(&["--realistic-sonar"]), SonarConfig::realistic());
+    }
 }

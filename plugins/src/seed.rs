@@ -25,6 +25,8 @@ pub enum Stream {
     Phase = 2,
     Sonar = 3,
     Policy = 4,
+    /// The sonar's parameters of an episode, when they are randomised.
+    SonarParams = 5,
 }
 
 /// The RNG of one stream of one episode.

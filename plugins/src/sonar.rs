@@ -1,6 +1,8 @@
 //! Sonar emulation (SPEC §4). With the default settings it is exact: every obstacle within range
 //! is reported with its true centre and size. Noise, detection probability, field of view and
-//! occlusion are opt-in and all draw from the episode's sonar stream.
+//! occlusion are opt-in and all draw from the episode's sonar stream. For training a policy that
+//! does not rely on one sonar, `randomise` draws the noise and the detection probability of each
+//! episode from ranges, from a stream of their own.
 
 use crate::geometry::{arr, point_box_distance_sq, segment_hits_box, v3, V3};
 use crate::seed::{self, Stream};
@@ -23,6 +25,56 @@ pub struct SonarConfig {
     pub detection_probability: f64,
     /// Hide obstacles whose centre is behind another obstacle.
     pub occlusion: bool,
+    /// Per-episode draws of the parameters above; none: every episode has these.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub randomise: Option<SonarRanges>,
+}
+
+/// A sonar parameter that episodes may draw and that robustness curves vary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SonarParam {
+    NoiseStd,
+    DetectionProbability,
+}
+
+impl SonarParam {
+    pub fn of(self, c: &SonarConfig) -> f64 {
+        match self {
+            Self::NoiseStd => c.noise_std,
+            Self::DetectionProbability => c.detection_probability,
+        }
+    }
+
+    /// `c` with this parameter set to `v` in every episode.
+    pub fn with(self, c: &SonarConfig, v: f64) -> SonarConfig {
+        let mut c = *c;
+        match self {
+            Self::NoiseStd => c.noise_std = v,
+            Self::DetectionProbability => c.detection_probability = v,
+        }
+        c.fix(self);
+        c
+    }
+
+    /// The axis label of a figure.
+    pub fn axis(self) -> &'static str {
+        match self {
+            Self::NoiseStd => "sonar position noise σ (m)",
+            Self::DetectionProbability => "sonar detection probability",
+        }
+    }
+}
+
+/// Ranges `[low, high]` from which each episode draws a sonar parameter, uniformly, from its
+/// seed; a parameter without a range keeps the configured value.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SonarRanges {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub noise_std: Option<[f64; 2]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub detection_probability: Option<[f64; 2]>,
 }
 
 impl Default for SonarConfig {
@@ -33,6 +85,7 @@ impl Default for SonarConfig {
             noise_std: 0.0,
             detection_probability: 1.0,
             occlusion: false,
+            randomise: None,
         }
     }
 }
@@ -48,7 +101,69 @@ impl SonarConfig {
         }
     }
 
+    /// Stops randomising `param`: every episode has its configured value.
+    pub fn fix(&mut self, param: SonarParam) {
+        if let Some(r) = &mut self.randomise {
+            match param {
+                SonarParam::NoiseStd => r.noise_std = None,
+                SonarParam::DetectionProbability => r.detection_probability = None,
+            }
+            if r.noise_std.is_none() && r.detection_probability.is_none() {
+                self.randomise = None;
+            }
+        }
+    }
+
+    /// The sonar of the episode of `episode_seed`: this one, with the randomised parameters
+    /// drawn. Both draws are made whichever ranges are given, so one range does not move the
+    /// other's values.
+    pub fn of_episode(&self, episode_seed: u64) -> SonarConfig {
+        let Some(r) = self.randomise else {
+            return *self;
+        };
+        let mut rng = seed::rng(episode_seed, Stream::SonarParams);
+        let (u_noise, u_pd): (f64, f64) = (rng.random(), rng.random());
+        let within = |[lo, hi]: [f64; 2], u: f64| lo + (hi - lo) * u;
+        SonarConfig {
+            noise_std: r.noise_std.map_or(self.noise_std, |b| within(b, u_noise)),
+            detection_probability: r
+                .detection_probability
+                .map_or(self.detection_probability, |b| within(b, u_pd)),
+            randomise: None,
+            ..*self
+        }
+    }
+
     pub fn validate(&self) -> Result<(), String> {
+        if let Some(r) = &self.randomise {
+            for (name, range) in [
+                ("noise_std", r.noise_std),
+                ("detection_probability", r.detection_probability),
+            ] {
+                if let Some([lo, hi]) = range {
+                    if lo.is_nan() || hi.is_nan() || lo > hi {
+                        return Err(format!(
+                            "sonar randomise.{name} [{lo}, {hi}]: low must be <= high"
+                        ));
+                    }
+                }
+            }
+            // Both ends must be sonars of their own.
+            for u in [0.0, 1.0] {
+                let end = SonarConfig {
+                    noise_std: r
+                        .noise_std
+                        .map_or(self.noise_std, |[lo, hi]| lo + (hi - lo) * u),
+                    detection_probability: r
+                        .detection_probability
+                        .map_or(self.detection_probability, |[lo, hi]| lo + (hi - lo) * u),
+                    randomise: None,
+                    ..*self
+                };
+                end.validate()
+                    .map_err(|e| format!("sonar randomise: {e}"))?;
+            }
+        }
         if !(self.range.is_finite() && self.range > 0.0) {
             return Err(format!("sonar range {} must be > 0", self.range));
         }
@@ -73,6 +188,8 @@ impl SonarConfig {
 #[derive(Debug, Clone)]
 pub struct Sonar {
     config: SonarConfig,
+    /// This episode's sonar: `config` with its randomised parameters drawn.
+    episode: SonarConfig,
     rng: ChaCha8Rng,
 }
 
@@ -80,6 +197,7 @@ impl Sonar {
     pub fn new(config: SonarConfig) -> Self {
         Self {
             config,
+            episode: config.of_episode(0),
             rng: seed::rng(0, Stream::Sonar),
         }
     }
@@ -88,8 +206,14 @@ impl Sonar {
         &self.config
     }
 
+    /// The sonar of the current episode ([`SonarConfig::of_episode`]).
+    pub fn episode_config(&self) -> &SonarConfig {
+        &self.episode
+    }
+
     pub fn reset(&mut self, episode_seed: u64) {
         self.rng = seed::rng(episode_seed, Stream::Sonar);
+        self.episode = self.config.of_episode(episode_seed);
     }
 
     pub fn step(&mut self, pose: &Pose, truth: &ObstacleTruth) -> SonarFrame {
@@ -105,7 +229,7 @@ impl Sonar {
         let detections = &mut frame.detections;
         detections.clear();
         let origin = v3(pose.position);
-        let c = &self.config;
+        let c = &self.episode;
         let noise = Normal::new(0.0, c.noise_std.max(0.0)).expect("std validated >= 0");
         let cos_fov = c.fov_half_angle_deg.map(|a| a.to_radians().cos());
         let range2 = c.range * c.range;
@@ -221,6 +345,102 @@ mod tests {
             half_extents: [0.5; 3],
             velocity: [0.0; 3],
         }
+    }
+
+    fn randomised() -> SonarConfig {
+        SonarConfig {
+            randomise: Some(SonarRanges {
+                noise_std: Some([0.0, 0.3]),
+                detection_probability: Some([0.8, 1.0]),
+            }),
+            ..SonarConfig::realistic()
+        }
+    }
+
+    #[test]
+    fn randomised_parameters_are_drawn_per_episode_within_their_ranges() {
+        let r = randomised();
+        let draws: Vec<SonarConfig> = (0..200).map(|s| r.of_episode(s)).collect();
+        for (s, d) in draws.iter().enumerate() {
+            assert_eq!(*d, r.of_episode(s as u64), "same seed, same sonar");
+            assert!((0.0..=0.3).contains(&d.noise_std), "{d:?}");
+            assert!((0.8..=1.0).contains(&d.detection_probability), "{d:?}");
+            assert_eq!((d.occlusion, d.range, d.randomise), (true, 15.0, None));
+        }
+        // Spread over the ranges, not one value.
+        let (lo, hi) = draws.iter().fold((1.0f64, 0.0f64), |(lo, hi), d| {
+            (lo.min(d.noise_std), hi.max(d.noise_std))
+        });
+        assert!(lo < 0.03 && hi > 0.27, "noise drawn in [{lo}, {hi}]");
+        // A range given alone draws the same value as beside the other.
+        let noise_only = SonarConfig {
+            randomise: Some(SonarRanges {
+                noise_std: Some([0.0, 0.3]),
+                detection_probability: None,
+            }),
+            ..SonarConfig::realistic()
+        };
+        let d = noise_only.of_episode(7);
+        assert_eq!(d.noise_std, r.of_episode(7).noise_std);
+        assert_eq!(d.detection_probability, 0.95);
+        // Without ranges every episode has the configured sonar.
+        assert_eq!(
+            SonarConfig::realistic().of_episode(7),
+            SonarConfig::realistic()
+        );
+    }
+
+    #[test]
+    fn a_randomised_sonar_sees_what_the_fixed_sonar_of_its_draw_sees() {
+        let truth = ObstacleTruth {
+            stamp: Stamp::default(),
+            obstacles: (0..12)
+                .map(|i| cube(i, [i as f64 - 6.0, 4.0 + i as f64, 1.0]))
+                .collect(),
+        };
+        let r = randomised();
+        for seed in [3, 4, 5] {
+            let mut a = Sonar::new(r);
+            let mut b = Sonar::new(r.of_episode(seed));
+            a.reset(seed);
+            b.reset(seed);
+            assert_eq!(*a.episode_config(), r.of_episode(seed));
+            for _ in 0..5 {
+                assert_eq!(a.step(&pose(), &truth), b.step(&pose(), &truth));
+            }
+        }
+    }
+
+    #[test]
+    fn sonar_ranges_are_checked_and_absent_ones_not_written() {
+        let text = serde_json::to_string(&SonarConfig::realistic()).unwrap();
+        assert!(!text.contains("randomise"), "{text}");
+        let back: SonarConfig = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, SonarConfig::realistic());
+        assert_eq!(randomised().validate(), Ok(()));
+        let bad = |r: SonarRanges| {
+            SonarConfig {
+                randomise: Some(r),
+                ..SonarConfig::default()
+            }
+            .validate()
+            .unwrap_err()
+        };
+        let e = bad(SonarRanges {
+            noise_std: Some([0.3, 0.1]),
+            ..SonarRanges::default()
+        });
+        assert!(e.contains("low must be <= high"), "{e}");
+        let e = bad(SonarRanges {
+            detection_probability: Some([0.9, 1.2]),
+            ..SonarRanges::default()
+        });
+        assert!(e.contains("detection probability 1.2"), "{e}");
+        let e = bad(SonarRanges {
+            noise_std: Some([-0.1, 0.1]),
+            ..SonarRanges::default()
+        });
+        assert!(e.contains("noise -0.1"), "{e}");
     }
 
     #[test]

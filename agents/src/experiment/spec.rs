@@ -233,39 +233,7 @@ pub struct EvalSpec {
 }
 
 /// The sonar parameter a [`CurveSpec`] varies.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum SonarParam {
-    NoiseStd,
-    DetectionProbability,
-}
-
-impl SonarParam {
-    pub fn of(self, c: &SonarConfig) -> f64 {
-        match self {
-            Self::NoiseStd => c.noise_std,
-            Self::DetectionProbability => c.detection_probability,
-        }
-    }
-
-    /// `c` with this parameter set to `v`.
-    pub fn with(self, c: &SonarConfig, v: f64) -> SonarConfig {
-        let mut c = *c;
-        match self {
-            Self::NoiseStd => c.noise_std = v,
-            Self::DetectionProbability => c.detection_probability = v,
-        }
-        c
-    }
-
-    /// The axis label of a figure.
-    pub fn axis(self) -> &'static str {
-        match self {
-            Self::NoiseStd => "sonar position noise σ (m)",
-            Self::DetectionProbability => "sonar detection probability",
-        }
-    }
-}
+pub use auv_plugins::sonar::SonarParam;
 
 /// A robustness figure: success and collision rate of every evaluation row whose sonar differs
 /// from `sonar` only in `x`, one line per row label, against `x`, with Wilson 95 % intervals.
