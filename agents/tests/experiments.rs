@@ -663,8 +663,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("exp3-random", true, "164fe58a3dc219fc"),
         ("hard-dense-sonar", false, "d3e6a3094cdb1d99"),
         ("hard-dense-sonar", true, "8fb73bf1fa5fab00"),
-        ("paper-readings", false, "d82784083e6a6427"),
-        ("paper-readings", true, "e1e3b6742ac26e35"),
+        ("paper-readings", false, "3333982952f8432b"),
+        ("paper-readings", true, "1e1438d69bf5d0a0"),
         ("paper-table2", false, "963cb0c68cc079b3"),
         ("paper-table2", true, "0b2adcc4eb26a3e6"),
         ("sonar-randomised", false, "d28eeedffcec24b0"),
@@ -728,7 +728,7 @@ fn the_paper_protocol_fixes_the_scene_and_samples_actions() {
             _ => {}
         }
     }
-    assert!(trains == 15 && evals == 16, "{trains} {evals}");
+    assert!(trains == 17 && evals == 18, "{trains} {evals}");
     // The readings reach the trained world.
     let cum = steps
         .iter()
@@ -743,4 +743,9 @@ fn the_paper_protocol_fixes_the_scene_and_samples_actions() {
         .find(|s| s.id.contains("lstm-ppo-detached") && matches!(s.kind, StepKind::Train { .. }))
         .unwrap();
     assert_eq!(det.identity["step"]["config"]["heads"], "detached");
+    let own = steps
+        .iter()
+        .find(|s| s.id.contains("lstm-ppo-critic-lstm") && matches!(s.kind, StepKind::Train { .. }))
+        .unwrap();
+    assert_eq!(own.identity["step"]["config"]["heads"], "critic-lstm");
 }
