@@ -818,6 +818,17 @@ auv_radius = 0.5
 step_limit = 200
 "#;
 
+    /// A learner of `cfg` on `scene` and its first rollout.
+    fn first_rollout(cfg: PpoConfig, scene: Scene) -> (Learner, Rollout) {
+        let sim = cfg.sim_config(scene);
+        let agent = Agent::new(&cfg, sim.obs.len(), 5);
+        let n = cfg.envs;
+        let mut l = Learner::new(cfg, agent, InProcessEnv::new(sim, n), 5).unwrap();
+        l.reset_envs().unwrap();
+        let ro = l.collect(&mut |_| Ok(())).unwrap();
+        (l, ro)
+    }
+
     /// The update must see exactly what the rollout saw: same LSTM states at sequence starts,
     /// same masks and inputs, hence the same log-probabilities before its first step.
     #[test]
@@ -828,11 +839,7 @@ step_limit = 200
             rollout_steps: 1024,
             ..PpoConfig::preset("cpm-lstm-ppo+").unwrap()
         };
-        let sim = cfg.sim_config(scene);
-        let agent = Agent::new(&cfg, sim.obs.len(), 5);
-        let mut l = Learner::new(cfg, agent, InProcessEnv::new(sim, 4), 5).unwrap();
-        l.reset_envs().unwrap();
-        let ro = l.collect(&mut |_| Ok(())).unwrap();
+        let (mut l, ro) = first_rollout(cfg, scene);
         assert!(
             ro.mask.iter().any(|&m| m != 0b11_1111),
             "the shield should mask some moves"
@@ -864,11 +871,7 @@ step_limit = 200
             heads: Heads::Detached,
             ..PpoConfig::preset("cpm-lstm-ppo").unwrap()
         };
-        let sim = cfg.sim_config(scene);
-        let agent = Agent::new(&cfg, sim.obs.len(), 5);
-        let mut l = Learner::new(cfg, agent, InProcessEnv::new(sim, 2), 5).unwrap();
-        l.reset_envs().unwrap();
-        let ro = l.collect(&mut |_| Ok(())).unwrap();
+        let (mut l, ro) = first_rollout(cfg, scene);
         let stats = l.update(&ro, 1e-4).unwrap();
         assert_eq!(stats.lstm_grad_value, 0.0);
         assert!(stats.lstm_grad_policy > 0.0 && stats.lstm_grad_policy.is_finite());
@@ -887,11 +890,7 @@ step_limit = 200
             heads: Heads::CriticLstm,
             ..PpoConfig::preset("lstm-ppo").unwrap()
         };
-        let sim = cfg.sim_config(scene);
-        let agent = Agent::new(&cfg, sim.obs.len(), 5);
-        let mut l = Learner::new(cfg, agent, InProcessEnv::new(sim, 4), 5).unwrap();
-        l.reset_envs().unwrap();
-        let ro = l.collect(&mut |_| Ok(())).unwrap();
+        let (mut l, ro) = first_rollout(cfg, scene);
         assert!(
             ro.starts.iter().skip(4).any(|&s| s),
             "no episode ended in the rollout"
