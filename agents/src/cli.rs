@@ -209,18 +209,7 @@ fn bench_baseline(cfg: &AlgoConfig, args: &BenchTrainArgs) -> Result<train::Benc
         args.cfg.algo,
         std::process::id(),
     ));
-    let opts = TrainOptions {
-        scene: args.scene.clone(),
-        seed: args.seed,
-        out: out.clone(),
-        total_steps: args.baseline_steps,
-        resume: false,
-        init: None,
-        progress: false,
-        bus: None,
-        distributed: None,
-        step_delay: std::time::Duration::ZERO,
-    };
+    let opts = TrainOptions::fresh(&args.scene, args.seed, out.clone(), args.baseline_steps);
     let report = cfg.train(&opts);
     // The run directory is scratch; a failed run's error is the one to report.
     let cleanup = std::fs::remove_dir_all(&out).map_err(|e| AgentError::io(&out, e));

@@ -78,7 +78,6 @@ impl Net {
         };
         let lstm = nn::lstm(p / "lstm", obs_len, lstm_hidden, rnn_cfg);
         let n_act = auv_schemas::NUM_ACTIONS as i64;
-        let own_critic_lstm = heads == Heads::CriticLstm;
         let head_nets = match heads {
             Heads::Separate | Heads::Detached | Heads::CriticLstm => HeadNets::Separate {
                 // Small initial logits: a near-uniform policy to start (CleanRL's 0.01 gain).
@@ -99,17 +98,13 @@ impl Net {
             }
         };
         // Made after the heads, so the other layouts draw their initial weights as before.
-        let critic_lstm =
-            own_critic_lstm.then(|| nn::lstm(p / "critic_lstm", obs_len, lstm_hidden, rnn_cfg));
+        let critic_lstm = (heads == Heads::CriticLstm)
+            .then(|| nn::lstm(p / "critic_lstm", obs_len, lstm_hidden, rnn_cfg));
         Self {
             lstm,
             critic_lstm,
             heads: head_nets,
-            layers: if own_critic_lstm {
-                2 * lstm_layers
-            } else {
-                lstm_layers
-            },
+            layers: heads.state_layers(lstm_layers as usize) as i64,
             hidden: lstm_hidden,
         }
     }
@@ -271,6 +266,16 @@ mod tests {
             "row 0 kept its state"
         );
     }
+    /// The L1 norm of `name`'s gradient; an undefined gradient is one that nothing sent.
+    fn abs_grad_sum(vs: &nn::VarStore, name: &str) -> f64 {
+        let g = vs.variables()[name].grad();
+        if g.defined() {
+            f64::try_from(g.abs().sum(Kind::Float)).unwrap()
+        } else {
+            0.0
+        }
+    }
+
     /// `detached` has `separate`'s weights and outputs; only the critic's gradient differs: it
     /// stops at the LSTM.
     #[test]
@@ -285,18 +290,9 @@ mod tests {
             vs.copy(&first).unwrap();
             let (logits, value, _) = net.forward_flat(&x, &net.zero_state(2));
             value.square().sum(Kind::Float).backward();
-            // An undefined gradient is one that nothing sent.
-            let grad_sum = |name: &str| {
-                let g = vs.variables()[name].grad();
-                if g.defined() {
-                    f64::try_from(g.abs().sum(Kind::Float)).unwrap()
-                } else {
-                    0.0
-                }
-            };
             (
-                grad_sum("lstm.weight_ih_l0"),
-                grad_sum("critic.l0.weight"),
+                abs_grad_sum(&vs, "lstm.weight_ih_l0"),
+                abs_grad_sum(&vs, "critic.l0.weight"),
                 Vec::<f32>::try_from(logits.detach().view([-1])).unwrap(),
                 Vec::<f32>::try_from(value.detach()).unwrap(),
             )
@@ -328,15 +324,10 @@ mod tests {
             let (logits, value, next) = net.forward_flat(&x, &state);
             assert_eq!(next.0 .1.size(), [2, 2, 4]);
             loss_of(&logits, &value).backward();
-            let sum = |name: &str| {
-                let g = vs.variables()[name].grad();
-                if g.defined() {
-                    f64::try_from(g.abs().sum(Kind::Float)).unwrap()
-                } else {
-                    0.0
-                }
-            };
-            (sum("lstm.weight_ih_l0"), sum("critic_lstm.weight_ih_l0"))
+            (
+                abs_grad_sum(&vs, "lstm.weight_ih_l0"),
+                abs_grad_sum(&vs, "critic_lstm.weight_ih_l0"),
+            )
         };
         let (actor, critic) = grads(&|_, v| v.square().sum(Kind::Float));
         assert_eq!(actor, 0.0, "the value reached the actor's LSTM");

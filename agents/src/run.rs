@@ -48,6 +48,25 @@ pub struct TrainOptions {
     pub step_delay: std::time::Duration,
 }
 
+impl TrainOptions {
+    /// A new run of `total_steps` in `out`, its environments in this process: no resume,
+    /// warm start, bus, workers, progress display or step delay.
+    pub fn fresh(scene: &str, seed: u64, out: PathBuf, total_steps: u64) -> Self {
+        Self {
+            scene: scene.to_string(),
+            seed,
+            out,
+            total_steps,
+            resume: false,
+            init: None,
+            progress: false,
+            bus: None,
+            distributed: None,
+            step_delay: std::time::Duration::ZERO,
+        }
+    }
+}
+
 /// `auv learner` and `auv train --workers N`: rollouts come from workers.
 #[derive(Debug, Clone)]
 pub struct Distributed {

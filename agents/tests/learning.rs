@@ -21,18 +21,7 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn opts(out: &PathBuf, steps: u64, seed: u64) -> TrainOptions {
-    TrainOptions {
-        scene: "corridor".into(),
-        seed,
-        out: out.clone(),
-        total_steps: steps,
-        resume: false,
-        init: None,
-        progress: false,
-        bus: None,
-        distributed: None,
-        step_delay: std::time::Duration::ZERO,
-    }
+    TrainOptions::fresh("corridor", seed, out.clone(), steps)
 }
 
 /// The improved configuration learns the corridor: >= 75 % success over 200 held-out episodes.

@@ -258,18 +258,7 @@ fn a_critic_lstm_checkpoint_gives_tchs_outputs_without_libtorch() {
         checkpoint_every: 1,
         ..auv_agents::PpoConfig::preset("lstm-ppo").unwrap()
     };
-    let opts = auv_agents::train::TrainOptions {
-        scene: "corridor".into(),
-        seed: 4,
-        out: out.clone(),
-        total_steps: 1024,
-        resume: false,
-        init: None,
-        progress: false,
-        bus: None,
-        distributed: None,
-        step_delay: std::time::Duration::ZERO,
-    };
+    let opts = auv_agents::train::TrainOptions::fresh("corridor", 4, out.clone(), 1024);
     let dir = auv_agents::train::train(cfg, &opts)
         .unwrap()
         .final_checkpoint;

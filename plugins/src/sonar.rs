@@ -122,13 +122,22 @@ impl SonarConfig {
             return *self;
         };
         let mut rng = seed::rng(episode_seed, Stream::SonarParams);
-        let (u_noise, u_pd): (f64, f64) = (rng.random(), rng.random());
-        let within = |[lo, hi]: [f64; 2], u: f64| lo + (hi - lo) * u;
+        self.drawn_at(&r, (rng.random(), rng.random()))
+    }
+
+    /// This sonar with each randomised parameter at fraction `u` (noise, detection) of its
+    /// range, and no range left.
+    fn drawn_at(&self, r: &SonarRanges, (u_noise, u_pd): (f64, f64)) -> SonarConfig {
+        let within = |range: Option<[f64; 2]>, fixed: f64, u: f64| {
+            range.map_or(fixed, |[lo, hi]| lo + (hi - lo) * u)
+        };
         SonarConfig {
-            noise_std: r.noise_std.map_or(self.noise_std, |b| within(b, u_noise)),
-            detection_probability: r
-                .detection_probability
-                .map_or(self.detection_probability, |b| within(b, u_pd)),
+            noise_std: within(r.noise_std, self.noise_std, u_noise),
+            detection_probability: within(
+                r.detection_probability,
+                self.detection_probability,
+                u_pd,
+            ),
             randomise: None,
             ..*self
         }
@@ -150,16 +159,7 @@ impl SonarConfig {
             }
             // Both ends must be sonars of their own.
             for u in [0.0, 1.0] {
-                let end = SonarConfig {
-                    noise_std: r
-                        .noise_std
-                        .map_or(self.noise_std, |[lo, hi]| lo + (hi - lo) * u),
-                    detection_probability: r
-                        .detection_probability
-                        .map_or(self.detection_probability, |[lo, hi]| lo + (hi - lo) * u),
-                    randomise: None,
-                    ..*self
-                };
+                let end = self.drawn_at(r, (u, u));
                 end.validate()
                     .map_err(|e| format!("sonar randomise: {e}"))?;
             }

@@ -122,16 +122,10 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
             ..
         } => {
             let topts = TrainOptions {
-                scene: scene.clone(),
-                seed: *seed,
-                out: step.dir.clone(),
-                total_steps: *steps,
                 resume,
                 init: init.clone(),
                 progress: opts.progress,
-                bus: None,
-                distributed: None,
-                step_delay: std::time::Duration::ZERO,
+                ..TrainOptions::fresh(scene, *seed, step.dir.clone(), *steps)
             };
             let report = AlgoConfig::resolve(algo, None, sets, None)?.train(&topts)?;
             serde_json::to_value(&report).map_err(|e| AgentError::json("train report", e))
