@@ -72,6 +72,11 @@ pub struct PeerWorld {
     /// for noisy sonars) or alpha-beta:ALPHA,BETA,GATE,COAST.
     #[arg(long, value_parser = auv_plugins::cpm::Tracker::parse)]
     pub cpm_tracker: Option<auv_plugins::cpm::Tracker>,
+    /// With a filtering --cpm-tracker: obstacles the sonar missed this frame, carried on the
+    /// tracker's prediction, still count in the action-conditioned CPM (the shield, cpm-greedy,
+    /// the rich observation's per-action G).
+    #[arg(long)]
+    pub cpm_coasting: bool,
 }
 
 /// The scene of `--scene` when none is given (and no checkpoint names one).
@@ -105,6 +110,7 @@ impl PeerWorld {
         if let Some(t) = self.cpm_tracker {
             c.cpm.tracker = t;
         }
+        c.cpm.coasting_in_action_g |= self.cpm_coasting;
         self.apply_sonar(&mut c.sonar);
         c.reward.use_cpm = !self.no_cpm_reward;
         if let Some(r) = &self.r2_ratings {
@@ -206,6 +212,7 @@ impl PeerWorld {
             a.extend(["--r2-ratings".into(), values.join(",")]);
         }
         flag(&mut a, self.action_conditioned, "--action-conditioned");
+        flag(&mut a, self.cpm_coasting, "--cpm-coasting");
         a
     }
 }
@@ -261,5 +268,21 @@ mod tests {
         assert_eq!(both.randomise, None);
         assert_eq!(both.of_episode(5).detection_probability, 0.8);
         assert_eq!(with(&["--realistic-sonar"]), SonarConfig::realistic());
+    }
+
+    /// `--cpm-coasting` reaches the world and the peers' flags, and without a filtering
+    /// tracker it is a clear error.
+    #[test]
+    fn cpm_coasting_needs_a_filtering_tracker_and_reaches_the_peers() {
+        let world = |args: &[&str]| {
+            Cli::parse_from(std::iter::once("t").chain(args.iter().copied())).world
+        };
+        let w = world(&["--scene", "dense", "--cpm-tracker", "filtered", "--cpm-coasting"]);
+        assert!(w.config().unwrap().cpm.coasting_in_action_g);
+        let again = world(&w.to_args().iter().map(String::as_str).collect::<Vec<_>>());
+        assert_eq!(again.config().unwrap().cpm, w.config().unwrap().cpm);
+        assert!(!world(&["--scene", "dense"]).config().unwrap().cpm.coasting_in_action_g);
+        let err = world(&["--scene", "dense", "--cpm-coasting"]).config().unwrap_err();
+        assert!(err.to_string().contains("filtering tracker"), "{err}");
     }
 }

@@ -42,6 +42,13 @@ pub struct CpmParams {
     /// How a track's velocity is estimated.
     #[serde(skip_serializing_if = "Tracker::is_paper")]
     pub tracker: Tracker,
+    /// Let the tracks a filtering tracker coasts (missed or occluded in this frame, carried on
+    /// its prediction) into the action-conditioned G, so that the shield, the planners and the
+    /// rich observation's per-action G still see an obstacle the sonar lost. The ratings (R2,
+    /// the observation's obstacle slots) stay on the tracks seen in the frame. Off: a missed
+    /// obstacle is clear water to the shield until it is seen again.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub coasting_in_action_g: bool,
 }
 
 /// The velocity estimate of a track.
@@ -176,6 +183,7 @@ impl Default for CpmParams {
             auv_radius: 0.5,
             action_conditioned: false,
             tracker: Tracker::TwoFrame,
+            coasting_in_action_g: false,
         }
     }
 }
@@ -202,6 +210,11 @@ impl CpmParams {
             .any(|x| !x.is_finite())
         {
             return Err("levels, scores and fractions must be finite".into());
+        }
+        if self.coasting_in_action_g && self.tracker.is_paper() {
+            return Err("coasting_in_action_g needs a filtering tracker (tracker = \"filtered\"): \
+                 the paper's two-frame estimate keeps no track past its frame"
+                .into());
         }
         self.tracker.validate()
     }
@@ -444,6 +457,8 @@ pub struct Cpm {
     /// one; in the tick graph the tracker is a plugin of its own and the CPM reads its tracks.
     filter: Option<AlphaBetaTracker>,
     estimates: Vec<Estimate>,
+    /// The coasting tracks of this tick, with `coasting_in_action_g`.
+    coasting: Vec<Estimate>,
 }
 
 /// One detection with its estimated velocity.
@@ -487,6 +502,7 @@ impl Cpm {
             scratch: Vec::new(),
             filter,
             estimates: Vec::new(),
+            coasting: Vec::new(),
         }
     }
 
@@ -496,6 +512,7 @@ impl Cpm {
 
     pub fn reset(&mut self) {
         self.tracks.clear();
+        self.coasting.clear();
         if let Some(f) = self.filter.as_mut() {
             f.reset();
         }
@@ -547,7 +564,8 @@ impl Cpm {
     }
 
     /// Rates the tracks detected in this tick's frame (`frames_since_seen == 0`), in their
-    /// order, with the tracker's centres and velocities.
+    /// order, with the tracker's centres and velocities. With `coasting_in_action_g`, the
+    /// coasting tracks enter the action-conditioned G too.
     pub fn step_tracks(&mut self, pose: &Pose, tracks: &Tracks) -> CpmRatings {
         let mut out = CpmRatings::default();
         self.step_tracks_into(pose, tracks, &mut out);
@@ -556,6 +574,12 @@ impl Cpm {
 
     /// [`Cpm::step_tracks`] written over `out`.
     pub fn step_tracks_into(&mut self, pose: &Pose, tracks: &Tracks, out: &mut CpmRatings) {
+        let estimate = |t: &auv_schemas::TrackEstimate| Estimate {
+            track: t.id,
+            center: v3(t.position),
+            velocity: v3(t.velocity),
+            half_extents: v3(t.half_extents),
+        };
         let mut estimates = std::mem::take(&mut self.estimates);
         estimates.clear();
         estimates.extend(
@@ -563,13 +587,18 @@ impl Cpm {
                 .tracks
                 .iter()
                 .filter(|t| t.frames_since_seen == 0)
-                .map(|t| Estimate {
-                    track: t.id,
-                    center: v3(t.position),
-                    velocity: v3(t.velocity),
-                    half_extents: v3(t.half_extents),
-                }),
+                .map(estimate),
         );
+        self.coasting.clear();
+        if self.predictor.params.coasting_in_action_g {
+            self.coasting.extend(
+                tracks
+                    .tracks
+                    .iter()
+                    .filter(|t| t.frames_since_seen > 0)
+                    .map(estimate),
+            );
+        }
         self.rate(pose, tracks.stamp, &estimates, out);
         self.estimates = estimates;
     }
@@ -608,6 +637,16 @@ impl Cpm {
                 rating: self.predictor.rating(g),
                 velocity: [e.velocity.x, e.velocity.y, e.velocity.z],
             });
+        }
+        if conditioned {
+            for e in &self.coasting {
+                for (worst, step) in action_g.iter_mut().zip(&steps) {
+                    let g = self
+                        .predictor
+                        .g(&auv, step, &e.center, &e.velocity, &e.half_extents);
+                    *worst = worst.min(g);
+                }
+            }
         }
         out.action_g = conditioned.then_some(action_g);
     }
@@ -1063,5 +1102,56 @@ mod tests {
         ] {
             assert!(Tracker::parse(spec).is_err(), "{spec}");
         }
+    }
+
+    #[test]
+    fn a_coasting_track_stays_in_the_action_g_only_when_asked() {
+        // An obstacle 3 m ahead in +y closing at 0.1 m/step, seen for 4 frames, then missed.
+        let pose = Pose {
+            stamp: Stamp::default(),
+            lattice: [0; 3],
+            position: [0.0, 0.0, 6.0],
+            last_action: None,
+        };
+        let frame = |tick: u32, seen: bool| SonarFrame {
+            stamp: Stamp::new(0, 0, tick),
+            origin: pose.position,
+            detections: if seen {
+                vec![Detection {
+                    track: 4,
+                    center: [0.0, 3.0 - 0.1 * tick as f64, 6.0],
+                    half_extents: [0.5; 3],
+                }]
+            } else {
+                vec![]
+            },
+        };
+        let last_g = |coasting_in_action_g: bool| {
+            let mut cpm = Cpm::new(CpmParams {
+                tracker: Tracker::FILTERED,
+                action_conditioned: true,
+                coasting_in_action_g,
+                ..CpmParams::default()
+            });
+            let mut r = CpmRatings::default();
+            for tick in 0..6 {
+                r = cpm.step(&pose, &frame(tick, tick < 4));
+            }
+            // Missed for two frames: no rating either way, the ratings follow the frame.
+            assert!(r.ratings.is_empty(), "{:?}", r.ratings);
+            (r.action_g.unwrap(), cpm.predictor().g_max())
+        };
+        let (dropped, g_max) = last_g(false);
+        assert_eq!(dropped, [g_max; NUM_ACTIONS], "a lost track reads as clear water");
+        let (kept, _) = last_g(true);
+        let toward = Action::ALL.iter().position(|a| auv_step(Some(*a)).y > 0.0).unwrap();
+        assert!(kept[toward] < 0.2 * g_max, "toward the coasting obstacle: {kept:?}");
+        assert!(kept.iter().all(|g| *g <= g_max));
+        let paper = CpmParams {
+            coasting_in_action_g: true,
+            ..CpmParams::default()
+        };
+        assert!(paper.validate().unwrap_err().contains("filtering tracker"));
+        assert!(!toml::to_string(&CpmParams::default()).unwrap().contains("coasting"));
     }
 }

@@ -52,6 +52,8 @@ pub struct CpmSettings {
     pub action_conditioned: bool,
     #[serde(skip_serializing_if = "crate::cpm::Tracker::is_paper")]
     pub tracker: crate::cpm::Tracker,
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub coasting_in_action_g: bool,
 }
 
 impl Default for CpmSettings {
@@ -71,6 +73,7 @@ impl CpmSettings {
             distance: p.distance,
             action_conditioned: p.action_conditioned,
             tracker: p.tracker,
+            coasting_in_action_g: p.coasting_in_action_g,
         }
     }
 
@@ -85,6 +88,7 @@ impl CpmSettings {
             auv_radius,
             action_conditioned: self.action_conditioned,
             tracker: self.tracker,
+            coasting_in_action_g: self.coasting_in_action_g,
         }
     }
 }

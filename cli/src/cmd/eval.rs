@@ -79,6 +79,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         if let Some(t) = a.world.cpm_tracker {
             setup.sim.cpm.tracker = t;
         }
+        setup.sim.cpm.coasting_in_action_g |= a.world.cpm_coasting;
         if let Err(e) = setup.sim.validate() {
             bail!("invalid configuration: {e}");
         }
@@ -144,7 +145,7 @@ fn reject_world_flags_for_checkpoint(w: &WorldArgs) -> Result<()> {
     if !flags.is_empty() {
         bail!(
             "{} cannot be combined with --checkpoint: the checkpoint sets its own observation, \
-             shield and reward (the sonar flags and --cpm-tracker do apply to it)",
+             shield and reward (the sonar flags, --cpm-tracker and --cpm-coasting do apply to it)",
             flags.join(", ")
         );
     }

@@ -63,12 +63,14 @@ fn checkpoint_world(ck: &auv_policy::Trained, world: &WorldArgs) -> Result<(SimC
     }
     peers.realistic_sonar = config.sonar == auv_plugins::sonar::SonarConfig::realistic();
     peers.cpm_tracker = (!config.cpm.tracker.is_paper()).then_some(config.cpm.tracker);
+    peers.cpm_coasting = config.cpm.coasting_in_action_g;
     // The peers build their world from the flags: it must come out the same.
     let rebuilt = peers.config()?;
     if rebuilt.obs != config.obs
         || rebuilt.reward != config.reward
         || rebuilt.sonar != config.sonar
         || rebuilt.cpm.tracker != config.cpm.tracker
+        || rebuilt.cpm.coasting_in_action_g != config.cpm.coasting_in_action_g
     {
         bail!(
             "the checkpoint's observation, reward, sonar or CPM tracker settings cannot be \
