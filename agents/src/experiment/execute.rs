@@ -320,6 +320,7 @@ pub(super) fn eval_world(kind: &StepKind) -> Result<(SimConfig, Box<dyn Policy>)
         scene,
         sonar,
         cpm_tracker,
+        cpm_coasting,
         stochastic,
         fixed_phase,
         envs,
@@ -334,6 +335,7 @@ pub(super) fn eval_world(kind: &StepKind) -> Result<(SimConfig, Box<dyn Policy>)
     if let Some(t) = cpm_tracker {
         sim.cpm.tracker = *t;
     }
+    sim.cpm.coasting_in_action_g |= *cpm_coasting;
     sim.validate()
         .map_err(|e| AgentError::Other(e.to_string()))?;
     Ok((sim, policy))
@@ -390,6 +392,7 @@ sonars = [{ noise_std = 0.2, detection_probability = 0.9, occlusion = true }, "i
 name = "dense model"
 checkpoint = "models/cpm-lstm-ppo-plus_dense_seed0"
 sonars = [{ noise_std = 0.25, detection_probability = 0.85 }, "ideal"]
+cpm_coasting = true
 "#;
         let exp = Experiment::parse(text, Path::new("experiments/t.toml"), &repo).unwrap();
         assert_eq!(exp.spec.evals.len(), 5);
@@ -421,6 +424,11 @@ sonars = [{ noise_std = 0.25, detection_probability = 0.85 }, "ideal"]
         // The checkpoint keeps its own CPM tracker; the scripted rows get the one asked for.
         let (sim, _) = eval_world(&steps[3].kind).unwrap();
         assert_eq!(sim.cpm.tracker, auv_plugins::cpm::Tracker::FILTERED);
+        // `cpm_coasting` reaches the rows that ask for it, and only those.
+        for (i, step) in steps.iter().enumerate() {
+            let (sim, _) = eval_world(&step.kind).unwrap();
+            assert_eq!(sim.cpm.coasting_in_action_g, i >= 3, "{}", step.id);
+        }
         // Distinct sonars are distinct steps, each with its own hash.
         let mut hashes: Vec<&str> = steps.iter().map(|s| s.hash.as_str()).collect();
         hashes.sort();

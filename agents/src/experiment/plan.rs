@@ -30,6 +30,7 @@ pub enum StepKind {
         seed: u64,
         sonar: SonarCondition,
         cpm_tracker: Option<Tracker>,
+        cpm_coasting: bool,
         stochastic: bool,
         /// Every episode starts its obstacles at the same phase (the paper protocol).
         fixed_phase: bool,
@@ -267,6 +268,9 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
             // Only when set: the ids of existing evaluations do not move.
             base["cpm_tracker"] = t.spec().into();
         }
+        if e.cpm_coasting {
+            base["cpm_coasting"] = true.into();
+        }
         let protocol = exp.protocol();
         let stochastic = e.stochastic || protocol.sampled_actions();
         if protocol != auv_bridge::eval::Protocol::HeldOut {
@@ -329,6 +333,7 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
                     seed,
                     sonar: e.sonar,
                     cpm_tracker: e.cpm_tracker,
+                    cpm_coasting: e.cpm_coasting,
                     stochastic,
                     fixed_phase: protocol.fixed_phase(),
                     envs,

@@ -227,6 +227,9 @@ pub struct EvalSpec {
     /// The CPM's velocity estimate for this evaluation (`paper`, `filtered`, ...), over the
     /// checkpoint's own. Default: the checkpoint's, or the paper's for a scripted policy.
     pub cpm_tracker: Option<Tracker>,
+    /// The tracker's coasting tracks in the action-conditioned CPM (`--cpm-coasting`).
+    #[serde(default)]
+    pub cpm_coasting: bool,
     #[serde(default)]
     pub stochastic: bool,
     pub envs: Option<usize>,
