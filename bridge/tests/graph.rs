@@ -145,3 +145,61 @@ fn a_failing_plugin_is_an_error_naming_its_node() {
     let e = Sim::from_graph(Arc::new(Graph::new(no_reward).unwrap()), 0).unwrap_err();
     assert!(e.to_string().contains("RewardMsg"), "{e}");
 }
+
+/// With `coasting_in_action_g`, the tracks the tracker coasts lower the action-conditioned G,
+/// the same with the tracker as a node of its own or inside the CPM; the ratings stay on
+/// what the frame holds.
+#[test]
+fn coasting_tracks_reach_the_action_g_in_both_graphs() {
+    let plain = filtered("dense");
+    let mut coast = plain.clone();
+    coast.cpm.coasting_in_action_g = true;
+    let mut sims = [
+        Sim::from_graph(Arc::new(from_world(&plain)), 0).unwrap(),
+        Sim::from_graph(Arc::new(from_world(&coast)), 0).unwrap(),
+        Sim::from_graph(Arc::new(cpm_filters_its_frames(&coast)), 0).unwrap(),
+    ];
+    let mut policy = ScriptedPolicy::new(ScriptedKind::CpmGreedy, &plain, 1).unwrap();
+    let mut env = InProcessEnv::new(plain.clone(), 1);
+    let (mut coasting_ticks, mut lowered) = (0, 0);
+    for (episode, seed) in [3u64, 4].into_iter().enumerate() {
+        env.reset_one(0, seed).unwrap();
+        policy.begin(0, seed);
+        for s in &mut sims {
+            s.reset(episode as u64, seed);
+        }
+        let mut act = [0u8];
+        for _ in 0..400 {
+            policy.act(env.batch(), &mut act);
+            env.step(&act).unwrap();
+            let action = Action::from_index(act[0]).unwrap();
+            let ticks: Vec<_> = sims.iter_mut().map(|s| s.step(action).clone()).collect();
+            let r: Vec<&CpmRatings> = ticks
+                .iter()
+                .map(|t| t.get::<CpmRatings>().unwrap())
+                .collect();
+            assert_eq!(r[1], r[2], "the tracker node and the CPM's own filter agree");
+            assert_eq!(r[0].ratings, r[1].ratings, "the ratings follow the frame");
+            let (g0, g1) = (r[0].action_g.unwrap(), r[1].action_g.unwrap());
+            assert!(g1.iter().zip(&g0).all(|(c, p)| c <= p), "{g1:?} vs {g0:?}");
+            let coasts = ticks[0]
+                .get::<Tracks>()
+                .unwrap()
+                .tracks
+                .iter()
+                .any(|t| t.frames_since_seen > 0);
+            if coasts {
+                coasting_ticks += 1;
+            } else {
+                assert_eq!(g0, g1, "nothing coasts, nothing changes");
+            }
+            lowered += (g1 != g0) as u32;
+            if env.batch().done(0) {
+                break;
+            }
+        }
+    }
+    assert!(coasting_ticks > 0, "no track ever coasted");
+    assert!(lowered > 0, "coasting tracks never lowered a move's G");
+    eprintln!("{coasting_ticks} ticks with coasting tracks, {lowered} with a lower G");
+}
