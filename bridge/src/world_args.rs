@@ -274,15 +274,28 @@ mod tests {
     /// tracker it is a clear error.
     #[test]
     fn cpm_coasting_needs_a_filtering_tracker_and_reaches_the_peers() {
-        let world = |args: &[&str]| {
-            Cli::parse_from(std::iter::once("t").chain(args.iter().copied())).world
-        };
-        let w = world(&["--scene", "dense", "--cpm-tracker", "filtered", "--cpm-coasting"]);
+        let world =
+            |args: &[&str]| Cli::parse_from(std::iter::once("t").chain(args.iter().copied())).world;
+        let w = world(&[
+            "--scene",
+            "dense",
+            "--cpm-tracker",
+            "filtered",
+            "--cpm-coasting",
+        ]);
         assert!(w.config().unwrap().cpm.coasting_in_action_g);
         let again = world(&w.to_args().iter().map(String::as_str).collect::<Vec<_>>());
         assert_eq!(again.config().unwrap().cpm, w.config().unwrap().cpm);
-        assert!(!world(&["--scene", "dense"]).config().unwrap().cpm.coasting_in_action_g);
-        let err = world(&["--scene", "dense", "--cpm-coasting"]).config().unwrap_err();
+        assert!(
+            !world(&["--scene", "dense"])
+                .config()
+                .unwrap()
+                .cpm
+                .coasting_in_action_g
+        );
+        let err = world(&["--scene", "dense", "--cpm-coasting"])
+            .config()
+            .unwrap_err();
         assert!(err.to_string().contains("filtering tracker"), "{err}");
     }
 }

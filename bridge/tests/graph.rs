@@ -178,7 +178,10 @@ fn coasting_tracks_reach_the_action_g_in_both_graphs() {
                 .iter()
                 .map(|t| t.get::<CpmRatings>().unwrap())
                 .collect();
-            assert_eq!(r[1], r[2], "the tracker node and the CPM's own filter agree");
+            assert_eq!(
+                r[1], r[2],
+                "the tracker node and the CPM's own filter agree"
+            );
             assert_eq!(r[0].ratings, r[1].ratings, "the ratings follow the frame");
             let (g0, g1) = (r[0].action_g.unwrap(), r[1].action_g.unwrap());
             assert!(g1.iter().zip(&g0).all(|(c, p)| c <= p), "{g1:?} vs {g0:?}");

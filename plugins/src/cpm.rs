@@ -212,9 +212,12 @@ impl CpmParams {
             return Err("levels, scores and fractions must be finite".into());
         }
         if self.coasting_in_action_g && self.tracker.is_paper() {
-            return Err("coasting_in_action_g needs a filtering tracker (tracker = \"filtered\"): \
-                 the paper's two-frame estimate keeps no track past its frame"
-                .into());
+            return Err(
+                "coasting_in_action_g (--cpm-coasting) needs a filtering tracker \
+                 (tracker = \"filtered\", --cpm-tracker filtered): the paper's two-frame \
+                 estimate keeps no track past its frame"
+                    .into(),
+            );
         }
         self.tracker.validate()
     }
@@ -1142,16 +1145,27 @@ mod tests {
             (r.action_g.unwrap(), cpm.predictor().g_max())
         };
         let (dropped, g_max) = last_g(false);
-        assert_eq!(dropped, [g_max; NUM_ACTIONS], "a lost track reads as clear water");
+        assert_eq!(
+            dropped, [g_max; NUM_ACTIONS],
+            "a lost track reads as clear water"
+        );
         let (kept, _) = last_g(true);
-        let toward = Action::ALL.iter().position(|a| auv_step(Some(*a)).y > 0.0).unwrap();
-        assert!(kept[toward] < 0.2 * g_max, "toward the coasting obstacle: {kept:?}");
+        let toward = Action::ALL
+            .iter()
+            .position(|a| auv_step(Some(*a)).y > 0.0)
+            .unwrap();
+        assert!(
+            kept[toward] < 0.2 * g_max,
+            "toward the coasting obstacle: {kept:?}"
+        );
         assert!(kept.iter().all(|g| *g <= g_max));
         let paper = CpmParams {
             coasting_in_action_g: true,
             ..CpmParams::default()
         };
         assert!(paper.validate().unwrap_err().contains("filtering tracker"));
-        assert!(!toml::to_string(&CpmParams::default()).unwrap().contains("coasting"));
+        assert!(!toml::to_string(&CpmParams::default())
+            .unwrap()
+            .contains("coasting"));
     }
 }
