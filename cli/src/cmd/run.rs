@@ -73,7 +73,7 @@ fn checkpoint_world(ck: &auv_policy::Trained, world: &WorldArgs) -> Result<(SimC
         || rebuilt.cpm.coasting_in_action_g != config.cpm.coasting_in_action_g
     {
         bail!(
-            "the checkpoint's observation, reward, sonar or CPM tracker settings cannot be \
+            "the checkpoint's observation, reward, sonar, CPM tracker or coasting settings cannot be \
              given to plugin peers as flags"
         );
     }
