@@ -321,6 +321,7 @@ pub(super) fn eval_world(kind: &StepKind) -> Result<(SimConfig, Box<dyn Policy>)
         sonar,
         cpm_tracker,
         cpm_coasting,
+        shield_g,
         stochastic,
         fixed_phase,
         envs,
@@ -329,7 +330,7 @@ pub(super) fn eval_world(kind: &StepKind) -> Result<(SimConfig, Box<dyn Policy>)
     else {
         return Err(AgentError::Other("not an evaluation step".into()));
     };
-    let (mut sim, policy) = eval_policy(source, scene, *sonar, *envs, *stochastic)?;
+    let (mut sim, policy) = eval_policy(source, scene, *sonar, *shield_g, *envs, *stochastic)?;
     sim.scene.fixed_phase |= *fixed_phase;
     sonar.apply(&mut sim);
     if let Some(t) = cpm_tracker {
@@ -347,6 +348,7 @@ fn eval_policy(
     source: &EvalSource,
     scene: &str,
     sonar: SonarCondition,
+    shield_g: Option<f64>,
     envs: usize,
     stochastic: bool,
 ) -> Result<(SimConfig, Box<dyn Policy>), AgentError> {
@@ -359,6 +361,7 @@ fn eval_policy(
         EvalSource::Policy(name) => {
             let mut sim = SimConfig::new(load_scene(scene)?);
             sim.cpm.action_conditioned = true;
+            sim.obs.shield_g = shield_g;
             sonar.apply(&mut sim);
             prepare_world(name, &mut sim).map_err(AgentError::policy("eval policy"))?;
             let pol =
@@ -434,5 +437,47 @@ cpm_coasting = true
         hashes.sort();
         hashes.dedup();
         assert_eq!(hashes.len(), steps.len());
+    }
+
+    /// `shield_g` reaches shield-greedy's world and its step's identity; any other row, and a
+    /// threshold outside [-1, 1], is refused when the file is read.
+    #[test]
+    fn the_shield_threshold_of_an_eval_row_reaches_shield_greedy() {
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let file = |row: &str| format!("[defaults]\nscene = \"dense\"\neval_episodes = 4\n{row}");
+        let text = file(
+            "[[eval]]\npolicy = \"shield-greedy\"\nshield_g = -0.5\n\
+             [[eval]]\npolicy = \"shield-greedy\"\n",
+        );
+        let exp = Experiment::parse(&text, Path::new("experiments/t.toml"), &repo).unwrap();
+        let opts = Options {
+            out: std::env::temp_dir().join("auv-shield-g-reaches"),
+            smoke: false,
+            dry_run: true,
+            progress: false,
+        };
+        let steps = plan(&exp, &opts).unwrap();
+        let worlds: Vec<SimConfig> = steps
+            .iter()
+            .map(|s| eval_world(&s.kind).unwrap().0)
+            .collect();
+        assert_eq!(worlds[0].obs.shield_g, Some(-0.5));
+        assert!(worlds[0].obs.shield);
+        assert_eq!(worlds[1].obs.shield_g, None);
+        assert_ne!(steps[0].hash, steps[1].hash);
+        for (row, want) in [
+            ("[[eval]]\npolicy = \"cpm-greedy\"\nshield_g = -0.5\n", "shield-greedy"),
+            (
+                "[[eval]]\ncheckpoint = \"models/cpm-lstm-ppo-plus_dense_seed0\"\nshield_g = -0.5\n",
+                "shield-greedy",
+            ),
+            ("[[eval]]\npolicy = \"shield-greedy\"\nshield_g = -1.5\n", "[-1, 1]"),
+        ] {
+            let err = Experiment::parse(&file(row), Path::new("experiments/t.toml"), &repo)
+                .err()
+                .unwrap_or_else(|| panic!("accepted {row}"))
+                .to_string();
+            assert!(err.contains("shield_g") && err.contains(want), "{err}");
+        }
     }
 }

@@ -31,6 +31,8 @@ pub enum StepKind {
         sonar: SonarCondition,
         cpm_tracker: Option<Tracker>,
         cpm_coasting: bool,
+        /// A scripted policy's shield threshold, over the rating-D default.
+        shield_g: Option<f64>,
         stochastic: bool,
         /// Every episode starts its obstacles at the same phase (the paper protocol).
         fixed_phase: bool,
@@ -271,6 +273,9 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
         if e.cpm_coasting {
             base["cpm_coasting"] = true.into();
         }
+        if let Some(g) = e.shield_g {
+            base["shield_g"] = g.into();
+        }
         let protocol = exp.protocol();
         let stochastic = e.stochastic || protocol.sampled_actions();
         if protocol != auv_bridge::eval::Protocol::HeldOut {
@@ -334,6 +339,7 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
                     sonar: e.sonar,
                     cpm_tracker: e.cpm_tracker,
                     cpm_coasting: e.cpm_coasting,
+                    shield_g: e.shield_g,
                     stochastic,
                     fixed_phase: protocol.fixed_phase(),
                     envs,

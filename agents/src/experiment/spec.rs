@@ -230,6 +230,10 @@ pub struct EvalSpec {
     /// The tracker's coasting tracks in the action-conditioned CPM (`--cpm-coasting`).
     #[serde(default)]
     pub cpm_coasting: bool,
+    /// `shield-greedy`'s shield threshold (`--shield-g`): mask at worst G <= this fraction of
+    /// G_max instead of at rating D. Only with `policy = "shield-greedy"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shield_g: Option<f64>,
     #[serde(default)]
     pub stochastic: bool,
     pub envs: Option<usize>,
@@ -658,7 +662,19 @@ impl Experiment {
             let scene = self
                 .eval_scene(e)
                 .ok_or_else(|| self.err(format!("{at}.scene: no scene (here or in [defaults])")))?;
-            load_scene(&scene).map_err(|m| self.err(format!("{at}.scene: {m}")))?;
+            let loaded = load_scene(&scene).map_err(|m| self.err(format!("{at}.scene: {m}")))?;
+            if let Some(g) = e.shield_g {
+                if e.policy.as_deref() != Some("shield-greedy") {
+                    return Err(self.err(format!(
+                        "{at}.shield_g: only for `policy = \"shield-greedy\"`, the scripted policy that reads the shield; a run or checkpoint brings its own"
+                    )));
+                }
+                let mut sim = SimConfig::new(loaded);
+                sim.obs.shield = true;
+                sim.obs.shield_g = Some(g);
+                sim.validate()
+                    .map_err(|m| self.err(format!("{at}.shield_g: {m}")))?;
+            }
             for smoke in [false, true] {
                 if self.eval_episodes(e, smoke) == 0 {
                     return Err(self.err(format!("{at}.episodes: must be at least 1")));
