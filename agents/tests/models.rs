@@ -19,6 +19,10 @@ struct Published {
     /// `held-out` (unset) or `paper`: the paper protocol evaluates in the fixed scene.
     #[serde(default)]
     protocol: Option<String>,
+    /// The sonar of the evaluation when it is not the checkpoint's own (a model trained under
+    /// randomised sonars is published at one of them); unset: the checkpoint's.
+    #[serde(default)]
+    eval_sonar: Option<auv_plugins::sonar::SonarConfig>,
     /// What `auv eval --json` printed for the whole published evaluation.
     summary: serde_json::Value,
 }
@@ -124,18 +128,22 @@ fn check_published(path: &str, eval: &EvalFn) {
 #[test]
 fn shipped_models_reproduce_their_published_episodes() {
     check_published("tch", &|dir, p, episodes| {
-        let (_, got) = auv_agents::cli::eval_checkpoint(
-            dir,
-            Some(&p.scene),
-            episodes,
-            p.seed,
-            8,
-            p.sampled(),
-            p.fixed_phase(),
-        )
-        .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
-        got
+        let setup = published_setup(dir, p);
+        auv_agents::algo::evaluate(setup, episodes, p.seed, 8, p.fixed_phase())
+            .unwrap()
+            .1
     });
+}
+
+/// The model at `dir` (tch choosing) in the world of its published evaluation: its scene and
+/// how it chose actions, and `eval_sonar` over its own sonar when given.
+fn published_setup(dir: &Path, p: &Published) -> auv_agents::algo::EvalSetup {
+    let mut setup = auv_agents::algo::eval_setup(dir, Some(&p.scene), 8, p.sampled())
+        .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
+    if let Some(sonar) = p.eval_sonar {
+        setup.sim.sonar = sonar;
+    }
+    setup
 }
 
 /// `episodes` of the model at `dir` on `scene` with the libtorch-free forward pass of
@@ -145,8 +153,7 @@ fn eval_without_libtorch(
     p: &Published,
     episodes: u64,
 ) -> (EvalSummary, Vec<EpisodeResult>) {
-    let mut setup = auv_agents::algo::eval_setup(dir, Some(&p.scene), 8, p.sampled())
-        .unwrap_or_else(|e| panic!("{} does not load: {e}", dir.display()));
+    let mut setup = published_setup(dir, p);
     setup.policy = auv_policy::Checkpoint::load(dir)
         .unwrap_or_else(|e| panic!("{e}"))
         .into_policy(8, p.sampled());
@@ -215,8 +222,9 @@ impl Policy for Lockstep {
 
 /// The decisions of tch's run of an evaluation that `auv-policy` takes otherwise:
 /// (decisions, the top-two gaps at the flips).
-fn flipped_decisions(dir: &Path, scene: &str, episodes: u64, seed: u64) -> (u64, Vec<f32>) {
-    let mut setup = auv_agents::algo::eval_setup(dir, Some(scene), 8, false).unwrap();
+fn flipped_decisions(dir: &Path, p: &Published, episodes: u64) -> (u64, Vec<f32>) {
+    let seed = p.seed;
+    let mut setup = published_setup(dir, p);
     let ck = auv_policy::Checkpoint::load(dir).unwrap();
     let ours =
         match ck.net {
@@ -304,7 +312,7 @@ fn full_published_evaluations_come_out_identical_without_libtorch() {
             unexplained.push(format!("{name} (sampled): {}", fields.join(", ")));
             continue;
         }
-        let (decisions, gaps) = flipped_decisions(dir, &p.scene, episodes, p.seed);
+        let (decisions, gaps) = flipped_decisions(dir, &p, episodes);
         let line = format!(
             "{name}: {}; {} of {decisions} decisions flipped (top-two gaps {gaps:?})",
             fields.join(", "),

@@ -19,6 +19,10 @@ struct Published {
     /// `held-out` (unset) or `paper`: the fixed scene, with sampled actions.
     #[serde(default)]
     protocol: Option<String>,
+    /// The sonar of the evaluation when it is not the checkpoint's own (`--realistic-sonar`
+    /// for a model trained under randomised sonars); unset: the checkpoint's.
+    #[serde(default)]
+    eval_sonar: Option<auv_plugins::sonar::SonarConfig>,
 }
 
 impl Published {
@@ -55,7 +59,8 @@ fn published(dir: &Path) -> Published {
     let text = std::fs::read_to_string(dir.join("published.json")).unwrap();
     let p: Published = serde_json::from_str(&text).unwrap();
     // The evaluation below is the command's: argmax and seeded phases, or the paper protocol
-    // (`--protocol paper`: the fixed scene, sampled actions); no other flag.
+    // (`--protocol paper`: the fixed scene, sampled actions), and `--realistic-sonar` when the
+    // evaluation's sonar is not the checkpoint's own; no other flag.
     assert!(
         p.command.ends_with(&format!(
             "--scene {} --episodes {} --seed {} --json",
@@ -78,20 +83,32 @@ fn published(dir: &Path) -> Published {
         "{}",
         dir.display()
     );
+    assert_eq!(
+        p.command.contains("--realistic-sonar"),
+        p.eval_sonar.is_some(),
+        "{}: {}",
+        dir.display(),
+        p.command
+    );
+    if let Some(sonar) = p.eval_sonar {
+        assert_eq!(
+            sonar,
+            auv_plugins::sonar::SonarConfig::realistic(),
+            "{}",
+            dir.display()
+        );
+    }
     p
 }
 
 fn eval(dir: &Path, p: &Published, episodes: u64) -> (serde_json::Value, Vec<EpisodeResult>) {
-    let (summary, results) = auv_policy::eval::eval_checkpoint(
-        dir,
-        Some(&p.scene),
-        episodes,
-        p.seed,
-        ENVS,
-        p.paper(),
-        p.paper(),
-    )
-    .unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    let mut setup = auv_policy::eval::eval_setup(dir, Some(&p.scene), ENVS, p.paper())
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    if let Some(sonar) = p.eval_sonar {
+        setup.sim.sonar = sonar;
+    }
+    let (summary, results) =
+        auv_policy::eval::evaluate(setup, episodes, p.seed, ENVS, p.paper()).unwrap();
     (serde_json::to_value(summary).unwrap(), results)
 }
 
