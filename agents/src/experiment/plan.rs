@@ -31,7 +31,7 @@ pub enum StepKind {
         sonar: SonarCondition,
         cpm_tracker: Option<Tracker>,
         cpm_coasting: bool,
-        /// A scripted policy's shield threshold, over the rating-D default.
+        /// shield-greedy's shield threshold, over the rating-D default.
         shield_g: Option<f64>,
         stochastic: bool,
         /// Every episode starts its obstacles at the same phase (the paper protocol).
