@@ -616,18 +616,23 @@ impl Cpm {
         let steps: [V3; NUM_ACTIONS] = Action::ALL.map(|a| auv_step(Some(a)));
         let conditioned = self.predictor.params.action_conditioned;
         let mut action_g = [self.predictor.g_max; NUM_ACTIONS];
-        for e in estimates {
-            let mut per_action = [0.0; NUM_ACTIONS];
-            if conditioned {
-                for ((slot, worst), step) in
-                    per_action.iter_mut().zip(action_g.iter_mut()).zip(&steps)
-                {
-                    *slot = self
-                        .predictor
-                        .g(&auv, step, &e.center, &e.velocity, &e.half_extents);
-                    *worst = worst.min(*slot);
-                }
+        // G of each move against `e`, folded into the worst G of each move.
+        let mut per_action_g = |e: &Estimate| {
+            let per_action = steps.map(|step| {
+                self.predictor
+                    .g(&auv, &step, &e.center, &e.velocity, &e.half_extents)
+            });
+            for (worst, g) in action_g.iter_mut().zip(per_action) {
+                *worst = worst.min(g);
             }
+            per_action
+        };
+        for e in estimates {
+            let per_action = if conditioned {
+                per_action_g(e)
+            } else {
+                [0.0; NUM_ACTIONS]
+            };
             let g = match taken_action {
                 Some(a) if conditioned => per_action[a.index() as usize],
                 _ => self
@@ -643,12 +648,7 @@ impl Cpm {
         }
         if conditioned {
             for e in &self.coasting {
-                for (worst, step) in action_g.iter_mut().zip(&steps) {
-                    let g = self
-                        .predictor
-                        .g(&auv, step, &e.center, &e.velocity, &e.half_extents);
-                    *worst = worst.min(g);
-                }
+                per_action_g(e);
             }
         }
         out.action_g = conditioned.then_some(action_g);
