@@ -5,7 +5,7 @@ use crate::peer::Layout;
 use crate::sim::SimConfig;
 use anyhow::{bail, Result};
 use auv_plugins::cpm::DistanceMode;
-use auv_plugins::observation::ObsConfig;
+use auv_plugins::observation::{ObsConfig, ShieldFallback};
 use auv_plugins::scene::Scene;
 use auv_plugins::sonar::{SonarConfig, SonarParam};
 use auv_schemas::ObsMode;
@@ -15,6 +15,28 @@ use clap::{Args, ValueEnum};
 pub enum ObsArg {
     Paper,
     Rich,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum FallbackArg {
+    Inside,
+    Best,
+}
+
+impl FallbackArg {
+    pub fn of(f: ShieldFallback) -> Self {
+        match f {
+            ShieldFallback::Inside => FallbackArg::Inside,
+            ShieldFallback::Best => FallbackArg::Best,
+        }
+    }
+
+    pub fn fallback(self) -> ShieldFallback {
+        match self {
+            FallbackArg::Inside => ShieldFallback::Inside,
+            FallbackArg::Best => ShieldFallback::Best,
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
@@ -42,6 +64,10 @@ pub struct PeerWorld {
     /// With --shield: mask at worst G <= this fraction of G_max instead of at rating D (0.2).
     #[arg(long, allow_negative_numbers = true)]
     pub shield_g: Option<f64>,
+    /// With --shield: what it allows when no move clears the threshold: every move that stays
+    /// in the box (inside), or only those with the highest G among them (best).
+    #[arg(long, value_enum, default_value = "inside")]
+    pub shield_fallback: FallbackArg,
     #[arg(long, value_enum, default_value = "surface")]
     pub distance: DistanceArg,
     /// The realistic sonar: position noise 0.1 m, detection probability 0.95, occlusion. The
@@ -77,6 +103,10 @@ pub struct PeerWorld {
     /// the rich observation's per-action G).
     #[arg(long)]
     pub cpm_coasting: bool,
+    /// STEPS,MARGIN: a move that brings the vehicle within MARGIN metres of an obstacle in its
+    /// first STEPS steps gets the lowest G (the shield masks it, cpm-greedy ranks it last).
+    #[arg(long, value_name = "STEPS,MARGIN", value_parser = auv_plugins::cpm::Guard::parse)]
+    pub cpm_guard: Option<auv_plugins::cpm::Guard>,
 }
 
 /// The scene of `--scene` when none is given (and no checkpoint names one).
@@ -100,6 +130,7 @@ impl PeerWorld {
             mode,
             shield: self.shield,
             shield_g: self.shield_g,
+            shield_fallback: self.shield_fallback.fallback(),
             ..ObsConfig::default()
         };
         c.cpm.distance = match self.distance {
@@ -111,6 +142,9 @@ impl PeerWorld {
             c.cpm.tracker = t;
         }
         c.cpm.coasting_in_action_g |= self.cpm_coasting;
+        if let Some(g) = self.cpm_guard {
+            c.cpm.guard = Some(g);
+        }
         self.apply_sonar(&mut c.sonar);
         c.reward.use_cpm = !self.no_cpm_reward;
         if let Some(r) = &self.r2_ratings {
@@ -179,6 +213,9 @@ impl PeerWorld {
             .into(),
         ]);
         flag(&mut a, self.shield, "--shield");
+        if self.shield_fallback != FallbackArg::Inside {
+            a.extend(["--shield-fallback".into(), "best".into()]);
+        }
         a.extend([
             "--distance".into(),
             if self.distance == DistanceArg::Centre {
@@ -213,6 +250,9 @@ impl PeerWorld {
         }
         flag(&mut a, self.action_conditioned, "--action-conditioned");
         flag(&mut a, self.cpm_coasting, "--cpm-coasting");
+        if let Some(g) = self.cpm_guard {
+            a.extend(["--cpm-guard".into(), g.spec()]);
+        }
         a
     }
 }
@@ -297,5 +337,47 @@ mod tests {
             .config()
             .unwrap_err();
         assert!(err.to_string().contains("filtering tracker"), "{err}");
+    }
+
+    /// `--cpm-guard` and `--shield-fallback` reach the world and the peers' flags; without
+    /// them the flags and the world are as before.
+    #[test]
+    fn the_guard_and_the_fallback_reach_the_world_and_the_peers() {
+        use auv_plugins::cpm::Guard;
+        let world =
+            |args: &[&str]| Cli::parse_from(std::iter::once("t").chain(args.iter().copied())).world;
+        let w = world(&[
+            "--scene",
+            "dense",
+            "--shield",
+            "--cpm-guard",
+            "8,0.2",
+            "--shield-fallback",
+            "best",
+        ]);
+        let c = w.config().unwrap();
+        assert_eq!(
+            c.cpm.guard,
+            Some(Guard {
+                steps: 8,
+                margin: 0.2
+            })
+        );
+        assert_eq!(c.obs.shield_fallback, ShieldFallback::Best);
+        let again = world(&w.to_args().iter().map(String::as_str).collect::<Vec<_>>());
+        let c2 = again.config().unwrap();
+        assert_eq!((c2.cpm, c2.obs), (c.cpm, c.obs));
+        let plain = world(&["--scene", "dense", "--shield"]);
+        let args = plain.to_args();
+        assert!(!args
+            .iter()
+            .any(|a| a.contains("guard") || a.contains("fallback")));
+        let p = plain.config().unwrap();
+        assert_eq!(
+            (p.cpm.guard, p.obs.shield_fallback),
+            (None, ShieldFallback::Inside)
+        );
+        let bad = Cli::try_parse_from(["t", "--cpm-guard", "0,0.2"]);
+        assert!(bad.err().unwrap().to_string().contains("steps"));
     }
 }

@@ -49,6 +49,74 @@ pub struct CpmParams {
     /// obstacle is clear water to the shield until it is seen again.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub coasting_in_action_g: bool,
+    /// Contact within the first few steps of a move's roll-out gives that move the lowest G
+    /// there is, so the shield masks it and every planner ranks it last. G alone sums a
+    /// 30-step horizon, so a cube that will touch the vehicle in two steps and then pass by
+    /// can leave a move well above any threshold. The ratings and R2 stay G's own.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub guard: Option<Guard>,
+}
+
+/// The contact guard of the action-conditioned CPM: a move is guarded when, repeated for up to
+/// `steps` steps, it brings the vehicle's sphere within `margin` metres of an obstacle's
+/// predicted box (a seen track, or a coasting one with `coasting_in_action_g`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "GuardFields")]
+pub struct Guard {
+    pub steps: u32,
+    pub margin: f64,
+}
+
+/// [`Guard`] as written, checked on the way in.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct GuardFields {
+    steps: u32,
+    margin: f64,
+}
+
+impl TryFrom<GuardFields> for Guard {
+    type Error = String;
+    fn try_from(f: GuardFields) -> Result<Self, String> {
+        let g = Guard {
+            steps: f.steps,
+            margin: f.margin,
+        };
+        g.validate()?;
+        Ok(g)
+    }
+}
+
+impl Guard {
+    /// `STEPS,MARGIN`, e.g. `2,0.2`.
+    pub fn parse(s: &str) -> Result<Guard, String> {
+        let bad = || format!("guard `{s}`: expected STEPS,MARGIN (e.g. 2,0.2)");
+        let (k, m) = s.split_once(',').ok_or_else(bad)?;
+        let g = Guard {
+            steps: k.trim().parse().map_err(|_| bad())?,
+            margin: m.trim().parse().map_err(|_| bad())?,
+        };
+        g.validate()?;
+        Ok(g)
+    }
+
+    /// The inverse of [`Guard::parse`].
+    pub fn spec(&self) -> String {
+        format!("{},{:?}", self.steps, self.margin)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if !(1..=1000).contains(&self.steps) {
+            return Err(format!("guard steps = {} must be in 1..=1000", self.steps));
+        }
+        if !(self.margin.is_finite() && self.margin >= 0.0) {
+            return Err(format!(
+                "guard margin = {} must be a distance >= 0 (metres)",
+                self.margin
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// The velocity estimate of a track.
@@ -184,6 +252,7 @@ impl Default for CpmParams {
             action_conditioned: false,
             tracker: Tracker::TwoFrame,
             coasting_in_action_g: false,
+            guard: None,
         }
     }
 }
@@ -218,6 +287,9 @@ impl CpmParams {
                  estimate keeps no track past its frame"
                     .into(),
             );
+        }
+        if let Some(g) = &self.guard {
+            g.validate()?;
         }
         self.tracker.validate()
     }
@@ -412,6 +484,28 @@ impl Predictor {
             }
         }
         far + self.steps[0] * w[0] + self.steps[1] * w[1] + self.steps[2] * w[2]
+    }
+
+    /// Whether the vehicle's sphere, moving by `auv_step` per step, comes within `guard.margin`
+    /// of the obstacle's box, moving by `velocity`, in any of the first `guard.steps` steps.
+    /// The box is the obstacle's own in either distance mode: contact is physical.
+    pub fn contact(
+        &self,
+        guard: &Guard,
+        auv: &V3,
+        auv_step: &V3,
+        center: &V3,
+        velocity: &V3,
+        half_extents: &V3,
+    ) -> bool {
+        let reach = self.params.auv_radius + guard.margin;
+        let r0 = auv - center;
+        let dr = auv_step - velocity;
+        (1..=guard.steps).any(|k| {
+            let r = r0 + dr * k as f64;
+            let e = (r.abs() - half_extents).map(|x| x.max(0.0));
+            e.norm_squared() <= reach * reach
+        })
     }
 
     /// The literal eq 11-14 with parry3d distances, step by step (slow; the reference for tests).
@@ -615,15 +709,28 @@ impl Cpm {
         let taken = auv_step(taken_action);
         let steps: [V3; NUM_ACTIONS] = Action::ALL.map(|a| auv_step(Some(a)));
         let conditioned = self.predictor.params.action_conditioned;
-        let mut action_g = [self.predictor.g_max; NUM_ACTIONS];
-        // G of each move against `e`, folded into the worst G of each move.
+        let g_max = self.predictor.g_max;
+        let guard = self.predictor.params.guard;
+        let mut action_g = [g_max; NUM_ACTIONS];
+        // G of each move against `e`, folded into the worst G of each move (the guard's lowest
+        // G where the move makes contact); returns G itself, for the ratings.
         let mut per_action_g = |e: &Estimate| {
             let per_action = steps.map(|step| {
                 self.predictor
                     .g(&auv, &step, &e.center, &e.velocity, &e.half_extents)
             });
-            for (worst, g) in action_g.iter_mut().zip(per_action) {
-                *worst = worst.min(g);
+            for ((worst, g), step) in action_g.iter_mut().zip(per_action).zip(&steps) {
+                let contact = guard.is_some_and(|guard| {
+                    self.predictor.contact(
+                        &guard,
+                        &auv,
+                        step,
+                        &e.center,
+                        &e.velocity,
+                        &e.half_extents,
+                    )
+                });
+                *worst = worst.min(if contact { -g_max } else { g });
             }
             per_action
         };
@@ -1167,5 +1274,68 @@ mod tests {
         assert!(!toml::to_string(&CpmParams::default())
             .unwrap()
             .contains("coasting"));
+    }
+
+    #[test]
+    fn the_guard_gives_a_move_into_contact_the_lowest_g_and_leaves_the_ratings() {
+        // A cube 1.2 m from the vehicle's sphere in +y, closing at 0.3 m/step. Moving +y
+        // (0.2 m/step) comes within 0.3 m of it in 2 steps, yet the cube then passes, and G
+        // stays far above any shield threshold; retreating keeps it near for the whole
+        // horizon, so G is lowest there.
+        let pose = Pose {
+            stamp: Stamp::default(),
+            lattice: [0; 3],
+            position: [0.0, 0.0, 6.0],
+            last_action: None,
+        };
+        let frame = |tick: u32| SonarFrame {
+            stamp: Stamp::new(0, 0, tick),
+            origin: pose.position,
+            detections: vec![Detection {
+                track: 1,
+                center: [0.0, 2.5 - 0.3 * tick as f64, 6.0],
+                half_extents: [0.5; 3],
+            }],
+        };
+        let run = |guard: Option<Guard>| {
+            let mut cpm = Cpm::new(CpmParams {
+                action_conditioned: true,
+                guard,
+                ..CpmParams::default()
+            });
+            cpm.step(&pose, &frame(0));
+            (cpm.step(&pose, &frame(1)), cpm.predictor().g_max())
+        };
+        let dir = |sign: f64| {
+            Action::ALL
+                .iter()
+                .position(|a| auv_step(Some(*a)).y * sign > 0.0)
+                .unwrap()
+        };
+        let (plain, g_max) = run(None);
+        let plain_g = plain.action_g.unwrap();
+        assert!(
+            plain_g[dir(1.0)] > -0.6 * g_max,
+            "without the guard the move into contact clears a -0.6 shield: {plain_g:?}"
+        );
+        let (guarded, _) = run(Some(Guard::parse("2,0.3").unwrap()));
+        let guarded_g = guarded.action_g.unwrap();
+        assert_eq!(guarded_g[dir(1.0)], -g_max, "{guarded_g:?}");
+        // Retreating closes at 0.1 m/step: no contact within 2 steps, G unchanged.
+        assert!(plain_g[dir(-1.0)] < -0.9 * g_max, "{plain_g:?}");
+        assert_eq!(guarded_g[dir(-1.0)], plain_g[dir(-1.0)]);
+        assert_eq!(guarded.ratings, plain.ratings, "R2 reads G, not the guard");
+        // One step is not enough to touch.
+        let (one, _) = run(Some(Guard::parse("1,0.3").unwrap()));
+        assert_eq!(one.action_g, plain.action_g);
+
+        for bad in ["0,0.2", "2,-0.1", "2", "two,0.2", "2,nan"] {
+            assert!(Guard::parse(bad).is_err(), "{bad}");
+        }
+        let g = Guard::parse("3,0.25").unwrap();
+        assert_eq!(Guard::parse(&g.spec()), Ok(g));
+        assert!(!toml::to_string(&CpmParams::default())
+            .unwrap()
+            .contains("guard"));
     }
 }

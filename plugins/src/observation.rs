@@ -44,6 +44,26 @@ pub struct ObsConfig {
     /// Mask at `G <= shield_g * G_max` instead of at rating D (`None`: rating D, that is the
     /// CPM's lowest fraction, 0.2). Lower values let the agent pass obstacles closer.
     pub shield_g: Option<f64>,
+    /// What the shield allows when no move clears its threshold.
+    #[serde(skip_serializing_if = "ShieldFallback::is_inside")]
+    pub shield_fallback: ShieldFallback,
+}
+
+/// The shield's answer when every move is below its threshold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShieldFallback {
+    /// Every move that stays in the box, whatever its G.
+    #[default]
+    Inside,
+    /// The moves that stay in the box with the highest G: the least bad.
+    Best,
+}
+
+impl ShieldFallback {
+    pub fn is_inside(&self) -> bool {
+        *self == ShieldFallback::Inside
+    }
 }
 
 impl Default for ObsConfig {
@@ -53,6 +73,7 @@ impl Default for ObsConfig {
             k: 7,
             shield: false,
             shield_g: None,
+            shield_fallback: ShieldFallback::Inside,
         }
     }
 }
@@ -123,11 +144,23 @@ impl Observer {
                 safe |= 1 << a;
             }
         }
-        // Never an empty distribution: fall back to staying inside, then to anything.
+        // Never an empty distribution: fall back to staying inside (all of it, or its best G),
+        // then to anything.
         if safe != 0 {
             safe
         } else if inside != 0 {
-            inside
+            match self.config.shield_fallback {
+                ShieldFallback::Inside => inside,
+                ShieldFallback::Best => {
+                    let best = (0..NUM_ACTIONS)
+                        .filter(|a| inside & (1 << a) != 0)
+                        .map(|a| g[a])
+                        .fold(f64::NEG_INFINITY, f64::max);
+                    (0..NUM_ACTIONS)
+                        .filter(|&a| inside & (1 << a) != 0 && g[a] == best)
+                        .fold(0u8, |m, a| m | 1 << a)
+                }
+            }
         } else {
             (1 << NUM_ACTIONS) - 1
         }
@@ -293,6 +326,7 @@ mod tests {
                 k: 2,
                 shield,
                 shield_g: None,
+                shield_fallback: ShieldFallback::Inside,
             },
             15.0,
             CpmParams::default(),
@@ -381,16 +415,18 @@ mod tests {
     fn shield_g_moves_the_masking_threshold() {
         let (_, pose) = setup(ObsMode::Rich, true);
         let (_, ratings) = frame_and_ratings(&pose);
-        let mask_at = |shield_g| {
+        let mask_with = |shield_g, shield_fallback| {
             let scene = Scene::load("multi-dynamic").unwrap();
             let config = ObsConfig {
                 mode: ObsMode::Rich,
                 k: 2,
                 shield: true,
                 shield_g,
+                shield_fallback,
             };
             Observer::new(&scene, config, 15.0, CpmParams::default()).action_mask(&pose, &ratings)
         };
+        let mask_at = |shield_g| mask_with(shield_g, ShieldFallback::Inside);
         // +y has G = 1.0, about 0.03 of G_max: rated D, so masked at the default and at any
         // threshold above it, allowed below it. -x always leaves the box.
         assert_eq!(mask_at(None), 0b111001);
@@ -401,5 +437,12 @@ mod tests {
         // G = 31.4 is below G_max = 31.414: a threshold of 1 masks every move, and the shield
         // falls back to the moves that stay inside.
         assert_eq!(mask_at(Some(1.0)), 0b111101);
+        // With the `best` fallback, to those of them with the highest G: all but +y (and -x).
+        assert_eq!(mask_with(Some(1.0), ShieldFallback::Best), 0b111001);
+        // The fallback changes nothing while some move clears the threshold.
+        assert_eq!(mask_with(Some(-0.6), ShieldFallback::Best), 0b111101);
+        assert!(!toml::to_string(&ObsConfig::default())
+            .unwrap()
+            .contains("fallback"));
     }
 }

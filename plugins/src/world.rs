@@ -54,6 +54,8 @@ pub struct CpmSettings {
     pub tracker: crate::cpm::Tracker,
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub coasting_in_action_g: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub guard: Option<crate::cpm::Guard>,
 }
 
 impl Default for CpmSettings {
@@ -74,6 +76,7 @@ impl CpmSettings {
             action_conditioned: p.action_conditioned,
             tracker: p.tracker,
             coasting_in_action_g: p.coasting_in_action_g,
+            guard: p.guard,
         }
     }
 
@@ -89,6 +92,7 @@ impl CpmSettings {
             action_conditioned: self.action_conditioned,
             tracker: self.tracker,
             coasting_in_action_g: self.coasting_in_action_g,
+            guard: self.guard,
         }
     }
 }

@@ -321,6 +321,8 @@ pub(super) fn eval_world(kind: &StepKind) -> Result<(SimConfig, Box<dyn Policy>)
         sonar,
         cpm_tracker,
         cpm_coasting,
+        cpm_guard,
+        shield_fallback,
         shield_g,
         stochastic,
         fixed_phase,
@@ -337,6 +339,21 @@ pub(super) fn eval_world(kind: &StepKind) -> Result<(SimConfig, Box<dyn Policy>)
         sim.cpm.tracker = *t;
     }
     sim.cpm.coasting_in_action_g |= *cpm_coasting;
+    if let Some(g) = cpm_guard {
+        sim.cpm.guard = Some(*g);
+    }
+    if let Some(f) = shield_fallback {
+        if !sim.obs.shield {
+            let what = match source {
+                EvalSource::Run(p) | EvalSource::Checkpoint(p) => p.display().to_string(),
+                EvalSource::Policy(name) => name.clone(),
+            };
+            return Err(AgentError::Other(format!(
+                "shield_fallback: {what} has no shield to fall back from"
+            )));
+        }
+        sim.obs.shield_fallback = *f;
+    }
     sim.validate()
         .map_err(|e| AgentError::Other(e.to_string()))?;
     Ok((sim, policy))
@@ -478,6 +495,80 @@ cpm_coasting = true
                 .unwrap_or_else(|| panic!("accepted {row}"))
                 .to_string();
             assert!(err.contains("shield_g") && err.contains(want), "{err}");
+        }
+    }
+
+    /// `cpm_guard` and `shield_fallback` reach the rows that ask for them, scripted and
+    /// checkpoint alike, and move those rows' hashes only; a fallback without a shield is an
+    /// error when the step runs.
+    #[test]
+    fn the_guard_and_the_fallback_of_an_eval_row_reach_its_world() {
+        use auv_plugins::cpm::Guard;
+        use auv_plugins::observation::ShieldFallback;
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let file = |rows: &str| format!("[defaults]\nscene = \"dense\"\neval_episodes = 4\n{rows}");
+        let text = file(
+            "[[eval]]\npolicy = \"shield-greedy\"\n\
+             [[eval]]\npolicy = \"shield-greedy\"\ncpm_guard = { steps = 8, margin = 0.2 }\n\
+             shield_fallback = \"best\"\n\
+             [[eval]]\ncheckpoint = \"models/cpm-lstm-ppo-plus_dense_seed0\"\n\
+             cpm_guard = { steps = 3, margin = 0.1 }\nshield_fallback = \"best\"\n\
+             [[eval]]\npolicy = \"cpm-greedy\"\nshield_fallback = \"best\"\n",
+        );
+        let exp = Experiment::parse(&text, Path::new("experiments/t.toml"), &repo).unwrap();
+        let opts = Options {
+            out: std::env::temp_dir().join("auv-guard-reaches"),
+            smoke: false,
+            dry_run: true,
+            progress: false,
+        };
+        let steps = plan(&exp, &opts).unwrap();
+        let world = |i: usize| eval_world(&steps[i].kind).unwrap().0;
+        assert_eq!(world(0).cpm.guard, None);
+        assert_eq!(world(0).obs.shield_fallback, ShieldFallback::Inside);
+        let guarded = world(1);
+        assert_eq!(
+            guarded.cpm.guard,
+            Some(Guard {
+                steps: 8,
+                margin: 0.2
+            })
+        );
+        assert_eq!(guarded.obs.shield_fallback, ShieldFallback::Best);
+        let model = world(2);
+        assert_eq!(
+            model.cpm.guard,
+            Some(Guard {
+                steps: 3,
+                margin: 0.1
+            })
+        );
+        assert_eq!(model.obs.shield_fallback, ShieldFallback::Best);
+        assert_ne!(steps[0].hash, steps[1].hash);
+        let err = eval_world(&steps[3].kind).err().unwrap().to_string();
+        assert!(err.contains("no shield"), "{err}");
+        // Without the keys a row's hash is the one it had before they existed.
+        let plain = plan(
+            &Experiment::parse(
+                &file("[[eval]]\npolicy = \"shield-greedy\"\n"),
+                Path::new("experiments/t.toml"),
+                &repo,
+            )
+            .unwrap(),
+            &opts,
+        )
+        .unwrap();
+        assert_eq!(plain[0].hash, steps[0].hash);
+        for bad in [
+            "cpm_guard = { steps = 0, margin = 0.2 }",
+            "cpm_guard = { steps = 2 }",
+            "shield_fallback = \"nearest\"",
+        ] {
+            let row = format!("[[eval]]\npolicy = \"shield-greedy\"\n{bad}\n");
+            assert!(
+                Experiment::parse(&file(&row), Path::new("experiments/t.toml"), &repo).is_err(),
+                "accepted {bad}"
+            );
         }
     }
 }

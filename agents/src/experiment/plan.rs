@@ -31,6 +31,8 @@ pub enum StepKind {
         sonar: SonarCondition,
         cpm_tracker: Option<Tracker>,
         cpm_coasting: bool,
+        cpm_guard: Option<auv_plugins::cpm::Guard>,
+        shield_fallback: Option<auv_plugins::observation::ShieldFallback>,
         /// shield-greedy's shield threshold, over the rating-D default.
         shield_g: Option<f64>,
         stochastic: bool,
@@ -273,6 +275,12 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
         if e.cpm_coasting {
             base["cpm_coasting"] = true.into();
         }
+        if let Some(g) = e.cpm_guard {
+            base["cpm_guard"] = g.spec().into();
+        }
+        if let Some(f) = e.shield_fallback {
+            base["shield_fallback"] = serde_json::to_value(f).expect("an enum serialises");
+        }
         if let Some(g) = e.shield_g {
             base["shield_g"] = g.into();
         }
@@ -339,6 +347,8 @@ pub fn plan(exp: &Experiment, opts: &Options) -> Result<Vec<Step>> {
                     sonar: e.sonar,
                     cpm_tracker: e.cpm_tracker,
                     cpm_coasting: e.cpm_coasting,
+                    cpm_guard: e.cpm_guard,
+                    shield_fallback: e.shield_fallback,
                     shield_g: e.shield_g,
                     stochastic,
                     fixed_phase: protocol.fixed_phase(),

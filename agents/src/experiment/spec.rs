@@ -230,6 +230,14 @@ pub struct EvalSpec {
     /// The tracker's coasting tracks in the action-conditioned CPM (`--cpm-coasting`).
     #[serde(default)]
     pub cpm_coasting: bool,
+    /// The action-conditioned CPM's contact guard (`--cpm-guard STEPS,MARGIN`), as
+    /// `{ steps = 2, margin = 0.2 }`, over the checkpoint's own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpm_guard: Option<auv_plugins::cpm::Guard>,
+    /// What the shield allows when no move clears its threshold (`--shield-fallback`: `inside`
+    /// or `best`), over the checkpoint's own. Only for rows whose world has a shield.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shield_fallback: Option<auv_plugins::observation::ShieldFallback>,
     /// `shield-greedy`'s shield threshold (`--shield-g`): mask at worst G <= this fraction of
     /// G_max instead of at rating D. Only with `policy = "shield-greedy"`.
     #[serde(default, skip_serializing_if = "Option::is_none")]

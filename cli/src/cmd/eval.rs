@@ -80,6 +80,12 @@ pub fn run(a: EvalArgs) -> Result<()> {
             setup.sim.cpm.tracker = t;
         }
         setup.sim.cpm.coasting_in_action_g |= a.world.cpm_coasting;
+        if let Some(g) = a.world.cpm_guard {
+            setup.sim.cpm.guard = Some(g);
+        }
+        if a.world.shield_fallback != auv_bridge::world_args::FallbackArg::Inside {
+            setup.sim.obs.shield_fallback = a.world.shield_fallback.fallback();
+        }
         if let Err(e) = setup.sim.validate() {
             bail!("invalid configuration: {e}");
         }
@@ -145,7 +151,7 @@ fn reject_world_flags_for_checkpoint(w: &WorldArgs) -> Result<()> {
     if !flags.is_empty() {
         bail!(
             "{} cannot be combined with --checkpoint: the checkpoint sets its own observation, \
-             shield and reward (the sonar flags, --cpm-tracker and --cpm-coasting do apply to it)",
+             shield and reward (the sonar flags, --cpm-tracker, --cpm-coasting, --cpm-guard and --shield-fallback do apply to it)",
             flags.join(", ")
         );
     }

@@ -57,6 +57,7 @@ fn checkpoint_world(ck: &auv_policy::Trained, world: &WorldArgs) -> Result<(SimC
     };
     peers.shield = config.obs.shield;
     peers.shield_g = config.obs.shield_g;
+    peers.shield_fallback = auv_bridge::world_args::FallbackArg::of(config.obs.shield_fallback);
     peers.no_cpm_reward = !config.reward.use_cpm;
     if config.reward.rating != auv_plugins::reward::RewardParams::default().rating {
         peers.r2_ratings = Some(config.reward.rating.to_vec());
@@ -64,6 +65,7 @@ fn checkpoint_world(ck: &auv_policy::Trained, world: &WorldArgs) -> Result<(SimC
     peers.realistic_sonar = config.sonar == auv_plugins::sonar::SonarConfig::realistic();
     peers.cpm_tracker = (!config.cpm.tracker.is_paper()).then_some(config.cpm.tracker);
     peers.cpm_coasting = config.cpm.coasting_in_action_g;
+    peers.cpm_guard = config.cpm.guard;
     // The peers build their world from the flags: it must come out the same.
     let rebuilt = peers.config()?;
     if rebuilt.obs != config.obs
@@ -71,10 +73,11 @@ fn checkpoint_world(ck: &auv_policy::Trained, world: &WorldArgs) -> Result<(SimC
         || rebuilt.sonar != config.sonar
         || rebuilt.cpm.tracker != config.cpm.tracker
         || rebuilt.cpm.coasting_in_action_g != config.cpm.coasting_in_action_g
+        || rebuilt.cpm.guard != config.cpm.guard
     {
         bail!(
-            "the checkpoint's observation, reward, sonar, CPM tracker or coasting settings cannot be \
-             given to plugin peers as flags"
+            "the checkpoint's observation, reward, sonar, CPM tracker, coasting or guard settings \
+             cannot be given to plugin peers as flags"
         );
     }
     Ok((config, peers))
