@@ -1,7 +1,8 @@
 //! CPM roll-out speed: the fast squared-distance roll-out against the literal eq 11-14 with
-//! parry3d distances, on the same cases in the same run.
+//! parry3d distances, and the contact guard's check beside them, on the same cases in the same
+//! run.
 
-use auv_plugins::cpm::{auv_step, CpmParams, Predictor};
+use auv_plugins::cpm::{auv_step, CpmParams, Guard, Predictor};
 use auv_plugins::geometry::V3;
 use auv_schemas::Action;
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -37,6 +38,19 @@ fn bench(c: &mut Criterion) {
                 .iter()
                 .map(|(a, s, o, v)| p.g(black_box(a), s, o, v, &half))
                 .sum::<f64>()
+        })
+    });
+    // What the guard adds per move and track, on top of the fast roll-out.
+    let guard = Guard {
+        steps: 8,
+        margin: 0.2,
+    };
+    g.bench_function("guard_8_steps", |b| {
+        b.iter(|| {
+            cases
+                .iter()
+                .filter(|(a, s, o, v)| p.contact(&guard, black_box(a), s, o, v, &half))
+                .count()
         })
     });
     g.bench_function("parry3d_reference", |b| {

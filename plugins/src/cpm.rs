@@ -5,7 +5,7 @@
 //! scores each predicted distance, and sums the scores with discount `gamma` into `G`. `G` is
 //! rated A (safe) to D (collision predicted), with thresholds kept as fractions of the maximum.
 
-use crate::geometry::{v3, LATTICE_M, V3};
+use crate::geometry::{point_box_distance_sq, v3, LATTICE_M, V3};
 use crate::tracker::{AlphaBetaParams, AlphaBetaTracker};
 use auv_schemas::{
     Action, CpmRatings, Pose, Rating, SonarFrame, Stamp, TrackRating, Tracks, NUM_ACTIONS,
@@ -499,12 +499,11 @@ impl Predictor {
         half_extents: &V3,
     ) -> bool {
         let reach = self.params.auv_radius + guard.margin;
-        let r0 = auv - center;
-        let dr = auv_step - velocity;
+        let (r0, dr) = (auv - center, auv_step - velocity);
+        // The box at the origin, the vehicle relative to it.
         (1..=guard.steps).any(|k| {
-            let r = r0 + dr * k as f64;
-            let e = (r.abs() - half_extents).map(|x| x.max(0.0));
-            e.norm_squared() <= reach * reach
+            point_box_distance_sq(&(r0 + dr * k as f64), &V3::zeros(), half_extents)
+                <= reach * reach
         })
     }
 
