@@ -661,6 +661,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("exp2-multi-dynamic", true, "ac0fe2c745f407bb"),
         ("exp3-random", false, "d0e0aaa07be6eeb7"),
         ("exp3-random", true, "164fe58a3dc219fc"),
+        ("guarded-paths", false, "10df6606d15084b6"),
+        ("guarded-paths", true, "35f201f0ab02ddee"),
         ("hard-dense-sonar", false, "d3e6a3094cdb1d99"),
         ("hard-dense-sonar", true, "8fb73bf1fa5fab00"),
         ("paper-readings", false, "3333982952f8432b"),
