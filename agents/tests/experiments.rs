@@ -671,8 +671,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("paper-table2", true, "0b2adcc4eb26a3e6"),
         ("sonar-randomised", false, "d28eeedffcec24b0"),
         ("sonar-randomised", true, "fa8ffbdbc9c98b7a"),
-        ("sonar-robustness", false, "61cc85a24fc0dc23"),
-        ("sonar-robustness", true, "a2f31584d5d66f74"),
+        ("sonar-robustness", false, "52ffc5388057d591"),
+        ("sonar-robustness", true, "aabc332ac0fd038d"),
     ];
     let out = tmp("pinned-hashes");
     let mut got = Vec::new();
