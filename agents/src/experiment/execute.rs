@@ -499,8 +499,8 @@ cpm_coasting = true
     }
 
     /// `cpm_guard` and `shield_fallback` reach the rows that ask for them, scripted and
-    /// checkpoint alike, and move those rows' hashes only; a fallback without a shield is an
-    /// error when the step runs.
+    /// checkpoint alike, and enter their hashes; a fallback without a shield is an error when
+    /// the step runs, and a bad value when the file is read.
     #[test]
     fn the_guard_and_the_fallback_of_an_eval_row_reach_its_world() {
         use auv_plugins::cpm::Guard;
@@ -547,7 +547,8 @@ cpm_coasting = true
         assert_ne!(steps[0].hash, steps[1].hash);
         let err = eval_world(&steps[3].kind).err().unwrap().to_string();
         assert!(err.contains("no shield"), "{err}");
-        // Without the keys a row's hash is the one it had before they existed.
+        // A row without the keys hashes alike whatever rows stand beside it (that the keys
+        // leave existing hashes alone is `shipped_plans_keep_their_step_hashes`'s to check).
         let plain = plan(
             &Experiment::parse(
                 &file("[[eval]]\npolicy = \"shield-greedy\"\n"),
