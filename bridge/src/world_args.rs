@@ -24,13 +24,6 @@ pub enum FallbackArg {
 }
 
 impl FallbackArg {
-    pub fn of(f: ShieldFallback) -> Self {
-        match f {
-            ShieldFallback::Inside => FallbackArg::Inside,
-            ShieldFallback::Best => FallbackArg::Best,
-        }
-    }
-
     pub fn fallback(self) -> ShieldFallback {
         match self {
             FallbackArg::Inside => ShieldFallback::Inside,
@@ -65,9 +58,10 @@ pub struct PeerWorld {
     #[arg(long, allow_negative_numbers = true)]
     pub shield_g: Option<f64>,
     /// With --shield: what it allows when no move clears the threshold: every move that stays
-    /// in the box (inside), or only those with the highest G among them (best).
-    #[arg(long, value_enum, default_value = "inside")]
-    pub shield_fallback: FallbackArg,
+    /// in the box (inside), or only those with the highest G among them (best) [default:
+    /// inside; with --checkpoint, its own].
+    #[arg(long, value_enum)]
+    pub shield_fallback: Option<FallbackArg>,
     #[arg(long, value_enum, default_value = "surface")]
     pub distance: DistanceArg,
     /// The realistic sonar: position noise 0.1 m, detection probability 0.95, occlusion. The
@@ -130,7 +124,9 @@ impl PeerWorld {
             mode,
             shield: self.shield,
             shield_g: self.shield_g,
-            shield_fallback: self.shield_fallback.fallback(),
+            shield_fallback: self
+                .shield_fallback
+                .map_or_else(ShieldFallback::default, FallbackArg::fallback),
             ..ObsConfig::default()
         };
         c.cpm.distance = match self.distance {
@@ -157,6 +153,52 @@ impl PeerWorld {
             bail!("invalid configuration: {e}");
         }
         Ok(c)
+    }
+
+    /// A checkpoint brings its own observation, shield and reward: the flags that would change
+    /// them are refused rather than silently ignored.
+    pub fn reject_for_checkpoint(&self) -> Result<()> {
+        let given = [
+            (self.shield, "--shield"),
+            (self.shield_g.is_some(), "--shield-g"),
+            (self.no_cpm_reward, "--no-cpm-reward"),
+            (self.r2_ratings.is_some(), "--r2-ratings"),
+            (self.action_conditioned, "--action-conditioned"),
+        ];
+        let flags: Vec<&str> = given.iter().filter(|g| g.0).map(|g| g.1).collect();
+        if !flags.is_empty() {
+            bail!(
+                "{} cannot be combined with --checkpoint: the checkpoint sets its own observation, \
+                 shield and reward (the sonar flags, --cpm-tracker, --cpm-coasting, --cpm-guard \
+                 and --shield-fallback do apply to it)",
+                flags.join(", ")
+            );
+        }
+        Ok(())
+    }
+
+    /// The conditions a checkpoint runs under, over its own world `sim`: the sonar flags, the
+    /// CPM's tracker, coasting and guard, and the shield's fallback. Each flag given replaces
+    /// the checkpoint's setting; the others keep it.
+    pub fn apply_conditions(&self, sim: &mut SimConfig) -> Result<()> {
+        self.apply_sonar(&mut sim.sonar);
+        if let Some(t) = self.cpm_tracker {
+            sim.cpm.tracker = t;
+        }
+        sim.cpm.coasting_in_action_g |= self.cpm_coasting;
+        if let Some(g) = self.cpm_guard {
+            sim.cpm.guard = Some(g);
+        }
+        if let Some(f) = self.shield_fallback {
+            if !sim.obs.shield {
+                bail!("--shield-fallback: the checkpoint has no shield to fall back from");
+            }
+            sim.obs.shield_fallback = f.fallback();
+        }
+        if let Err(e) = sim.validate() {
+            bail!("invalid configuration: {e}");
+        }
+        Ok(())
     }
 
     /// Whether any sonar flag is given.
@@ -213,8 +255,12 @@ impl PeerWorld {
             .into(),
         ]);
         flag(&mut a, self.shield, "--shield");
-        if self.shield_fallback != FallbackArg::Inside {
-            a.extend(["--shield-fallback".into(), "best".into()]);
+        if let Some(f) = self.shield_fallback {
+            let name = match f {
+                FallbackArg::Inside => "inside",
+                FallbackArg::Best => "best",
+            };
+            a.extend(["--shield-fallback".into(), name.into()]);
         }
         a.extend([
             "--distance".into(),
@@ -379,5 +425,69 @@ mod tests {
         );
         let bad = Cli::try_parse_from(["t", "--cpm-guard", "0,0.2"]);
         assert!(bad.err().unwrap().to_string().contains("steps"));
+    }
+
+    /// Over a checkpoint's own world, each condition flag given replaces its setting, in
+    /// either direction (`inside` undoes a checkpoint's `best`); a fallback without a shield
+    /// and a flag the checkpoint fixes are errors.
+    #[test]
+    fn conditions_replace_a_checkpoints_settings_and_refuse_what_it_fixes() {
+        use auv_plugins::cpm::Guard;
+        let world =
+            |args: &[&str]| Cli::parse_from(std::iter::once("t").chain(args.iter().copied())).world;
+        let mut trained = world(&[
+            "--scene",
+            "dense",
+            "--shield",
+            "--shield-fallback",
+            "best",
+            "--cpm-guard",
+            "8,0.2",
+        ])
+        .config()
+        .unwrap();
+        trained.sonar.randomise = Some(auv_plugins::sonar::SonarRanges {
+            noise_std: Some([0.0, 0.2]),
+            detection_probability: None,
+        });
+        let under = |args: &[&str]| {
+            let mut c = trained.clone();
+            world(args).apply_conditions(&mut c).map(|()| c)
+        };
+        assert_eq!(under(&[]).unwrap(), trained);
+        let inside = under(&["--shield-fallback", "inside"]).unwrap();
+        assert_eq!(inside.obs.shield_fallback, ShieldFallback::Inside);
+        let guard = under(&["--cpm-guard", "4,0.1"]).unwrap().cpm.guard;
+        assert_eq!(
+            guard,
+            Some(Guard {
+                steps: 4,
+                margin: 0.1
+            })
+        );
+        assert_eq!(
+            under(&["--sonar-noise", "0.3"]).unwrap().sonar.randomise,
+            None
+        );
+
+        let mut unshielded = trained.clone();
+        unshielded.obs.shield = false;
+        let err = world(&["--shield-fallback", "best"])
+            .apply_conditions(&mut unshielded)
+            .unwrap_err();
+        assert!(err.to_string().contains("no shield"), "{err}");
+        let err = under(&["--sonar-pd", "1.5"]).unwrap_err();
+        assert!(err.to_string().contains("detection probability"), "{err}");
+
+        assert!(world(&["--cpm-guard", "4,0.1"])
+            .reject_for_checkpoint()
+            .is_ok());
+        let err = world(&["--shield", "--r2-ratings", "0,0,-1,-2"])
+            .reject_for_checkpoint()
+            .unwrap_err();
+        assert!(
+            err.to_string().contains("--shield, --r2-ratings cannot"),
+            "{err}"
+        );
     }
 }

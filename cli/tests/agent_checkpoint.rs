@@ -117,3 +117,32 @@ fn checkpoint_agent_peer_zenoh() {
 fn checkpoint_agent_peer_iceoryx2() {
     checkpoint_over("iceoryx2", "8");
 }
+
+/// A checkpoint whose world no flags can say (a randomised sonar, the contact guard, the `best`
+/// fallback) runs over spawned Zenoh peers exactly as in process, and the conditions given on
+/// the command line (a sonar parameter, the fallback) reach the peers too.
+#[test]
+fn a_randomised_sonar_checkpoint_runs_over_spawned_peers_as_in_process() {
+    let model = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../models/cpm-lstm-ppo-plus_dense-guard_seed0"
+    );
+    for extra in [
+        &[][..],
+        &["--sonar-noise", "0.05", "--shield-fallback", "inside"][..],
+    ] {
+        let mut common = vec!["run", "--checkpoint", model, "--seed", "5", "--json"];
+        common.extend(extra);
+        let want = run(&common);
+        let sim = sim("ckrandom");
+        let mut over_bus = common.clone();
+        over_bus.extend(["--bus", "zenoh", "--sim", &sim, "--peers", "per-plugin"]);
+        let got = run(&over_bus);
+        assert!(!want.stdout.is_empty());
+        assert_eq!(
+            String::from_utf8_lossy(&want.stdout),
+            String::from_utf8_lossy(&got.stdout),
+            "{extra:?}"
+        );
+    }
+}

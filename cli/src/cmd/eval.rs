@@ -67,28 +67,15 @@ pub fn run(a: EvalArgs) -> Result<()> {
     }
     let protocol = a.protocol.unwrap_or_default();
     if let Some(ck) = &a.checkpoint {
-        reject_world_flags_for_checkpoint(&a.world)?;
+        a.world.reject_for_checkpoint()?;
         let mut setup = auv_policy::eval::eval_setup(
             ck,
             a.world.scene.as_deref(),
             a.envs,
             a.stochastic || protocol.sampled_actions(),
         )?;
-        // The sonar is the evaluation's condition: the flags change the checkpoint's own.
-        a.world.apply_sonar(&mut setup.sim.sonar);
-        if let Some(t) = a.world.cpm_tracker {
-            setup.sim.cpm.tracker = t;
-        }
-        setup.sim.cpm.coasting_in_action_g |= a.world.cpm_coasting;
-        if let Some(g) = a.world.cpm_guard {
-            setup.sim.cpm.guard = Some(g);
-        }
-        if a.world.shield_fallback != auv_bridge::world_args::FallbackArg::Inside {
-            setup.sim.obs.shield_fallback = a.world.shield_fallback.fallback();
-        }
-        if let Err(e) = setup.sim.validate() {
-            bail!("invalid configuration: {e}");
-        }
+        // The sonar, the tracker, the guard and the fallback are the evaluation's conditions.
+        a.world.apply_conditions(&mut setup.sim)?;
         let (summary, results) = auv_policy::eval::evaluate(
             setup,
             a.episodes,
@@ -134,28 +121,6 @@ pub fn run(a: EvalArgs) -> Result<()> {
         a.json,
         &format!("{} on {}", a.policy, config.scene.name),
     )
-}
-
-/// A checkpoint brings its own observation, shield and reward: say so rather than silently
-/// evaluate something other than what the flags ask for. The sonar flags and `--cpm-tracker`
-/// are conditions of the evaluation and apply over the checkpoint's own.
-fn reject_world_flags_for_checkpoint(w: &WorldArgs) -> Result<()> {
-    let given = [
-        (w.shield, "--shield"),
-        (w.shield_g.is_some(), "--shield-g"),
-        (w.no_cpm_reward, "--no-cpm-reward"),
-        (w.r2_ratings.is_some(), "--r2-ratings"),
-        (w.action_conditioned, "--action-conditioned"),
-    ];
-    let flags: Vec<&str> = given.iter().filter(|g| g.0).map(|g| g.1).collect();
-    if !flags.is_empty() {
-        bail!(
-            "{} cannot be combined with --checkpoint: the checkpoint sets its own observation, \
-             shield and reward (the sonar flags, --cpm-tracker, --cpm-coasting, --cpm-guard and --shield-fallback do apply to it)",
-            flags.join(", ")
-        );
-    }
-    Ok(())
 }
 
 fn write_episodes(

@@ -1,7 +1,7 @@
 //! `auv run`: one co-simulated episode.
 
 use super::common::{print_json, WorldArgs};
-use anyhow::{bail, Result};
+use anyhow::Result;
 use auv_bridge::cli::{AgentSide, AgentSideArgs, ObsArg};
 use auv_bridge::eval::{policy_by_name, prepare_world, Policy, PolicyName};
 use auv_bridge::SimConfig;
@@ -43,44 +43,16 @@ pub struct RunArgs {
     pub agent: AgentSideArgs,
 }
 
-/// The checkpoint's world on the scene of `world`, and the flags that give it to the peers.
-fn checkpoint_world(ck: &auv_policy::Trained, world: &WorldArgs) -> Result<(SimConfig, WorldArgs)> {
-    let scene_name = world.scene_or(&ck.scene).to_string();
-    let mut scene = Scene::load(&scene_name)?;
+/// The checkpoint's world on the scene of `world`, under the conditions its flags give (the
+/// sonar, the CPM's tracker, coasting and guard, the shield's fallback). Spawned peers get it
+/// whole as `--world-json`, so every setting reaches them, a randomised sonar included.
+fn checkpoint_world(ck: &auv_policy::Trained, world: &WorldArgs) -> Result<SimConfig> {
+    world.reject_for_checkpoint()?;
+    let mut scene = Scene::load(world.scene_or(&ck.scene))?;
     scene.fixed_phase |= world.fixed_phase;
-    let config = ck.sim_config(scene);
-    let mut peers = world.clone();
-    peers.scene = Some(scene_name);
-    peers.obs = match config.obs.mode {
-        ObsMode::Paper => ObsArg::Paper,
-        ObsMode::Rich => ObsArg::Rich,
-    };
-    peers.shield = config.obs.shield;
-    peers.shield_g = config.obs.shield_g;
-    peers.shield_fallback = auv_bridge::world_args::FallbackArg::of(config.obs.shield_fallback);
-    peers.no_cpm_reward = !config.reward.use_cpm;
-    if config.reward.rating != auv_plugins::reward::RewardParams::default().rating {
-        peers.r2_ratings = Some(config.reward.rating.to_vec());
-    }
-    peers.realistic_sonar = config.sonar == auv_plugins::sonar::SonarConfig::realistic();
-    peers.cpm_tracker = (!config.cpm.tracker.is_paper()).then_some(config.cpm.tracker);
-    peers.cpm_coasting = config.cpm.coasting_in_action_g;
-    peers.cpm_guard = config.cpm.guard;
-    // The peers build their world from the flags: it must come out the same.
-    let rebuilt = peers.config()?;
-    if rebuilt.obs != config.obs
-        || rebuilt.reward != config.reward
-        || rebuilt.sonar != config.sonar
-        || rebuilt.cpm.tracker != config.cpm.tracker
-        || rebuilt.cpm.coasting_in_action_g != config.cpm.coasting_in_action_g
-        || rebuilt.cpm.guard != config.cpm.guard
-    {
-        bail!(
-            "the checkpoint's observation, reward, sonar, CPM tracker, coasting or guard settings \
-             cannot be given to plugin peers as flags"
-        );
-    }
-    Ok((config, peers))
+    let mut config = ck.sim_config(scene);
+    world.apply_conditions(&mut config)?;
+    Ok(config)
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
@@ -92,10 +64,11 @@ pub fn run(a: RunArgs) -> Result<()> {
         .transpose()?;
     // With an external agent the world is exactly what the flags say (`--action-conditioned`
     // for a cpm-greedy agent).
-    let (mut config, mut peers) = match &ck {
+    let mut config = match &ck {
         Some(ck) => checkpoint_world(ck, &a.world)?,
-        None => (a.world.config()?, a.world.clone()),
+        None => a.world.config()?,
     };
+    let mut peers = a.world.clone();
     if !external && ck.is_none() {
         prepare_world(a.policy.as_str(), &mut config)?;
         peers.shield |= config.obs.shield;
