@@ -628,7 +628,7 @@ impl AgentArgs {
     /// The world and the scripted policy of `--policy`, and whether it reads the
     /// action-conditioned CPM.
     pub fn scripted(&self) -> Result<(SimConfig, Box<dyn Policy + Send>, bool)> {
-        let Some(p) = self.policy else {
+        let Some(p) = &self.policy else {
             bail!(
                 "give --policy ({}) or, with `auv`, --checkpoint",
                 crate::eval::POLICY_NAMES.join(", ")

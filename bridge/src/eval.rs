@@ -23,6 +23,12 @@ pub const POLICY_NAMES: [&str; 6] = [
 pub enum PolicyError {
     #[error("unknown scripted policy `{0}` (one of {names})", names = POLICY_NAMES.join(", "))]
     Unknown(String),
+    #[error(
+        "`{0}`: only cpm-lookahead takes an option, its A* node budget per plan \
+         (cpm-lookahead:EXPANSIONS, a whole number >= 1; default {default})",
+        default = auv_plugins::lookahead::LookaheadParams::default().max_expansions
+    )]
+    BadOption(String),
     /// The world does not compute what the policy reads ([`prepare_world`] turns it on).
     #[error("{policy} reads {reads}: set {setting}")]
     WorldLacks {
@@ -32,50 +38,60 @@ pub enum PolicyError {
     },
 }
 
-/// A name of [`POLICY_NAMES`], checked when parsed (for command-line arguments).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct PolicyName(&'static str);
+/// A name of [`POLICY_NAMES`], with its option if it takes one (`cpm-lookahead:200000`),
+/// checked when parsed (for command-line arguments).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct PolicyName(String);
 
 impl PolicyName {
-    pub fn as_str(self) -> &'static str {
-        self.0
+    pub fn as_str(&self) -> &str {
+        &self.0
     }
 }
 
 impl std::str::FromStr for PolicyName {
     type Err = PolicyError;
     fn from_str(s: &str) -> Result<Self, PolicyError> {
-        POLICY_NAMES
-            .iter()
-            .find(|&&n| n == s)
-            .map(|&n| Self(n))
-            .ok_or_else(|| PolicyError::Unknown(s.to_string()))
+        kind(s).map(|_| Self(s.to_string()))
     }
 }
 
 impl std::fmt::Display for PolicyName {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.0)
+        f.write_str(&self.0)
     }
 }
 
 enum Kind {
     Scripted(ScriptedKind),
     ShieldGreedy,
-    Lookahead,
+    /// With its A* node budget per plan, when given.
+    Lookahead(Option<usize>),
     Oracle,
 }
 
-fn kind(name: &str) -> Result<Kind, PolicyError> {
-    Ok(match name {
+fn kind(spec: &str) -> Result<Kind, PolicyError> {
+    let (name, option) = match spec.split_once(':') {
+        Some((n, o)) => (n, Some(o)),
+        None => (spec, None),
+    };
+    let kind = match name {
         "greedy" => Kind::Scripted(ScriptedKind::Greedy),
         "cpm-greedy" => Kind::Scripted(ScriptedKind::CpmGreedy),
         "random" => Kind::Scripted(ScriptedKind::Random),
         "shield-greedy" => Kind::ShieldGreedy,
-        "cpm-lookahead" => Kind::Lookahead,
+        "cpm-lookahead" => Kind::Lookahead(None),
         "oracle" => Kind::Oracle,
-        other => return Err(PolicyError::Unknown(other.to_string())),
-    })
+        _ => return Err(PolicyError::Unknown(spec.to_string())),
+    };
+    match (kind, option) {
+        (k, None) => Ok(k),
+        (Kind::Lookahead(_), Some(o)) => match o.parse::<usize>() {
+            Ok(n) if n >= 1 => Ok(Kind::Lookahead(Some(n))),
+            _ => Err(PolicyError::BadOption(spec.to_string())),
+        },
+        (_, Some(_)) => Err(PolicyError::BadOption(spec.to_string())),
+    }
 }
 
 /// Turns on in `config` what policy `name` reads, and nothing else: the action-conditioned CPM
@@ -84,7 +100,7 @@ pub fn prepare_world(name: &str, config: &mut SimConfig) -> Result<(), PolicyErr
     match kind(name)? {
         Kind::Scripted(ScriptedKind::CpmGreedy) => config.cpm.action_conditioned = true,
         Kind::ShieldGreedy => ShieldGreedy::prepare(config),
-        Kind::Lookahead => LookaheadPolicy::prepare(config),
+        Kind::Lookahead(_) => LookaheadPolicy::prepare(config),
         Kind::Scripted(_) | Kind::Oracle => {}
     }
     Ok(())
@@ -95,7 +111,7 @@ pub fn prepare_world(name: &str, config: &mut SimConfig) -> Result<(), PolicyErr
 pub fn reads_action_g(name: &str) -> bool {
     matches!(
         kind(name),
-        Ok(Kind::Scripted(ScriptedKind::CpmGreedy) | Kind::ShieldGreedy | Kind::Lookahead)
+        Ok(Kind::Scripted(ScriptedKind::CpmGreedy) | Kind::ShieldGreedy | Kind::Lookahead(_))
     )
 }
 
@@ -118,7 +134,13 @@ pub fn policy_by_name(
             }
             Box::new(ShieldGreedy::new(config))
         }
-        Kind::Lookahead => Box::new(LookaheadPolicy::new(config)?),
+        Kind::Lookahead(expansions) => {
+            let mut p = LookaheadPolicy::new(config)?;
+            if let Some(n) = expansions {
+                p.params.max_expansions = n;
+            }
+            Box::new(p)
+        }
         Kind::Oracle => Box::new(OraclePolicy::new(config, envs)),
     })
 }
@@ -619,6 +641,33 @@ mod tests {
         assert!(sim == before);
         assert!(policy_by_name("bogus", &sim, 1).is_err());
         assert!(!reads_action_g("bogus"));
+    }
+
+    /// `cpm-lookahead:N` sets the planner's node budget; any other option is a clear error.
+    #[test]
+    fn only_the_lookahead_takes_an_option_its_node_budget() {
+        let name = "cpm-lookahead:200000".parse::<PolicyName>().unwrap();
+        assert_eq!(name.to_string(), "cpm-lookahead:200000");
+        assert!(matches!(
+            kind(name.as_str()),
+            Ok(Kind::Lookahead(Some(200_000)))
+        ));
+        assert!(matches!(kind("cpm-lookahead"), Ok(Kind::Lookahead(None))));
+        assert!(reads_action_g(name.as_str()));
+        for bad in [
+            "cpm-lookahead:0",
+            "cpm-lookahead:x",
+            "cpm-lookahead:",
+            "greedy:3",
+        ] {
+            let e = bad.parse::<PolicyName>().unwrap_err();
+            assert_eq!(e, PolicyError::BadOption(bad.into()));
+            assert!(e.to_string().contains("cpm-lookahead:EXPANSIONS"), "{e}");
+        }
+        assert_eq!(
+            "bogus:3".parse::<PolicyName>().unwrap_err(),
+            PolicyError::Unknown("bogus:3".into())
+        );
     }
 
     #[test]

@@ -76,3 +76,31 @@ fn an_unknown_policy_is_an_error_listing_the_six() {
     }
     assert!(err.contains("bogus") && !err.contains("panicked"), "{err}");
 }
+
+/// `cpm-lookahead` gives up before `basic`'s first pillar with its default node budget and
+/// stalls there; with `cpm-lookahead:200000` it gets through the whole scene.
+#[test]
+fn the_lookahead_with_a_larger_budget_gets_through_basic() {
+    let out = run(&[
+        "--policy",
+        "cpm-lookahead:200000",
+        "--scene",
+        "basic",
+        "--fixed-phase",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["outcome"], "success", "{v}");
+    let out = run(&["--policy", "cpm-lookahead:0"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("cpm-lookahead:EXPANSIONS") && !err.contains("panicked"),
+        "{err}"
+    );
+}

@@ -245,4 +245,34 @@ mod tests {
         assert_ne!(a, Action::PlusY);
         assert_eq!(plan(&s, s.start, &[], 0, &exact()), None);
     }
+
+    /// On `basic` the first pillar stands 7 m ahead on the straight line: the detour round it
+    /// takes more node expansions than the default budget, so the planner gives up there
+    /// (and its caller falls back) unless it is given a larger one (`cpm-lookahead:200000`).
+    #[test]
+    fn the_first_pillar_of_basic_needs_more_than_the_default_budget() {
+        let s = Scene::load("basic").unwrap();
+        let tracks: Vec<Track> = s
+            .obstacles
+            .iter()
+            .map(|o| Track {
+                center: o.center,
+                velocity: V3::zeros(),
+                half_extents: o.half_extents,
+            })
+            .collect();
+        let default = LookaheadParams::default();
+        assert_eq!(plan(&s, s.start, &tracks, ALL, &default), None);
+        let wide = LookaheadParams {
+            max_expansions: 200_000,
+            ..default
+        };
+        let (moves, touched) = drive(&s, &tracks, &wide, 60);
+        assert!(!touched);
+        let y: i32 = moves.iter().map(|a| a.lattice_delta()[1]).sum();
+        assert!(
+            y as f64 * 0.2 > 9.0,
+            "still behind the pillar after 60 steps (y {y})"
+        );
+    }
 }
