@@ -61,6 +61,7 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
         "paper-table2",
         "sonar-robustness",
         "sonar-randomised",
+        "exp1-basic-paper",
     ] {
         assert!(names.iter().any(|n| n == want), "missing {want}.toml");
     }
