@@ -11,7 +11,7 @@ use crate::ppo::Learner;
 use auv_bridge::env::{InProcessEnv, VecEnv};
 /// The shield-respecting greedy teacher lives beside the other scripted policies.
 pub use auv_bridge::eval::ShieldGreedy;
-use auv_bridge::eval::{policy_by_name, LookaheadPolicy, Policy};
+use auv_bridge::eval::{lookahead_by_name, policy_by_name, LookaheadPolicy, Policy};
 use auv_bridge::SimConfig;
 use auv_plugins::oracle::Oracle;
 use auv_plugins::seed::{episode_seed, mix};
@@ -299,14 +299,12 @@ pub fn dagger(
     // A closed-loop teacher labels the learner's state directly; the oracle re-plans.
     let mut closed_loop: Option<LookaheadPolicy> = match teacher {
         "oracle" => None,
-        "cpm-lookahead" => {
-            Some(LookaheadPolicy::new(sim).map_err(AgentError::policy("bc_teacher"))?)
-        }
-        other => {
-            return Err(AgentError::Other(format!(
+        other => match lookahead_by_name(other, sim).map_err(AgentError::policy("bc_teacher"))? {
+            Some(p) => Some(p),
+            None => return Err(AgentError::Other(format!(
                 "dagger_rounds needs bc_teacher = \"oracle\" or \"cpm-lookahead\", not `{other}`"
-            )))
-        }
+            ))),
+        },
     };
     let mut labels = vec![0u8; envs];
     for round in 0..rounds {

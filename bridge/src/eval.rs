@@ -134,15 +134,21 @@ pub fn policy_by_name(
             }
             Box::new(ShieldGreedy::new(config))
         }
-        Kind::Lookahead(expansions) => {
-            let mut p = LookaheadPolicy::new(config)?;
-            if let Some(n) = expansions {
-                p.params.max_expansions = n;
-            }
-            Box::new(p)
-        }
+        Kind::Lookahead(expansions) => Box::new(LookaheadPolicy::with_budget(config, expansions)?),
         Kind::Oracle => Box::new(OraclePolicy::new(config, envs)),
     })
+}
+
+/// The planner of a `cpm-lookahead` or `cpm-lookahead:EXPANSIONS` spec, for a caller that
+/// needs it as such (DAgger's closed-loop teacher); `None` for any other policy.
+pub fn lookahead_by_name(
+    spec: &str,
+    config: &SimConfig,
+) -> Result<Option<LookaheadPolicy>, PolicyError> {
+    match kind(spec)? {
+        Kind::Lookahead(expansions) => LookaheadPolicy::with_budget(config, expansions).map(Some),
+        _ => Ok(None),
+    }
 }
 
 /// Anything that chooses actions for a batch of environments.
@@ -310,6 +316,15 @@ impl LookaheadPolicy {
             slots: config.obs.k,
             tracks: Vec::new(),
         })
+    }
+
+    /// [`Self::new`] with `expansions` nodes a plan instead of the default budget.
+    pub fn with_budget(config: &SimConfig, expansions: Option<usize>) -> Result<Self, PolicyError> {
+        let mut p = Self::new(config)?;
+        if let Some(n) = expansions {
+            p.params.max_expansions = n;
+        }
+        Ok(p)
     }
 }
 
@@ -668,6 +683,12 @@ mod tests {
             "bogus:3".parse::<PolicyName>().unwrap_err(),
             PolicyError::Unknown("bogus:3".into())
         );
+        let mut sim = SimConfig::new(auv_plugins::scene::Scene::load("basic").unwrap());
+        prepare_world("cpm-lookahead", &mut sim).unwrap();
+        let planner = lookahead_by_name("cpm-lookahead:5", &sim).unwrap().unwrap();
+        assert_eq!(planner.params.max_expansions, 5);
+        assert!(lookahead_by_name("greedy", &sim).unwrap().is_none());
+        assert!(lookahead_by_name("cpm-lookahead:0", &sim).is_err());
     }
 
     #[test]
