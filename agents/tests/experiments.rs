@@ -656,6 +656,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("baselines-plus", true, "7a09d341c0aa4a76"),
         ("dense-realistic", false, "abe926b15e17b3bb"),
         ("dense-realistic", true, "830783aae4858b0f"),
+        ("exp1-basic-paper", false, "a2508e55f684f11c"),
+        ("exp1-basic-paper", true, "fd4768c351da10cf"),
         ("exp1-basic", false, "d00b19e01ccd1a10"),
         ("exp1-basic", true, "07f3dccb228b14e8"),
         ("exp2-multi-dynamic", false, "362614c06ea13cf1"),
