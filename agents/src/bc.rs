@@ -301,9 +301,11 @@ pub fn dagger(
         "oracle" => None,
         other => match lookahead_by_name(other, sim).map_err(AgentError::policy("bc_teacher"))? {
             Some(p) => Some(p),
-            None => return Err(AgentError::Other(format!(
+            None => {
+                return Err(AgentError::Other(format!(
                 "dagger_rounds needs bc_teacher = \"oracle\" or \"cpm-lookahead\", not `{other}`"
-            ))),
+            )))
+            }
         },
     };
     let mut labels = vec![0u8; envs];
