@@ -54,7 +54,8 @@ pub struct PeerWorld {
     /// Mask moves that leave the box or that the action-conditioned CPM rates D.
     #[arg(long)]
     pub shield: bool,
-    /// With --shield: mask at worst G <= this fraction of G_max instead of at rating D (0.2).
+    /// With --shield: mask at worst G <= this fraction of G_max instead of at rating D (0.2):
+    /// in [-1, 1], or down to -2 with `--cpm-guard STEPS,MARGIN,below` (contact only).
     #[arg(long, allow_negative_numbers = true)]
     pub shield_g: Option<f64>,
     /// With --shield: what it allows when no move clears the threshold: every move that stays
@@ -97,9 +98,11 @@ pub struct PeerWorld {
     /// the rich observation's per-action G).
     #[arg(long)]
     pub cpm_coasting: bool,
-    /// STEPS,MARGIN: a move that brings the vehicle within MARGIN metres of an obstacle in its
-    /// first STEPS steps gets the lowest G (the shield masks it, cpm-greedy ranks it last).
-    #[arg(long, value_name = "STEPS,MARGIN", value_parser = auv_plugins::cpm::Guard::parse)]
+    /// STEPS,MARGIN[,below]: a move that brings the vehicle within MARGIN metres of an obstacle
+    /// in its first STEPS steps gets the lowest G (the shield masks it, cpm-greedy ranks it
+    /// last). With `below` that G is -2 G_max, under G's own floor, so that --shield-g below -1
+    /// masks contact and nothing else.
+    #[arg(long, value_name = "STEPS,MARGIN[,below]", value_parser = auv_plugins::cpm::Guard::parse)]
     pub cpm_guard: Option<auv_plugins::cpm::Guard>,
 }
 
@@ -402,13 +405,7 @@ mod tests {
             "best",
         ]);
         let c = w.config().unwrap();
-        assert_eq!(
-            c.cpm.guard,
-            Some(Guard {
-                steps: 8,
-                margin: 0.2
-            })
-        );
+        assert_eq!(c.cpm.guard, Some(Guard::new(8, 0.2)));
         assert_eq!(c.obs.shield_fallback, ShieldFallback::Best);
         let again = world(&w.to_args().iter().map(String::as_str).collect::<Vec<_>>());
         let c2 = again.config().unwrap();
@@ -458,13 +455,7 @@ mod tests {
         let inside = under(&["--shield-fallback", "inside"]).unwrap();
         assert_eq!(inside.obs.shield_fallback, ShieldFallback::Inside);
         let guard = under(&["--cpm-guard", "4,0.1"]).unwrap().cpm.guard;
-        assert_eq!(
-            guard,
-            Some(Guard {
-                steps: 4,
-                margin: 0.1
-            })
-        );
+        assert_eq!(guard, Some(Guard::new(4, 0.1)));
         assert_eq!(
             under(&["--sonar-noise", "0.3"]).unwrap().sonar.randomise,
             None

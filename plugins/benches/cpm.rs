@@ -41,10 +41,7 @@ fn bench(c: &mut Criterion) {
         })
     });
     // What the guard adds per move and track, on top of the fast roll-out.
-    let guard = Guard {
-        steps: 8,
-        margin: 0.2,
-    };
+    let guard = Guard::new(8, 0.2);
     g.bench_function("guard_8_steps", |b| {
         b.iter(|| {
             cases

@@ -60,11 +60,18 @@ pub struct CpmParams {
 /// The contact guard of the action-conditioned CPM: a move is guarded when, repeated for up to
 /// `steps` steps, it brings the vehicle's sphere within `margin` metres of an obstacle's
 /// predicted box (a seen track, or a coasting one with `coasting_in_action_g`).
+///
+/// A guarded move gets G's floor, −G_max, or with `below_floor` −2 G_max. G itself reaches
+/// its floor whenever every step of the roll-out lies within the last distance level (2 m), as
+/// when the vehicle skirts a large obstacle; a shield at `shield_g = -1` masks those moves too.
+/// Below the floor, a shield at `shield_g < -1` masks the guarded moves and no others.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "GuardFields")]
 pub struct Guard {
     pub steps: u32,
     pub margin: f64,
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub below_floor: bool,
 }
 
 /// [`Guard`] as written, checked on the way in.
@@ -73,6 +80,8 @@ pub struct Guard {
 struct GuardFields {
     steps: u32,
     margin: f64,
+    #[serde(default)]
+    below_floor: bool,
 }
 
 impl TryFrom<GuardFields> for Guard {
@@ -81,6 +90,7 @@ impl TryFrom<GuardFields> for Guard {
         let g = Guard {
             steps: f.steps,
             margin: f.margin,
+            below_floor: f.below_floor,
         };
         g.validate()?;
         Ok(g)
@@ -88,13 +98,29 @@ impl TryFrom<GuardFields> for Guard {
 }
 
 impl Guard {
-    /// `STEPS,MARGIN`, e.g. `2,0.2`.
+    /// A guard of `steps` steps at `margin` metres that marks contact at G's floor.
+    pub fn new(steps: u32, margin: f64) -> Guard {
+        Guard {
+            steps,
+            margin,
+            below_floor: false,
+        }
+    }
+
+    /// `STEPS,MARGIN` or `STEPS,MARGIN,below`, e.g. `8,0.2`.
     pub fn parse(s: &str) -> Result<Guard, String> {
-        let bad = || format!("guard `{s}`: expected STEPS,MARGIN (e.g. 2,0.2)");
-        let (k, m) = s.split_once(',').ok_or_else(bad)?;
+        let bad =
+            || format!("guard `{s}`: expected STEPS,MARGIN or STEPS,MARGIN,below (e.g. 8,0.2)");
+        let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+        let (k, m, below_floor) = match parts[..] {
+            [k, m] => (k, m, false),
+            [k, m, "below"] => (k, m, true),
+            _ => return Err(bad()),
+        };
         let g = Guard {
-            steps: k.trim().parse().map_err(|_| bad())?,
-            margin: m.trim().parse().map_err(|_| bad())?,
+            steps: k.parse().map_err(|_| bad())?,
+            margin: m.parse().map_err(|_| bad())?,
+            below_floor,
         };
         g.validate()?;
         Ok(g)
@@ -102,7 +128,17 @@ impl Guard {
 
     /// The inverse of [`Guard::parse`].
     pub fn spec(&self) -> String {
-        format!("{},{:?}", self.steps, self.margin)
+        let below = if self.below_floor { ",below" } else { "" };
+        format!("{},{:?}{below}", self.steps, self.margin)
+    }
+
+    /// The G a guarded move gets, for a CPM of maximum `g_max`.
+    pub fn contact_g(&self, g_max: f64) -> f64 {
+        if self.below_floor {
+            -2.0 * g_max
+        } else {
+            -g_max
+        }
     }
 
     fn validate(&self) -> Result<(), String> {
@@ -729,7 +765,10 @@ impl Cpm {
                         &e.half_extents,
                     )
                 });
-                *worst = worst.min(if contact { -g_max } else { g });
+                *worst = worst.min(match guard {
+                    Some(guard) if contact => guard.contact_g(g_max),
+                    _ => g,
+                });
             }
             per_action
         };
@@ -1333,8 +1372,58 @@ mod tests {
         }
         let g = Guard::parse("3,0.25").unwrap();
         assert_eq!(Guard::parse(&g.spec()), Ok(g));
+        let below = Guard::parse("3,0.25,below").unwrap();
+        assert!(below.below_floor);
+        assert_eq!(Guard::parse(&below.spec()), Ok(below));
+        assert!(Guard::parse("3,0.25,under").is_err());
         assert!(!toml::to_string(&CpmParams::default())
             .unwrap()
             .contains("guard"));
+    }
+
+    #[test]
+    fn skirting_a_wall_floors_g_and_only_a_guard_below_the_floor_tells_contact_apart() {
+        // A wall 1 m beyond the vehicle's sphere along +x, 40 m long in y: moving +y keeps
+        // every step of the roll-out within the last distance level (2 m), so G is at its
+        // floor without any contact; moving +x touches the wall within 8 steps.
+        let pose = Pose {
+            stamp: Stamp::default(),
+            lattice: [0; 3],
+            position: [0.0, 0.0, 6.0],
+            last_action: None,
+        };
+        let r = CpmParams::default().auv_radius;
+        let frame = |tick: u32| SonarFrame {
+            stamp: Stamp::new(0, 0, tick),
+            origin: pose.position,
+            detections: vec![Detection {
+                track: 1,
+                center: [r + 1.0 + 0.5, 0.0, 6.0],
+                half_extents: [0.5, 20.0, 0.5],
+            }],
+        };
+        let dir = |axis: usize| {
+            Action::ALL
+                .iter()
+                .position(|a| auv_step(Some(*a))[axis] > 0.0)
+                .unwrap()
+        };
+        let run = |guard: &str| {
+            let mut cpm = Cpm::new(CpmParams {
+                action_conditioned: true,
+                guard: Some(Guard::parse(guard).unwrap()),
+                ..CpmParams::default()
+            });
+            cpm.step(&pose, &frame(0));
+            let g_max = cpm.predictor().g_max();
+            let g = cpm.step(&pose, &frame(1)).action_g.unwrap();
+            (g[dir(0)] / g_max, g[dir(1)] / g_max)
+        };
+        let (into, along) = run("8,0.2");
+        assert_eq!(into, -1.0, "contact at the floor");
+        assert!((along + 1.0).abs() < 1e-9, "skirting floors G too: {along}");
+        let (into, along_below) = run("8,0.2,below");
+        assert_eq!(into, -2.0, "contact below the floor");
+        assert_eq!(along_below, along, "G itself is unchanged");
     }
 }

@@ -42,7 +42,10 @@ pub struct ObsConfig {
     /// Mask actions that leave the box or whose action-conditioned rating is D.
     pub shield: bool,
     /// Mask at `G <= shield_g * G_max` instead of at rating D (`None`: rating D, that is the
-    /// CPM's lowest fraction, 0.2). Lower values let the agent pass obstacles closer.
+    /// CPM's lowest fraction, 0.2). Lower values let the agent pass obstacles closer. At -1
+    /// it still masks moves whose whole roll-out stays within the CPM's last distance level;
+    /// below -1 (with a guard that marks contact `below_floor`) it masks only the guarded
+    /// moves.
     pub shield_g: Option<f64>,
     /// What the shield allows when no move clears its threshold.
     #[serde(skip_serializing_if = "ShieldFallback::is_inside")]
@@ -444,5 +447,31 @@ mod tests {
         assert!(!toml::to_string(&ObsConfig::default())
             .unwrap()
             .contains("fallback"));
+    }
+
+    #[test]
+    fn below_minus_one_the_shield_masks_contact_below_the_floor_and_not_a_floored_g() {
+        let (_, pose) = setup(ObsMode::Rich, true);
+        let (_, mut ratings) = frame_and_ratings(&pose);
+        let g_max = CpmParams::default().g_max();
+        // +y: contact marked below the floor; -y: G at its floor (rounded a hair under);
+        // the rest clear. -x leaves the box.
+        let mut g = [0.0; NUM_ACTIONS];
+        g[2] = -2.0 * g_max;
+        g[3] = -g_max * (1.0 + 1e-15);
+        ratings.action_g = Some(g);
+        let mask_at = |shield_g| {
+            let scene = Scene::load("multi-dynamic").unwrap();
+            let config = ObsConfig {
+                mode: ObsMode::Rich,
+                k: 2,
+                shield: true,
+                shield_g: Some(shield_g),
+                shield_fallback: ShieldFallback::Inside,
+            };
+            Observer::new(&scene, config, 15.0, CpmParams::default()).action_mask(&pose, &ratings)
+        };
+        assert_eq!(mask_at(-1.0), 0b110001, "-1 masks the floored move too");
+        assert_eq!(mask_at(-1.5), 0b111001, "below -1 only the contact");
     }
 }

@@ -142,14 +142,20 @@ impl WorldSettings {
                 "reward.return_limits [{low}, {high}] must be [low, high] with low < high"
             )));
         }
-        if self
-            .obs
-            .shield_g
-            .is_some_and(|g| !(-1.0..=1.0).contains(&g))
-        {
-            return Err(WorldError(
-                "obs.shield_g must lie in [-1, 1] (a fraction of G_max)".into(),
-            ));
+        if let Some(g) = self.obs.shield_g {
+            let below = self.cpm.guard.is_some_and(|g| g.below_floor);
+            if below && !(-2.0..=1.0).contains(&g) {
+                return Err(WorldError(
+                    "obs.shield_g must lie in [-2, 1] (a fraction of G_max)".into(),
+                ));
+            }
+            if !below && !(-1.0..=1.0).contains(&g) {
+                return Err(WorldError(format!(
+                    "obs.shield_g = {g} must lie in [-1, 1] (a fraction of G_max); below -1 \
+                     only a guard that marks contact below the floor \
+                     (cpm.guard = {{ ..., below_floor = true }}) has anything to mask"
+                )));
+            }
         }
         Ok(())
     }
@@ -306,5 +312,20 @@ mod tests {
         let e = WorldConfig::from_json(&v.to_string()).unwrap_err();
         assert!(e.to_string().contains("slots"), "{e}");
         assert!(WorldConfig::from_json("{").is_err());
+    }
+
+    #[test]
+    fn a_shield_below_minus_one_needs_a_guard_that_marks_below_the_floor() {
+        let mut w = WorldConfig::new(Scene::load("random").unwrap());
+        w.obs.shield = true;
+        w.obs.shield_g = Some(-1.5);
+        let e = w.validate().unwrap_err().to_string();
+        assert!(e.contains("below_floor"), "{e}");
+        w.cpm.guard = Some(crate::cpm::Guard::new(8, 0.2));
+        assert!(w.validate().is_err(), "a guard at the floor is not enough");
+        w.cpm.guard = Some(crate::cpm::Guard::parse("8,0.2,below").unwrap());
+        w.validate().unwrap();
+        w.obs.shield_g = Some(-2.5);
+        assert!(w.validate().unwrap_err().to_string().contains("[-2, 1]"));
     }
 }

@@ -527,22 +527,10 @@ cpm_coasting = true
         assert_eq!(world(0).cpm.guard, None);
         assert_eq!(world(0).obs.shield_fallback, ShieldFallback::Inside);
         let guarded = world(1);
-        assert_eq!(
-            guarded.cpm.guard,
-            Some(Guard {
-                steps: 8,
-                margin: 0.2
-            })
-        );
+        assert_eq!(guarded.cpm.guard, Some(Guard::new(8, 0.2)));
         assert_eq!(guarded.obs.shield_fallback, ShieldFallback::Best);
         let model = world(2);
-        assert_eq!(
-            model.cpm.guard,
-            Some(Guard {
-                steps: 3,
-                margin: 0.1
-            })
-        );
+        assert_eq!(model.cpm.guard, Some(Guard::new(3, 0.1)));
         assert_eq!(model.obs.shield_fallback, ShieldFallback::Best);
         assert_ne!(steps[0].hash, steps[1].hash);
         let err = eval_world(&steps[3].kind).err().unwrap().to_string();
