@@ -12,7 +12,6 @@ use crate::master::record_episode_on;
 use crate::peer::{run_group, Layout, PeerGroup, PeerOptions};
 use crate::sim::SimConfig;
 use anyhow::{bail, Context, Result};
-use auv_schemas::ObsMode;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -384,7 +383,6 @@ impl BusEpisode {
 #[allow(clippy::too_many_arguments)]
 pub fn record_over_bus(
     config: &SimConfig,
-    world_args: Vec<String>,
     bus: &BusArgs,
     hosting: Hosting,
     seed: u64,
@@ -395,7 +393,6 @@ pub fn record_over_bus(
     let mut policy = policy_by_name(policy.as_str(), config, 1)?;
     record_over_bus_with(
         config,
-        world_args,
         bus,
         hosting,
         seed,
@@ -411,7 +408,6 @@ pub fn record_over_bus(
 #[allow(clippy::too_many_arguments)]
 pub fn record_over_bus_with(
     config: &SimConfig,
-    world_args: Vec<String>,
     bus: &BusArgs,
     hosting: Hosting,
     seed: u64,
@@ -443,12 +439,9 @@ pub fn record_over_bus_with(
             max_missed: bus.max_missed,
         });
     }
+    // Spawned peers get the world whole as `--world-json`.
     let hosting = match hosting {
         _ if bus.bus == BusKind::InProcess => Hosting::Threads,
-        Hosting::Processes { exe, mut extra } => {
-            extra.extend(world_args);
-            Hosting::Processes { exe, extra }
-        }
         h => h,
     };
     let mut o = CosimOptions::new(bus.bus, &bus.sim, 1);
@@ -503,17 +496,9 @@ pub fn run(a: RunArgs) -> Result<()> {
     // With an external agent the world is exactly what the flags say (`--action-conditioned`
     // for a cpm-greedy agent).
     let mut config = a.world.config()?;
-    let mut peers = a.world.clone();
     if !external {
         prepare_world(a.policy.as_str(), &mut config)?;
-        // The peers build the same world from their flags.
-        peers.action_conditioned |= config.cpm.action_conditioned;
-        peers.shield |= config.obs.shield;
-        if config.obs.mode == ObsMode::Rich {
-            peers.obs = ObsArg::Rich;
-        }
     }
-    let world_args = peers.to_args();
     let hosting = if a.join {
         Hosting::Join
     } else if a.threads {
@@ -531,7 +516,6 @@ pub fn run(a: RunArgs) -> Result<()> {
     };
     let run = record_over_bus_with(
         &config,
-        world_args,
         &a.bus,
         hosting,
         a.seed,

@@ -2,11 +2,10 @@
 
 use super::common::{print_json, WorldArgs};
 use anyhow::Result;
-use auv_bridge::cli::{AgentSide, AgentSideArgs, ObsArg};
+use auv_bridge::cli::{AgentSide, AgentSideArgs};
 use auv_bridge::eval::{policy_by_name, prepare_world, Policy, PolicyName};
 use auv_bridge::SimConfig;
 use auv_plugins::scene::Scene;
-use auv_schemas::ObsMode;
 use clap::Args;
 use std::time::Duration;
 
@@ -68,15 +67,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         Some(ck) => checkpoint_world(ck, &a.world)?,
         None => a.world.config()?,
     };
-    let mut peers = a.world.clone();
     if !external && ck.is_none() {
         prepare_world(a.policy.as_str(), &mut config)?;
-        peers.shield |= config.obs.shield;
-        if config.obs.mode == ObsMode::Rich {
-            peers.obs = ObsArg::Rich;
-        }
     }
-    peers.action_conditioned |= config.cpm.action_conditioned;
     let name = match (&a.checkpoint, external) {
         (_, true) => "external agent".to_string(),
         (Some(c), _) => c.display().to_string(),
@@ -97,7 +90,6 @@ pub fn run(a: RunArgs) -> Result<()> {
     };
     let run = auv_bridge::cli::record_over_bus_with(
         &config,
-        peers.to_args(),
         &a.bus,
         hosting,
         a.seed,
