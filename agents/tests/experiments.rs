@@ -62,6 +62,9 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
         "sonar-robustness",
         "sonar-randomised",
         "exp1-basic-paper",
+        "guarded-paths",
+        "guarded-paths-contact",
+        "sonar-robustness-guarded",
     ] {
         assert!(names.iter().any(|n| n == want), "missing {want}.toml");
     }
@@ -85,11 +88,15 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
         let exp = load(name);
         let s = experiment::run(&exp, &opts(&out)).unwrap();
         let skipped = statuses(&s, StepStatus::Skipped);
+        // Runs an experiment earlier in this loop trained as its upstream (guarded-paths-contact
+        // sorts before guarded-paths and trains its runs).
+        let upstream = |id: &str| match name.as_str() {
+            "exp3-random" => id.starts_with("exp2-multi-dynamic/train/"),
+            "guarded-paths" => id.starts_with("guarded-paths/train/"),
+            _ => false,
+        };
         for id in &skipped {
-            assert!(
-                name == "exp3-random" && id.starts_with("exp2-multi-dynamic/train/"),
-                "{id} skipped on a first run"
-            );
+            assert!(upstream(id), "{id} skipped on a first run");
         }
         assert!(s.steps.len() > skipped.len());
         let dir = out.join(name);
@@ -664,6 +671,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("exp2-multi-dynamic", true, "ac0fe2c745f407bb"),
         ("exp3-random", false, "d0e0aaa07be6eeb7"),
         ("exp3-random", true, "164fe58a3dc219fc"),
+        ("guarded-paths-contact", false, "605c2163f7f080ee"),
+        ("guarded-paths-contact", true, "5384ee41ec772f91"),
         ("guarded-paths", false, "4d5c214de20cab48"),
         ("guarded-paths", true, "98c37c11bd73e2d1"),
         ("hard-dense-sonar", false, "d3e6a3094cdb1d99"),
@@ -674,6 +683,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("paper-table2", true, "0b2adcc4eb26a3e6"),
         ("sonar-randomised", false, "d28eeedffcec24b0"),
         ("sonar-randomised", true, "fa8ffbdbc9c98b7a"),
+        ("sonar-robustness-guarded", false, "608f7b4d49e37cfe"),
+        ("sonar-robustness-guarded", true, "6abac70dfbcaa60e"),
         ("sonar-robustness", false, "52ffc5388057d591"),
         ("sonar-robustness", true, "aabc332ac0fd038d"),
     ];
