@@ -422,6 +422,23 @@ mod tests {
         );
         let bad = Cli::try_parse_from(["t", "--cpm-guard", "0,0.2"]);
         assert!(bad.err().unwrap().to_string().contains("steps"));
+        // Contact only: a shield below -1 needs the guard's mark below G's floor.
+        let shield = [
+            "--scene",
+            "random",
+            "--shield",
+            "--shield-g",
+            "-1.5",
+            "--cpm-guard",
+        ];
+        let at_floor = world(&[&shield[..], &["8,0.2"]].concat());
+        let e = at_floor.config().unwrap_err().to_string();
+        assert!(e.contains("below_floor"), "{e}");
+        let below = world(&[&shield[..], &["8,0.2,below"]].concat())
+            .config()
+            .unwrap();
+        assert!(below.cpm.guard.unwrap().below_floor);
+        assert_eq!(below.obs.shield_g, Some(-1.5));
     }
 
     /// Over a checkpoint's own world, each condition flag given replaces its setting, in
