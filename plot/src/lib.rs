@@ -338,7 +338,10 @@ pub fn plot_rate_curves(
     std::fs::create_dir_all(out).map_err(|e| PlotError::io(out, e))?;
     let png = out.join(format!("{stem}.png"));
     let svg = out.join(format!("{stem}.svg"));
-    let size = (1400, 620);
+    const WIDTH: u32 = 1400;
+    let (_, lines) = legend_layout(WIDTH, series);
+    // The panels keep their height whatever the legend takes below them.
+    let size = (WIDTH, 530 + 26 * lines);
     draw_rates(
         BitMapBackend::new(&png, size).into_drawing_area(),
         title,
@@ -354,6 +357,19 @@ pub fn plot_rate_curves(
     Ok(vec![png, svg])
 }
 
+/// Legend entries a line (up to four, as many as the longest label leaves room for at about
+/// 9 px a character) and the lines they take, for a figure `width` pixels wide.
+fn legend_layout(width: u32, series: &[RateSeries]) -> (i32, u32) {
+    let longest = series
+        .iter()
+        .map(|s| s.label.chars().count())
+        .max()
+        .unwrap_or(0);
+    let entry = 36 + 9 * longest as i32 + 24;
+    let per_line = ((width as i32 - 80) / entry).clamp(1, 4);
+    (per_line, series.len().div_ceil(per_line as usize) as u32)
+}
+
 fn draw_rates<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     title: &str,
@@ -365,18 +381,20 @@ where
 {
     root.fill(&WHITE).map_err(err)?;
     let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
-    // The legend below the panels, four entries a line, so that it hides no point.
-    let lines = series.len().div_ceil(4) as u32;
-    let (_, h) = root.dim_in_pixel();
+    // The legend below the panels, so that it hides no point.
+    let (w, h) = root.dim_in_pixel();
+    let (per_line, lines) = legend_layout(w, series);
     let (charts, legend) = root.split_vertically(h.saturating_sub(12 + 26 * lines));
     let panels = charts.split_evenly((1, 2));
     rate_panel(&panels[0], "success", x_label, series, |p| p.success)?;
     rate_panel(&panels[1], "collision", x_label, series, |p| p.collision)?;
-    let (w, _) = legend.dim_in_pixel();
-    let col = (w as i32 - 80) / 4;
+    let col = (w as i32 - 80) / per_line;
     for (i, s) in series.iter().enumerate() {
         let color = CURVE_COLORS[i % CURVE_COLORS.len()];
-        let (x, y) = (70 + col * (i as i32 % 4), 14 + 26 * (i as i32 / 4));
+        let (x, y) = (
+            70 + col * (i as i32 % per_line),
+            14 + 26 * (i as i32 / per_line),
+        );
         legend
             .draw(&PathElement::new(
                 vec![(x, y), (x + 28, y)],
