@@ -457,14 +457,17 @@ cpm_coasting = true
     }
 
     /// `shield_g` reaches shield-greedy's world and its step's identity; any other row, and a
-    /// threshold outside [-1, 1], is refused when the file is read.
+    /// threshold outside [-1, 1] (or [-2, 1] with a guard below the floor), is refused when the
+    /// file is read.
     #[test]
     fn the_shield_threshold_of_an_eval_row_reaches_shield_greedy() {
         let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
         let file = |row: &str| format!("[defaults]\nscene = \"dense\"\neval_episodes = 4\n{row}");
         let text = file(
             "[[eval]]\npolicy = \"shield-greedy\"\nshield_g = -0.5\n\
-             [[eval]]\npolicy = \"shield-greedy\"\n",
+             [[eval]]\npolicy = \"shield-greedy\"\n\
+             [[eval]]\npolicy = \"shield-greedy\"\nshield_g = -1.5\n\
+             cpm_guard = { steps = 8, margin = 0.2, below_floor = true }\n",
         );
         let exp = Experiment::parse(&text, Path::new("experiments/t.toml"), &repo).unwrap();
         let opts = Options {
@@ -482,6 +485,9 @@ cpm_coasting = true
         assert!(worlds[0].obs.shield);
         assert_eq!(worlds[1].obs.shield_g, None);
         assert_ne!(steps[0].hash, steps[1].hash);
+        // Contact only: below -1 with the guard's mark below G's floor.
+        assert_eq!(worlds[2].obs.shield_g, Some(-1.5));
+        assert!(worlds[2].cpm.guard.unwrap().below_floor);
         for (row, want) in [
             ("[[eval]]\npolicy = \"cpm-greedy\"\nshield_g = -0.5\n", "shield-greedy"),
             (
@@ -489,6 +495,11 @@ cpm_coasting = true
                 "shield-greedy",
             ),
             ("[[eval]]\npolicy = \"shield-greedy\"\nshield_g = -1.5\n", "[-1, 1]"),
+            (
+                "[[eval]]\npolicy = \"shield-greedy\"\nshield_g = -2.5\n\
+                 cpm_guard = { steps = 8, margin = 0.2, below_floor = true }\n",
+                "[-2, 1]",
+            ),
         ] {
             let err = Experiment::parse(&file(row), Path::new("experiments/t.toml"), &repo)
                 .err()

@@ -680,6 +680,8 @@ impl Experiment {
                 let mut sim = SimConfig::new(loaded);
                 sim.obs.shield = true;
                 sim.obs.shield_g = Some(g);
+                // Below -1 the threshold is valid only with the row's guard below the floor.
+                sim.cpm.guard = e.cpm_guard;
                 sim.validate()
                     .map_err(|m| self.err(format!("{at}.shield_g: {m}")))?;
             }
