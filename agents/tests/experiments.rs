@@ -103,11 +103,16 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
         let doc: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join("experiment.json")).unwrap())
                 .unwrap();
-        // One table row per evaluation, each with the smoke episode count per model.
+        // One table row per evaluation, each with the smoke episode count per model (the
+        // file's, or the row's own for a slow policy).
         let rows = doc["table"].as_array().unwrap();
         assert_eq!(rows.len(), exp.spec.evals.len(), "{name}");
-        for r in rows {
-            assert_eq!(r["episodes_per_model"], 16, "{name}: {r}");
+        for (r, e) in rows.iter().zip(&exp.spec.evals) {
+            assert_eq!(
+                r["episodes_per_model"],
+                e.smoke_episodes.unwrap_or(16),
+                "{name}: {r}"
+            );
             let counts = ["success", "collision", "out_of_bounds", "time_limit"]
                 .iter()
                 .map(|k| r[k].as_u64().unwrap())
@@ -662,9 +667,9 @@ fn shipped_plans_keep_their_step_hashes() {
         ("baselines-plus", false, "1b106e5bfddda21f"),
         ("baselines-plus", true, "7a09d341c0aa4a76"),
         ("dense-realistic", false, "abe926b15e17b3bb"),
-        ("dense-realistic", true, "830783aae4858b0f"),
+        ("dense-realistic", true, "78f06a2732feab31"),
         ("exp1-basic-paper", false, "a2508e55f684f11c"),
-        ("exp1-basic-paper", true, "fd4768c351da10cf"),
+        ("exp1-basic-paper", true, "8c95ae4e9adaa477"),
         ("exp1-basic", false, "d00b19e01ccd1a10"),
         ("exp1-basic", true, "07f3dccb228b14e8"),
         ("exp2-multi-dynamic", false, "362614c06ea13cf1"),
@@ -672,9 +677,9 @@ fn shipped_plans_keep_their_step_hashes() {
         ("exp3-random", false, "d0e0aaa07be6eeb7"),
         ("exp3-random", true, "164fe58a3dc219fc"),
         ("guarded-paths-contact", false, "605c2163f7f080ee"),
-        ("guarded-paths-contact", true, "5384ee41ec772f91"),
+        ("guarded-paths-contact", true, "859158e2efa408ce"),
         ("guarded-paths", false, "4d5c214de20cab48"),
-        ("guarded-paths", true, "98c37c11bd73e2d1"),
+        ("guarded-paths", true, "42512a2804fbca55"),
         ("hard-dense-sonar", false, "d3e6a3094cdb1d99"),
         ("hard-dense-sonar", true, "8fb73bf1fa5fab00"),
         ("paper-readings", false, "3333982952f8432b"),
@@ -684,9 +689,9 @@ fn shipped_plans_keep_their_step_hashes() {
         ("sonar-randomised", false, "d28eeedffcec24b0"),
         ("sonar-randomised", true, "fa8ffbdbc9c98b7a"),
         ("sonar-robustness-guarded", false, "608f7b4d49e37cfe"),
-        ("sonar-robustness-guarded", true, "6abac70dfbcaa60e"),
+        ("sonar-robustness-guarded", true, "72bd34e6f626119f"),
         ("sonar-robustness", false, "52ffc5388057d591"),
-        ("sonar-robustness", true, "aabc332ac0fd038d"),
+        ("sonar-robustness", true, "61b22f5b6505b266"),
     ];
     let out = tmp("pinned-hashes");
     let mut got = Vec::new();

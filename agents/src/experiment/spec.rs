@@ -218,6 +218,10 @@ pub struct EvalSpec {
     /// Default: the run's scene, else `defaults.scene`.
     pub scene: Option<String>,
     pub episodes: Option<u64>,
+    /// Episodes of this row at `--smoke`, in place of `[smoke] eval_episodes`: for a row whose
+    /// policy is slow (cpm-lookahead plans an A* every step).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub smoke_episodes: Option<u64>,
     pub seed: Option<u64>,
     #[serde(default)]
     pub sonar: SonarCondition,
@@ -513,7 +517,8 @@ impl Experiment {
 
     pub(super) fn eval_episodes(&self, e: &EvalSpec, smoke: bool) -> u64 {
         if smoke {
-            if let Some(n) = self.spec.smoke.as_ref().and_then(|s| s.eval_episodes) {
+            let file = self.spec.smoke.as_ref().and_then(|s| s.eval_episodes);
+            if let Some(n) = e.smoke_episodes.or(file) {
                 return n;
             }
         }
