@@ -54,8 +54,9 @@ pub struct PeerWorld {
     /// Mask moves that leave the box or that the action-conditioned CPM rates D.
     #[arg(long)]
     pub shield: bool,
-    /// With --shield: mask at worst G <= this fraction of G_max instead of at rating D (0.2):
-    /// in [-1, 1], or down to -2 with `--cpm-guard STEPS,MARGIN,below` (contact only).
+    /// With --shield, or over a checkpoint's own shield: mask at worst G <= this fraction of
+    /// G_max instead of at rating D (0.2): in [-1, 1], or down to -2 with `--cpm-guard
+    /// STEPS,MARGIN,below` (contact only).
     #[arg(long, allow_negative_numbers = true)]
     pub shield_g: Option<f64>,
     /// With --shield: what it allows when no move clears the threshold: every move that stays
@@ -163,7 +164,6 @@ impl PeerWorld {
     pub fn reject_for_checkpoint(&self) -> Result<()> {
         let given = [
             (self.shield, "--shield"),
-            (self.shield_g.is_some(), "--shield-g"),
             (self.no_cpm_reward, "--no-cpm-reward"),
             (self.r2_ratings.is_some(), "--r2-ratings"),
             (self.action_conditioned, "--action-conditioned"),
@@ -172,8 +172,8 @@ impl PeerWorld {
         if !flags.is_empty() {
             bail!(
                 "{} cannot be combined with --checkpoint: the checkpoint sets its own observation, \
-                 shield and reward (the sonar flags, --cpm-tracker, --cpm-coasting, --cpm-guard \
-                 and --shield-fallback do apply to it)",
+                 shield and reward (the sonar flags, --cpm-tracker, --cpm-coasting, --cpm-guard, \
+                 --shield-g and --shield-fallback do apply to it)",
                 flags.join(", ")
             );
         }
@@ -181,8 +181,8 @@ impl PeerWorld {
     }
 
     /// The conditions a checkpoint runs under, over its own world `sim`: the sonar flags, the
-    /// CPM's tracker, coasting and guard, and the shield's fallback. Each flag given replaces
-    /// the checkpoint's setting; the others keep it.
+    /// CPM's tracker, coasting and guard, and the shield's threshold and fallback. Each flag
+    /// given replaces the checkpoint's setting; the others keep it.
     pub fn apply_conditions(&self, sim: &mut SimConfig) -> Result<()> {
         self.apply_sonar(&mut sim.sonar);
         if let Some(t) = self.cpm_tracker {
@@ -197,6 +197,12 @@ impl PeerWorld {
                 bail!("--shield-fallback: the checkpoint has no shield to fall back from");
             }
             sim.obs.shield_fallback = f.fallback();
+        }
+        if let Some(g) = self.shield_g {
+            if !sim.obs.shield {
+                bail!("--shield-g: the checkpoint has no shield to set the threshold of");
+            }
+            sim.obs.shield_g = Some(g);
         }
         if let Err(e) = sim.validate() {
             bail!("invalid configuration: {e}");
@@ -486,6 +492,14 @@ mod tests {
         assert!(err.to_string().contains("no shield"), "{err}");
         let err = under(&["--sonar-pd", "1.5"]).unwrap_err();
         assert!(err.to_string().contains("detection probability"), "{err}");
+        // A stricter (or looser) shield over the checkpoint's own, within the shield's range.
+        let strict = under(&["--shield-g", "-0.3"]).unwrap();
+        assert_eq!(strict.obs.shield_g, Some(-0.3));
+        assert!(under(&["--shield-g", "-1.5"]).is_err());
+        let err = world(&["--shield-g", "-0.3"])
+            .apply_conditions(&mut unshielded.clone())
+            .unwrap_err();
+        assert!(err.to_string().contains("no shield"), "{err}");
 
         assert!(world(&["--cpm-guard", "4,0.1"])
             .reject_for_checkpoint()
