@@ -354,6 +354,16 @@ pub(super) fn eval_world(kind: &StepKind) -> Result<(SimConfig, Box<dyn Policy>)
         }
         sim.obs.shield_fallback = *f;
     }
+    // shield-greedy's world has it already; over a checkpoint's own shield it replaces the
+    // threshold the checkpoint was trained with.
+    if let Some(g) = shield_g {
+        if !sim.obs.shield {
+            return Err(AgentError::Other(
+                "shield_g: the checkpoint has no shield to set the threshold of".into(),
+            ));
+        }
+        sim.obs.shield_g = Some(*g);
+    }
     sim.validate()
         .map_err(|e| AgentError::Other(e.to_string()))?;
     Ok((sim, policy))
@@ -456,9 +466,9 @@ cpm_coasting = true
         assert_eq!(hashes.len(), steps.len());
     }
 
-    /// `shield_g` reaches shield-greedy's world and its step's identity; any other row, and a
-    /// threshold outside [-1, 1] (or [-2, 1] with a guard below the floor), is refused when the
-    /// file is read.
+    /// `shield_g` reaches shield-greedy's world, a checkpoint's over its own, and the step's
+    /// identity; another scripted policy, and a threshold outside [-1, 1] (or [-2, 1] with a
+    /// guard below the floor), is refused when the file is read.
     #[test]
     fn the_shield_threshold_of_an_eval_row_reaches_shield_greedy() {
         let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -467,7 +477,8 @@ cpm_coasting = true
             "[[eval]]\npolicy = \"shield-greedy\"\nshield_g = -0.5\n\
              [[eval]]\npolicy = \"shield-greedy\"\n\
              [[eval]]\npolicy = \"shield-greedy\"\nshield_g = -1.5\n\
-             cpm_guard = { steps = 8, margin = 0.2, below_floor = true }\n",
+             cpm_guard = { steps = 8, margin = 0.2, below_floor = true }\n\
+             [[eval]]\ncheckpoint = \"models/cpm-lstm-ppo-plus_dense-guard_seed0\"\nshield_g = -0.5\n",
         );
         let exp = Experiment::parse(&text, Path::new("experiments/t.toml"), &repo).unwrap();
         let opts = Options {
@@ -488,13 +499,18 @@ cpm_coasting = true
         // Contact only: below -1 with the guard's mark below G's floor.
         assert_eq!(worlds[2].obs.shield_g, Some(-1.5));
         assert!(worlds[2].cpm.guard.unwrap().below_floor);
+        // Over a checkpoint's own shield (trained at -0.6), the row's threshold.
+        assert_eq!(worlds[3].obs.shield_g, Some(-0.5));
+        assert!(worlds[3].cpm.guard.is_some());
         for (row, want) in [
-            ("[[eval]]\npolicy = \"cpm-greedy\"\nshield_g = -0.5\n", "shield-greedy"),
             (
-                "[[eval]]\ncheckpoint = \"models/cpm-lstm-ppo-plus_dense_seed0\"\nshield_g = -0.5\n",
+                "[[eval]]\npolicy = \"cpm-greedy\"\nshield_g = -0.5\n",
                 "shield-greedy",
             ),
-            ("[[eval]]\npolicy = \"shield-greedy\"\nshield_g = -1.5\n", "[-1, 1]"),
+            (
+                "[[eval]]\npolicy = \"shield-greedy\"\nshield_g = -1.5\n",
+                "[-1, 1]",
+            ),
             (
                 "[[eval]]\npolicy = \"shield-greedy\"\nshield_g = -2.5\n\
                  cpm_guard = { steps = 8, margin = 0.2, below_floor = true }\n",

@@ -242,8 +242,8 @@ pub struct EvalSpec {
     /// or `best`), over the checkpoint's own. Only for rows whose world has a shield.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shield_fallback: Option<auv_plugins::observation::ShieldFallback>,
-    /// `shield-greedy`'s shield threshold (`--shield-g`): mask at worst G <= this fraction of
-    /// G_max instead of at rating D. Only with `policy = "shield-greedy"`.
+    /// The shield threshold (`--shield-g`): mask at worst G <= this fraction of G_max. For
+    /// `policy = "shield-greedy"`, or over a run's or checkpoint's own shield.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shield_g: Option<f64>,
     #[serde(default)]
@@ -677,11 +677,23 @@ impl Experiment {
                 .ok_or_else(|| self.err(format!("{at}.scene: no scene (here or in [defaults])")))?;
             let loaded = load_scene(&scene).map_err(|m| self.err(format!("{at}.scene: {m}")))?;
             if let Some(g) = e.shield_g {
-                if e.policy.as_deref() != Some("shield-greedy") {
-                    return Err(self.err(format!(
-                        "{at}.shield_g: only for `policy = \"shield-greedy\"`, the scripted policy that reads the shield; a run or checkpoint brings its own"
-                    )));
+                match e.policy.as_deref() {
+                    Some("shield-greedy") => {}
+                    Some(_) => {
+                        return Err(self.err(format!(
+                            "{at}.shield_g: among the scripted policies only `shield-greedy` reads the shield (or give a run or checkpoint with a shield)"
+                        )))
+                    }
+                    // A run's or checkpoint's world is checked when the step runs.
+                    None if (-2.0..=1.0).contains(&g) => {}
+                    None => {
+                        return Err(self.err(format!(
+                            "{at}.shield_g = {g}: must lie in [-2, 1] (a fraction of G_max)"
+                        )))
+                    }
                 }
+            }
+            if let (Some(g), Some("shield-greedy")) = (e.shield_g, e.policy.as_deref()) {
                 let mut sim = SimConfig::new(loaded);
                 sim.obs.shield = true;
                 sim.obs.shield_g = Some(g);
