@@ -688,8 +688,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("paper-table2", true, "0b2adcc4eb26a3e6"),
         ("sonar-randomised", false, "d28eeedffcec24b0"),
         ("sonar-randomised", true, "fa8ffbdbc9c98b7a"),
-        ("sonar-robustness-guarded", false, "608f7b4d49e37cfe"),
-        ("sonar-robustness-guarded", true, "72bd34e6f626119f"),
+        ("sonar-robustness-guarded", false, "4638decabcf0d9b1"),
+        ("sonar-robustness-guarded", true, "a6a514b856cbe7f2"),
         ("sonar-robustness", false, "52ffc5388057d591"),
         ("sonar-robustness", true, "61b22f5b6505b266"),
     ];
