@@ -299,14 +299,15 @@ pub fn dagger(
     // A closed-loop teacher labels the learner's state directly; the oracle re-plans.
     let mut closed_loop: Option<LookaheadPolicy> = match teacher {
         "oracle" => None,
-        other => match lookahead_by_name(other, sim).map_err(AgentError::policy("bc_teacher"))? {
-            Some(p) => Some(p),
-            None => {
-                return Err(AgentError::Other(format!(
-                "dagger_rounds needs bc_teacher = \"oracle\" or \"cpm-lookahead\", not `{other}`"
-            )))
-            }
-        },
+        other => Some(
+            lookahead_by_name(other, sim)
+                .map_err(AgentError::policy("bc_teacher"))?
+                .ok_or_else(|| {
+                    AgentError::Other(format!(
+                        "dagger_rounds needs bc_teacher = \"oracle\" or \"cpm-lookahead\", not `{other}`"
+                    ))
+                })?,
+        ),
     };
     let mut labels = vec![0u8; envs];
     for round in 0..rounds {

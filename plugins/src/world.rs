@@ -144,16 +144,16 @@ impl WorldSettings {
         }
         if let Some(g) = self.obs.shield_g {
             let below = self.cpm.guard.is_some_and(|g| g.below_floor);
-            if below && !(-2.0..=1.0).contains(&g) {
-                return Err(WorldError(
-                    "obs.shield_g must lie in [-2, 1] (a fraction of G_max)".into(),
-                ));
-            }
-            if !below && !(-1.0..=1.0).contains(&g) {
+            let low = if below { -2.0 } else { -1.0 };
+            if !(low..=1.0).contains(&g) {
+                let hint = if below {
+                    ""
+                } else {
+                    "; below -1 only a guard that marks contact below the floor \
+                     (cpm.guard = { ..., below_floor = true }) has anything to mask"
+                };
                 return Err(WorldError(format!(
-                    "obs.shield_g = {g} must lie in [-1, 1] (a fraction of G_max); below -1 \
-                     only a guard that marks contact below the floor \
-                     (cpm.guard = {{ ..., below_floor = true }}) has anything to mask"
+                    "obs.shield_g = {g} must lie in [{low}, 1] (a fraction of G_max){hint}"
                 )));
             }
         }

@@ -332,7 +332,7 @@ pub(super) fn eval_world(kind: &StepKind) -> Result<(SimConfig, Box<dyn Policy>)
     else {
         return Err(AgentError::Other("not an evaluation step".into()));
     };
-    let (mut sim, policy) = eval_policy(source, scene, *sonar, *shield_g, *envs, *stochastic)?;
+    let (mut sim, policy) = eval_policy(source, scene, *sonar, *envs, *stochastic)?;
     sim.scene.fixed_phase |= *fixed_phase;
     sonar.apply(&mut sim);
     if let Some(t) = cpm_tracker {
@@ -354,8 +354,7 @@ pub(super) fn eval_world(kind: &StepKind) -> Result<(SimConfig, Box<dyn Policy>)
         }
         sim.obs.shield_fallback = *f;
     }
-    // shield-greedy's world has it already; over a checkpoint's own shield it replaces the
-    // threshold the checkpoint was trained with.
+    // shield-greedy's threshold, or one over a checkpoint's own shield.
     if let Some(g) = shield_g {
         if !sim.obs.shield {
             return Err(AgentError::Other(
@@ -375,7 +374,6 @@ fn eval_policy(
     source: &EvalSource,
     scene: &str,
     sonar: SonarCondition,
-    shield_g: Option<f64>,
     envs: usize,
     stochastic: bool,
 ) -> Result<(SimConfig, Box<dyn Policy>), AgentError> {
@@ -388,7 +386,6 @@ fn eval_policy(
         EvalSource::Policy(name) => {
             let mut sim = SimConfig::new(load_scene(scene)?);
             sim.cpm.action_conditioned = true;
-            sim.obs.shield_g = shield_g;
             sonar.apply(&mut sim);
             prepare_world(name, &mut sim).map_err(AgentError::policy("eval policy"))?;
             let pol =

@@ -678,7 +678,16 @@ impl Experiment {
             let loaded = load_scene(&scene).map_err(|m| self.err(format!("{at}.scene: {m}")))?;
             if let Some(g) = e.shield_g {
                 match e.policy.as_deref() {
-                    Some("shield-greedy") => {}
+                    Some("shield-greedy") => {
+                        let mut sim = SimConfig::new(loaded);
+                        sim.obs.shield = true;
+                        sim.obs.shield_g = Some(g);
+                        // Below -1 the threshold is valid only with the row's guard below the
+                        // floor.
+                        sim.cpm.guard = e.cpm_guard;
+                        sim.validate()
+                            .map_err(|m| self.err(format!("{at}.shield_g: {m}")))?;
+                    }
                     Some(_) => {
                         return Err(self.err(format!(
                             "{at}.shield_g: among the scripted policies only `shield-greedy` reads the shield (or give a run or checkpoint with a shield)"
@@ -692,15 +701,6 @@ impl Experiment {
                         )))
                     }
                 }
-            }
-            if let (Some(g), Some("shield-greedy")) = (e.shield_g, e.policy.as_deref()) {
-                let mut sim = SimConfig::new(loaded);
-                sim.obs.shield = true;
-                sim.obs.shield_g = Some(g);
-                // Below -1 the threshold is valid only with the row's guard below the floor.
-                sim.cpm.guard = e.cpm_guard;
-                sim.validate()
-                    .map_err(|m| self.err(format!("{at}.shield_g: {m}")))?;
             }
             for smoke in [false, true] {
                 if self.eval_episodes(e, smoke) == 0 {
