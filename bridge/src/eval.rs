@@ -291,6 +291,7 @@ pub struct LookaheadPolicy {
     sonar_range: f64,
     slots: usize,
     tracks: Vec<auv_plugins::lookahead::Track>,
+    planner: auv_plugins::lookahead::Planner,
 }
 
 impl LookaheadPolicy {
@@ -315,6 +316,7 @@ impl LookaheadPolicy {
             sonar_range: config.sonar.range,
             slots: config.obs.k,
             tracks: Vec::new(),
+            planner: Default::default(),
         })
     }
 
@@ -351,7 +353,7 @@ impl Policy for LookaheadPolicy {
                     half_extents: v3([f(7), f(8), f(9)]) * 5.0,
                 });
             }
-            *a = match auv_plugins::lookahead::plan(
+            *a = match self.planner.plan(
                 &self.scene,
                 info.pose.lattice,
                 &self.tracks,

@@ -10,11 +10,12 @@
 //! up only when the sonar sees them. It is a planner that uses the CPM's own model in full,
 //! a stronger yardstick than `cpm-greedy` and a closed-loop teacher for behaviour cloning.
 
-use crate::geometry::{metres_from_lattice, sphere_box_distance, V3};
+use crate::geometry::{metres_from_lattice, point_box_distance_sq, sphere_box_distance, V3};
 use crate::scene::Scene;
 use auv_schemas::Action;
+use rustc_hash::FxHashSet;
 use std::cmp::Reverse;
-use std::collections::{BinaryHeap, HashSet};
+use std::collections::BinaryHeap;
 
 /// One sensed obstacle: where it is, how it moves (per step), how big it is.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -54,6 +55,7 @@ impl Default for LookaheadParams {
 /// The first move of the shortest plan from `from` that clears every predicted obstacle for
 /// `horizon` steps, or `None` when there is none within the expansion budget. The first move
 /// is one of those whose bit is set in `allowed` (a shield's mask; `0x3f` for all).
+/// A one-off [`Planner::plan`]; a caller that plans every tick keeps a [`Planner`].
 pub fn plan(
     scene: &Scene,
     from: [i32; 3],
@@ -61,62 +63,115 @@ pub fn plan(
     allowed: u8,
     params: &LookaheadParams,
 ) -> Option<Action> {
-    let target = scene.target;
-    let h = |l: [i32; 3]| -> u32 { (0..3).map(|i| (target[i] - l[i]).unsigned_abs()).sum() };
-    let free = |l: [i32; 3], k: u32| {
-        let p = metres_from_lattice(l);
-        let k = k.min(params.predict) as f64;
-        let clearance = scene.auv_radius + params.margin + params.margin_growth * k;
-        scene.world.contains(&p)
-            && tracks.iter().all(|t| {
-                sphere_box_distance(&p, clearance, &(t.center + t.velocity * k), &t.half_extents)
-                    >= 0.0
-            })
-    };
-    // Every move costs one step, so all paths to (l, k) cost k: the first to reach a node may
-    // keep it. Ties in f go to the deeper node, then to the order of `Action::ALL`.
-    let mut seen: HashSet<([i32; 3], u32)> = HashSet::new();
-    let mut open = BinaryHeap::new();
-    let mut order = 0u32;
-    for a in Action::ALL {
-        let d = a.lattice_delta();
-        let l = [from[0] + d[0], from[1] + d[1], from[2] + d[2]];
-        if allowed >> a.index() & 1 == 1 && free(l, 1) && seen.insert((l, 1)) {
-            open.push(Reverse((1 + h(l), Reverse(1u32), order, l, a.index())));
-            order += 1;
+    Planner::default().plan(scene, from, tracks, allowed, params)
+}
+
+/// [`plan`] with its search buffers kept from one call to the next (no allocation once warm).
+#[derive(Debug, Default)]
+pub struct Planner {
+    /// (lattice, depth) packed by [`node_key`]: every node looked at, free or not.
+    seen: FxHashSet<u64>,
+    /// Min-heap of (f, deeper first, insertion order) packed in one key; the order is unique,
+    /// so it also indexes `nodes`.
+    open: BinaryHeap<Reverse<u128>>,
+    /// (lattice, depth, first move) by insertion order.
+    nodes: Vec<([i32; 3], u32, u8)>,
+    /// Every track's predicted centre at look-ahead 0..=predict, step-major.
+    centres: Vec<V3>,
+}
+
+/// Clearances this much larger than a track's closed-form distance are decided without
+/// parry3d's (f32) query; only near-contacts take the exact one, so the answer is the same.
+const CLEAR_BY: f64 = 0.01;
+
+/// A node's lattice cell and depth in one word. Nodes lie within `horizon` moves of the start,
+/// so 16 bits a coordinate (taken modulo 2^16) tell them apart while `horizon < 2^15`.
+fn node_key(l: [i32; 3], k: u32) -> u64 {
+    l[0] as u16 as u64 | (l[1] as u16 as u64) << 16 | (l[2] as u16 as u64) << 32 | (k as u64) << 48
+}
+
+impl Planner {
+    /// See [`plan`].
+    pub fn plan(
+        &mut self,
+        scene: &Scene,
+        from: [i32; 3],
+        tracks: &[Track],
+        allowed: u8,
+        params: &LookaheadParams,
+    ) -> Option<Action> {
+        let target = scene.target;
+        let h = |l: [i32; 3]| -> u32 { (0..3).map(|i| (target[i] - l[i]).unsigned_abs()).sum() };
+        self.centres.clear();
+        for k in 0..=params.predict {
+            let k = k as f64;
+            self.centres
+                .extend(tracks.iter().map(|t| t.center + t.velocity * k));
         }
-    }
-    let mut expansions = 0;
-    while let Some(Reverse((_, Reverse(k), _, l, first))) = open.pop() {
-        if l == target || k >= params.horizon {
-            return Some(Action::ALL[first as usize]);
-        }
-        expansions += 1;
-        if expansions > params.max_expansions {
-            return None;
-        }
+        let centres = &self.centres;
+        let free = |l: [i32; 3], k: u32| {
+            let p = metres_from_lattice(l);
+            let k = k.min(params.predict);
+            let clearance = scene.auv_radius + params.margin + params.margin_growth * k as f64;
+            let near = (clearance + CLEAR_BY) * (clearance + CLEAR_BY);
+            let at = &centres[k as usize * tracks.len()..][..tracks.len()];
+            scene.world.contains(&p)
+                && tracks.iter().zip(at).all(|(t, c)| {
+                    point_box_distance_sq(&p, c, &t.half_extents) >= near
+                        || sphere_box_distance(&p, clearance, c, &t.half_extents) >= 0.0
+                })
+        };
+        let key = |f: u32, k: u32, order: u32| {
+            (f as u128) << 64 | ((u32::MAX - k) as u128) << 32 | order as u128
+        };
+        // Every move costs one step, so all paths to (l, k) cost k: the first to reach a node
+        // may keep it. Ties in f go to the deeper node, then to the order of `Action::ALL`.
+        assert!(params.horizon < 1 << 15, "node_key needs horizon < 2^15");
+        self.seen.clear();
+        self.open.clear();
+        self.nodes.clear();
         for a in Action::ALL {
             let d = a.lattice_delta();
-            let next = [l[0] + d[0], l[1] + d[1], l[2] + d[2]];
-            if free(next, k + 1) && seen.insert((next, k + 1)) {
-                open.push(Reverse((
-                    k + 1 + h(next),
-                    Reverse(k + 1),
-                    order,
-                    next,
-                    first,
-                )));
-                order += 1;
+            let l = [from[0] + d[0], from[1] + d[1], from[2] + d[2]];
+            if allowed >> a.index() & 1 == 1 && self.seen.insert(node_key(l, 1)) && free(l, 1) {
+                self.open
+                    .push(Reverse(key(1 + h(l), 1, self.nodes.len() as u32)));
+                self.nodes.push((l, 1, a.index()));
             }
         }
+        let mut expansions = 0;
+        while let Some(Reverse(top)) = self.open.pop() {
+            let (l, k, first) = self.nodes[top as u32 as usize];
+            if l == target || k >= params.horizon {
+                return Some(Action::ALL[first as usize]);
+            }
+            expansions += 1;
+            if expansions > params.max_expansions {
+                return None;
+            }
+            for a in Action::ALL {
+                let d = a.lattice_delta();
+                let next = [l[0] + d[0], l[1] + d[1], l[2] + d[2]];
+                // `free` is a function of the node alone: a node found blocked once stays so.
+                if self.seen.insert(node_key(next, k + 1)) && free(next, k + 1) {
+                    self.open.push(Reverse(key(
+                        k + 1 + h(next),
+                        k + 1,
+                        self.nodes.len() as u32,
+                    )));
+                    self.nodes.push((next, k + 1, first));
+                }
+            }
+        }
+        None
     }
-    None
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::geometry::v3;
+    use proptest::prelude::{prop_oneof, Just};
 
     const ALL: u8 = 0x3f;
 
@@ -164,6 +219,99 @@ mod tests {
             margin: 0.0,
             margin_growth: 0.0,
             ..LookaheadParams::default()
+        }
+    }
+
+    /// The search written plainly (std's hash set, a tuple heap, parry3d for every distance):
+    /// [`Planner`] must choose as it does.
+    fn plan_reference(
+        scene: &Scene,
+        from: [i32; 3],
+        tracks: &[Track],
+        allowed: u8,
+        params: &LookaheadParams,
+    ) -> Option<Action> {
+        let target = scene.target;
+        let h = |l: [i32; 3]| -> u32 { (0..3).map(|i| (target[i] - l[i]).unsigned_abs()).sum() };
+        let free = |l: [i32; 3], k: u32| {
+            let p = metres_from_lattice(l);
+            let k = k.min(params.predict) as f64;
+            let clearance = scene.auv_radius + params.margin + params.margin_growth * k;
+            scene.world.contains(&p)
+                && tracks.iter().all(|t| {
+                    let c = t.center + t.velocity * k;
+                    sphere_box_distance(&p, clearance, &c, &t.half_extents) >= 0.0
+                })
+        };
+        let mut seen = std::collections::HashSet::new();
+        let mut open = BinaryHeap::new();
+        let mut order = 0u32;
+        for a in Action::ALL {
+            let d = a.lattice_delta();
+            let l = [from[0] + d[0], from[1] + d[1], from[2] + d[2]];
+            if allowed >> a.index() & 1 == 1 && free(l, 1) && seen.insert((l, 1)) {
+                open.push(Reverse((1 + h(l), Reverse(1u32), order, l, a.index())));
+                order += 1;
+            }
+        }
+        let mut expansions = 0;
+        while let Some(Reverse((_, Reverse(k), _, l, first))) = open.pop() {
+            if l == target || k >= params.horizon {
+                return Some(Action::ALL[first as usize]);
+            }
+            expansions += 1;
+            if expansions > params.max_expansions {
+                return None;
+            }
+            for a in Action::ALL {
+                let d = a.lattice_delta();
+                let next = [l[0] + d[0], l[1] + d[1], l[2] + d[2]];
+                if free(next, k + 1) && seen.insert((next, k + 1)) {
+                    open.push(Reverse((
+                        k + 1 + h(next),
+                        Reverse(k + 1),
+                        order,
+                        next,
+                        first,
+                    )));
+                    order += 1;
+                }
+            }
+        }
+        None
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        /// One reused planner against the plain search, on random cubes and plates in and
+        /// around the path, some touching the start, with random masks and budgets.
+        #[test]
+        fn the_planner_chooses_as_the_plain_search(
+            cubes in proptest::collection::vec(
+                ((-6.0..6.0f64, 0.0..12.0f64, -4.0..4.0f64), (-0.2..0.2f64, -0.2..0.2f64, -0.1..0.1f64), (0.2..2.5f64, 0.1..1.5f64, 0.2..2.5f64)),
+                0..10,
+            ),
+            allowed in 0u8..64,
+            budget in prop_oneof![Just(300usize), Just(3_000), Just(50_000)],
+        ) {
+            let s = scene();
+            let p = metres_from_lattice(s.start);
+            let tracks: Vec<Track> = cubes
+                .iter()
+                .map(|&((x, y, z), (vx, vy, vz), (hx, hy, hz))| Track {
+                    center: p + v3([x, y, z]),
+                    velocity: v3([vx, vy, vz]),
+                    half_extents: v3([hx, hy, hz]),
+                })
+                .collect();
+            let params = LookaheadParams { max_expansions: budget, ..LookaheadParams::default() };
+            let mut planner = Planner::default();
+            for _ in 0..2 {
+                proptest::prop_assert_eq!(
+                    planner.plan(&s, s.start, &tracks, allowed, &params),
+                    plan_reference(&s, s.start, &tracks, allowed, &params)
+                );
+            }
         }
     }
 
