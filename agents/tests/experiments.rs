@@ -676,7 +676,7 @@ fn shipped_plans_keep_their_step_hashes() {
         ("exp2-multi-dynamic", true, "ac0fe2c745f407bb"),
         ("exp3-random", false, "d0e0aaa07be6eeb7"),
         ("exp3-random", true, "164fe58a3dc219fc"),
-        ("guarded-paths-contact", false, "605c2163f7f080ee"),
+        ("guarded-paths-contact", false, "f34019d1320466a6"),
         ("guarded-paths-contact", true, "859158e2efa408ce"),
         ("guarded-paths", false, "4d5c214de20cab48"),
         ("guarded-paths", true, "42512a2804fbca55"),
@@ -688,9 +688,9 @@ fn shipped_plans_keep_their_step_hashes() {
         ("paper-table2", true, "0b2adcc4eb26a3e6"),
         ("sonar-randomised", false, "d28eeedffcec24b0"),
         ("sonar-randomised", true, "fa8ffbdbc9c98b7a"),
-        ("sonar-robustness-guarded", false, "4638decabcf0d9b1"),
+        ("sonar-robustness-guarded", false, "ac1dfd23c7c0da68"),
         ("sonar-robustness-guarded", true, "a6a514b856cbe7f2"),
-        ("sonar-robustness", false, "52ffc5388057d591"),
+        ("sonar-robustness", false, "56276baf198f7056"),
         ("sonar-robustness", true, "61b22f5b6505b266"),
     ];
     let out = tmp("pinned-hashes");

@@ -42,7 +42,7 @@ fn bench(c: &mut Criterion) {
                         .map(|t| {
                             predictor.g(
                                 black_box(&auv),
-                                &auv_step(a),
+                                &auv_step(Some(a)),
                                 &t.center,
                                 &t.velocity,
                                 &t.half_extents,
