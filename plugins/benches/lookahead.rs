@@ -1,19 +1,19 @@
-//! cpm-lookahead's plan per tick on the dense scene's obstacles, beside one action-conditioned
-//! CPM evaluation of the same tracks (what `cpm-greedy` pays per tick) in the same run.
+//! cpm-lookahead's plan for one tick: the planner beside the plain search it must agree with
+//! (`plan_reference`), in the same run, on two ticks of the dense scene's kind:
+//! - `open`: fourteen 2 m cubes spread along the path, a plan that ends at the horizon;
+//! - `wall`: a moving plate across the path besides, whose detour needs more than the default
+//!   budget of expansions, so the search runs to its end and gives up.
 
-use auv_plugins::cpm::{auv_step, CpmParams, Predictor};
 use auv_plugins::geometry::{metres_from_lattice, V3};
-use auv_plugins::lookahead::{LookaheadParams, Planner, Track};
+use auv_plugins::lookahead::{plan_reference, LookaheadParams, Planner, Track};
 use auv_plugins::scene::Scene;
-use auv_schemas::Action;
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
 
 fn bench(c: &mut Criterion) {
     let scene = Scene::load("dense").expect("the dense scene");
-    // Fourteen 2 m cubes spread along the path as the scene draws them, moving as at some tick.
     let start = metres_from_lattice(scene.start);
-    let tracks: Vec<Track> = (0..14)
+    let cubes: Vec<Track> = (0..14)
         .map(|i| {
             let f = i as f64;
             Track {
@@ -24,36 +24,30 @@ fn bench(c: &mut Criterion) {
             }
         })
         .collect();
+    let mut walled = cubes.clone();
+    walled.push(Track {
+        center: start + V3::new(0.0, 2.5, 0.0),
+        velocity: V3::new(0.0, 0.02, 0.0),
+        half_extents: V3::new(8.0, 0.3, 7.0),
+    });
     let params = LookaheadParams::default();
     let mut planner = Planner::default();
-    let mut g = c.benchmark_group("dense_tick");
-    g.bench_function("lookahead_plan", |b| {
-        b.iter(|| planner.plan(&scene, black_box(scene.start), &tracks, 0x3f, &params))
-    });
-    let predictor = Predictor::new(CpmParams::default());
-    let auv = metres_from_lattice(scene.start);
-    g.bench_function("cpm_action_g_baseline", |b| {
-        b.iter(|| {
-            Action::ALL
-                .iter()
-                .map(|&a| {
-                    tracks
-                        .iter()
-                        .map(|t| {
-                            predictor.g(
-                                black_box(&auv),
-                                &auv_step(Some(a)),
-                                &t.center,
-                                &t.velocity,
-                                &t.half_extents,
-                            )
-                        })
-                        .fold(f64::INFINITY, f64::min)
-                })
-                .sum::<f64>()
-        })
-    });
-    g.finish();
+    assert!(planner.plan(&scene, scene.start, &cubes, 0x3f, &params).is_some());
+    assert!(planner.plan(&scene, scene.start, &walled, 0x3f, &params).is_none());
+    for (name, tracks) in [("open", &cubes), ("wall", &walled)] {
+        let mut g = c.benchmark_group(format!("lookahead_tick_{name}"));
+        assert_eq!(
+            planner.plan(&scene, scene.start, tracks, 0x3f, &params),
+            plan_reference(&scene, scene.start, tracks, 0x3f, &params),
+        );
+        g.bench_function("planner", |b| {
+            b.iter(|| planner.plan(&scene, black_box(scene.start), tracks, 0x3f, &params))
+        });
+        g.bench_function("plain_search", |b| {
+            b.iter(|| plan_reference(&scene, black_box(scene.start), tracks, 0x3f, &params))
+        });
+        g.finish();
+    }
 }
 
 criterion_group!(benches, bench);

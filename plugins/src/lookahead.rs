@@ -167,6 +167,66 @@ impl Planner {
     }
 }
 
+/// The search written plainly (std's hash set, a tuple heap, parry3d for every distance):
+/// the reference [`Planner`] is tested against and benchmarked beside. Same arguments and
+/// answer as [`plan`].
+pub fn plan_reference(
+    scene: &Scene,
+    from: [i32; 3],
+    tracks: &[Track],
+    allowed: u8,
+    params: &LookaheadParams,
+) -> Option<Action> {
+    let target = scene.target;
+    let h = |l: [i32; 3]| -> u32 { (0..3).map(|i| (target[i] - l[i]).unsigned_abs()).sum() };
+    let free = |l: [i32; 3], k: u32| {
+        let p = metres_from_lattice(l);
+        let k = k.min(params.predict) as f64;
+        let clearance = scene.auv_radius + params.margin + params.margin_growth * k;
+        scene.world.contains(&p)
+            && tracks.iter().all(|t| {
+                let c = t.center + t.velocity * k;
+                sphere_box_distance(&p, clearance, &c, &t.half_extents) >= 0.0
+            })
+    };
+    let mut seen = std::collections::HashSet::new();
+    let mut open = BinaryHeap::new();
+    let mut order = 0u32;
+    for a in Action::ALL {
+        let d = a.lattice_delta();
+        let l = [from[0] + d[0], from[1] + d[1], from[2] + d[2]];
+        if allowed >> a.index() & 1 == 1 && free(l, 1) && seen.insert((l, 1)) {
+            open.push(Reverse((1 + h(l), Reverse(1u32), order, l, a.index())));
+            order += 1;
+        }
+    }
+    let mut expansions = 0;
+    while let Some(Reverse((_, Reverse(k), _, l, first))) = open.pop() {
+        if l == target || k >= params.horizon {
+            return Some(Action::ALL[first as usize]);
+        }
+        expansions += 1;
+        if expansions > params.max_expansions {
+            return None;
+        }
+        for a in Action::ALL {
+            let d = a.lattice_delta();
+            let next = [l[0] + d[0], l[1] + d[1], l[2] + d[2]];
+            if free(next, k + 1) && seen.insert((next, k + 1)) {
+                open.push(Reverse((
+                    k + 1 + h(next),
+                    Reverse(k + 1),
+                    order,
+                    next,
+                    first,
+                )));
+                order += 1;
+            }
+        }
+    }
+    None
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -220,65 +280,6 @@ mod tests {
             margin_growth: 0.0,
             ..LookaheadParams::default()
         }
-    }
-
-    /// The search written plainly (std's hash set, a tuple heap, parry3d for every distance):
-    /// [`Planner`] must choose as it does.
-    fn plan_reference(
-        scene: &Scene,
-        from: [i32; 3],
-        tracks: &[Track],
-        allowed: u8,
-        params: &LookaheadParams,
-    ) -> Option<Action> {
-        let target = scene.target;
-        let h = |l: [i32; 3]| -> u32 { (0..3).map(|i| (target[i] - l[i]).unsigned_abs()).sum() };
-        let free = |l: [i32; 3], k: u32| {
-            let p = metres_from_lattice(l);
-            let k = k.min(params.predict) as f64;
-            let clearance = scene.auv_radius + params.margin + params.margin_growth * k;
-            scene.world.contains(&p)
-                && tracks.iter().all(|t| {
-                    let c = t.center + t.velocity * k;
-                    sphere_box_distance(&p, clearance, &c, &t.half_extents) >= 0.0
-                })
-        };
-        let mut seen = std::collections::HashSet::new();
-        let mut open = BinaryHeap::new();
-        let mut order = 0u32;
-        for a in Action::ALL {
-            let d = a.lattice_delta();
-            let l = [from[0] + d[0], from[1] + d[1], from[2] + d[2]];
-            if allowed >> a.index() & 1 == 1 && free(l, 1) && seen.insert((l, 1)) {
-                open.push(Reverse((1 + h(l), Reverse(1u32), order, l, a.index())));
-                order += 1;
-            }
-        }
-        let mut expansions = 0;
-        while let Some(Reverse((_, Reverse(k), _, l, first))) = open.pop() {
-            if l == target || k >= params.horizon {
-                return Some(Action::ALL[first as usize]);
-            }
-            expansions += 1;
-            if expansions > params.max_expansions {
-                return None;
-            }
-            for a in Action::ALL {
-                let d = a.lattice_delta();
-                let next = [l[0] + d[0], l[1] + d[1], l[2] + d[2]];
-                if free(next, k + 1) && seen.insert((next, k + 1)) {
-                    open.push(Reverse((
-                        k + 1 + h(next),
-                        Reverse(k + 1),
-                        order,
-                        next,
-                        first,
-                    )));
-                    order += 1;
-                }
-            }
-        }
-        None
     }
 
     proptest::proptest! {
