@@ -25,8 +25,9 @@ pub enum PolicyError {
     Unknown(String),
     #[error(
         "`{0}`: only cpm-lookahead takes an option, its A* node budget per plan \
-         (cpm-lookahead:EXPANSIONS, a whole number >= 1; default {default})",
-        default = auv_plugins::lookahead::LookaheadParams::default().max_expansions
+         (cpm-lookahead:EXPANSIONS, a whole number from 1 to {max}; default {default})",
+        default = auv_plugins::lookahead::LookaheadParams::default().max_expansions,
+        max = auv_plugins::lookahead::MAX_EXPANSIONS
     )]
     BadOption(String),
     /// The world does not compute what the policy reads ([`prepare_world`] turns it on).
@@ -87,7 +88,9 @@ fn kind(spec: &str) -> Result<Kind, PolicyError> {
     match (kind, option) {
         (k, None) => Ok(k),
         (Kind::Lookahead(_), Some(o)) => match o.parse::<usize>() {
-            Ok(n) if n >= 1 => Ok(Kind::Lookahead(Some(n))),
+            Ok(n) if (1..=auv_plugins::lookahead::MAX_EXPANSIONS).contains(&n) => {
+                Ok(Kind::Lookahead(Some(n)))
+            }
             _ => Err(PolicyError::BadOption(spec.to_string())),
         },
         (_, Some(_)) => Err(PolicyError::BadOption(spec.to_string())),
@@ -691,6 +694,11 @@ mod tests {
         assert_eq!(planner.params.max_expansions, 5);
         assert!(lookahead_by_name("greedy", &sim).unwrap().is_none());
         assert!(lookahead_by_name("cpm-lookahead:0", &sim).is_err());
+        let too_many = format!(
+            "cpm-lookahead:{}",
+            auv_plugins::lookahead::MAX_EXPANSIONS + 1
+        );
+        assert!(lookahead_by_name(&too_many, &sim).is_err());
     }
 
     #[test]

@@ -32,8 +32,12 @@ fn bench(c: &mut Criterion) {
     });
     let params = LookaheadParams::default();
     let mut planner = Planner::default();
-    assert!(planner.plan(&scene, scene.start, &cubes, 0x3f, &params).is_some());
-    assert!(planner.plan(&scene, scene.start, &walled, 0x3f, &params).is_none());
+    assert!(planner
+        .plan(&scene, scene.start, &cubes, 0x3f, &params)
+        .is_some());
+    assert!(planner
+        .plan(&scene, scene.start, &walled, 0x3f, &params)
+        .is_none());
     for (name, tracks) in [("open", &cubes), ("wall", &walled)] {
         let mut g = c.benchmark_group(format!("lookahead_tick_{name}"));
         assert_eq!(

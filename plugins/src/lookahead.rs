@@ -80,6 +80,10 @@ pub struct Planner {
     centres: Vec<V3>,
 }
 
+/// The largest node budget a plan may have: a search pushes at most 6 nodes an expansion, and
+/// [`Planner`] numbers them in 32 bits.
+pub const MAX_EXPANSIONS: usize = 100_000_000;
+
 /// Clearances this much larger than a track's closed-form distance are decided without
 /// parry3d's (f32) query; only near-contacts take the exact one, so the answer is the same.
 const CLEAR_BY: f64 = 0.01;
@@ -127,6 +131,10 @@ impl Planner {
         // Every move costs one step, so all paths to (l, k) cost k: the first to reach a node
         // may keep it. Ties in f go to the deeper node, then to the order of `Action::ALL`.
         assert!(params.horizon < 1 << 15, "node_key needs horizon < 2^15");
+        assert!(
+            params.max_expansions <= MAX_EXPANSIONS,
+            "node numbers need 32 bits"
+        );
         self.seen.clear();
         self.open.clear();
         self.nodes.clear();
