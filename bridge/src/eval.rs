@@ -160,6 +160,12 @@ pub trait Policy {
     fn begin(&mut self, env: usize, seed: u64);
     /// Writes one action per environment; entries of done environments are ignored.
     fn act(&mut self, batch: &StepBatch, actions: &mut [u8]);
+    /// Moves chosen so far by the policy's declared fallback instead of its plan: the oracle's
+    /// moves in episodes it found no plan for, cpm-lookahead's ticks whose search ran out of its
+    /// node budget. 0 for a policy without a fallback.
+    fn fallback_moves(&self) -> u64 {
+        0
+    }
 }
 
 /// A batch of scripted planners, one per environment.
@@ -255,6 +261,7 @@ pub struct OraclePolicy {
     plans: Vec<std::collections::VecDeque<u8>>,
     /// Episodes for which no plan was found (they fall back to +y and usually fail).
     pub unplanned: u64,
+    fallback_moves: u64,
 }
 
 impl OraclePolicy {
@@ -263,6 +270,7 @@ impl OraclePolicy {
             scene: config.scene.clone(),
             plans: vec![Default::default(); num_envs],
             unplanned: 0,
+            fallback_moves: 0,
         }
     }
 }
@@ -280,8 +288,15 @@ impl Policy for OraclePolicy {
 
     fn act(&mut self, _: &StepBatch, actions: &mut [u8]) {
         for (a, plan) in actions.iter_mut().zip(&mut self.plans) {
-            *a = plan.pop_front().unwrap_or(2);
+            *a = plan.pop_front().unwrap_or_else(|| {
+                self.fallback_moves += 1;
+                2
+            });
         }
+    }
+
+    fn fallback_moves(&self) -> u64 {
+        self.fallback_moves
     }
 }
 
@@ -295,6 +310,7 @@ pub struct LookaheadPolicy {
     slots: usize,
     tracks: Vec<auv_plugins::lookahead::Track>,
     planner: auv_plugins::lookahead::Planner,
+    fallback_moves: u64,
 }
 
 impl LookaheadPolicy {
@@ -320,6 +336,7 @@ impl LookaheadPolicy {
             slots: config.obs.k,
             tracks: Vec::new(),
             planner: Default::default(),
+            fallback_moves: 0,
         })
     }
 
@@ -367,6 +384,7 @@ impl Policy for LookaheadPolicy {
                 // No plan clears the predictions: the best action-conditioned G that stays
                 // inside the box and the mask.
                 None => {
+                    self.fallback_moves += 1;
                     let inside = &row[RICH_BASE - 6..RICH_BASE];
                     let g = info.action_g.unwrap_or([0.0; auv_schemas::NUM_ACTIONS]);
                     (0..auv_schemas::NUM_ACTIONS)
@@ -376,6 +394,10 @@ impl Policy for LookaheadPolicy {
                 }
             };
         }
+    }
+
+    fn fallback_moves(&self) -> u64 {
+        self.fallback_moves
     }
 }
 
@@ -410,6 +432,10 @@ pub struct EvalSummary {
     pub avg_steps_success: Option<f64>,
     /// `avg_steps_success` / minimum lattice steps from start to target.
     pub path_efficiency: Option<f64>,
+    /// Moves the policy chose by its declared fallback instead of its plan
+    /// ([`Policy::fallback_moves`]); written only when there were some.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub fallback_moves: u64,
 }
 
 /// How policies are trained and evaluated.
@@ -533,7 +559,14 @@ impl EvalSummary {
             ci95: wilson95(success, n),
             avg_steps_success: avg,
             path_efficiency: avg.map(|a| a / min_steps as f64),
+            fallback_moves: 0,
         }
+    }
+
+    /// The summary with `policy`'s fallback moves.
+    pub fn with_fallbacks_of(mut self, policy: &dyn Policy) -> Self {
+        self.fallback_moves = policy.fallback_moves();
+        self
     }
 }
 
@@ -699,6 +732,32 @@ mod tests {
             auv_plugins::lookahead::MAX_EXPANSIONS + 1
         );
         assert!(lookahead_by_name(&too_many, &sim).is_err());
+    }
+
+    /// A fallback is declared, not silent: a lookahead whose every search runs out of budget
+    /// counts each of its moves, and the summary writes the count only when there is one.
+    #[test]
+    fn fallback_moves_are_counted_and_shown() {
+        use crate::env::InProcessEnv;
+        let mut sim = SimConfig::new(auv_plugins::scene::Scene::load("multi-dynamic").unwrap());
+        prepare_world("cpm-lookahead:1", &mut sim).unwrap();
+        let min_steps = sim.scene.min_steps();
+        let mut env = InProcessEnv::new(sim.clone(), 1);
+        let mut starved = policy_by_name("cpm-lookahead:1", &sim, 1).unwrap();
+        let results = run_episodes(&mut env, starved.as_mut(), 1, 5, |_| {}).unwrap();
+        let summary =
+            EvalSummary::from_results(&results, min_steps).with_fallbacks_of(starved.as_ref());
+        assert_eq!(summary.fallback_moves, results[0].steps as u64);
+        let json = serde_json::to_value(&summary).unwrap();
+        assert_eq!(json["fallback_moves"], results[0].steps as u64);
+        let mut greedy = policy_by_name("greedy", &sim, 1).unwrap();
+        let results = run_episodes(&mut env, greedy.as_mut(), 1, 5, |_| {}).unwrap();
+        let summary =
+            EvalSummary::from_results(&results, min_steps).with_fallbacks_of(greedy.as_ref());
+        assert!(serde_json::to_value(&summary)
+            .unwrap()
+            .get("fallback_moves")
+            .is_none());
     }
 
     #[test]

@@ -116,7 +116,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     pb.finish_and_clear();
     write_episodes(a.episodes_out.as_deref(), &results)?;
     report(
-        &EvalSummary::from_results(&results, min_steps),
+        &EvalSummary::from_results(&results, min_steps).with_fallbacks_of(policy.as_ref()),
         a.protocol,
         a.json,
         &format!("{} on {}", a.policy, config.scene.name),
@@ -175,6 +175,12 @@ pub fn report(
         println!(
             "  return limit {}, time limit as failure {}",
             s.return_limit, s.time_limit_failure
+        );
+    }
+    if s.fallback_moves > 0 {
+        println!(
+            "  fallback moves {} (the policy found no plan and took its declared fallback)",
+            s.fallback_moves
         );
     }
     match (s.avg_steps_success, s.path_efficiency) {
