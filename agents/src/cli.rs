@@ -305,7 +305,7 @@ pub fn eval(args: &EvalCheckpointArgs) -> Result<EvalReport> {
         let mut env = InProcessEnv::new(sim, args.envs.max(1));
         let results = run_episodes(&mut env, pol.as_mut(), args.episodes, args.seed, |_| {})?;
         (
-            EvalSummary::from_results(&results, min_steps).with_fallbacks_of(pol.as_ref()),
+            EvalSummary::from_results(&results, min_steps),
             name,
             scene_name,
         )

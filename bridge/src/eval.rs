@@ -160,10 +160,11 @@ pub trait Policy {
     fn begin(&mut self, env: usize, seed: u64);
     /// Writes one action per environment; entries of done environments are ignored.
     fn act(&mut self, batch: &StepBatch, actions: &mut [u8]);
-    /// Moves chosen so far by the policy's declared fallback instead of its plan: the oracle's
-    /// moves in episodes it found no plan for, cpm-lookahead's ticks whose search ran out of its
-    /// node budget. 0 for a policy without a fallback.
-    fn fallback_moves(&self) -> u64 {
+    /// Moves of environment `env`'s episode so far that the policy chose by its declared
+    /// fallback instead of a plan: the oracle's in an episode it found no plan for,
+    /// cpm-lookahead's on ticks it found none within its node budget. 0 for a policy without
+    /// a fallback.
+    fn fallback_moves(&self, _env: usize) -> u64 {
         0
     }
 }
@@ -261,7 +262,7 @@ pub struct OraclePolicy {
     plans: Vec<std::collections::VecDeque<u8>>,
     /// Episodes for which no plan was found (they fall back to +y and usually fail).
     pub unplanned: u64,
-    fallback_moves: u64,
+    fallback_moves: Vec<u64>,
 }
 
 impl OraclePolicy {
@@ -270,13 +271,14 @@ impl OraclePolicy {
             scene: config.scene.clone(),
             plans: vec![Default::default(); num_envs],
             unplanned: 0,
-            fallback_moves: 0,
+            fallback_moves: vec![0; num_envs],
         }
     }
 }
 
 impl Policy for OraclePolicy {
     fn begin(&mut self, env: usize, seed: u64) {
+        self.fallback_moves[env] = 0;
         self.plans[env] = match auv_plugins::oracle::shortest_path(&self.scene, seed, 5_000_000) {
             Ok(plan) => plan.iter().map(|a| a.index()).collect(),
             Err(_) => {
@@ -287,16 +289,20 @@ impl Policy for OraclePolicy {
     }
 
     fn act(&mut self, _: &StepBatch, actions: &mut [u8]) {
-        for (a, plan) in actions.iter_mut().zip(&mut self.plans) {
+        for ((a, plan), fell_back) in actions
+            .iter_mut()
+            .zip(&mut self.plans)
+            .zip(&mut self.fallback_moves)
+        {
             *a = plan.pop_front().unwrap_or_else(|| {
-                self.fallback_moves += 1;
+                *fell_back += 1;
                 2
             });
         }
     }
 
-    fn fallback_moves(&self) -> u64 {
-        self.fallback_moves
+    fn fallback_moves(&self, env: usize) -> u64 {
+        self.fallback_moves[env]
     }
 }
 
@@ -310,7 +316,7 @@ pub struct LookaheadPolicy {
     slots: usize,
     tracks: Vec<auv_plugins::lookahead::Track>,
     planner: auv_plugins::lookahead::Planner,
-    fallback_moves: u64,
+    fallback_moves: Vec<u64>,
 }
 
 impl LookaheadPolicy {
@@ -336,7 +342,7 @@ impl LookaheadPolicy {
             slots: config.obs.k,
             tracks: Vec::new(),
             planner: Default::default(),
-            fallback_moves: 0,
+            fallback_moves: Vec::new(),
         })
     }
 
@@ -351,10 +357,18 @@ impl LookaheadPolicy {
 }
 
 impl Policy for LookaheadPolicy {
-    fn begin(&mut self, _env: usize, _seed: u64) {}
+    fn begin(&mut self, env: usize, _seed: u64) {
+        if self.fallback_moves.len() <= env {
+            self.fallback_moves.resize(env + 1, 0);
+        }
+        self.fallback_moves[env] = 0;
+    }
 
     fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
         use auv_plugins::geometry::v3;
+        if self.fallback_moves.len() < actions.len() {
+            self.fallback_moves.resize(actions.len(), 0);
+        }
         use auv_plugins::observation::{RICH_BASE, SLOT_LEN};
         for (i, a) in actions.iter_mut().enumerate() {
             let info = &batch.info[i];
@@ -384,7 +398,7 @@ impl Policy for LookaheadPolicy {
                 // No plan clears the predictions: the best action-conditioned G that stays
                 // inside the box and the mask.
                 None => {
-                    self.fallback_moves += 1;
+                    self.fallback_moves[i] += 1;
                     let inside = &row[RICH_BASE - 6..RICH_BASE];
                     let g = info.action_g.unwrap_or([0.0; auv_schemas::NUM_ACTIONS]);
                     (0..auv_schemas::NUM_ACTIONS)
@@ -396,8 +410,8 @@ impl Policy for LookaheadPolicy {
         }
     }
 
-    fn fallback_moves(&self) -> u64 {
-        self.fallback_moves
+    fn fallback_moves(&self, env: usize) -> u64 {
+        self.fallback_moves.get(env).copied().unwrap_or(0)
     }
 }
 
@@ -410,6 +424,10 @@ pub struct EpisodeResult {
     pub steps: u32,
     #[serde(rename = "return")]
     pub ret: f64,
+    /// Moves made by the policy's declared fallback ([`Policy::fallback_moves`]); written only
+    /// when there were some.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub fallback_moves: u64,
 }
 
 /// Outcome counts and rates of an evaluation, in the shape `auv eval --json` prints.
@@ -432,10 +450,12 @@ pub struct EvalSummary {
     pub avg_steps_success: Option<f64>,
     /// `avg_steps_success` / minimum lattice steps from start to target.
     pub path_efficiency: Option<f64>,
-    /// Moves the policy chose by its declared fallback instead of its plan
-    /// ([`Policy::fallback_moves`]); written only when there were some.
+    /// Moves the policy chose by its declared fallback instead of a plan, over all episodes
+    /// ([`Policy::fallback_moves`]), and the episodes with any; written only when there were.
     #[serde(skip_serializing_if = "is_zero")]
     pub fallback_moves: u64,
+    #[serde(skip_serializing_if = "is_zero")]
+    pub fallback_episodes: u64,
 }
 
 /// How policies are trained and evaluated.
@@ -559,14 +579,9 @@ impl EvalSummary {
             ci95: wilson95(success, n),
             avg_steps_success: avg,
             path_efficiency: avg.map(|a| a / min_steps as f64),
-            fallback_moves: 0,
+            fallback_moves: results.iter().map(|r| r.fallback_moves).sum(),
+            fallback_episodes: results.iter().filter(|r| r.fallback_moves > 0).count() as u64,
         }
-    }
-
-    /// The summary with `policy`'s fallback moves.
-    pub fn with_fallbacks_of(mut self, policy: &dyn Policy) -> Self {
-        self.fallback_moves = policy.fallback_moves();
-        self
     }
 }
 
@@ -615,6 +630,7 @@ pub fn run_episodes(
                         outcome: batch.info[i].outcome,
                         steps: batch.info[i].tick,
                         ret: *ret,
+                        fallback_moves: policy.fallback_moves(i),
                     };
                     on_episode(&r);
                     results.push(r);
@@ -745,19 +761,20 @@ mod tests {
         let mut env = InProcessEnv::new(sim.clone(), 1);
         let mut starved = policy_by_name("cpm-lookahead:1", &sim, 1).unwrap();
         let results = run_episodes(&mut env, starved.as_mut(), 1, 5, |_| {}).unwrap();
-        let summary =
-            EvalSummary::from_results(&results, min_steps).with_fallbacks_of(starved.as_ref());
-        assert_eq!(summary.fallback_moves, results[0].steps as u64);
-        let json = serde_json::to_value(&summary).unwrap();
+        assert_eq!(results[0].fallback_moves, results[0].steps as u64);
+        let json = serde_json::to_value(EvalSummary::from_results(&results, min_steps)).unwrap();
         assert_eq!(json["fallback_moves"], results[0].steps as u64);
+        assert_eq!(json["fallback_episodes"], 1);
         let mut greedy = policy_by_name("greedy", &sim, 1).unwrap();
         let results = run_episodes(&mut env, greedy.as_mut(), 1, 5, |_| {}).unwrap();
-        let summary =
-            EvalSummary::from_results(&results, min_steps).with_fallbacks_of(greedy.as_ref());
-        assert!(serde_json::to_value(&summary)
-            .unwrap()
-            .get("fallback_moves")
-            .is_none());
+        let json = serde_json::to_value(EvalSummary::from_results(&results, min_steps)).unwrap();
+        assert!(json.get("fallback_moves").is_none() && json.get("fallback_episodes").is_none());
+        // Spare environments (more than episodes) are stepped too; their moves do not count.
+        let mut env = InProcessEnv::new(sim.clone(), 4);
+        let mut starved = policy_by_name("cpm-lookahead:1", &sim, 4).unwrap();
+        let results = run_episodes(&mut env, starved.as_mut(), 1, 5, |_| {}).unwrap();
+        let summary = EvalSummary::from_results(&results, min_steps);
+        assert_eq!(summary.fallback_moves, results[0].steps as u64);
     }
 
     #[test]

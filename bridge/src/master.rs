@@ -1121,6 +1121,7 @@ pub fn run_episodes_resilient(
                         outcome: batch.info[i].outcome,
                         steps: batch.info[i].tick,
                         ret: *ret,
+                        fallback_moves: policy.fallback_moves(i),
                     };
                     on_episode(&r);
                     out.results.push(r);

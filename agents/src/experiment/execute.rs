@@ -161,8 +161,7 @@ fn execute(step: &Step, resume: bool, opts: &Options) -> Result<serde_json::Valu
             let results =
                 run_episodes(&mut env, policy.as_mut(), *episodes, *seed, |_| bar.inc(1))?;
             bar.finish_and_clear();
-            let summary =
-                EvalSummary::from_results(&results, min_steps).with_fallbacks_of(policy.as_ref());
+            let summary = EvalSummary::from_results(&results, min_steps);
             let summary =
                 serde_json::to_value(&summary).map_err(|e| AgentError::json("eval summary", e))?;
             let source =

@@ -116,7 +116,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     pb.finish_and_clear();
     write_episodes(a.episodes_out.as_deref(), &results)?;
     report(
-        &EvalSummary::from_results(&results, min_steps).with_fallbacks_of(policy.as_ref()),
+        &EvalSummary::from_results(&results, min_steps),
         a.protocol,
         a.json,
         &format!("{} on {}", a.policy, config.scene.name),
@@ -179,8 +179,8 @@ pub fn report(
     }
     if s.fallback_moves > 0 {
         println!(
-            "  fallback moves {} (the policy found no plan and took its declared fallback)",
-            s.fallback_moves
+            "  fallback moves {} in {} episodes (no plan: the policy took its declared fallback)",
+            s.fallback_moves, s.fallback_episodes
         );
     }
     match (s.avg_steps_success, s.path_efficiency) {
