@@ -260,8 +260,7 @@ impl Policy for ShieldGreedy {
 pub struct OraclePolicy {
     scene: auv_plugins::scene::Scene,
     plans: Vec<std::collections::VecDeque<u8>>,
-    /// Episodes for which no plan was found (they fall back to +y and usually fail).
-    pub unplanned: u64,
+    /// Per environment, the moves of its episode made without a plan (+y, which usually fails).
     fallback_moves: Vec<u64>,
 }
 
@@ -270,7 +269,6 @@ impl OraclePolicy {
         Self {
             scene: config.scene.clone(),
             plans: vec![Default::default(); num_envs],
-            unplanned: 0,
             fallback_moves: vec![0; num_envs],
         }
     }
@@ -279,13 +277,10 @@ impl OraclePolicy {
 impl Policy for OraclePolicy {
     fn begin(&mut self, env: usize, seed: u64) {
         self.fallback_moves[env] = 0;
-        self.plans[env] = match auv_plugins::oracle::shortest_path(&self.scene, seed, 5_000_000) {
-            Ok(plan) => plan.iter().map(|a| a.index()).collect(),
-            Err(_) => {
-                self.unplanned += 1;
-                Default::default()
-            }
-        };
+        // Without a plan the episode runs on the fallback, counted by `act`.
+        self.plans[env] = auv_plugins::oracle::shortest_path(&self.scene, seed, 5_000_000)
+            .map(|plan| plan.iter().map(|a| a.index()).collect())
+            .unwrap_or_default();
     }
 
     fn act(&mut self, _: &StepBatch, actions: &mut [u8]) {
@@ -366,10 +361,10 @@ impl Policy for LookaheadPolicy {
 
     fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
         use auv_plugins::geometry::v3;
+        use auv_plugins::observation::{RICH_BASE, SLOT_LEN};
         if self.fallback_moves.len() < actions.len() {
             self.fallback_moves.resize(actions.len(), 0);
         }
-        use auv_plugins::observation::{RICH_BASE, SLOT_LEN};
         for (i, a) in actions.iter_mut().enumerate() {
             let info = &batch.info[i];
             let row = batch.obs_row(i);
