@@ -362,9 +362,6 @@ impl Policy for LookaheadPolicy {
     fn act(&mut self, batch: &StepBatch, actions: &mut [u8]) {
         use auv_plugins::geometry::v3;
         use auv_plugins::observation::{RICH_BASE, SLOT_LEN};
-        if self.fallback_moves.len() < actions.len() {
-            self.fallback_moves.resize(actions.len(), 0);
-        }
         for (i, a) in actions.iter_mut().enumerate() {
             let info = &batch.info[i];
             let row = batch.obs_row(i);
@@ -393,7 +390,10 @@ impl Policy for LookaheadPolicy {
                 // No plan clears the predictions: the best action-conditioned G that stays
                 // inside the box and the mask.
                 None => {
-                    self.fallback_moves[i] += 1;
+                    // Counted per episode; `begin` makes the counter.
+                    if let Some(n) = self.fallback_moves.get_mut(i) {
+                        *n += 1;
+                    }
                     let inside = &row[RICH_BASE - 6..RICH_BASE];
                     let g = info.action_g.unwrap_or([0.0; auv_schemas::NUM_ACTIONS]);
                     (0..auv_schemas::NUM_ACTIONS)
