@@ -99,11 +99,13 @@ pub struct PeerWorld {
     /// the rich observation's per-action G).
     #[arg(long)]
     pub cpm_coasting: bool,
-    /// STEPS,MARGIN[,below]: a move that brings the vehicle within MARGIN metres of an obstacle
-    /// in its first STEPS steps gets the lowest G (the shield masks it, cpm-greedy ranks it
-    /// last). With `below` that G is -2 G_max, under G's own floor, so that --shield-g below -1
-    /// masks contact and nothing else.
-    #[arg(long, value_name = "STEPS,MARGIN[,below]", value_parser = auv_plugins::cpm::Guard::parse)]
+    /// STEPS,MARGIN[,below][,escape]: a move that brings the vehicle within MARGIN metres of an
+    /// obstacle in its first STEPS steps gets the lowest G (the shield masks it, cpm-greedy
+    /// ranks it last). With `below` that G is -2 G_max, under G's own floor, so that
+    /// --shield-g below -1 masks contact and nothing else. With `escape` (STEPS at most 20)
+    /// such moves are searched for a sequence of moves that stays clear for STEPS steps: the
+    /// ones with a way out, and the most room, rank above those without.
+    #[arg(long, value_name = "STEPS,MARGIN[,below][,escape]", value_parser = auv_plugins::cpm::Guard::parse)]
     pub cpm_guard: Option<auv_plugins::cpm::Guard>,
 }
 

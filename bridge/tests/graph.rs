@@ -29,7 +29,7 @@ fn cpm_filters_its_frames(world: &SimConfig) -> Graph {
         .filter(|n| n.name != "tracker")
         .map(|n| {
             if n.name == "cpm" {
-                auv_plugins::cpm::node(world.cpm_as_run(), false)
+                auv_plugins::cpm::node(world.cpm_as_run(), false, world.scene.world)
             } else {
                 n.clone()
             }

@@ -5,7 +5,7 @@
 //! scores each predicted distance, and sums the scores with discount `gamma` into `G`. `G` is
 //! rated A (safe) to D (collision predicted), with thresholds kept as fractions of the maximum.
 
-use crate::geometry::{point_box_distance_sq, v3, LATTICE_M, V3};
+use crate::geometry::{metres_from_lattice, point_box_distance_sq, v3, Aabb, LATTICE_M, V3};
 use crate::tracker::{AlphaBetaParams, AlphaBetaTracker};
 use auv_schemas::{
     Action, CpmRatings, Pose, Rating, SonarFrame, Stamp, TrackRating, Tracks, NUM_ACTIONS,
@@ -65,6 +65,12 @@ pub struct CpmParams {
 /// its floor whenever every step of the roll-out lies within the last distance level (2 m), as
 /// when the vehicle skirts a large obstacle; a shield at `shield_g = -1` masks those moves too.
 /// Below the floor, a shield at `shield_g < -1` masks the guarded moves and no others.
+///
+/// With `escape`, a guarded move is also searched for a way out: whether some sequence of
+/// moves after it (not only the move repeated) keeps the vehicle clear for `steps` steps,
+/// inside the world box. A guarded move with no way out is *trapped* and gets less than the
+/// guard's G, the less the sooner its best sequence makes contact, so the shield's `best`
+/// fallback and cpm-greedy take a guarded move that can still get away over one that cannot.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "GuardFields")]
 pub struct Guard {
@@ -72,7 +78,12 @@ pub struct Guard {
     pub margin: f64,
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub below_floor: bool,
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub escape: bool,
 }
+
+/// The longest guard an escape search takes: the search visits up to about `steps^4` nodes.
+pub const ESCAPE_MAX_STEPS: u32 = 20;
 
 /// [`Guard`] as written, checked on the way in.
 #[derive(Deserialize)]
@@ -82,6 +93,8 @@ struct GuardFields {
     margin: f64,
     #[serde(default)]
     below_floor: bool,
+    #[serde(default)]
+    escape: bool,
 }
 
 impl TryFrom<GuardFields> for Guard {
@@ -91,6 +104,7 @@ impl TryFrom<GuardFields> for Guard {
             steps: f.steps,
             margin: f.margin,
             below_floor: f.below_floor,
+            escape: f.escape,
         };
         g.validate()?;
         Ok(g)
@@ -104,24 +118,33 @@ impl Guard {
             steps,
             margin,
             below_floor: false,
+            escape: false,
         }
     }
 
-    /// `STEPS,MARGIN` or `STEPS,MARGIN,below`, e.g. `8,0.2`.
+    /// `STEPS,MARGIN` then any of `below` and `escape`, e.g. `8,0.2` or `8,0.2,escape`.
     pub fn parse(s: &str) -> Result<Guard, String> {
-        let bad =
-            || format!("guard `{s}`: expected STEPS,MARGIN or STEPS,MARGIN,below (e.g. 8,0.2)");
+        let bad = || {
+            format!(
+                "guard `{s}`: expected STEPS,MARGIN, then optionally `below` and/or `escape` \
+                 (e.g. 8,0.2 or 8,0.2,escape)"
+            )
+        };
         let parts: Vec<&str> = s.split(',').map(str::trim).collect();
-        let (k, m, below_floor) = match parts[..] {
-            [k, m] => (k, m, false),
-            [k, m, "below"] => (k, m, true),
-            _ => return Err(bad()),
+        let [k, m, flags @ ..] = &parts[..] else {
+            return Err(bad());
         };
-        let g = Guard {
-            steps: k.parse().map_err(|_| bad())?,
-            margin: m.parse().map_err(|_| bad())?,
-            below_floor,
-        };
+        let mut g = Guard::new(k.parse().map_err(|_| bad())?, m.parse().map_err(|_| bad())?);
+        for f in flags {
+            let flag = match *f {
+                "below" => &mut g.below_floor,
+                "escape" => &mut g.escape,
+                _ => return Err(bad()),
+            };
+            if std::mem::replace(flag, true) {
+                return Err(bad());
+            }
+        }
         g.validate()?;
         Ok(g)
     }
@@ -129,7 +152,8 @@ impl Guard {
     /// The inverse of [`Guard::parse`].
     pub fn spec(&self) -> String {
         let below = if self.below_floor { ",below" } else { "" };
-        format!("{},{:?}{below}", self.steps, self.margin)
+        let escape = if self.escape { ",escape" } else { "" };
+        format!("{},{:?}{below}{escape}", self.steps, self.margin)
     }
 
     /// The G a guarded move gets, for a CPM of maximum `g_max`.
@@ -144,6 +168,12 @@ impl Guard {
     fn validate(&self) -> Result<(), String> {
         if !(1..=1000).contains(&self.steps) {
             return Err(format!("guard steps = {} must be in 1..=1000", self.steps));
+        }
+        if self.escape && self.steps > ESCAPE_MAX_STEPS {
+            return Err(format!(
+                "guard steps = {} with escape must be at most {ESCAPE_MAX_STEPS}",
+                self.steps
+            ));
         }
         if !(self.margin.is_finite() && self.margin >= 0.0) {
             return Err(format!(
@@ -591,6 +621,8 @@ pub struct Cpm {
     estimates: Vec<Estimate>,
     /// The coasting tracks of this tick, with `coasting_in_action_g`.
     coasting: Vec<Estimate>,
+    /// The world box the vehicle must stay in, for the guard's escape search.
+    bounds: Option<Aabb>,
 }
 
 /// One detection with its estimated velocity.
@@ -635,7 +667,15 @@ impl Cpm {
             filter,
             estimates: Vec::new(),
             coasting: Vec::new(),
+            bounds: None,
         }
+    }
+
+    /// The CPM of a world whose vehicle must stay inside `world`: the guard's escape search
+    /// takes no way out through its walls.
+    pub fn within(mut self, world: Aabb) -> Self {
+        self.bounds = Some(world);
+        self
     }
 
     pub fn predictor(&self) -> &Predictor {
@@ -796,6 +836,9 @@ impl Cpm {
                 per_action_g(e);
             }
         }
+        if let Some(guard) = guard.filter(|g| g.escape && conditioned) {
+            self.mark_trapped(&guard, pose, estimates, &mut action_g);
+        }
         out.action_g = conditioned.then_some(action_g);
     }
 }
@@ -826,8 +869,137 @@ pub fn evaluate(
         .collect()
 }
 
+impl Cpm {
+    /// The guard's escape search over the moves of `action_g` at or below the guard's G (the
+    /// guarded ones, and those whose G is at its floor when that is the guard's). Each gets `contact_g - g_max * p`, where `p` ranks how well the best
+    /// sequence of moves after it gets away ([`Escape::value`]): below `1 / steps` when it
+    /// stays clear for all `steps` steps, the less the more room it keeps; `(steps - k) /
+    /// steps` when it makes contact after `k` clear steps. The obstacles are the ones the
+    /// guard reads, at their velocities.
+    fn mark_trapped(
+        &self,
+        guard: &Guard,
+        pose: &Pose,
+        estimates: &[Estimate],
+        action_g: &mut [f64; NUM_ACTIONS],
+    ) {
+        let g_max = self.predictor.g_max;
+        let contact_g = guard.contact_g(g_max);
+        if action_g.iter().all(|&g| g > contact_g) {
+            return;
+        }
+        let auv = v3(pose.position);
+        let radius = self.predictor.params.auv_radius;
+        let horizon = guard.steps as f64;
+        let reach = radius + guard.margin + ESCAPE_ROOM_M + horizon * LATTICE_M;
+        let near: Vec<&Estimate> = estimates
+            .iter()
+            .chain(&self.coasting)
+            .filter(|e| {
+                let r = reach + horizon * e.velocity.norm();
+                point_box_distance_sq(&auv, &e.center, &e.half_extents) <= r * r
+            })
+            .collect();
+        let mut search = Escape {
+            origin: pose.lattice,
+            steps: guard.steps,
+            radius,
+            margin: guard.margin,
+            obstacles: &near,
+            bounds: self.bounds.as_ref(),
+            values: rustc_hash::FxHashMap::default(),
+        };
+        for a in Action::ALL {
+            let g = &mut action_g[a.index() as usize];
+            if *g <= contact_g {
+                let (clear, room) = search.first(a);
+                let p = if clear < guard.steps {
+                    (guard.steps - clear) as f64 / horizon
+                } else {
+                    (1.0 - ((room - guard.margin) / ESCAPE_ROOM_M).clamp(0.0, 1.0)) / horizon
+                };
+                *g = contact_g - g_max * p;
+            }
+        }
+    }
+}
+
+/// Room beyond the guard's margin past which the escape search ranks two ways out alike.
+const ESCAPE_ROOM_M: f64 = 1.0;
+
+/// A search over the vehicle's lattice for the sequence of moves that gets furthest from the
+/// obstacles' constant-velocity predictions, inside the world box.
+struct Escape<'a> {
+    origin: [i32; 3],
+    steps: u32,
+    radius: f64,
+    margin: f64,
+    obstacles: &'a [&'a Estimate],
+    bounds: Option<&'a Aabb>,
+    /// Per node (offset from `origin`, step) searched: its [`Escape::value`].
+    values: rustc_hash::FxHashMap<u32, (u32, f64)>,
+}
+
+impl Escape<'_> {
+    /// The value of the move `first` from the origin: `(0, room)` when it makes contact.
+    fn first(&mut self, first: Action) -> (u32, f64) {
+        let d = first.lattice_delta();
+        let room = self.room(d, 1);
+        if room > self.margin {
+            self.value(d, 1, room)
+        } else {
+            (0, room)
+        }
+    }
+
+    /// The vehicle's room at `offset` at step `k`: the distance from its sphere to the
+    /// nearest predicted box; minus infinity outside the world box.
+    fn room(&self, offset: [i32; 3], k: u32) -> f64 {
+        let p = metres_from_lattice([0, 1, 2].map(|i| self.origin[i] + offset[i]));
+        if self.bounds.is_some_and(|b| !b.contains(&p)) {
+            return f64::NEG_INFINITY;
+        }
+        let kf = k as f64;
+        let d2 = self
+            .obstacles
+            .iter()
+            .map(|e| point_box_distance_sq(&p, &(e.center + e.velocity * kf), &e.half_extents))
+            .fold(f64::INFINITY, f64::min);
+        d2.sqrt() - self.radius
+    }
+
+    /// From a node clear at step `k` with `room`: the most steps some sequence stays clear
+    /// (beyond the margin), up to `steps`, then the least room along the best such sequence;
+    /// the larger pair wins.
+    fn value(&mut self, offset: [i32; 3], k: u32, room: f64) -> (u32, f64) {
+        if k == self.steps {
+            return (k, room);
+        }
+        // Offsets are within ±ESCAPE_MAX_STEPS: 6 bits each, then the step.
+        let key = offset.iter().fold(k, |acc, &o| acc << 6 | (o + 32) as u32);
+        if let Some(&v) = self.values.get(&key) {
+            return v;
+        }
+        let mut best = (k, room);
+        for a in Action::ALL {
+            let d = a.lattice_delta();
+            let next = [0, 1, 2].map(|i| offset[i] + d[i]);
+            let r = self.room(next, k + 1);
+            if r > self.margin {
+                let (s, b) = self.value(next, k + 1, r);
+                let v = (s, b.min(room));
+                if v.0 > best.0 || (v.0 == best.0 && v.1 > best.1) {
+                    best = v;
+                }
+            }
+        }
+        self.values.insert(key, best);
+        best
+    }
+}
+
 /// The CPM node: pose and the frame in (or the tracker's tracks, with `tracks`), ratings out.
-pub fn node(params: CpmParams, tracks: bool) -> crate::plugin::NodeSpec {
+pub fn node(params: CpmParams, tracks: bool, world: Aabb) -> crate::plugin::NodeSpec {
     use crate::plugin::{NodeSpec, Port};
     let seen = if tracks {
         Port::of::<Tracks>()
@@ -844,7 +1016,7 @@ pub fn node(params: CpmParams, tracks: bool) -> crate::plugin::NodeSpec {
                 // The tracker node filters; the CPM rates what it publishes.
                 params.tracker = Tracker::TwoFrame;
             }
-            Box::new(Cpm::new(params))
+            Box::new(Cpm::new(params).within(world))
         },
     )
 }
@@ -1379,6 +1551,118 @@ mod tests {
         assert!(!toml::to_string(&CpmParams::default())
             .unwrap()
             .contains("guard"));
+    }
+
+    /// The action-conditioned G of one static or moving cube at `center` (half-extent 1 m),
+    /// seen two frames apart at `velocity`, for a vehicle at the origin of a world `bounds`.
+    fn escape_g(
+        guard: &str,
+        center: [f64; 3],
+        velocity: [f64; 3],
+        bounds: Option<Aabb>,
+    ) -> ([f64; NUM_ACTIONS], f64) {
+        let pose = Pose {
+            stamp: Stamp::default(),
+            lattice: [0; 3],
+            position: [0.0; 3],
+            last_action: None,
+        };
+        let frame = |tick: u32| SonarFrame {
+            stamp: Stamp::new(0, 0, tick),
+            origin: pose.position,
+            detections: vec![Detection {
+                track: 1,
+                center: [0, 1, 2].map(|i| center[i] + velocity[i] * (tick as f64 - 1.0)),
+                half_extents: [1.0; 3],
+            }],
+        };
+        let mut cpm = Cpm::new(CpmParams {
+            action_conditioned: true,
+            guard: Some(Guard::parse(guard).unwrap()),
+            ..CpmParams::default()
+        });
+        if let Some(b) = bounds {
+            cpm = cpm.within(b);
+        }
+        cpm.step(&pose, &frame(0));
+        let g_max = cpm.predictor().g_max();
+        (cpm.step(&pose, &frame(1)).action_g.unwrap(), g_max)
+    }
+
+    const PLUS_X: usize = 0;
+    const PLUS_Y: usize = 2;
+    const MINUS_Y: usize = 3;
+    const PLUS_Z: usize = 4;
+    const MINUS_Z: usize = 5;
+
+    #[test]
+    fn the_escape_search_tells_a_guarded_move_with_a_way_out_from_a_trapped_one() {
+        // A cube whose face is 1 m beyond the vehicle's sphere in +y, closing at 0.2 m/step:
+        // repeating +y touches it in 2 steps, yet after one step the vehicle can back away
+        // as fast as it comes, 0.6 m clear.
+        let (ahead, closing) = ([0.0, 2.5, 0.0], [0.0, -0.2, 0.0]);
+        let (plain, g_max) = escape_g("8,0.25", ahead, closing, None);
+        assert_eq!(plain[PLUS_Y], -g_max, "guarded: {plain:?}");
+        let (escape, _) = escape_g("8,0.25,escape", ahead, closing, None);
+        let room = 0.6 - 0.25;
+        assert!(
+            (escape[PLUS_Y] - (-g_max - g_max * (1.0 - room) / 8.0)).abs() < 1e-9,
+            "a way out ranks within 1/steps below the guard's G, by its room: {escape:?}"
+        );
+        // Backing away is not guarded, but the cube stays within 2 m, so G is at its floor
+        // too and the search ranks it: the most room, 0.75 m.
+        assert!(
+            (escape[MINUS_Y] - (-g_max - g_max * (1.0 - 0.75) / 8.0)).abs() < 1e-9,
+            "{escape:?}"
+        );
+        for a in [PLUS_X, PLUS_Z, MINUS_Z] {
+            // Sideways, the cube catches up in 4 steps; backing away after it still works.
+            assert_eq!(plain[a], -g_max);
+            assert!(escape[a] < -g_max && escape[a] > -g_max * (1.0 + 1.0 / 8.0));
+        }
+        // In a corridor one step wide with a wall 0.2 m behind, the vehicle backs away 2
+        // steps and is then caught: 4 clear steps of 8.
+        let corridor = Aabb {
+            min: V3::new(-0.2, -0.2, -0.2),
+            max: V3::new(0.2, 10.0, 0.2),
+        };
+        let (walled, _) = escape_g("8,0.25,escape", ahead, closing, Some(corridor));
+        assert!(
+            (walled[PLUS_Y] - (-g_max - g_max * 4.0 / 8.0)).abs() < 1e-9,
+            "{walled:?}"
+        );
+    }
+
+    #[test]
+    fn a_trapped_move_ranks_by_how_long_it_stays_clear() {
+        // A cube rising at 0.3 m/step from 0.9 m below the vehicle's sphere, faster than the
+        // vehicle climbs: every move is guarded and none gets away in 8 steps. Climbing
+        // closes the gap at 0.1 m/step and stays clear longest; diving, shortest.
+        let (g, g_max) = escape_g("8,0.2,escape", [0.0, 0.0, -2.4], [0.0, 0.0, 0.3], None);
+        let trapped = -g_max * (1.0 + 1.0 / 8.0);
+        assert!(g.iter().all(|&x| x <= trapped + 1e-9), "all trapped: {g:?}");
+        assert!(g[PLUS_Z] > g[PLUS_X] && g[PLUS_X] > g[MINUS_Z], "{g:?}");
+        // The rich observation reads a trapped move at the guard's G, as it was trained.
+        assert!(g
+            .iter()
+            .all(|&x| x.max(Guard::new(8, 0.2).contact_g(g_max)) == -g_max));
+    }
+
+    #[test]
+    fn the_escape_search_takes_only_short_guards_and_round_trips() {
+        let g = Guard::parse("8,0.2,escape").unwrap();
+        assert!(g.escape && !g.below_floor);
+        assert_eq!(Guard::parse(&g.spec()), Ok(g));
+        let both = Guard::parse("8,0.2,below,escape").unwrap();
+        assert!(both.escape && both.below_floor);
+        assert_eq!(Guard::parse(&both.spec()), Ok(both));
+        assert!(Guard::parse("8,0.2,escape,escape").is_err());
+        let long = Guard::parse("21,0.2,escape").unwrap_err();
+        assert!(long.contains("at most 20"), "{long}");
+        assert!(Guard::parse("21,0.2").is_ok());
+        let toml: CpmParams =
+            toml::from_str("guard = { steps = 8, margin = 0.2, escape = true }").unwrap();
+        assert_eq!(toml.guard, Some(g));
     }
 
     #[test]

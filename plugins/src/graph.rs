@@ -174,7 +174,7 @@ pub fn from_world(world: &WorldConfig) -> Graph {
         nodes.push(crate::tracker::node(p, world.sonar.noise_std));
     }
     nodes.extend([
-        crate::cpm::node(world.cpm_as_run(), tracker.is_some()),
+        crate::cpm::node(world.cpm_as_run(), tracker.is_some(), scene.world),
         crate::reward::node(scene, world.reward.clone()),
         crate::observation::node(scene, world.obs, world.sonar.range, world.cpm.clone()),
     ]);

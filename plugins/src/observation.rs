@@ -235,7 +235,13 @@ impl Observer {
             values.extend([dir.x as f32, dir.y as f32, dir.z as f32]);
             let g_max = self.cpm.g_max();
             let g = ratings.action_g.unwrap_or([g_max; NUM_ACTIONS]);
-            values.extend(g.iter().map(|g| (g / g_max) as f32));
+            // The guard's escape search ranks trapped moves below the guard's G; the policy
+            // reads them at that G, as in a world without the search.
+            let lowest = self
+                .cpm
+                .guard
+                .map_or(-g_max, |guard| guard.contact_g(g_max));
+            values.extend(g.iter().map(|g| (g.max(lowest) / g_max) as f32));
             let inside = self.inside_mask(pose);
             values.extend((0..NUM_ACTIONS).map(|a| ((inside >> a) & 1) as f32));
 
