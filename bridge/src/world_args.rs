@@ -82,6 +82,11 @@ pub struct PeerWorld {
     /// Hide obstacles behind another obstacle (true or false).
     #[arg(long, value_name = "BOOL")]
     pub sonar_occlusion: Option<bool>,
+    /// With occlusion: whether a box overlapping an obstacle can hide it (true, the default
+    /// and the realistic sonar's: two overlapping obstacles then hide each other however
+    /// near) or only boxes apart from it can (false).
+    #[arg(long, value_name = "BOOL")]
+    pub sonar_overlaps_occlude: Option<bool>,
     #[arg(long)]
     pub no_cpm_reward: bool,
     /// R2 per rating A, B, C, D instead of the paper's 0.2,0.1,-10,-30.
@@ -219,6 +224,7 @@ impl PeerWorld {
             || self.sonar_noise.is_some()
             || self.sonar_pd.is_some()
             || self.sonar_occlusion.is_some()
+            || self.sonar_overlaps_occlude.is_some()
     }
 
     /// The sonar flags over `sonar`: `--realistic-sonar` replaces it with the realistic sonar,
@@ -241,6 +247,9 @@ impl PeerWorld {
         }
         if let Some(o) = self.sonar_occlusion {
             sonar.occlusion = o;
+        }
+        if let Some(o) = self.sonar_overlaps_occlude {
+            sonar.overlaps_occlude = o;
         }
     }
 
@@ -299,6 +308,9 @@ impl PeerWorld {
         }
         if let Some(o) = self.sonar_occlusion {
             a.extend(["--sonar-occlusion".into(), o.to_string()]);
+        }
+        if let Some(o) = self.sonar_overlaps_occlude {
+            a.extend(["--sonar-overlaps-occlude".into(), o.to_string()]);
         }
         flag(&mut a, self.no_cpm_reward, "--no-cpm-reward");
         if let Some(r) = &self.r2_ratings {
@@ -365,6 +377,18 @@ mod tests {
         assert_eq!(both.randomise, None);
         assert_eq!(both.of_episode(5).detection_probability, 0.8);
         assert_eq!(with(&["--realistic-sonar"]), SonarConfig::realistic());
+        let apart = with(&["--realistic-sonar", "--sonar-overlaps-occlude", "false"]);
+        assert!(apart.occlusion && !apart.overlaps_occlude);
+    }
+
+    #[test]
+    fn overlaps_occlude_reaches_the_peers() {
+        let world =
+            |args: &[&str]| Cli::parse_from(std::iter::once("t").chain(args.iter().copied())).world;
+        let w = world(&["--realistic-sonar", "--sonar-overlaps-occlude", "false"]);
+        let again = world(&w.to_args().iter().map(String::as_str).collect::<Vec<_>>());
+        assert!(!again.config().unwrap().sonar.overlaps_occlude);
+        assert_eq!(again.config().unwrap().sonar, w.config().unwrap().sonar);
     }
 
     /// `--cpm-coasting` reaches the world and the peers' flags, and without a filtering

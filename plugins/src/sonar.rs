@@ -25,6 +25,13 @@ pub struct SonarConfig {
     pub detection_probability: f64,
     /// Hide obstacles whose centre is behind another obstacle.
     pub occlusion: bool,
+    /// With `occlusion`, whether a box that overlaps the obstacle can hide it. The ray to the
+    /// centre of either of two overlapping boxes crosses the other, so with `true` (the
+    /// realistic sonar's, and that of every published figure) two overlapping obstacles hide
+    /// each other however near they are; a sonar would see the nearer faces. `false` hides an
+    /// obstacle only behind boxes apart from it.
+    #[serde(skip_serializing_if = "is_true")]
+    pub overlaps_occlude: bool,
     /// Per-episode draws of the parameters above; none: every episode has these.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub randomise: Option<SonarRanges>,
@@ -85,9 +92,14 @@ impl Default for SonarConfig {
             noise_std: 0.0,
             detection_probability: 1.0,
             occlusion: false,
+            overlaps_occlude: true,
             randomise: None,
         }
     }
+}
+
+fn is_true(b: &bool) -> bool {
+    *b
 }
 
 impl SonarConfig {
@@ -265,6 +277,7 @@ impl Sonar {
             if c.occlusion
                 && truth.obstacles.iter().any(|other| {
                     other.id != o.id
+                        && (c.overlaps_occlude || !boxes_overlap(o, other))
                         && segment_hits_box(
                             &origin,
                             &center,
@@ -286,6 +299,11 @@ impl Sonar {
             });
         }
     }
+}
+
+/// Whether two obstacles' boxes share interior.
+fn boxes_overlap(a: &auv_schemas::ObstacleState, b: &auv_schemas::ObstacleState) -> bool {
+    (0..3).all(|i| (a.center[i] - b.center[i]).abs() < a.half_extents[i] + b.half_extents[i])
 }
 
 /// The sonar node: pose and truth in, the frame out; seeded for its noise.
@@ -477,6 +495,38 @@ mod tests {
         let f = Sonar::new(cfg).step(&pose(), &truth);
         let ids: Vec<u32> = f.detections.iter().map(|d| d.track).collect();
         assert_eq!(ids, vec![0], "1 is occluded by 0, 2 is behind the AUV");
+    }
+
+    #[test]
+    fn overlapping_obstacles_hide_each_other_unless_overlaps_are_told_apart() {
+        // Two cubes (half-extent 0.5 m) overlapping 1.5 m ahead, a third behind the pair:
+        // each ray to a centre of the pair crosses the other box.
+        let truth = ObstacleTruth {
+            stamp: Stamp::default(),
+            obstacles: vec![
+                cube(0, [0.0, 1.5, 0.0]),
+                cube(1, [0.3, 1.8, 0.3]),
+                cube(2, [0.0, 6.0, 0.0]),
+            ],
+        };
+        let seen = |overlaps_occlude| {
+            let cfg = SonarConfig {
+                occlusion: true,
+                overlaps_occlude,
+                ..SonarConfig::default()
+            };
+            let f = Sonar::new(cfg).step(&pose(), &truth);
+            f.detections.iter().map(|d| d.track).collect::<Vec<u32>>()
+        };
+        assert_eq!(seen(true), Vec::<u32>::new(), "the pair hides itself and 2");
+        assert_eq!(seen(false), vec![0, 1], "2 stays behind the pair");
+        // Written only when it is not the default, so that every sonar written before reads
+        // the same.
+        let text = serde_json::to_string(&SonarConfig::realistic()).unwrap();
+        assert!(!text.contains("overlaps_occlude"), "{text}");
+        let apart: SonarConfig =
+            serde_json::from_str(r#"{"occlusion": true, "overlaps_occlude": false}"#).unwrap();
+        assert!(apart.occlusion && !apart.overlaps_occlude);
     }
 
     #[test]

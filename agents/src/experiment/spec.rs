@@ -126,6 +126,9 @@ impl SonarCondition {
                         "no occlusion"
                     }
                 );
+                if c.occlusion && !c.overlaps_occlude {
+                    s.push_str(" (overlaps seen)");
+                }
                 let d = SonarConfig::default();
                 if c.range != d.range {
                     s.push_str(&format!(", range {} m", c.range));
@@ -174,7 +177,8 @@ impl<'de> Deserialize<'de> for SonarCondition {
             fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
                 f.write_str(
                     "\"ideal\", \"realistic\" or a table of sonar parameters (range, \
-                     fov_half_angle_deg, noise_std, detection_probability, occlusion)",
+                     fov_half_angle_deg, noise_std, detection_probability, occlusion, \
+                     overlaps_occlude)",
                 )
             }
             fn visit_str<E: serde::de::Error>(
