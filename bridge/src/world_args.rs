@@ -96,7 +96,8 @@ pub struct PeerWorld {
     #[arg(long)]
     pub action_conditioned: bool,
     /// The CPM's velocity estimate: paper (two consecutive centres), filtered (alpha-beta,
-    /// for noisy sonars) or alpha-beta:ALPHA,BETA,GATE,COAST.
+    /// for noisy sonars) or alpha-beta:ALPHA,BETA,GATE,COAST[,walls]. With `walls` a track's
+    /// prediction comes back off the world box's walls, as the scenes' bounce obstacles do.
     #[arg(long, value_parser = auv_plugins::cpm::Tracker::parse)]
     pub cpm_tracker: Option<auv_plugins::cpm::Tracker>,
     /// With a filtering --cpm-tracker: obstacles the sonar missed this frame, carried on the

@@ -199,12 +199,15 @@ pub enum Tracker {
     /// Per track, `x += v dt + alpha r`, `v += beta r / dt`, with `r` the residual of the new
     /// centre against the prediction. A residual beyond `gate` metres (a bounce, or a track
     /// re-acquired far off) restarts the track from its last two centres. A track unseen for
-    /// up to `coast` frames (a missed detection, an occlusion) keeps its state.
+    /// up to `coast` frames (a missed detection, an occlusion) keeps its state. With
+    /// `walls`, a prediction that would carry a track's box through a wall of the world comes
+    /// back off it, as the scenes' `bounce` obstacles do.
     AlphaBeta {
         alpha: f64,
         beta: f64,
         gate: f64,
         coast: u32,
+        walls: bool,
     },
 }
 
@@ -228,13 +231,15 @@ impl Tracker {
         beta: 0.1,
         gate: 0.8,
         coast: 5,
+        walls: false,
     };
 
     pub fn is_paper(&self) -> bool {
         *self == Tracker::TwoFrame
     }
 
-    /// `paper`, `filtered` ([`Tracker::FILTERED`]) or `alpha-beta:ALPHA,BETA,GATE,COAST`.
+    /// `paper`, `filtered` ([`Tracker::FILTERED`]) or `alpha-beta:ALPHA,BETA,GATE,COAST`, with
+    /// `,walls` after it for tracks that come back off the world's walls.
     pub fn parse(s: &str) -> Result<Tracker, String> {
         let t = match s {
             "paper" => Tracker::TwoFrame,
@@ -242,20 +247,24 @@ impl Tracker {
             _ => {
                 let bad = || {
                     format!(
-                        "tracker `{s}`: expected paper, filtered or alpha-beta:ALPHA,BETA,GATE,COAST"
+                        "tracker `{s}`: expected paper, filtered or \
+                         alpha-beta:ALPHA,BETA,GATE,COAST[,walls]"
                     )
                 };
                 let args = s.strip_prefix("alpha-beta:").ok_or_else(bad)?;
-                let v: Vec<&str> = args.split(',').collect();
-                let [a, b, g, c] = v.as_slice() else {
-                    return Err(bad());
+                let v: Vec<&str> = args.split(',').map(str::trim).collect();
+                let (a, b, g, c, walls) = match v.as_slice() {
+                    [a, b, g, c] => (a, b, g, c, false),
+                    [a, b, g, c, "walls"] => (a, b, g, c, true),
+                    _ => return Err(bad()),
                 };
-                let f = |x: &str| x.trim().parse::<f64>().map_err(|_| bad());
+                let f = |x: &str| x.parse::<f64>().map_err(|_| bad());
                 Tracker::AlphaBeta {
                     alpha: f(a)?,
                     beta: f(b)?,
                     gate: f(g)?,
-                    coast: c.trim().parse().map_err(|_| bad())?,
+                    coast: c.parse().map_err(|_| bad())?,
+                    walls,
                 }
             }
         };
@@ -273,7 +282,11 @@ impl Tracker {
                 beta,
                 gate,
                 coast,
-            } => format!("alpha-beta:{alpha:?},{beta:?},{gate:?},{coast}"),
+                walls,
+            } => {
+                let walls = if walls { ",walls" } else { "" };
+                format!("alpha-beta:{alpha:?},{beta:?},{gate:?},{coast}{walls}")
+            }
         }
     }
 
@@ -285,6 +298,7 @@ impl Tracker {
                 beta,
                 gate,
                 coast,
+                ..
             } => {
                 if !(0.0..=1.0).contains(&alpha) || !(0.0..=1.0).contains(&beta) {
                     return Err(format!(
@@ -644,11 +658,13 @@ impl Tracker {
                 beta,
                 gate,
                 coast,
+                walls,
             } => Some(AlphaBetaParams {
                 alpha,
                 beta,
                 gate,
                 coast,
+                walls,
             }),
         }
     }
@@ -672,9 +688,10 @@ impl Cpm {
     }
 
     /// The CPM of a world whose vehicle must stay inside `world`: the guard's escape search
-    /// takes no way out through its walls.
+    /// takes no way out through its walls, and a tracker with `walls` reflects off them.
     pub fn within(mut self, world: Aabb) -> Self {
         self.bounds = Some(world);
+        self.filter = self.filter.map(|f| f.within(world));
         self
     }
 
@@ -1326,6 +1343,7 @@ mod tests {
             beta: 0.1,
             gate: 0.3,
             coast: 5,
+            walls: false,
         };
         let est = velocities(tight, &truth);
         assert_eq!(est[0], Some(V3::zeros()), "first sight");
@@ -1400,12 +1418,22 @@ mod tests {
         };
         let back: CpmParams = toml::from_str(&toml::to_string(&p).unwrap()).unwrap();
         assert_eq!(back, p);
+        let walls = Tracker::parse("alpha-beta:0.3,0.1,2.5,15,walls").unwrap();
+        assert!(matches!(walls, Tracker::AlphaBeta { walls: true, .. }));
+        assert_eq!(walls.spec(), "alpha-beta:0.3,0.1,2.5,15,walls");
+        assert_eq!(
+            Tracker::parse("alpha-beta:0.3,0.1,2.5,15").unwrap().spec(),
+            "alpha-beta:0.3,0.1,2.5,15",
+            "written as before without walls"
+        );
+        assert!(Tracker::parse("alpha-beta:0.3,0.1,2.5,15,wall").is_err());
         let bad = CpmParams {
             tracker: Tracker::AlphaBeta {
                 alpha: 1.5,
                 beta: 0.1,
                 gate: 0.4,
                 coast: 5,
+                walls: false,
             },
             ..CpmParams::default()
         };

@@ -171,7 +171,7 @@ pub fn from_world(world: &WorldConfig) -> Graph {
         crate::sonar::node(world.sonar),
     ];
     if let Some(p) = tracker {
-        nodes.push(crate::tracker::node(p, world.sonar.noise_std));
+        nodes.push(crate::tracker::node(p, world.sonar.noise_std, scene.world));
     }
     nodes.extend([
         crate::cpm::node(world.cpm_as_run(), tracker.is_some(), scene.world),

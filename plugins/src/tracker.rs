@@ -5,6 +5,11 @@
 //! bounce, or a track re-acquired far off) restarts the track from its last two centres. A
 //! track unseen for up to `coast` frames keeps its state and is published as coasting.
 //!
+//! With `walls` and the world's box, the prediction of a track whose box would pass a wall
+//! comes back off it with the velocity's normal component reversed: the law of the scenes'
+//! `bounce` obstacles (SPEC §3). Without it a track lags each bounce by the filter's settling
+//! time, or restarts when the residual passes the gate.
+//!
 //! Each track carries a variance per coordinate. For a filter in steady state with white
 //! measurement noise σ² (the sonar's `noise_std`), the noise-only variance reduction ratios of
 //! the alpha-beta filter give `position_var = σ² (2α² + 2β − 3αβ) / (α (4 − 2α − β))` and
@@ -12,7 +17,7 @@
 //! and the prior [`VELOCITY_PRIOR_VAR`]; a restarted one the variance of a two-point
 //! difference, `2σ² / dt²`. Coasting adds `k² velocity_var` to the position after k frames.
 
-use crate::geometry::{v3, V3};
+use crate::geometry::{v3, Aabb, V3};
 use auv_schemas::{SonarFrame, TrackEstimate, Tracks};
 
 /// Velocity variance of a track seen once, (m/step)²: its velocity is unknown, and 1 m/step
@@ -26,6 +31,8 @@ pub struct AlphaBetaParams {
     pub beta: f64,
     pub gate: f64,
     pub coast: u32,
+    /// Reflect predictions off the world's walls (with [`AlphaBetaTracker::within`]).
+    pub walls: bool,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -50,6 +57,8 @@ pub struct AlphaBetaTracker {
     steady: (f64, f64),
     tracks: Vec<Track>,
     scratch: Vec<Track>,
+    /// The world box predictions reflect off, with `walls`.
+    bounds: Option<Aabb>,
 }
 
 impl AlphaBetaTracker {
@@ -61,7 +70,15 @@ impl AlphaBetaTracker {
             steady: steady(params, noise_var),
             tracks: Vec::new(),
             scratch: Vec::new(),
+            bounds: None,
         }
+    }
+
+    /// The tracker of a world whose obstacles stay inside `world`: with `walls`, predictions
+    /// reflect off its walls.
+    pub fn within(mut self, world: Aabb) -> Self {
+        self.bounds = self.params.walls.then_some(world);
+        self
     }
 
     pub fn reset(&mut self) {
@@ -76,7 +93,9 @@ impl AlphaBetaTracker {
             beta,
             gate,
             coast,
+            ..
         } = self.params;
+        let bounds = self.bounds;
         let (steady_pos, steady_vel) = self.steady;
         let mut out = Vec::with_capacity(frame.detections.len());
         self.scratch.clear();
@@ -107,7 +126,7 @@ impl AlphaBetaTracker {
                     let (x, v, pv, vv) = match t.velocity {
                         None => restart,
                         Some(v) => {
-                            let predicted = t.center + v * dt;
+                            let (predicted, v) = advance(t, v, dt, bounds.as_ref());
                             let r = z - predicted;
                             if r.norm() > gate {
                                 restart
@@ -132,7 +151,7 @@ impl AlphaBetaTracker {
                     }
                 }
             };
-            out.push(estimate(&track, 0));
+            out.push(estimate(&track, 0, None));
             self.scratch.push(track);
         }
         // Tracks missed by this frame live on for `coast` frames.
@@ -141,7 +160,7 @@ impl AlphaBetaTracker {
             let age = tick.saturating_sub(t.tick);
             if age <= coast && !self.scratch[..seen].iter().any(|s| s.id == t.id) {
                 self.scratch.push(*t);
-                out.push(estimate(t, age));
+                out.push(estimate(t, age, bounds.as_ref()));
             }
         }
         std::mem::swap(&mut self.tracks, &mut self.scratch);
@@ -168,12 +187,37 @@ fn steady(p: AlphaBetaParams, noise_var: f64) -> (f64, f64) {
     )
 }
 
+/// Where `t`'s box is `dt` steps after its last centre at velocity `v`, and its velocity
+/// then: straight on, or back off the walls of `bounds` (once per axis: `dt` steps at an
+/// obstacle's speed are far shorter than the world).
+fn advance(t: &Track, v: V3, dt: f64, bounds: Option<&Aabb>) -> (V3, V3) {
+    let (mut p, mut v) = (t.center + v * dt, v);
+    if let Some(b) = bounds {
+        for i in 0..3 {
+            let (lo, hi) = (b.min[i] + t.half_extents[i], b.max[i] - t.half_extents[i]);
+            if lo > hi {
+                continue;
+            }
+            if p[i] > hi {
+                p[i] = 2.0 * hi - p[i];
+                v[i] = -v[i].abs();
+            } else if p[i] < lo {
+                p[i] = 2.0 * lo - p[i];
+                v[i] = v[i].abs();
+            }
+        }
+    }
+    (p, v)
+}
+
 /// The published estimate of `t`, `age` frames after it was last seen.
-fn estimate(t: &Track, age: u32) -> TrackEstimate {
-    let v = t.velocity.unwrap_or_else(V3::zeros);
+fn estimate(t: &Track, age: u32, bounds: Option<&Aabb>) -> TrackEstimate {
     let k = age as f64;
     // A detected track publishes its filtered centre exactly.
-    let p = if age == 0 { t.center } else { t.center + v * k };
+    let (p, v) = match t.velocity {
+        Some(v) if age > 0 => advance(t, v, k, bounds),
+        v => (t.center, v.unwrap_or_else(V3::zeros)),
+    };
     TrackEstimate {
         id: t.id,
         position: [p.x, p.y, p.z],
@@ -186,13 +230,13 @@ fn estimate(t: &Track, age: u32) -> TrackEstimate {
 }
 
 /// The tracker node: the sonar frame in, tracks out on `tracker/tracks`.
-pub fn node(params: AlphaBetaParams, noise_std: f64) -> crate::plugin::NodeSpec {
+pub fn node(params: AlphaBetaParams, noise_std: f64, world: Aabb) -> crate::plugin::NodeSpec {
     use crate::plugin::{NodeSpec, Port};
     NodeSpec::new(
         "tracker",
         vec![Port::of::<SonarFrame>()],
         Port::of::<Tracks>(),
-        move || Box::new(AlphaBetaTracker::new(params, noise_std)),
+        move || Box::new(AlphaBetaTracker::new(params, noise_std).within(world)),
     )
 }
 
@@ -247,6 +291,7 @@ mod tests {
             beta: 0.2,
             gate: 1.0,
             coast: 2,
+            walls: false,
         };
         let mut t = AlphaBetaTracker::new(p, 0.1);
         let a = t.step(&frame(0, &[(2, 10.0), (1, 5.0)]));
@@ -283,11 +328,90 @@ mod tests {
             beta: 0.2,
             gate: 1.0,
             coast: 0,
+            walls: false,
         };
         let mut t = AlphaBetaTracker::new(p, 0.0);
         t.step(&frame(0, &[(1, 5.0)]));
         let b = t.step(&frame(1, &[(1, 5.2)]));
         assert_eq!(b.tracks[0].position_var, 0.0);
         assert_eq!(b.tracks[0].velocity_var, 0.0);
+    }
+
+    /// A cube bouncing between the walls of a 4 m box at 0.3 m/step in x and 0.1 in z, seen by
+    /// an exact sonar: the obstacle plugin's own motion.
+    fn bouncing_cube(ticks: u32) -> (Aabb, Vec<SonarFrame>, Vec<V3>) {
+        let scene = crate::scene::Scene::parse(
+            r#"
+name = "b"
+[world]
+min = [0, 0, 0]
+max = [4, 4, 4]
+start = [0.2, 0.2, 0.2]
+target = [3, 3, 3]
+step_limit = 100
+[[obstacle]]
+center = [2.0, 2, 2]
+half_extents = [0.5, 0.5, 0.5]
+motion = { kind = "bounce", velocity = [0.3, 0, 0.1] }
+"#,
+            "b.toml",
+        )
+        .unwrap();
+        let mut o = crate::obstacles::Obstacles::new(&scene);
+        let mut truth = vec![o.reset(Stamp::default(), 0)];
+        truth.extend((1..ticks).map(|_| o.step(Stamp::default())));
+        let frames = truth
+            .iter()
+            .enumerate()
+            .map(|(k, t)| SonarFrame {
+                stamp: Stamp::new(0, 0, k as u32),
+                origin: [0.0; 3],
+                detections: t
+                    .obstacles
+                    .iter()
+                    .map(|o| Detection {
+                        track: o.id,
+                        center: o.center,
+                        half_extents: o.half_extents,
+                    })
+                    .collect(),
+            })
+            .collect();
+        let velocity = truth.iter().map(|t| v3(t.obstacles[0].velocity)).collect();
+        (scene.world, frames, velocity)
+    }
+
+    #[test]
+    fn with_walls_a_track_follows_a_bounce_at_once() {
+        let (world, frames, velocity) = bouncing_cube(40);
+        let p = AlphaBetaParams {
+            alpha: 0.3,
+            beta: 0.1,
+            gate: 2.5,
+            coast: 15,
+            walls: true,
+        };
+        let run = |t: &mut AlphaBetaTracker| -> Vec<f64> {
+            frames
+                .iter()
+                .zip(&velocity)
+                .skip(1)
+                .map(|(f, v)| (v3(t.step(f).tracks[0].velocity) - v).norm())
+                .collect()
+        };
+        // 40 steps cross the box and back, through 4 bounces off x's walls.
+        let bounces = velocity.windows(2).filter(|w| w[0].x != w[1].x).count();
+        assert!(bounces >= 3, "{bounces}");
+        let walls = run(&mut AlphaBetaTracker::new(p, 0.0).within(world));
+        assert!(walls.iter().skip(1).all(|&e| e < 1e-9), "{walls:?}");
+        // The same tracker without the walls lags each bounce, by up to the reversal itself.
+        let blind = run(
+            &mut AlphaBetaTracker::new(AlphaBetaParams { walls: false, ..p }, 0.0).within(world),
+        );
+        let worst = blind.iter().cloned().fold(0.0, f64::max);
+        assert!(worst > 0.3, "{blind:?}");
+        // Without the world's box, `walls` has nothing to reflect off.
+        let unbounded = run(&mut AlphaBetaTracker::new(p, 0.0));
+        assert_eq!(unbounded, blind);
     }
 }
