@@ -138,3 +138,60 @@ fn sonar_flags_change_the_checkpoints_own_sonar() {
         assert!(!err.contains("panicked"), "{err}");
     }
 }
+
+/// The shipped guarded dense model (seed 0) on two episodes that end in a collision at the
+/// realistic sonar with the 2.5 m gate and `--shield-g -0.5` (docs/RESULTS.md, "A guard that
+/// looks for a way out"), each saved by the option that targets its cause.
+#[test]
+fn the_guarded_dense_model_is_saved_by_the_option_for_each_cause() {
+    let ck = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../models/cpm-lstm-ppo-plus_dense-guard_seed0")
+        .to_string_lossy()
+        .into_owned();
+    let run = |seed: &str, extra: &[&str]| -> (String, u64) {
+        let mut a = vec![
+            "run",
+            "--checkpoint",
+            &ck,
+            "--scene",
+            "dense",
+            "--realistic-sonar",
+            "--shield-g",
+            "-0.5",
+            "--seed",
+            seed,
+            "--json",
+        ];
+        a.extend_from_slice(extra);
+        let v: serde_json::Value = serde_json::from_str(&ok(&a)).unwrap();
+        (
+            v["outcome"].as_str().unwrap().to_string(),
+            v["steps"].as_u64().unwrap(),
+        )
+    };
+    let gate = ["--cpm-tracker", "alpha-beta:0.3,0.1,2.5,15"];
+    // Two overlapping cubes hide each other from the occlusion model; the vehicle meets them
+    // 17 steps out. Seen, they are avoided.
+    let hidden = "3058901632895568088";
+    assert_eq!(run(hidden, &gate), ("collision".into(), 17));
+    let (outcome, _) = run(
+        hidden,
+        &[&gate[..], &["--sonar-overlaps-occlude", "false"]].concat(),
+    );
+    assert_ne!(outcome, "collision");
+    // A cube bounces off the floor and rises under the vehicle faster than it climbs while its
+    // track lags the bounce; a tracker that knows the walls follows it at once.
+    let bounce = "4812839222539555390";
+    let apart = [
+        "--sonar-overlaps-occlude",
+        "false",
+        "--cpm-guard",
+        "8,0.2,escape",
+    ];
+    assert_eq!(
+        run(bounce, &[&gate[..], &apart].concat()),
+        ("collision".into(), 282)
+    );
+    let walls = ["--cpm-tracker", "alpha-beta:0.3,0.1,2.5,15,walls"];
+    assert_eq!(run(bounce, &[&walls[..], &apart].concat()).0, "success");
+}
