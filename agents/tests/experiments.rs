@@ -688,8 +688,8 @@ fn shipped_plans_keep_their_step_hashes() {
         ("paper-table2", true, "0b2adcc4eb26a3e6"),
         ("sonar-randomised", false, "d28eeedffcec24b0"),
         ("sonar-randomised", true, "fa8ffbdbc9c98b7a"),
-        ("sonar-robustness-guarded", false, "2d4c693add23cf6e"),
-        ("sonar-robustness-guarded", true, "f640002c04b4f438"),
+        ("sonar-robustness-guarded", false, "fea38e021e996217"),
+        ("sonar-robustness-guarded", true, "79b12257cb30d9e5"),
         ("sonar-robustness", false, "56276baf198f7056"),
         ("sonar-robustness", true, "61b22f5b6505b266"),
     ];
