@@ -68,9 +68,10 @@ pub struct CpmParams {
 ///
 /// With `escape`, a guarded move is also searched for a way out: whether some sequence of
 /// moves after it (not only the move repeated) keeps the vehicle clear for `steps` steps,
-/// inside the world box. A guarded move with no way out is *trapped* and gets less than the
-/// guard's G, the less the sooner its best sequence makes contact, so the shield's `best`
-/// fallback and cpm-greedy take a guarded move that can still get away over one that cannot.
+/// inside the world box. A move with a way out ranks within `G_max / steps` below the guard's
+/// G, by the room its best sequence keeps; one without is *trapped* and ranks below those, the
+/// lower the sooner it makes contact. So the shield's `best` fallback and cpm-greedy take the
+/// guarded move that gets away best.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "GuardFields")]
 pub struct Guard {
