@@ -195,3 +195,37 @@ fn the_guarded_dense_model_is_saved_by_the_option_for_each_cause() {
     let walls = ["--cpm-tracker", "alpha-beta:0.3,0.1,2.5,15,walls"];
     assert_eq!(run(bounce, &[&walls[..], &apart].concat()).0, "success");
 }
+
+#[test]
+fn a_long_coast_keeps_a_lost_obstacle_in_the_guarded_models_shield() {
+    let ck = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../models/cpm-lstm-ppo-plus_dense-guard_seed1")
+        .to_string_lossy()
+        .into_owned();
+    let outcome = |tracker: &str| -> String {
+        let out = ok(&[
+            "run",
+            "--checkpoint",
+            &ck,
+            "--scene",
+            "dense",
+            "--realistic-sonar",
+            "--shield-g",
+            "-0.5",
+            "--cpm-guard",
+            "8,0.2,escape",
+            "--cpm-tracker",
+            tracker,
+            "--seed",
+            "789817375283139128",
+            "--json",
+        ]);
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        v["outcome"].as_str().unwrap().to_string()
+    };
+    // The cube the vehicle meets is hidden for 25 ticks (behind another, then overlapping it)
+    // and seen again 15 ticks before contact: a 15-frame coast has dropped its track and
+    // starts it anew, a 1000-frame one carries it through.
+    assert_eq!(outcome("alpha-beta:0.3,0.1,2.5,15,walls"), "collision");
+    assert_ne!(outcome("alpha-beta:0.3,0.1,2.5,1000,walls"), "collision");
+}
