@@ -56,6 +56,7 @@ fn shipped_experiments_run_skip_rerun_and_resume() {
         "exp3-random",
         "hard-dense-sonar",
         "dense-realistic",
+        "dense-coast",
         "baselines-plus",
         "paper-readings",
         "paper-table2",
@@ -666,6 +667,8 @@ fn shipped_plans_keep_their_step_hashes() {
     let pinned = [
         ("baselines-plus", false, "1b106e5bfddda21f"),
         ("baselines-plus", true, "7a09d341c0aa4a76"),
+        ("dense-coast", false, "d37ac7eebd41bebe"),
+        ("dense-coast", true, "03553f9cae21b3c0"),
         ("dense-realistic", false, "abe926b15e17b3bb"),
         ("dense-realistic", true, "78f06a2732feab31"),
         ("exp1-basic-paper", false, "a2508e55f684f11c"),
