@@ -139,36 +139,42 @@ fn sonar_flags_change_the_checkpoints_own_sonar() {
     }
 }
 
-/// The shipped guarded dense model (seed 0) on two episodes that end in a collision at the
-/// realistic sonar with the 2.5 m gate and `--shield-g -0.5` (docs/RESULTS.md, "A guard that
-/// looks for a way out"), each saved by the option that targets its cause.
-#[test]
-fn the_guarded_dense_model_is_saved_by_the_option_for_each_cause() {
+/// One episode of the shipped guarded dense model `seed` at the realistic sonar with
+/// `--shield-g -0.5` and `extra`: its outcome and steps.
+fn guarded_dense_run(seed: u32, episode: &str, extra: &[&str]) -> (String, u64) {
     let ck = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../models/cpm-lstm-ppo-plus_dense-guard_seed0")
+        .join(format!(
+            "../models/cpm-lstm-ppo-plus_dense-guard_seed{seed}"
+        ))
         .to_string_lossy()
         .into_owned();
-    let run = |seed: &str, extra: &[&str]| -> (String, u64) {
-        let mut a = vec![
-            "run",
-            "--checkpoint",
-            &ck,
-            "--scene",
-            "dense",
-            "--realistic-sonar",
-            "--shield-g",
-            "-0.5",
-            "--seed",
-            seed,
-            "--json",
-        ];
-        a.extend_from_slice(extra);
-        let v: serde_json::Value = serde_json::from_str(&ok(&a)).unwrap();
-        (
-            v["outcome"].as_str().unwrap().to_string(),
-            v["steps"].as_u64().unwrap(),
-        )
-    };
+    let mut a = vec![
+        "run",
+        "--checkpoint",
+        &ck,
+        "--scene",
+        "dense",
+        "--realistic-sonar",
+        "--shield-g",
+        "-0.5",
+        "--seed",
+        episode,
+        "--json",
+    ];
+    a.extend_from_slice(extra);
+    let v: serde_json::Value = serde_json::from_str(&ok(&a)).unwrap();
+    (
+        v["outcome"].as_str().unwrap().to_string(),
+        v["steps"].as_u64().unwrap(),
+    )
+}
+
+/// The shipped guarded dense model (seed 0) on two episodes that end in a collision at the
+/// realistic sonar with the 2.5 m gate and `--shield-g -0.5` (docs/RESULTS.md, "Where the last
+/// collisions come from"), each saved by the option that targets its cause.
+#[test]
+fn the_guarded_dense_model_is_saved_by_the_option_for_each_cause() {
+    let run = |episode: &str, extra: &[&str]| guarded_dense_run(0, episode, extra);
     let gate = ["--cpm-tracker", "alpha-beta:0.3,0.1,2.5,15"];
     // Two overlapping cubes hide each other from the occlusion model; the vehicle meets them
     // 17 steps out. Seen, they are avoided.
@@ -198,30 +204,9 @@ fn the_guarded_dense_model_is_saved_by_the_option_for_each_cause() {
 
 #[test]
 fn a_long_coast_keeps_a_lost_obstacle_in_the_guarded_models_shield() {
-    let ck = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../models/cpm-lstm-ppo-plus_dense-guard_seed1")
-        .to_string_lossy()
-        .into_owned();
-    let outcome = |tracker: &str| -> String {
-        let out = ok(&[
-            "run",
-            "--checkpoint",
-            &ck,
-            "--scene",
-            "dense",
-            "--realistic-sonar",
-            "--shield-g",
-            "-0.5",
-            "--cpm-guard",
-            "8,0.2,escape",
-            "--cpm-tracker",
-            tracker,
-            "--seed",
-            "789817375283139128",
-            "--json",
-        ]);
-        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
-        v["outcome"].as_str().unwrap().to_string()
+    let outcome = |tracker: &str| {
+        let extra = ["--cpm-guard", "8,0.2,escape", "--cpm-tracker", tracker];
+        guarded_dense_run(1, "789817375283139128", &extra).0
     };
     // The cube the vehicle meets is hidden for 25 ticks (behind another, then overlapping it)
     // and seen again 15 ticks before contact: a 15-frame coast has dropped its track and
