@@ -667,8 +667,8 @@ fn shipped_plans_keep_their_step_hashes() {
     let pinned = [
         ("baselines-plus", false, "1b106e5bfddda21f"),
         ("baselines-plus", true, "7a09d341c0aa4a76"),
-        ("dense-coast", false, "d37ac7eebd41bebe"),
-        ("dense-coast", true, "03553f9cae21b3c0"),
+        ("dense-coast", false, "5cd0e09988c92ef3"),
+        ("dense-coast", true, "d84d8cfb03fb399e"),
         ("dense-realistic", false, "abe926b15e17b3bb"),
         ("dense-realistic", true, "78f06a2732feab31"),
         ("exp1-basic-paper", false, "a2508e55f684f11c"),
