@@ -889,11 +889,11 @@ pub fn evaluate(
 
 impl Cpm {
     /// The guard's escape search over the moves of `action_g` at or below the guard's G (the
-    /// guarded ones, and those whose G is at its floor when that is the guard's). Each gets `contact_g - g_max * p`, where `p` ranks how well the best
-    /// sequence of moves after it gets away ([`Escape::value`]): below `1 / steps` when it
-    /// stays clear for all `steps` steps, the less the more room it keeps; `(steps - k) /
-    /// steps` when it makes contact after `k` clear steps. The obstacles are the ones the
-    /// guard reads, at their velocities.
+    /// guarded ones, and those whose G is at its floor when that is the guard's). Each gets
+    /// `contact_g - g_max * p`, where `p` ranks how well the best sequence of moves after it
+    /// gets away ([`Escape::value`]): below `1 / steps` when it stays clear for all `steps`
+    /// steps, the less the more room it keeps; `(steps - k) / steps` when it makes contact
+    /// after `k` clear steps. The obstacles are the ones the guard reads, at their velocities.
     fn mark_trapped(
         &self,
         guard: &Guard,

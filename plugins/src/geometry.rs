@@ -56,6 +56,26 @@ impl Aabb {
         self.max - self.min
     }
 
+    /// The `bounce` law (SPEC §3): a box of half-extents `half` whose centre has moved past a
+    /// face of this region comes back off it, mirrored, with that axis's velocity turned
+    /// inwards. Once per axis, so for a move shorter than the region; an axis the box does not
+    /// fit is left alone.
+    pub fn reflect(&self, half: &V3, center: &mut V3, velocity: &mut V3) {
+        for i in 0..3 {
+            let (lo, hi) = (self.min[i] + half[i], self.max[i] - half[i]);
+            if lo > hi {
+                continue;
+            }
+            if center[i] < lo {
+                center[i] = 2.0 * lo - center[i];
+                velocity[i] = velocity[i].abs();
+            } else if center[i] > hi {
+                center[i] = 2.0 * hi - center[i];
+                velocity[i] = -velocity[i].abs();
+            }
+        }
+    }
+
     pub fn center(&self) -> V3 {
         (self.min + self.max) * 0.5
     }

@@ -1,7 +1,7 @@
 //! Obstacle motion (SPEC §3): `static`, `shuttle` and `bounce`, and the seeded draw of an
 //! episode's initial state (random scenes, shuttle phases).
 
-use crate::geometry::{arr, V3};
+use crate::geometry::{arr, Aabb, V3};
 use crate::scene::{Motion, ObstacleSpec, Scene};
 use crate::seed::{self, Stream};
 use auv_schemas::{ObstacleState, ObstacleTruth, Stamp};
@@ -128,17 +128,11 @@ impl Obstacles {
                     region_max,
                 } => {
                     b.center += b.velocity;
-                    for i in 0..3 {
-                        let lo = region_min[i] + b.half_extents[i];
-                        let hi = region_max[i] - b.half_extents[i];
-                        if b.center[i] < lo {
-                            b.center[i] = 2.0 * lo - b.center[i];
-                            b.velocity[i] = b.velocity[i].abs();
-                        } else if b.center[i] > hi {
-                            b.center[i] = 2.0 * hi - b.center[i];
-                            b.velocity[i] = -b.velocity[i].abs();
-                        }
-                    }
+                    let region = Aabb {
+                        min: *region_min,
+                        max: *region_max,
+                    };
+                    region.reflect(&b.half_extents, &mut b.center, &mut b.velocity);
                     continue;
                 }
             }

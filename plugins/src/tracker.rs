@@ -188,24 +188,12 @@ fn steady(p: AlphaBetaParams, noise_var: f64) -> (f64, f64) {
 }
 
 /// Where `t`'s box is `dt` steps after its last centre at velocity `v`, and its velocity
-/// then: straight on, or back off the walls of `bounds` (once per axis: `dt` steps at an
+/// then: straight on, or back off the walls of `bounds` ([`Aabb::reflect`]: `dt` steps at an
 /// obstacle's speed are far shorter than the world).
 fn advance(t: &Track, v: V3, dt: f64, bounds: Option<&Aabb>) -> (V3, V3) {
     let (mut p, mut v) = (t.center + v * dt, v);
     if let Some(b) = bounds {
-        for i in 0..3 {
-            let (lo, hi) = (b.min[i] + t.half_extents[i], b.max[i] - t.half_extents[i]);
-            if lo > hi {
-                continue;
-            }
-            if p[i] > hi {
-                p[i] = 2.0 * hi - p[i];
-                v[i] = -v[i].abs();
-            } else if p[i] < lo {
-                p[i] = 2.0 * lo - p[i];
-                v[i] = v[i].abs();
-            }
-        }
+        b.reflect(&t.half_extents, &mut p, &mut v);
     }
     (p, v)
 }
