@@ -79,6 +79,11 @@ fn drain(sub: &mut Box<dyn RawSubscriber>, into: &mut Vec<String>) {
     }
 }
 
+/// Rounds of puts once the first allowed ones have arrived: twice the 10 each allowed sender
+/// must get through, since under load a put of the first rounds can still miss a route just
+/// declared.
+const ROUNDS_AFTER_ROUTES: u32 = 20;
+
 #[test]
 fn only_the_agent_puts_actions_and_a_node_without_a_role_sees_nothing() {
     let tmp = temp_dir("acl");
@@ -118,11 +123,11 @@ fn only_the_agent_puts_actions_and_a_node_without_a_role_sees_nothing() {
     let mut frame_pub = driver.publisher(&frames, Qos::Lockstep).unwrap();
 
     // Every sender puts each round, the denied ones first; once the agent's action and the
-    // driver's frame have arrived (the routes are up), ten more rounds.
+    // driver's frame have arrived (the routes are up), `ROUNDS_AFTER_ROUTES` more.
     let (mut got, mut got_frames, mut leaked) = (Vec::new(), Vec::new(), Vec::new());
     let deadline = Instant::now() + Duration::from_secs(20);
     let mut after = None;
-    while after.is_none_or(|n| n < 10) {
+    while after.is_none_or(|n| n < ROUNDS_AFTER_ROUTES) {
         assert!(
             Instant::now() < deadline,
             "no action of the agent (or frame of the driver) reached the vehicle in 20 s: \
@@ -213,7 +218,7 @@ fn only_the_learner_puts_jobs_and_only_workers_put_rollouts() {
     let (mut jobs, mut rollouts, mut sim_saw) = (Vec::new(), Vec::new(), Vec::new());
     let deadline = Instant::now() + Duration::from_secs(20);
     let mut after = None;
-    while after.is_none_or(|n| n < 10) {
+    while after.is_none_or(|n| n < ROUNDS_AFTER_ROUTES) {
         assert!(
             Instant::now() < deadline,
             "no job of the learner (or rollout of a worker) arrived in 20 s: jobs {jobs:?}, \
