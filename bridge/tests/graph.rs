@@ -29,7 +29,12 @@ fn cpm_filters_its_frames(world: &SimConfig) -> Graph {
         .filter(|n| n.name != "tracker")
         .map(|n| {
             if n.name == "cpm" {
-                auv_plugins::cpm::node(world.cpm_as_run(), false, world.scene.world)
+                auv_plugins::cpm::node(
+                    world.cpm_as_run(),
+                    false,
+                    world.scene.world,
+                    world.scene.walls().ok(),
+                )
             } else {
                 n.clone()
             }

@@ -119,7 +119,7 @@ fn bench_tick(c: &mut Criterion) {
                 guard: Some(guard),
                 ..CpmParams::default()
             })
-            .within(world);
+            .within(world, Some(world));
             cpm.step(&pose, &frame(0, cubes));
             let next = frame(1, cubes);
             let name = format!("{scene}/{}", if escape { "escape" } else { "guard" });

@@ -689,10 +689,11 @@ impl Cpm {
     }
 
     /// The CPM of a world whose vehicle must stay inside `world`: the guard's escape search
-    /// takes no way out through its walls, and a tracker with `walls` reflects off them.
-    pub fn within(mut self, world: Aabb) -> Self {
+    /// takes no way out through its walls. A tracker with `walls` reflects off `walls`
+    /// ([`crate::scene::Scene::walls`]).
+    pub fn within(mut self, world: Aabb, walls: Option<Aabb>) -> Self {
         self.bounds = Some(world);
-        self.filter = self.filter.map(|f| f.within(world));
+        self.filter = self.filter.map(|f| f.within(walls));
         self
     }
 
@@ -1016,8 +1017,14 @@ impl Escape<'_> {
     }
 }
 
-/// The CPM node: pose and the frame in (or the tracker's tracks, with `tracks`), ratings out.
-pub fn node(params: CpmParams, tracks: bool, world: Aabb) -> crate::plugin::NodeSpec {
+/// The CPM node: pose and the frame in (or the tracker's tracks, with `tracks`), ratings out;
+/// `world` and `walls` as for [`Cpm::within`].
+pub fn node(
+    params: CpmParams,
+    tracks: bool,
+    world: Aabb,
+    walls: Option<Aabb>,
+) -> crate::plugin::NodeSpec {
     use crate::plugin::{NodeSpec, Port};
     let seen = if tracks {
         Port::of::<Tracks>()
@@ -1034,7 +1041,7 @@ pub fn node(params: CpmParams, tracks: bool, world: Aabb) -> crate::plugin::Node
                 // The tracker node filters; the CPM rates what it publishes.
                 params.tracker = Tracker::TwoFrame;
             }
-            Box::new(Cpm::new(params).within(world))
+            Box::new(Cpm::new(params).within(world, walls))
         },
     )
 }
@@ -1611,7 +1618,7 @@ mod tests {
             ..CpmParams::default()
         });
         if let Some(b) = bounds {
-            cpm = cpm.within(b);
+            cpm = cpm.within(b, Some(b));
         }
         cpm.step(&pose, &frame(0));
         let g_max = cpm.predictor().g_max();

@@ -165,16 +165,18 @@ impl Graph {
 pub fn from_world(world: &WorldConfig) -> Graph {
     let scene = &world.scene;
     let tracker = world.cpm.tracker.alpha_beta();
+    // `WorldConfig::validate` rejects a tracker with `walls` on a scene without one box of them.
+    let walls = scene.walls().ok();
     let mut nodes = vec![
         crate::vehicle::node(scene),
         crate::obstacles::node(scene),
         crate::sonar::node(world.sonar),
     ];
     if let Some(p) = tracker {
-        nodes.push(crate::tracker::node(p, world.sonar.noise_std, scene.world));
+        nodes.push(crate::tracker::node(p, world.sonar.noise_std, walls));
     }
     nodes.extend([
-        crate::cpm::node(world.cpm_as_run(), tracker.is_some(), scene.world),
+        crate::cpm::node(world.cpm_as_run(), tracker.is_some(), scene.world, walls),
         crate::reward::node(scene, world.reward.clone()),
         crate::observation::node(scene, world.obs, world.sonar.range, world.cpm.clone()),
     ]);

@@ -417,6 +417,53 @@ impl Scene {
     pub fn diagonal(&self) -> f64 {
         self.world.size().norm()
     }
+
+    /// The one box a tracker with `walls` reflects every prediction off: the region the
+    /// bouncing obstacles reflect off (the world box when none bounces), provided they all
+    /// share it and every other obstacle stays inside it. A tracker cannot tell which obstacle
+    /// a track is, so a scene with two bounce regions, or with an obstacle outside the region,
+    /// has no such box.
+    pub fn walls(&self) -> Result<Aabb, String> {
+        let mut walls = self.random.as_ref().map(|_| self.world);
+        for (i, o) in self.obstacles.iter().enumerate() {
+            if let Motion::Bounce { region, .. } = o.motion {
+                match walls {
+                    None => walls = Some(region),
+                    Some(w) if w == region => {}
+                    Some(w) => {
+                        return Err(format!(
+                            "obstacle[{i}] bounces in {}, another obstacle in {}",
+                            show_box(&region),
+                            show_box(&w)
+                        ))
+                    }
+                }
+            }
+        }
+        let walls = walls.unwrap_or(self.world);
+        let inside = |c: &V3, h: &V3| {
+            (0..3).all(|k| walls.min[k] <= c[k] - h[k] && c[k] + h[k] <= walls.max[k])
+        };
+        for (i, o) in self.obstacles.iter().enumerate() {
+            let ends = match o.motion {
+                Motion::Static => [o.center, o.center],
+                Motion::Shuttle { from, to, .. } => [from, to],
+                Motion::Bounce { .. } => continue,
+            };
+            if !ends.iter().all(|c| inside(c, &o.half_extents)) {
+                return Err(format!(
+                    "obstacle[{i}] leaves {}, the box the bouncing obstacles reflect off",
+                    show_box(&walls)
+                ));
+            }
+        }
+        Ok(walls)
+    }
+}
+
+fn show_box(b: &Aabb) -> String {
+    let p = |v: &V3| format!("[{}, {}, {}]", v.x, v.y, v.z);
+    format!("{} to {}", p(&b.min), p(&b.max))
 }
 
 #[cfg(test)]
@@ -485,5 +532,33 @@ motion = { kind = "shuttle", to = [2, 4, 3], speed = 0.05 }
             e.contains("no-such-scene") && e.contains("multi-dynamic"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_walls_are_the_one_box_every_bounce_reflects_off() {
+        // Every shipped scene's obstacles stay in its world box, which the random ones bounce off.
+        for name in Scene::builtin_names() {
+            let s = Scene::load(name).unwrap();
+            assert_eq!(s.walls(), Ok(s.world), "{name}");
+        }
+        let bounce = |region: &str| {
+            format!(
+                "\n[[obstacle]]\ncenter = [0, 6, 3]\nhalf_extents = [0.5, 0.5, 0.5]\n\
+                 motion = {{ kind = \"bounce\", velocity = [0.1, 0, 0]{region} }}\n"
+            )
+        };
+        let small = ", region_min = [-3, 2, 0], region_max = [3, 11, 6]";
+        let s = Scene::parse(&(OK.to_string() + &bounce(small)), "t.toml").unwrap();
+        assert_eq!(s.walls().unwrap().min, v3([-3.0, 2.0, 0.0]));
+        // A second region, or an obstacle outside the one region, leaves no single box.
+        let two = OK.to_string() + &bounce(small) + &bounce("");
+        let e = Scene::parse(&two, "t.toml").unwrap().walls().unwrap_err();
+        assert!(e.contains("obstacle[2] bounces in"), "{e}");
+        let outside = ", region_min = [-3, 5, 0], region_max = [3, 11, 6]";
+        let e = Scene::parse(&(OK.to_string() + &bounce(outside)), "t.toml")
+            .unwrap()
+            .walls()
+            .unwrap_err();
+        assert!(e.contains("obstacle[0] leaves"), "{e}");
     }
 }

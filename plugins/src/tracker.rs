@@ -5,10 +5,11 @@
 //! bounce, or a track re-acquired far off) restarts the track from its last two centres. A
 //! track unseen for up to `coast` frames keeps its state and is published as coasting.
 //!
-//! With `walls` and the world's box, the prediction of a track whose box would pass a wall
-//! comes back off it with the velocity's normal component reversed: the law of the scenes'
-//! `bounce` obstacles (SPEC §3). Without it a track lags each bounce by the filter's settling
-//! time, or restarts when the residual passes the gate.
+//! With `walls` and the scene's box of walls ([`crate::scene::Scene::walls`]), the prediction
+//! of a track whose box would pass a wall comes back off it with the velocity's normal
+//! component reversed: the law of the scenes' `bounce` obstacles (SPEC §3). Without it a
+//! track lags each bounce by the filter's settling time, or restarts when the residual passes
+//! the gate.
 //!
 //! Each track carries a variance per coordinate. For a filter in steady state with white
 //! measurement noise σ² (the sonar's `noise_std`), the noise-only variance reduction ratios of
@@ -31,7 +32,7 @@ pub struct AlphaBetaParams {
     pub beta: f64,
     pub gate: f64,
     pub coast: u32,
-    /// Reflect predictions off the world's walls (with [`AlphaBetaTracker::within`]).
+    /// Reflect predictions off the walls the obstacles bounce off (with [`AlphaBetaTracker::within`]).
     pub walls: bool,
 }
 
@@ -57,7 +58,7 @@ pub struct AlphaBetaTracker {
     steady: (f64, f64),
     tracks: Vec<Track>,
     scratch: Vec<Track>,
-    /// The world box predictions reflect off, with `walls`.
+    /// The box predictions reflect off, with `walls`.
     bounds: Option<Aabb>,
 }
 
@@ -74,10 +75,11 @@ impl AlphaBetaTracker {
         }
     }
 
-    /// The tracker of a world whose obstacles stay inside `world`: with `walls`, predictions
-    /// reflect off its walls.
-    pub fn within(mut self, world: Aabb) -> Self {
-        self.bounds = self.params.walls.then_some(world);
+    /// The tracker of a scene whose obstacles stay inside `walls` and bounce off its faces
+    /// ([`crate::scene::Scene::walls`]): with the `walls` parameter, predictions reflect off
+    /// them. Without a box, predictions go straight on.
+    pub fn within(mut self, walls: Option<Aabb>) -> Self {
+        self.bounds = walls.filter(|_| self.params.walls);
         self
     }
 
@@ -217,14 +219,19 @@ fn estimate(t: &Track, age: u32, bounds: Option<&Aabb>) -> TrackEstimate {
     }
 }
 
-/// The tracker node: the sonar frame in, tracks out on `tracker/tracks`.
-pub fn node(params: AlphaBetaParams, noise_std: f64, world: Aabb) -> crate::plugin::NodeSpec {
+/// The tracker node: the sonar frame in, tracks out on `tracker/tracks`; `walls` as for
+/// [`AlphaBetaTracker::within`].
+pub fn node(
+    params: AlphaBetaParams,
+    noise_std: f64,
+    walls: Option<Aabb>,
+) -> crate::plugin::NodeSpec {
     use crate::plugin::{NodeSpec, Port};
     NodeSpec::new(
         "tracker",
         vec![Port::of::<SonarFrame>()],
         Port::of::<Tracks>(),
-        move || Box::new(AlphaBetaTracker::new(params, noise_std).within(world)),
+        move || Box::new(AlphaBetaTracker::new(params, noise_std).within(walls)),
     )
 }
 
@@ -326,21 +333,23 @@ mod tests {
     }
 
     /// A cube bouncing between the walls of a 4 m box at 0.3 m/step in x and 0.1 in z, seen by
-    /// an exact sonar: the obstacle plugin's own motion.
-    fn bouncing_cube(ticks: u32) -> (Aabb, Vec<SonarFrame>, Vec<V3>) {
+    /// an exact sonar: the obstacle plugin's own motion. The world is 8 m wide in x, and the
+    /// cube's `region` its first 4 m. Returns the world, the scene's walls, the frames and the
+    /// cube's true velocities.
+    fn bouncing_cube(ticks: u32) -> (Aabb, Aabb, Vec<SonarFrame>, Vec<V3>) {
         let scene = crate::scene::Scene::parse(
             r#"
 name = "b"
 [world]
 min = [0, 0, 0]
-max = [4, 4, 4]
+max = [8, 4, 4]
 start = [0.2, 0.2, 0.2]
 target = [3, 3, 3]
 step_limit = 100
 [[obstacle]]
 center = [2.0, 2, 2]
 half_extents = [0.5, 0.5, 0.5]
-motion = { kind = "bounce", velocity = [0.3, 0, 0.1] }
+motion = { kind = "bounce", velocity = [0.3, 0, 0.1], region_min = [0, 0, 0], region_max = [4, 4, 4] }
 "#,
             "b.toml",
         )
@@ -366,12 +375,12 @@ motion = { kind = "bounce", velocity = [0.3, 0, 0.1] }
             })
             .collect();
         let velocity = truth.iter().map(|t| v3(t.obstacles[0].velocity)).collect();
-        (scene.world, frames, velocity)
+        (scene.world, scene.walls().unwrap(), frames, velocity)
     }
 
     #[test]
     fn with_walls_a_track_follows_a_bounce_at_once() {
-        let (world, frames, velocity) = bouncing_cube(40);
+        let (world, walls_box, frames, velocity) = bouncing_cube(40);
         let p = AlphaBetaParams {
             alpha: 0.3,
             beta: 0.1,
@@ -390,14 +399,20 @@ motion = { kind = "bounce", velocity = [0.3, 0, 0.1] }
         // 40 steps cross the box and back, through 4 bounces off x's walls.
         let bounces = velocity.windows(2).filter(|w| w[0].x != w[1].x).count();
         assert!(bounces >= 3, "{bounces}");
-        let walls = run(&mut AlphaBetaTracker::new(p, 0.0).within(world));
+        assert_eq!(walls_box.max.x, 4.0);
+        let walls = run(&mut AlphaBetaTracker::new(p, 0.0).within(Some(walls_box)));
         assert!(walls.iter().skip(1).all(|&e| e < 1e-9), "{walls:?}");
         // The same tracker without the walls lags each bounce, by up to the reversal itself.
         let blind = run(
-            &mut AlphaBetaTracker::new(AlphaBetaParams { walls: false, ..p }, 0.0).within(world),
+            &mut AlphaBetaTracker::new(AlphaBetaParams { walls: false, ..p }, 0.0)
+                .within(Some(walls_box)),
         );
         let worst = blind.iter().cloned().fold(0.0, f64::max);
         assert!(worst > 0.3, "{blind:?}");
+        // Reflecting off the world's walls instead of the cube's region misses its bounces.
+        let world_walls = run(&mut AlphaBetaTracker::new(p, 0.0).within(Some(world)));
+        let worst = world_walls.iter().cloned().fold(0.0, f64::max);
+        assert!(worst > 0.3, "{world_walls:?}");
         // Without the world's box, `walls` has nothing to reflect off.
         let unbounded = run(&mut AlphaBetaTracker::new(p, 0.0));
         assert_eq!(unbounded, blind);

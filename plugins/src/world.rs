@@ -271,7 +271,16 @@ impl WorldConfig {
     pub fn validate(&self) -> Result<(), WorldError> {
         self.settings().validate()?;
         // The radius, which the settings leave to the scene.
-        self.cpm.validate().map_err(WorldError)
+        self.cpm.validate().map_err(WorldError)?;
+        if self.cpm.tracker.alpha_beta().is_some_and(|p| p.walls) {
+            self.scene.walls().map_err(|why| {
+                WorldError(format!(
+                    "the tracker's `walls` reflect every track off one box, and scene `{}` has none: {why}",
+                    self.scene.name
+                ))
+            })?;
+        }
+        Ok(())
     }
 }
 
@@ -279,6 +288,37 @@ impl WorldConfig {
 mod tests {
     use super::*;
     use crate::cpm::Tracker;
+
+    #[test]
+    fn a_walls_tracker_needs_a_scene_with_one_box_of_walls() {
+        let two_regions = r#"
+name = "two-regions"
+[world]
+min = [-4, -1, 0]
+max = [4, 11, 6]
+start = [0, 0, 3]
+target = [0, 8, 3]
+[[obstacle]]
+center = [-2, 4, 3]
+half_extents = [0.5, 0.5, 0.5]
+motion = { kind = "bounce", velocity = [0.1, 0, 0], region_min = [-4, -1, 0], region_max = [0, 11, 6] }
+[[obstacle]]
+center = [2, 6, 3]
+half_extents = [0.5, 0.5, 0.5]
+motion = { kind = "bounce", velocity = [0.1, 0, 0] }
+"#;
+        let mut w = WorldConfig::new(Scene::parse(two_regions, "t.toml").unwrap());
+        w.cpm.tracker = Tracker::parse("alpha-beta:0.3,0.1,2.5,15").unwrap();
+        assert_eq!(w.validate(), Ok(()));
+        w.cpm.tracker = Tracker::parse("alpha-beta:0.3,0.1,2.5,15,walls").unwrap();
+        let e = w.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("`walls`")
+                && e.contains("two-regions")
+                && e.contains("obstacle[1] bounces in"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn a_world_travels_as_json_and_comes_back_equal() {
