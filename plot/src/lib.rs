@@ -286,12 +286,16 @@ where
         let dx = (x1 - x0).max(1e-3) * 0.008 * (i as f64 - (n - 1.0) / 2.0);
         let mut pts: Vec<&RatePoint> = s.points.iter().collect();
         pts.sort_by(|a, b| a.x.total_cmp(&b.x));
-        chart
-            .draw_series(LineSeries::new(
-                pts.iter().map(|p| (p.x + dx, pct(count(p), p.episodes))),
-                color.stroke_width(2),
-            ))
-            .map_err(err)?;
+        let line = pts.iter().map(|p| (p.x + dx, pct(count(p), p.episodes)));
+        if dashed(i) {
+            chart
+                .draw_series(DashedLineSeries::new(line, 8, 5, color.stroke_width(2)))
+                .map_err(err)?;
+        } else {
+            chart
+                .draw_series(LineSeries::new(line, color.stroke_width(2)))
+                .map_err(err)?;
+        }
         chart
             .draw_series(pts.iter().map(|p| {
                 let (lo, hi) = ci(p);
@@ -307,6 +311,11 @@ where
             .map_err(err)?;
     }
     Ok(())
+}
+
+/// Whether curve `i` is dashed: the colours repeat after ten curves, the line style tells them apart.
+fn dashed(i: usize) -> bool {
+    (i / CURVE_COLORS.len()) % 2 == 1
 }
 
 /// Colours of the robustness curves (Tableau 10): distinct on white, in print and on screen.
@@ -395,12 +404,19 @@ where
             70 + col * (i as i32 % per_line),
             14 + 26 * (i as i32 / per_line),
         );
-        legend
-            .draw(&PathElement::new(
-                vec![(x, y), (x + 28, y)],
-                color.stroke_width(3),
-            ))
-            .map_err(err)?;
+        let segments: &[(i32, i32)] = if dashed(i) {
+            &[(0, 8), (12, 20), (24, 28)]
+        } else {
+            &[(0, 28)]
+        };
+        for &(a, b) in segments {
+            legend
+                .draw(&PathElement::new(
+                    vec![(x + a, y), (x + b, y)],
+                    color.stroke_width(3),
+                ))
+                .map_err(err)?;
+        }
         legend
             .draw(&Text::new(
                 s.label.as_str(),
@@ -621,5 +637,35 @@ mod tests {
         let s = success_lengths(&eps);
         assert_eq!(s.len(), 13);
         assert_eq!(s[1], (2.0, 102.0));
+    }
+
+    #[test]
+    fn an_eleventh_curve_takes_the_first_colour_dashed() {
+        let series = |n: usize| -> Vec<RateSeries> {
+            (0..n)
+                .map(|i| RateSeries {
+                    label: format!("policy {i}"),
+                    points: (0..5)
+                        .map(|k| RatePoint {
+                            x: k as f64,
+                            episodes: 100,
+                            success: 90 - 5 * k,
+                            collision: (i as u64 + k) % 7,
+                        })
+                        .collect(),
+                })
+                .collect()
+        };
+        let dir = std::env::temp_dir().join(format!("auv-plot-dashed-{}", std::process::id()));
+        let first_colour = |n: usize| {
+            plot_rate_curves(&dir, &format!("c{n}"), "t", "x", &series(n)).unwrap();
+            let svg = std::fs::read_to_string(dir.join(format!("c{n}.svg"))).unwrap();
+            svg.matches("#1F77B4").count()
+        };
+        let (ten, eleven) = (first_colour(10), first_colour(11));
+        std::fs::remove_dir_all(&dir).unwrap();
+        // The eleventh curve is series 0's colour again, in dashes: many short strokes.
+        assert!(eleven > ten + 10, "{ten} -> {eleven}");
+        assert!(!dashed(9) && dashed(10) && dashed(19) && !dashed(20));
     }
 }
