@@ -28,8 +28,7 @@ enum Law {
         s: f64,
     },
     Bounce {
-        region_min: V3,
-        region_max: V3,
+        region: Aabb,
     },
 }
 
@@ -85,8 +84,7 @@ impl Obstacles {
                     half_extents: random.half_extents,
                     velocity,
                     law: Law::Bounce {
-                        region_min: self.scene.world.min,
-                        region_max: self.scene.world.max,
+                        region: self.scene.world,
                     },
                 });
             }
@@ -123,15 +121,8 @@ impl Obstacles {
                     }
                     b.center = Law::shuttle_point(from, dir, *length, *s);
                 }
-                Law::Bounce {
-                    region_min,
-                    region_max,
-                } => {
+                Law::Bounce { region } => {
                     b.center += b.velocity;
-                    let region = Aabb {
-                        min: *region_min,
-                        max: *region_max,
-                    };
                     region.reflect(&b.half_extents, &mut b.center, &mut b.velocity);
                     continue;
                 }
@@ -192,10 +183,7 @@ fn body_from_spec(spec: &ObstacleSpec, fixed_phase: bool, rng: &mut impl Rng) ->
             center: spec.center,
             half_extents: spec.half_extents,
             velocity,
-            law: Law::Bounce {
-                region_min: region.min,
-                region_max: region.max,
-            },
+            law: Law::Bounce { region },
         },
     }
 }

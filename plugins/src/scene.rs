@@ -441,9 +441,7 @@ impl Scene {
             }
         }
         let walls = walls.unwrap_or(self.world);
-        let inside = |c: &V3, h: &V3| {
-            (0..3).all(|k| walls.min[k] <= c[k] - h[k] && c[k] + h[k] <= walls.max[k])
-        };
+        let inside = |c: &V3, h: &V3| walls.contains(&(c - h)) && walls.contains(&(c + h));
         for (i, o) in self.obstacles.iter().enumerate() {
             let ends = match o.motion {
                 Motion::Static => [o.center, o.center],

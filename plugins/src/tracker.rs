@@ -413,7 +413,7 @@ motion = { kind = "bounce", velocity = [0.3, 0, 0.1], region_min = [0, 0, 0], re
         let world_walls = run(&mut AlphaBetaTracker::new(p, 0.0).within(Some(world)));
         let worst = world_walls.iter().cloned().fold(0.0, f64::max);
         assert!(worst > 0.3, "{world_walls:?}");
-        // Without the world's box, `walls` has nothing to reflect off.
+        // Without a box, `walls` has nothing to reflect off.
         let unbounded = run(&mut AlphaBetaTracker::new(p, 0.0));
         assert_eq!(unbounded, blind);
     }
