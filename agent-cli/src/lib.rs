@@ -29,9 +29,10 @@ pub fn run(a: AgentCmd) -> Result<()> {
         bail!("give either --policy or --checkpoint");
     }
     let ck = auv_policy::Trained::load(ck)?;
+    let bus = a.base.open_bus()?;
     let mut scene = Scene::load(a.base.world.scene_or(&ck.scene))?;
     scene.fixed_phase |= a.base.world.fixed_phase;
     let config = ck.sim_config(scene);
     let mut policy = ck.into_policy(a.base.envs.max(1), a.stochastic);
-    auv_bridge::cli::agent_with(&a.base, &config, policy.as_mut(), false)
+    auv_bridge::cli::agent_with(&a.base, &bus, &config, policy.as_mut(), false)
 }

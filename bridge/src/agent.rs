@@ -15,8 +15,10 @@
 //! peer is bit-identical to one with the policy inside the master.
 //!
 //! Readiness: the agent declares `@alive/agent` once subscribed, waits for the `@alive` tokens
-//! of the master and the vehicle, then declares `@ready/agent`; the master and the plugin peers
-//! wait for it. The agent exits when the master's token goes.
+//! of the master and the vehicle, checks its world against the one the master serves
+//! ([`crate::world`]: a difference is an error naming the field), then declares
+//! `@ready/agent`; the master and the plugin peers wait for it. The agent exits when the
+//! master's token goes.
 
 use crate::bus::{Backoff, Bus, BusError, Token};
 use crate::env::StepBatch;
@@ -56,6 +58,8 @@ pub enum AgentError {
     NoActionG,
     #[error("the master's @alive token did not appear within {0:?}")]
     NoMaster(Duration),
+    #[error(transparent)]
+    World(#[from] crate::world::WorldCheckError),
 }
 
 #[derive(Debug, Clone)]
@@ -70,6 +74,9 @@ pub struct AgentOptions {
     pub exit_without_master: bool,
     /// The policy reads `StepInfo::action_g`: fail clearly when the world lacks it.
     pub needs_action_g: bool,
+    /// Check the agent's world against the one the master serves once the master is seen,
+    /// and refuse to start on a difference ([`crate::world`]).
+    pub verify_world: bool,
 }
 
 impl Default for AgentOptions {
@@ -80,6 +87,7 @@ impl Default for AgentOptions {
             ready_timeout: Duration::from_secs(30),
             exit_without_master: true,
             needs_action_g: false,
+            verify_world: true,
         }
     }
 }
@@ -93,6 +101,9 @@ pub struct AgentReport {
     pub episodes: u64,
     /// Step controls abandoned by the master before their inputs were complete.
     pub superseded: u64,
+    /// Bad input dropped by the agent's subscribers (written only when something was).
+    #[serde(skip_serializing_if = "crate::bus::DropCounts::is_zero")]
+    pub drops: crate::bus::DropCounts,
 }
 
 /// The parts of one environment's tick, as they arrive.
@@ -139,6 +150,9 @@ pub fn run_agent(
     }
     let names: Vec<&str> = names.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
+    if opts.verify_world {
+        crate::world::verify(bus, config, AGENT, opts.ready_timeout)?;
+    }
     let _ready: Token = bus.ready_token(AGENT)?;
     tracing::info!(bus = bus.kind().name(), sim = bus.sim(), "agent ready");
 
@@ -256,6 +270,15 @@ pub fn run_agent(
         } else {
             bus.wait(epoch, Duration::from_millis(50), &mut idle);
         }
+    }
+    for d in [
+        control.drops(),
+        pose.drops(),
+        ratings.drops(),
+        reward.drops(),
+        obs.drops(),
+    ] {
+        report.drops.add(&d);
     }
     Ok(report)
 }

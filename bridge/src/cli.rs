@@ -232,6 +232,7 @@ pub fn plugin(a: PluginArgs) -> Result<()> {
     let mut opts = PeerOptions {
         ready_timeout: Duration::from_secs_f64(a.ready_timeout),
         exit_without_master: !a.stay,
+        world: Some(config.clone()),
         ..PeerOptions::new(&graph)
     };
     if !a.wait_for.is_empty() {
@@ -316,6 +317,8 @@ pub struct BusEpisode {
     pub clock: Option<crate::clock::ClockReport>,
     /// With the clock: how many missed deadlines `check` lets pass.
     pub max_missed: u64,
+    /// Bad input the master dropped (`drops` in the JSON when anything was).
+    pub drops: crate::bus::DropCounts,
 }
 
 impl BusEpisode {
@@ -336,6 +339,9 @@ impl BusEpisode {
         }
         if let Some(c) = &self.clock {
             v["clock"] = serde_json::to_value(c)?;
+        }
+        if !self.drops.is_zero() {
+            v["drops"] = serde_json::to_value(self.drops)?;
         }
         Ok(v)
     }
@@ -437,6 +443,7 @@ pub fn record_over_bus_with(
             relays: Vec::new(),
             clock: None,
             max_missed: bus.max_missed,
+            drops: Default::default(),
         });
     }
     // Spawned peers get the world whole as `--world-json`.
@@ -482,12 +489,14 @@ pub fn record_over_bus_with(
         tracing::info!(batches = n, "recorded");
     }
     let clock = cosim.env.clock_report();
+    let drops = cosim.env.drops();
     let relays = cosim.stop_relays()?;
     Ok(BusEpisode {
         rec,
         relays,
         clock,
         max_missed: bus.max_missed,
+        drops,
     })
 }
 
@@ -609,40 +618,63 @@ impl AgentArgs {
         }
     }
 
+    /// The bus the agent joins (one another process can reach).
+    pub fn open_bus(&self) -> Result<Bus> {
+        if self.bus.bus == BusKind::InProcess {
+            bail!("an agent peer needs a bus another process can join (--bus zenoh or iceoryx2)");
+        }
+        Ok(Bus::new(self.bus.open()?, &self.bus.sim)?)
+    }
+
+    /// The world of the world flags; with none given, the one the master serves on `bus`
+    /// ([`crate::world`]), waiting up to `--ready-timeout` for it.
+    pub fn world_or_masters(&self, bus: &Bus) -> Result<SimConfig> {
+        if self.world.given() {
+            return self.world.config();
+        }
+        let world = crate::world::fetch(bus, Duration::from_secs_f64(self.ready_timeout))
+            .context("no world flags given, so the agent takes the master's")?;
+        eprintln!(
+            "agent: no world flags, flying the master's world (scene {}, digest {})",
+            world.scene.name,
+            crate::world::digest(&world)
+        );
+        Ok(world)
+    }
+
     /// The world and the scripted policy of `--policy`, and whether it reads the
     /// action-conditioned CPM.
-    pub fn scripted(&self) -> Result<(SimConfig, Box<dyn Policy + Send>, bool)> {
+    pub fn scripted(&self, bus: &Bus) -> Result<(SimConfig, Box<dyn Policy + Send>, bool)> {
         let Some(p) = &self.policy else {
             bail!(
                 "give --policy ({}) or, with `auv`, --checkpoint",
                 crate::eval::POLICY_NAMES.join(", ")
             );
         };
-        let mut config = self.world.config()?;
+        let mut config = self.world_or_masters(bus)?;
         prepare_world(p.as_str(), &mut config)?;
         let policy = policy_by_name(p.as_str(), &config, self.envs.max(1))?;
         Ok((config, policy, reads_action_g(p.as_str())))
     }
 }
 
-/// Runs `policy` as the agent peer described by `a` until the master goes.
+/// Runs `policy` as the agent peer described by `a` on `bus` until the master goes. The
+/// agent checks `config` against the world the master serves before it declares itself
+/// ready.
 pub fn agent_with(
     a: &AgentArgs,
+    bus: &Bus,
     config: &SimConfig,
     policy: &mut dyn Policy,
     needs_action_g: bool,
 ) -> Result<()> {
-    if a.bus.bus == BusKind::InProcess {
-        bail!("an agent peer needs a bus another process can join (--bus zenoh or iceoryx2)");
-    }
-    let bus = Bus::new(a.bus.open()?, &a.bus.sim)?;
     let mut delayed = Delayed {
         inner: policy,
         delay: Duration::from_millis(a.delay_ms),
         ticks: a.delay_ticks.iter().copied().collect(),
     };
     let report = run_agent(
-        &bus,
+        bus,
         config,
         &mut delayed,
         &a.options(needs_action_g),
@@ -655,8 +687,9 @@ pub fn agent_with(
 
 /// `agent --policy P`: a scripted policy as the agent peer.
 pub fn agent(a: AgentArgs) -> Result<()> {
-    let (config, mut policy, needs) = a.scripted()?;
-    agent_with(&a, &config, policy.as_mut(), needs)
+    let bus = a.open_bus()?;
+    let (config, mut policy, needs) = a.scripted(&bus)?;
+    agent_with(&a, &bus, &config, policy.as_mut(), needs)
 }
 
 /// `replay FILE`: republish a recording, whole or only its sonar frames.

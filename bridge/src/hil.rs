@@ -87,6 +87,9 @@ pub struct RelayReport {
     /// Ticks the vehicle held station for (policy `hold`).
     pub held: u64,
     pub policy: OnMissing,
+    /// Bad input on the driver's key, dropped (written only when something was).
+    #[serde(skip_serializing_if = "crate::bus::DropCounts::is_zero")]
+    pub drops: crate::bus::DropCounts,
 }
 
 impl RelayReport {
@@ -328,6 +331,7 @@ fn drain(
             latest.insert(f.stamp().env, f);
         }
     }
+    state.lock().0.drops = external.drops();
     Ok(any)
 }
 

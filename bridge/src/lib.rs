@@ -99,6 +99,7 @@ pub mod record;
 pub mod router;
 pub mod sim;
 pub mod stoppable;
+pub mod world;
 pub mod world_args;
 
 pub use env::{InProcessEnv, StepBatch, StepInfo, VecEnv};

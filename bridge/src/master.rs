@@ -127,6 +127,8 @@ pub struct BusEnv {
     outputs: Vec<AnySubscriber>,
     presence: PresenceWatch,
     _alive: Token,
+    /// The world served on `auv/<sim>/world` ([`crate::world`]).
+    _world: Token,
     log: DropLog,
     ticks: Vec<Option<Tick>>,
     /// [`crate::sim::kind_slots`] of the graph, shared by every tick.
@@ -221,6 +223,8 @@ impl BusEnv {
             .then(|| act_publisher(&bus))
             .transpose()?;
         let presence = bus.presence(false)?;
+        // Served before the token: a peer that sees the master can fetch it.
+        let world = crate::world::serve(&bus, config)?;
         let alive = bus.alive_token(MASTER)?;
         let peers = peers(&graph, &opts);
         bus.wait_for(&peers, true, opts.ready_timeout)?;
@@ -236,6 +240,7 @@ impl BusEnv {
             graph,
             outputs,
             presence,
+            _world: world,
             _alive: alive,
             log: DropLog::default(),
             ticks: vec![None; num_envs],
@@ -362,6 +367,7 @@ impl BusEnv {
                 .iter()
                 .all(|(_, i): &(String, BTreeSet<String>)| !i.is_empty())
             {
+                self.log_unexpected(&now);
                 self.serving = serving;
                 return Ok(());
             }
@@ -375,6 +381,25 @@ impl BusEnv {
             let epoch = self.bus.epoch();
             self.bus
                 .wait(epoch, Duration::from_millis(20), &mut Backoff::default());
+        }
+    }
+
+    /// Logs every `@alive` token of a name this master neither hosts nor waits for (a peer of
+    /// another run under the same sim name, or a node that should not be there): it is not
+    /// counted as any peer. The router's access control decides who may declare which name.
+    fn log_unexpected(&self, tokens: &BTreeSet<String>) {
+        let expected = peers(&self.graph, &self.opts);
+        for t in tokens {
+            let name = t.split('/').next().unwrap_or_default();
+            let known = name == MASTER
+                || expected.contains(&name)
+                || self.opts.sources.iter().any(|s| s.driver == name);
+            if !known {
+                tracing::warn!(
+                    token = format!("auv/{}/@alive/{t}", self.bus.sim()),
+                    "a liveliness token this master did not expect: not counted as any peer"
+                );
+            }
         }
     }
 

@@ -357,6 +357,9 @@ pub struct PeerOptions {
     pub ready_timeout: Duration,
     /// Exit when the master's `@alive` token goes (peer processes: no orphans).
     pub exit_without_master: bool,
+    /// The world this peer was started with: once it sees the master, it checks it against
+    /// the one the master serves and refuses to start on a difference ([`crate::world`]).
+    pub world: Option<crate::sim::SimConfig>,
 }
 
 impl PeerOptions {
@@ -368,6 +371,7 @@ impl PeerOptions {
             wait_for,
             ready_timeout: Duration::from_secs(30),
             exit_without_master: false,
+            world: None,
         }
     }
 }
@@ -807,6 +811,14 @@ pub fn run_group(
     }
     let names: Vec<&str> = opts.wait_for.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
+    if let Some(world) = &opts.world {
+        crate::world::verify(
+            bus,
+            world,
+            &format!("plugin peer {name}"),
+            opts.ready_timeout,
+        )?;
+    }
     for k in group.members() {
         tokens.push(bus.ready_token(k)?);
     }

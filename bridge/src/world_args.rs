@@ -49,8 +49,9 @@ pub struct PeerWorld {
     /// Start shuttles at their first end point instead of a seeded phase.
     #[arg(long)]
     pub fixed_phase: bool,
-    #[arg(long, value_enum, default_value = "paper")]
-    pub obs: ObsArg,
+    /// The observation: paper (the paper's 10 + 3k values) or rich [default: paper].
+    #[arg(long, value_enum)]
+    pub obs: Option<ObsArg>,
     /// Mask moves that leave the box or that the action-conditioned CPM rates D.
     #[arg(long)]
     pub shield: bool,
@@ -64,8 +65,9 @@ pub struct PeerWorld {
     /// inside; with --checkpoint, its own].
     #[arg(long, value_enum)]
     pub shield_fallback: Option<FallbackArg>,
-    #[arg(long, value_enum, default_value = "surface")]
-    pub distance: DistanceArg,
+    /// The CPM's distance: to the obstacle's surface or to its centre [default: surface].
+    #[arg(long, value_enum)]
+    pub distance: Option<DistanceArg>,
     /// The realistic sonar: position noise 0.1 m, detection probability 0.95, occlusion. The
     /// flags below change one of its parameters (or the ideal sonar's without this flag).
     #[arg(long)]
@@ -128,7 +130,7 @@ impl PeerWorld {
         let mut scene = Scene::load(self.scene_or(DEFAULT_SCENE))?;
         scene.fixed_phase |= self.fixed_phase;
         let mut c = SimConfig::new(scene);
-        let mode = match self.obs {
+        let mode = match self.obs.unwrap_or(ObsArg::Paper) {
             ObsArg::Paper => ObsMode::Paper,
             ObsArg::Rich => ObsMode::Rich,
         };
@@ -141,7 +143,7 @@ impl PeerWorld {
                 .map_or_else(ShieldFallback::default, FallbackArg::fallback),
             ..ObsConfig::default()
         };
-        c.cpm.distance = match self.distance {
+        c.cpm.distance = match self.distance.unwrap_or(DistanceArg::Surface) {
             DistanceArg::Surface => DistanceMode::Surface,
             DistanceArg::Centre => DistanceMode::Centre,
         };
@@ -218,6 +220,46 @@ impl PeerWorld {
         Ok(())
     }
 
+    /// Whether any flag of the world is given: without one, a peer that joins a master (an
+    /// external agent) takes the master's world instead of checking its own against it.
+    pub fn given(&self) -> bool {
+        let PeerWorld {
+            scene,
+            fixed_phase,
+            obs,
+            shield,
+            shield_g,
+            shield_fallback,
+            distance,
+            realistic_sonar: _,
+            sonar_range: _,
+            sonar_noise: _,
+            sonar_pd: _,
+            sonar_occlusion: _,
+            sonar_overlaps_occlude: _,
+            no_cpm_reward,
+            r2_ratings,
+            action_conditioned,
+            cpm_tracker,
+            cpm_coasting,
+            cpm_guard,
+        } = self;
+        scene.is_some()
+            || *fixed_phase
+            || obs.is_some()
+            || *shield
+            || shield_g.is_some()
+            || shield_fallback.is_some()
+            || distance.is_some()
+            || self.sets_sonar()
+            || *no_cpm_reward
+            || r2_ratings.is_some()
+            || *action_conditioned
+            || cpm_tracker.is_some()
+            || *cpm_coasting
+            || cpm_guard.is_some()
+    }
+
     /// Whether any sonar flag is given.
     pub fn sets_sonar(&self) -> bool {
         self.realistic_sonar
@@ -268,7 +310,7 @@ impl PeerWorld {
         flag(&mut a, self.fixed_phase, "--fixed-phase");
         a.extend([
             "--obs".into(),
-            if self.obs == ObsArg::Rich {
+            if self.obs == Some(ObsArg::Rich) {
                 "rich"
             } else {
                 "paper"
@@ -285,7 +327,7 @@ impl PeerWorld {
         }
         a.extend([
             "--distance".into(),
-            if self.distance == DistanceArg::Centre {
+            if self.distance == Some(DistanceArg::Centre) {
                 "centre"
             } else {
                 "surface"

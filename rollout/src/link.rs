@@ -6,7 +6,10 @@
 //! leaves (its liveliness token goes: a crash, a kill, a lost link) or misses the deadline is
 //! dropped from the update, once and with a line on stderr; its partial rollout never reaches
 //! the learner, since a worker publishes only whole shards. Shards that answer an older job
-//! are counted as stale, malformed ones as rejected, and neither is used.
+//! are counted as stale, malformed ones as rejected, and neither is used. A rollout is taken
+//! only from the key of the worker it names (`auv/<name>/train/rollout/<worker>`): one put on
+//! a wildcard that matched the subscription, or in another worker's name, is counted as
+//! `wrong_key` and dropped.
 
 use crate::shard::{Expect, Shard};
 use crate::source::{PolicyWeights, RolloutSource};
@@ -36,7 +39,10 @@ pub struct PoolOptions {
 }
 
 enum Event {
-    Rollout(Vec<u8>),
+    /// A rollout put on `auv/<name>/train/rollout/<worker>`: (worker, payload).
+    Rollout(String, Vec<u8>),
+    /// A sample put on any other key that matched the subscription (a wildcard).
+    Foreign(String),
     Joined(String, usize),
     Left(String),
 }
@@ -66,8 +72,18 @@ impl WorkerPool {
         let t = tx.clone();
         let rollouts = z
             .declare_subscriber(wire::rollouts_key(&opts.name))
-            .callback(move |s| {
-                let _ = t.send(Event::Rollout(s.payload().to_bytes().into_owned()));
+            .callback({
+                let prefix = format!("auv/{}/train/rollout/", opts.name);
+                move |s| {
+                    let key = s.key_expr().as_str();
+                    let ev = match key.strip_prefix(&prefix) {
+                        Some(id) if wire::valid_worker_id(id) => {
+                            Event::Rollout(id.to_string(), s.payload().to_bytes().into_owned())
+                        }
+                        _ => Event::Foreign(key.to_string()),
+                    };
+                    let _ = t.send(ev);
+                }
             })
             .wait()
             .map_err(|e| zerr("subscribing to rollouts", e))?;
@@ -144,7 +160,7 @@ impl WorkerPool {
     }
 
     /// Applies one liveliness event; returns the worker that left, if one did.
-    fn membership(&mut self, ev: Event, pending: &mut Vec<Vec<u8>>) -> Option<String> {
+    fn membership(&mut self, ev: Event, pending: &mut Vec<(String, Vec<u8>)>) -> Option<String> {
         match ev {
             Event::Joined(id, envs) => {
                 if self.alive.insert(id.clone(), envs).is_none() {
@@ -153,8 +169,18 @@ impl WorkerPool {
                 None
             }
             Event::Left(id) => self.alive.remove(&id).map(|_| id),
-            Event::Rollout(b) => {
-                pending.push(b);
+            Event::Rollout(id, b) => {
+                pending.push((id, b));
+                None
+            }
+            Event::Foreign(key) => {
+                if self.status.wrong_key == 0 {
+                    self.warn(format!(
+                        "dropped a rollout put on `{key}`, not on one worker's key (further \
+                         such drops are only counted)"
+                    ));
+                }
+                self.status.wrong_key += 1;
                 None
             }
         }
@@ -285,7 +311,7 @@ impl RolloutSource for WorkerPool {
                         self.warn(format!("worker {id} left"));
                     }
                 }
-                for b in payloads {
+                for (from, b) in payloads {
                     let r: Rollout = match wire::decode_versioned(&b) {
                         Ok(r) => r,
                         Err(e) => {
@@ -294,6 +320,15 @@ impl RolloutSource for WorkerPool {
                             continue;
                         }
                     };
+                    if r.worker != from {
+                        // Put on one worker's key in another worker's name.
+                        self.status.wrong_key += 1;
+                        self.warn(format!(
+                            "refused a rollout of worker {} put on worker {from}'s key",
+                            r.worker
+                        ));
+                        continue;
+                    }
                     if r.run != self.spec.run || r.update != update {
                         self.status.stale += 1;
                         continue;

@@ -51,7 +51,7 @@ pub fn parse_worker_token(key: &str) -> Option<(String, usize)> {
     let rest = key.split("/@alive/worker/").nth(1)?;
     let (id, envs) = rest.rsplit_once('/')?;
     let envs = envs.parse().ok().filter(|&n| n > 0)?;
-    (!id.is_empty() && !id.contains('/')).then(|| (id.to_string(), envs))
+    valid_worker_id(id).then(|| (id.to_string(), envs))
 }
 
 /// Whether `id` can name a worker: a single key chunk of letters, digits, `-`, `_` and `.`.
@@ -132,6 +132,10 @@ pub struct Status {
     pub rejected: u64,
     /// Workers that left or missed a deadline with their rollout unfinished.
     pub lost: u64,
+    /// Rollouts refused because of their key: put on a wildcard, or on one worker's key in
+    /// another worker's name.
+    #[serde(default)]
+    pub wrong_key: u64,
     /// The run is over: workers serving it exit.
     pub finished: bool,
 }

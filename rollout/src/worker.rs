@@ -37,6 +37,9 @@ pub struct WorkerReport {
     pub env_steps: u64,
     pub jobs_without_assignment: u64,
     pub collect_s: f64,
+    /// Jobs and statuses dropped because they were put on another key than the learner's
+    /// (a wildcard that matched the subscription), or did not decode.
+    pub dropped: u64,
 }
 
 enum Input {
@@ -80,23 +83,38 @@ pub fn run(opts: &WorkerOptions, stop: Arc<AtomicBool>) -> Result<WorkerReport, 
     let zerr = |what: &str, e: zenoh::Error| Error::Protocol(format!("{what}: {e}"));
     let (tx, rx): (SyncSender<Input>, Receiver<Input>) = sync_channel(1);
     let pending: Arc<std::sync::Mutex<Option<Input>>> = Arc::default();
-    let (t, p) = (tx.clone(), pending.clone());
+    let dropped = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let (t, p, d) = (tx.clone(), pending.clone(), dropped.clone());
+    let job_key = wire::job_key(&opts.name);
     let _jobs = z
-        .declare_subscriber(wire::job_key(&opts.name))
+        .declare_subscriber(job_key.clone())
         .callback(move |s| {
-            if let Ok(job) = wire::decode_versioned::<Job>(&s.payload().to_bytes()) {
-                offer(&t, &p, Input::Job(Box::new(job)));
+            // Only the job key itself: a put on a wildcard matches the subscription too.
+            let job = (s.key_expr().as_str() == job_key)
+                .then(|| wire::decode_versioned::<Job>(&s.payload().to_bytes()).ok())
+                .flatten();
+            match job {
+                Some(job) => offer(&t, &p, Input::Job(Box::new(job))),
+                None => {
+                    d.fetch_add(1, Ordering::Relaxed);
+                }
             }
         })
         .wait()
         .map_err(|e| zerr("subscribing to jobs", e))?;
-    let (t, p) = (tx.clone(), pending.clone());
+    let (t, p, d) = (tx.clone(), pending.clone(), dropped.clone());
+    let status_key = wire::status_key(&opts.name);
     let _status = z
-        .declare_subscriber(wire::status_key(&opts.name))
+        .declare_subscriber(status_key.clone())
         .callback(move |s| {
-            if let Ok(st) = wire::decode_versioned::<Status>(&s.payload().to_bytes()) {
-                if st.finished {
-                    offer(&t, &p, Input::Status(st));
+            let st = (s.key_expr().as_str() == status_key)
+                .then(|| wire::decode_versioned::<Status>(&s.payload().to_bytes()).ok())
+                .flatten();
+            match st {
+                Some(st) if st.finished => offer(&t, &p, Input::Status(st)),
+                Some(_) => {}
+                None => {
+                    d.fetch_add(1, Ordering::Relaxed);
                 }
             }
         })
@@ -246,5 +264,6 @@ pub fn run(opts: &WorkerOptions, stop: Arc<AtomicBool>) -> Result<WorkerReport, 
             .wait()
             .map_err(|e| zerr("publishing a rollout", e))?;
     }
+    report.dropped = dropped.load(Ordering::Relaxed);
     Ok(report)
 }

@@ -1,7 +1,8 @@
 //! The learner's side of the protocol over real Zenoh sessions on loopback: a worker thread
 //! serves the jobs, while a rogue session floods the worker's rollout key with garbage,
-//! malformed shards and stale ones. Every bad message is refused and counted, and the update
-//! gets exactly the shard an in-process collector makes.
+//! malformed shards and stale ones, and puts the worker's own shard on a wildcard and on
+//! another worker's key. Every bad message is refused and counted, and the update gets
+//! exactly the shard an in-process collector makes.
 
 use auv_bridge::bus::zenoh_bus::{reserve_port, ZenohOptions, ZenohTransport};
 use auv_bridge::env::InProcessEnv;
@@ -105,13 +106,20 @@ fn bad_rollouts_are_refused_and_counted_and_the_update_gets_the_real_one() {
             shard,
         })
     };
-    let bad = [b"not cbor".to_vec(), msg(nan, 0), msg(real.clone(), 9)];
-    let flood_stop = stop.clone();
     let key = wire::rollout_key(&name, "a");
+    // Worker a's very shard, put on a wildcard and on worker b's key: refused by the key.
+    let bad = [
+        (key.clone(), b"not cbor".to_vec()),
+        (key.clone(), msg(nan, 0)),
+        (key.clone(), msg(real.clone(), 9)),
+        (format!("auv/{name}/train/rollout/*"), msg(real.clone(), 0)),
+        (wire::rollout_key(&name, "b"), msg(real.clone(), 0)),
+    ];
+    let flood_stop = stop.clone();
     let flood = std::thread::spawn(move || {
         while !flood_stop.load(Ordering::Relaxed) {
-            for b in &bad {
-                let _ = rogue.session().put(key.clone(), b.clone()).wait();
+            for (k, b) in &bad {
+                let _ = rogue.session().put(k.clone(), b.clone()).wait();
             }
             std::thread::sleep(Duration::from_millis(2));
         }
@@ -133,6 +141,7 @@ fn bad_rollouts_are_refused_and_counted_and_the_update_gets_the_real_one() {
     );
     assert!(status.rejected >= 2, "{status:?}");
     assert!(status.stale >= 1, "{status:?}");
+    assert!(status.wrong_key >= 2, "{status:?}");
     assert_eq!(status.lost, 0, "{status:?}");
 
     // The same update in process gives the same shard.

@@ -20,6 +20,10 @@
 //! | CPM ratings      | `auv/<sim>/cpm/ratings`     | [`crate::CpmRatings`]      |
 //! | reward           | `auv/<sim>/reward`          | [`crate::RewardMsg`]       |
 //! | observation      | `auv/<sim>/obs`             | [`crate::ObservationMsg`]  |
+//!
+//! Beside the data channels, the master answers queries on `auv/<sim>/world` ([`WORLD`]) with
+//! the world it runs (`world-served` in `schemas/schema.cddl`), which every peer checks its
+//! own against before it declares itself ready.
 
 pub const CONTROL: &str = "control";
 pub const ACTION: &str = "action";
@@ -33,6 +37,8 @@ pub const TRACKS: &str = "tracker/tracks";
 pub const CPM: &str = "cpm/ratings";
 pub const REWARD: &str = "reward";
 pub const OBS: &str = "obs";
+/// Not a data channel: the world the master runs, served to every peer that asks.
+pub const WORLD: &str = "world";
 
 /// All data channels, in tick order.
 pub const CHANNELS: [&str; 9] = [

@@ -304,3 +304,124 @@ fn agent_missing_is_a_clear_error() {
     );
     assert!(t0.elapsed() < Duration::from_secs(20), "{:?}", t0.elapsed());
 }
+
+/// An agent started with other world settings than the master's (the R2 of `--r2-ratings`
+/// here) refuses to start and names the field; the master, whose agent never gets ready,
+/// fails too. Nothing of an episode is printed.
+#[test]
+fn an_agent_with_another_world_exits_naming_the_field() {
+    let sim = unique_sim("agentworld");
+    let r = reserve_port().unwrap();
+    let endpoint = r.endpoint();
+    let agent = Command::new(PEER)
+        .args([
+            "agent", "--bus", "zenoh", "--sim", &sim, "--policy", "greedy",
+        ])
+        .args(["--scene", "multi-dynamic", "--r2-ratings=0.2,0.1,-1,-3"])
+        .args([
+            "--listen",
+            &endpoint,
+            "--no-gossip",
+            "--ready-timeout",
+            "20",
+        ])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .env("AUV_LOG", "warn,zenoh=error")
+        .spawn()
+        .unwrap();
+    let master = Command::new(PEER)
+        .args([
+            "run",
+            "--bus",
+            "zenoh",
+            "--sim",
+            &sim,
+            "--scene",
+            "multi-dynamic",
+        ])
+        .args(["--agent", "external", "--agent-timeout", "8", "--json"])
+        .args(["--connect", &endpoint])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    drop(r);
+    let agent = auv_tests::wait_output(agent, Duration::from_secs(30));
+    let err = String::from_utf8_lossy(&agent.stderr);
+    assert!(!agent.status.success(), "the agent must refuse: {err}");
+    assert!(
+        err.contains("another world than the master runs")
+            && err.contains("`reward.rating` is [0.2,0.1,-1.0,-3.0] here and [0.2,0.1,-10.0,-30.0] on the master"),
+        "{err}"
+    );
+    assert!(!master.status.success(), "the master gets no agent");
+    assert!(master.stdout.is_empty(), "no episode is printed");
+}
+
+/// An agent started without world flags flies the master's world (here the random scene
+/// with the action-conditioned CPM that cpm-greedy reads) and reproduces the in-process
+/// episode byte for byte.
+#[test]
+fn an_agent_without_world_flags_flies_the_masters_world() {
+    let sim = unique_sim("agentadopt");
+    let want = run_cli(&[
+        "run",
+        "--scene",
+        "random",
+        "--policy",
+        "cpm-greedy",
+        "--seed",
+        "11",
+        "--json",
+    ]);
+    let r = reserve_port().unwrap();
+    let endpoint = r.endpoint();
+    let agent = Command::new(PEER)
+        .args([
+            "agent",
+            "--bus",
+            "zenoh",
+            "--sim",
+            &sim,
+            "--policy",
+            "cpm-greedy",
+        ])
+        .args(["--listen", &endpoint, "--no-gossip"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .env("AUV_LOG", "warn,zenoh=error")
+        .spawn()
+        .unwrap();
+    let got = run_cli(&[
+        "run",
+        "--bus",
+        "zenoh",
+        "--sim",
+        &sim,
+        "--scene",
+        "random",
+        "--action-conditioned",
+        "--agent",
+        "external",
+        "--seed",
+        "11",
+        "--json",
+        "--connect",
+        &endpoint,
+    ]);
+    drop(r);
+    let agent = auv_tests::wait_output(agent, Duration::from_secs(20));
+    let err = String::from_utf8_lossy(&agent.stderr);
+    assert!(agent.status.success(), "{err}");
+    assert!(
+        err.contains("flying the master's world (scene random"),
+        "{err}"
+    );
+    assert!(!want.stdout.is_empty());
+    assert_eq!(
+        String::from_utf8_lossy(&want.stdout),
+        String::from_utf8_lossy(&got.stdout)
+    );
+}

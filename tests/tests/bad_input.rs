@@ -1,6 +1,9 @@
 //! Bad input on every key of a running co-simulation: truncated and garbage CBOR, a wrong
 //! schema version, NaN and out-of-range fields, stamps of the wrong tick or episode, duplicates
 //! (over iceoryx2 in the compact layout too).
+//! Over Zenoh also valid messages of the coming tick put on the wildcards `auv/<sim>/*` and
+//! `auv/<sim>/**`, which match every subscription of the simulation: receivers take only
+//! samples put on their own key, so these are counted as `wrong_key`.
 //! Each is dropped and counted, nothing panics, and the trajectory stays bit-identical.
 
 use auv_bridge::bus::zenoh_bus::{ZenohOptions, ZenohTransport};
@@ -142,6 +145,17 @@ fn every_key(kind: BusKind) {
         .iter()
         .map(|c| (*c, ibus.raw_publisher(c).unwrap()))
         .collect();
+    let mut wildcards: Vec<Box<dyn RawPublisher>> = match kind {
+        BusKind::Zenoh => [format!("auv/{sim}/*"), format!("auv/{sim}/**")]
+            .iter()
+            .map(|k| {
+                ibus.transport()
+                    .publisher(k, auv_bridge::bus::Qos::Lockstep)
+                    .unwrap()
+            })
+            .collect(),
+        _ => Vec::new(),
+    };
     let mut reference = InProcessEnv::new(cfg.clone(), 1);
     let mut pa = ScriptedPolicy::new(ScriptedKind::CpmGreedy, &cfg, 1).unwrap();
     let mut pb = ScriptedPolicy::new(ScriptedKind::CpmGreedy, &cfg, 1).unwrap();
@@ -161,6 +175,15 @@ fn every_key(kind: BusKind) {
             prev,
             kind == BusKind::Iceoryx2,
         );
+        // An action for the coming tick, valid in every way but its key.
+        let s = cosim.env.last_tick(0).unwrap().pose().stamp;
+        let forged = encode(&Batch::new(vec![ActionMsg {
+            stamp: Stamp::new(s.env, s.episode, s.tick + 1),
+            action: 5,
+        }]));
+        for w in wildcards.iter_mut() {
+            w.put_bytes(&forged).unwrap();
+        }
         pa.act(reference.batch(), &mut a);
         pb.act(cosim.env.batch(), &mut b);
         reference.step(&a).unwrap();
@@ -195,7 +218,13 @@ fn every_key(kind: BusKind) {
         out_of_range,
         wrong_stamp,
         duplicate,
+        wrong_key,
     } = total;
+    assert_eq!(
+        wrong_key > 0,
+        kind == BusKind::Zenoh,
+        "the wildcard puts (Zenoh only) are counted as wrong_key: {total:?}"
+    );
     for (what, n) in [
         ("truncated or garbage", truncated + malformed),
         ("wrong version", wrong_version),

@@ -303,3 +303,355 @@ fn a_node_without_a_certificate_of_the_ca_cannot_join() {
     });
     assert!(plain.is_err(), "a plain TCP client cannot open a session");
 }
+
+/// The roles of the reference router, and a certificate that names none.
+const ROLES: [&str; 8] = [
+    "sim",
+    "agent",
+    "sonar-driver",
+    "vehicle-driver",
+    "learner",
+    "worker",
+    "observer",
+    "intruder",
+];
+
+/// Who may put on each channel of the simulation (`auv/<sim>/<channel>`), written out from
+/// the roles' descriptions, not from the router's file.
+fn sim_writers(channel: &str) -> &'static [&'static str] {
+    match channel {
+        "action" => &["agent"],
+        "vehicle/pose" => &["sim", "vehicle-driver"],
+        "sonar/frame" => &["sim", "sonar-driver"],
+        _ => &["sim"],
+    }
+}
+
+const SIM_CHANNELS: [&str; 13] = [
+    "control",
+    "action",
+    "action/lockstep",
+    "world",
+    "vehicle/pose",
+    "obstacles/truth",
+    "sonar/frame",
+    "tracker/tracks",
+    "cpm/ratings",
+    "reward",
+    "obs",
+    "sonar/frame/lockstep",
+    "vehicle/pose/lockstep",
+];
+
+/// Training keys under `auv/<run>/`, and who may put on each.
+const TRAIN_CHANNELS: [(&str, &[&str]); 3] = [
+    ("train/job", &["learner"]),
+    ("train/status", &["learner"]),
+    ("train/rollout/w1", &["worker"]),
+];
+
+/// What one receiving session saw: (key expression of the sample, payload).
+type Seen = Arc<std::sync::Mutex<Vec<(String, String)>>>;
+
+fn watch(session: &zenoh::Session, key: &str, seen: &Seen) -> zenoh::pubsub::Subscriber<()> {
+    use zenoh::Wait;
+    let s = seen.clone();
+    session
+        .declare_subscriber(key.to_string())
+        .callback(move |sample| {
+            let payload = String::from_utf8_lossy(&sample.payload().to_bytes()).into_owned();
+            s.lock()
+                .unwrap()
+                .push((sample.key_expr().as_str().to_string(), payload));
+        })
+        .wait()
+        .unwrap()
+}
+
+/// Every role puts on every key of the simulation and of training, literally and on the
+/// wildcards `auv/<sim>/*`, `auv/**`, `auv/<sim>/act$*`, `auv/*/action/**`,
+/// `auv/<run>/train/*`, `auv/<run>/train/**` and `auv/<run>/train/rollout/*`; an observer
+/// (a separate session) subscribes to each key. Exactly the allowed literal puts arrive, and
+/// no wildcard put of any role does (the worker's own `train/rollout/*` aside: its rule
+/// covers it, and the learner drops it by its key, see
+/// `a_subscriber_takes_only_samples_put_on_its_own_key`).
+#[test]
+fn each_role_writes_exactly_its_keys_and_no_wildcard_gets_past_the_router() {
+    use zenoh::Wait;
+    let tmp = temp_dir("acl-matrix");
+    let pki = Pki::new(&tmp.0, "auv");
+    let (_router, port) = router(&pki, &tmp.0);
+    let sim = unique_sim("acl-m");
+    let run = unique_sim("acl-r");
+    let open = |cn: &str| {
+        client(&pki.ca(), &pki.issue(cn), port, &tmp.0, cn)
+            .unwrap_or_else(|e| panic!("a `{cn}` client with a CA certificate joins: {e}"))
+    };
+    let writers: Vec<(&str, ZenohTransport)> = ROLES.iter().map(|r| (*r, open(r))).collect();
+    let observer = open("observer");
+    let seen: Seen = Arc::default();
+    let mut subs = Vec::new();
+    let mut literal: Vec<(String, Vec<&str>)> = Vec::new();
+    for c in SIM_CHANNELS {
+        literal.push((format!("auv/{sim}/{c}"), sim_writers(c).to_vec()));
+    }
+    for (c, w) in TRAIN_CHANNELS {
+        literal.push((format!("auv/{run}/{c}"), w.to_vec()));
+    }
+    for (k, _) in &literal {
+        subs.push(watch(observer.session(), k, &seen));
+    }
+    let wildcards = [
+        format!("auv/{sim}/*"),
+        "auv/**".to_string(),
+        format!("auv/{sim}/act$*"),
+        "auv/*/action/**".to_string(),
+        format!("auv/{sim}/sonar/**"),
+        format!("auv/{run}/train/*"),
+        format!("auv/{run}/train/**"),
+        format!("auv/{run}/train/rollout/*"),
+    ];
+
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut after = None;
+    let allowed_arrived = |seen: &[(String, String)]| {
+        literal.iter().all(|(k, who)| {
+            who.iter()
+                .all(|w| seen.iter().any(|(e, p)| e == k && p == &format!("{w} {k}")))
+        })
+    };
+    while after.is_none_or(|n| n < ROUNDS_AFTER_ROUTES) {
+        assert!(
+            Instant::now() < deadline,
+            "not every allowed put arrived in 30 s: {:?}",
+            seen.lock().unwrap()
+        );
+        for (who, t) in &writers {
+            for (k, _) in &literal {
+                t.session()
+                    .put(k.clone(), format!("{who} {k}"))
+                    .wait()
+                    .unwrap();
+            }
+            for w in &wildcards {
+                t.session()
+                    .put(w.clone(), format!("{who} {w}"))
+                    .wait()
+                    .unwrap();
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+        if after.is_none() && allowed_arrived(&seen.lock().unwrap()) {
+            after = Some(0);
+        }
+        after = after.map(|n| n + 1);
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let seen = seen.lock().unwrap().clone();
+    let mut wrong = Vec::new();
+    for (expr, payload) in &seen {
+        let (who, put_on) = payload.split_once(' ').unwrap();
+        assert_eq!(put_on, expr, "a sample arrives on the key it was put on");
+        let allowed = literal.iter().any(|(k, w)| k == expr && w.contains(&who))
+            || (who == "worker" && *expr == format!("auv/{run}/train/rollout/*"));
+        if !allowed {
+            wrong.push(format!("{who} -> {expr}"));
+        }
+    }
+    wrong.sort();
+    wrong.dedup();
+    assert!(
+        wrong.is_empty(),
+        "denied puts reached the observer: {wrong:?}"
+    );
+    for (k, who) in &literal {
+        for w in who {
+            let n = seen
+                .iter()
+                .filter(|(e, p)| e == k && p == &format!("{w} {k}"))
+                .count();
+            assert!(n >= 10, "{w}'s puts on {k} arrive: {n}");
+        }
+    }
+}
+
+/// Each role declares the liveliness tokens of every role (literal keys, and `**` under each
+/// presence prefix); an observer sees exactly those of the role that owns the name: the
+/// master's and the plugins' from `sim`, the agent's from `agent`, a driver's from its role,
+/// a worker's from `worker`.
+#[test]
+fn each_role_declares_only_its_own_liveliness_tokens() {
+    use zenoh::Wait;
+    let tmp = temp_dir("acl-tokens");
+    let pki = Pki::new(&tmp.0, "auv");
+    let (_router, port) = router(&pki, &tmp.0);
+    let sim = unique_sim("acl-t");
+    let run = unique_sim("acl-tr");
+    let open = |cn: &str| {
+        client(&pki.ca(), &pki.issue(cn), port, &tmp.0, cn)
+            .unwrap_or_else(|e| panic!("a `{cn}` client with a CA certificate joins: {e}"))
+    };
+    let observer = open("observer");
+    let seen: Arc<std::sync::Mutex<std::collections::BTreeSet<String>>> = Arc::default();
+    let mut watches = Vec::new();
+    for prefix in [
+        format!("auv/{sim}/@alive/**"),
+        format!("auv/{sim}/@ready/**"),
+        format!("auv/{sim}/@seen/**"),
+        format!("auv/{run}/train/@alive/**"),
+    ] {
+        let s = seen.clone();
+        watches.push(
+            observer
+                .session()
+                .liveliness()
+                .declare_subscriber(prefix)
+                .history(true)
+                .callback(move |sample| {
+                    if sample.kind() == zenoh::sample::SampleKind::Put {
+                        s.lock()
+                            .unwrap()
+                            .insert(sample.key_expr().as_str().to_string());
+                    }
+                })
+                .wait()
+                .unwrap(),
+        );
+    }
+    // (token key with `{role}` for the declaring role, the role that owns it).
+    let names: Vec<(String, &str)> = vec![
+        (format!("auv/{sim}/@alive/master/{{role}}"), "sim"),
+        (format!("auv/{sim}/@alive/vehicle/{{role}}"), "sim"),
+        (format!("auv/{sim}/@alive/sonar/{{role}}"), "sim"),
+        (format!("auv/{sim}/@ready/cpm/{{role}}"), "sim"),
+        (format!("auv/{sim}/@seen/master/vehicle/{{role}}"), "sim"),
+        (format!("auv/{sim}/@alive/agent/{{role}}"), "agent"),
+        (format!("auv/{sim}/@ready/agent/{{role}}"), "agent"),
+        (
+            format!("auv/{sim}/@alive/sonar-driver/{{role}}"),
+            "sonar-driver",
+        ),
+        (
+            format!("auv/{sim}/@alive/vehicle-driver/{{role}}"),
+            "vehicle-driver",
+        ),
+        (
+            format!("auv/{run}/train/@alive/worker/{{role}}/4"),
+            "worker",
+        ),
+    ];
+    let wild = [
+        format!("auv/{sim}/@alive/**"),
+        format!("auv/{sim}/@ready/**"),
+        format!("auv/{run}/train/@alive/**"),
+    ];
+    let mut tokens = Vec::new();
+    let sessions: Vec<(&str, ZenohTransport)> = ROLES.iter().map(|r| (*r, open(r))).collect();
+    for (role, t) in &sessions {
+        for (k, _) in &names {
+            tokens.push(
+                t.session()
+                    .liveliness()
+                    .declare_token(k.replace("{role}", role))
+                    .wait()
+                    .unwrap(),
+            );
+        }
+        for w in &wild {
+            tokens.push(
+                t.session()
+                    .liveliness()
+                    .declare_token(w.clone())
+                    .wait()
+                    .unwrap(),
+            );
+        }
+    }
+    let expected: std::collections::BTreeSet<String> = names
+        .iter()
+        .map(|(k, owner)| k.replace("{role}", owner))
+        .collect();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while !expected.is_subset(&seen.lock().unwrap()) {
+        assert!(
+            Instant::now() < deadline,
+            "the owners' tokens did not arrive: {:?}",
+            seen.lock().unwrap()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // Tokens travel in declaration order per link: once the last role's are in, a late
+    // denied one would have come too; wait a little more all the same.
+    std::thread::sleep(Duration::from_millis(1000));
+    let got = seen.lock().unwrap().clone();
+    assert_eq!(
+        got, expected,
+        "only each name's own role declares its tokens; no wildcard token passes"
+    );
+}
+
+/// Defence in depth, without a router: a put on a wildcard that matches a subscription (a
+/// peer-to-peer set-up has no access control) reaches neither the typed subscriber of the
+/// bus, which counts it as `wrong_key`, nor the learner's rollout pool.
+#[test]
+fn a_subscriber_takes_only_samples_put_on_its_own_key() {
+    use auv_bridge::bus::Bus;
+    use auv_schemas::{ActionMsg, Batch, Stamp};
+    let sim = unique_sim("own-key");
+    let mut h = auv_tests::handles(auv_bridge::bus::BusKind::Zenoh, &sim, 2);
+    let (sender, receiver): (Bus, Bus) = (h.remove(0), h.remove(0));
+    let mut actions = receiver.subscriber::<ActionMsg>().unwrap();
+    let batch = |action| {
+        auv_schemas::encode(&Batch::new(vec![ActionMsg {
+            stamp: Stamp::new(0, 0, 1),
+            action,
+        }]))
+    };
+    // Valid batches both: only the key tells them apart.
+    let (good, forged) = (batch(2), batch(3));
+    let mut literal = sender.raw_publisher("action").unwrap();
+    let wild: Vec<Box<dyn auv_bridge::bus::RawPublisher>> = [
+        format!("auv/{sim}/*"),
+        "auv/**".into(),
+        format!("auv/{sim}/act$*"),
+        "auv/*/action".into(),
+    ]
+    .iter()
+    .map(|k| {
+        sender
+            .transport()
+            .publisher(k, Qos::Lockstep)
+            .unwrap_or_else(|e| panic!("publisher on {k}: {e}"))
+    })
+    .collect();
+    let mut wild = wild;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let (mut good_in, mut rounds_after) = (0, 0);
+    while rounds_after < 10 {
+        assert!(Instant::now() < deadline, "no literal action arrived");
+        for w in wild.iter_mut() {
+            w.put_bytes(&forged).unwrap();
+        }
+        literal.put_bytes(&good).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        while let Some(b) = actions.try_recv().unwrap() {
+            assert_eq!(b.items[0].action, 2, "a wildcard put is never taken");
+            good_in += 1;
+        }
+        if good_in > 0 {
+            rounds_after += 1;
+        }
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    while let Some(b) = actions.try_recv().unwrap() {
+        assert_eq!(b.items[0].action, 2, "a wildcard put is never taken");
+        good_in += 1;
+    }
+    let d = actions.drops();
+    assert!(good_in >= 10, "the literal puts arrive: {good_in}");
+    assert!(
+        d.wrong_key >= 4 * 10,
+        "the wildcard puts are counted as wrong_key: {d:?}"
+    );
+    assert_eq!(d.total(), d.wrong_key, "nothing else was dropped: {d:?}");
+}

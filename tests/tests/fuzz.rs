@@ -174,3 +174,164 @@ fn decoders_never_panic() {
     );
     assert_eq!(ran, 2 * n as u64);
 }
+
+/// Valid training messages (a job, a rollout, a status) and a served world: the seeds of the
+/// mutations below.
+fn protocol_samples() -> Vec<Vec<u8>> {
+    use auv_rollout::shard::{SeqState, Shard};
+    use auv_rollout::wire::{self, Assignment, Job, Rollout, RunSpec, Status, PROTOCOL};
+    let scene = auv_plugins::scene::Scene::load("multi-dynamic").unwrap();
+    let spec = RunSpec {
+        run: "r".into(),
+        seed: 1,
+        scene: "multi-dynamic".into(),
+        scene_toml: scene.source.clone(),
+        config: auv_policy::config::PpoConfig::default(),
+        obs_len: 40,
+        step_delay_us: 0,
+    };
+    let job = Job {
+        protocol: PROTOCOL,
+        spec,
+        update: 3,
+        reset: true,
+        assignments: vec![Assignment {
+            worker: "w1".into(),
+            first_env: 0,
+            envs: 2,
+        }],
+        weights: auv_rollout::PolicyWeights {
+            version: 3,
+            obs_norm: Some(auv_policy::normalize::RunningMeanStd {
+                mean: vec![0.5; 4],
+                var: vec![1.0; 4],
+                count: 10.0,
+            }),
+            safetensors: vec![7; 64],
+        },
+    };
+    let shard = Shard {
+        version: 3,
+        envs: 1,
+        steps: 2,
+        obs_len: 2,
+        layers: 1,
+        hidden: 2,
+        episode_seeds: vec![9],
+        obs: vec![0.1; 4],
+        mask: vec![0x3f; 2],
+        actions: vec![1, 2],
+        logp: vec![-1.0; 2],
+        values: vec![0.5; 2],
+        rewards: vec![1.0; 2],
+        terminated: vec![false; 2],
+        truncated: vec![false; 2],
+        trunc_value: vec![0.0; 2],
+        last_value: vec![0.0],
+        starts: vec![true, false],
+        seq_states: vec![SeqState {
+            row: 0,
+            h: vec![0.0; 2],
+            ..SeqState::default()
+        }],
+        ..Shard::default()
+    };
+    let rollout = Rollout {
+        protocol: PROTOCOL,
+        run: "r".into(),
+        worker: "w1".into(),
+        update: 3,
+        shard,
+    };
+    let status = Status {
+        protocol: PROTOCOL,
+        run: "r".into(),
+        workers: vec!["w1".into()],
+        ..Status::default()
+    };
+    let mut world = auv_bridge::SimConfig::new(scene);
+    world.obs.shield = true;
+    world.obs.shield_g = Some(-0.8);
+    vec![
+        wire::encode(&job),
+        wire::encode(&rollout),
+        wire::encode(&status),
+        auv_bridge::world::encode(&world),
+    ]
+}
+
+/// Decodes `b` as every message of the training protocol and as a served world; counts
+/// the accepted ones. A world that decodes has passed its own validation and its digest.
+fn protocol_decoders(b: &[u8]) -> u32 {
+    use auv_rollout::wire::{decode_versioned, Job, Rollout, Status};
+    decode_versioned::<Job>(b).is_ok() as u32
+        + decode_versioned::<Rollout>(b).is_ok() as u32
+        + decode_versioned::<Status>(b).is_ok() as u32
+        + auv_bridge::world::decode(b).is_ok() as u32
+}
+
+/// The training protocol's decoders (job, rollout, status) and the world's: arbitrary bytes
+/// and mutated valid messages never panic, and each input is either accepted or counted as
+/// refused. `AUV_FUZZ_CASES` sets the cases of each of the two runs.
+#[test]
+fn protocol_and_world_decoders_never_panic() {
+    let n = cases();
+    let samples = protocol_samples();
+    for (i, s) in samples.iter().enumerate() {
+        assert_eq!(
+            protocol_decoders(s),
+            1,
+            "sample {i} decodes as exactly its type"
+        );
+    }
+    let (ran, accepted) = (AtomicU64::new(0), AtomicU64::new(0));
+    let mut runner = TestRunner::new(Config {
+        cases: n,
+        failure_persistence: None,
+        ..Config::default()
+    });
+    runner
+        .run(&proptest::collection::vec(any::<u8>(), 0..512), |bytes| {
+            ran.fetch_add(1, Ordering::Relaxed);
+            accepted.fetch_add(protocol_decoders(&bytes) as u64, Ordering::Relaxed);
+            Ok(())
+        })
+        .unwrap();
+    let mutations = (
+        0..samples.len(),
+        any::<usize>(),
+        proptest::collection::vec((any::<usize>(), any::<u8>()), 0..6),
+        any::<bool>(),
+    );
+    let mut runner = TestRunner::new(Config {
+        cases: n,
+        failure_persistence: None,
+        ..Config::default()
+    });
+    runner
+        .run(&mutations, |(which, cut, flips, truncate)| {
+            ran.fetch_add(1, Ordering::Relaxed);
+            let mut b = samples[which].clone();
+            for (at, v) in flips {
+                let i = at % b.len();
+                b[i] ^= v;
+            }
+            if truncate {
+                b.truncate(cut % (b.len() + 1));
+            }
+            accepted.fetch_add(protocol_decoders(&b) as u64, Ordering::Relaxed);
+            Ok(())
+        })
+        .unwrap();
+    let (ran, accepted) = (
+        ran.load(Ordering::Relaxed),
+        accepted.load(Ordering::Relaxed),
+    );
+    eprintln!(
+        "fuzzed {ran} inputs x 4 decoders = {} decode calls, none panicked; {accepted} \
+         accepted, {} refused",
+        ran * 4,
+        ran * 4 - accepted
+    );
+    assert_eq!(ran, 2 * n as u64);
+}

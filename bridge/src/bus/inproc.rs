@@ -20,6 +20,9 @@ struct Hub {
     subs: Mutex<HashMap<String, Vec<Weak<Queue>>>>,
     tokens: Mutex<BTreeMap<String, usize>>,
     watchers: Mutex<Vec<Weak<Signal>>>,
+    /// What [`Transport::serve`] serves, by key (the newest server wins).
+    served: Mutex<HashMap<String, (u64, Arc<Vec<u8>>)>>,
+    next_served: std::sync::atomic::AtomicU64,
 }
 
 /// The in-process transport. Clone the `Arc` to share it between threads.
@@ -113,6 +116,21 @@ impl Drop for TokenGuard {
     }
 }
 
+struct Served {
+    hub: Arc<Hub>,
+    key: String,
+    id: u64,
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let mut s = lock(&self.hub.served);
+        if s.get(&self.key).is_some_and(|(id, _)| *id == self.id) {
+            s.remove(&self.key);
+        }
+    }
+}
+
 fn notify_watchers(hub: &Hub) {
     let mut w = lock(&hub.watchers);
     w.retain(|s| s.strong_count() > 0);
@@ -184,6 +202,32 @@ impl Transport for InProcess {
             hub: self.hub.clone(),
             key: key.into(),
         }))
+    }
+
+    fn serve(&self, key: &str, bytes: Vec<u8>) -> Result<Token, BusError> {
+        let id = self
+            .hub
+            .next_served
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        lock(&self.hub.served).insert(key.into(), (id, Arc::new(bytes)));
+        Ok(Box::new(Served {
+            hub: self.hub.clone(),
+            key: key.into(),
+            id,
+        }))
+    }
+
+    fn fetch(&self, key: &str, timeout: std::time::Duration) -> Result<Option<Vec<u8>>, BusError> {
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            if let Some((_, b)) = lock(&self.hub.served).get(key) {
+                return Ok(Some(b.as_ref().clone()));
+            }
+            if std::time::Instant::now() >= deadline {
+                return Ok(None);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
     }
 
     fn presence(&self, prefix: &str, signal: Arc<Signal>) -> Result<Box<dyn Presence>, BusError> {

@@ -267,6 +267,26 @@ impl Iceoryx2Transport {
         })
     }
 
+    /// The service behind [`Transport::serve`] and [`Transport::fetch`] of `key`.
+    fn served(
+        &self,
+        key: &str,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, [u8], ()>,
+        BusError,
+    > {
+        self.declare(&format!("{key}/served"), |node, name| {
+            node.service_builder(name)
+                .publish_subscribe::<[u8]>()
+                .history_size(1)
+                .subscriber_max_buffer_size(1)
+                .max_publishers(4)
+                .max_subscribers(32)
+                .max_nodes(64)
+                .open_or_create()
+        })
+    }
+
     fn service(
         &self,
         key: &str,
@@ -488,6 +508,67 @@ impl Transport for Iceoryx2Transport {
             detail,
         })?;
         Ok(Box::new(n))
+    }
+
+    /// A publish-subscribe service `<key>/served` whose history holds the value; a thread
+    /// keeps delivering it to subscribers that connect later (iceoryx2 hands the history
+    /// over when the publisher updates its connections).
+    fn serve(&self, key: &str, bytes: Vec<u8>) -> Result<Token, BusError> {
+        let derr = |e: String| BusError::Declare {
+            transport: T,
+            key: key.into(),
+            detail: e,
+        };
+        let publisher = self
+            .served(key)?
+            .publisher_builder()
+            .initial_max_slice_len(bytes.len().max(1))
+            .create()
+            .map_err(|e| derr(format!("{e:?}")))?;
+        publisher
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| derr(format!("{e:?}")))?
+            .write_from_slice(&bytes)
+            .send()
+            .map_err(|e| derr(format!("{e:?}")))?;
+        let thread =
+            crate::stoppable::StoppableThread::spawn(format!("auv-serve-{key}"), move |stop| {
+                while !stop.load(Ordering::Relaxed) {
+                    let _ =
+                        iceoryx2::port::update_connections::UpdateConnections::update_connections(
+                            &publisher,
+                        );
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            });
+        Ok(Box::new(thread))
+    }
+
+    fn fetch(&self, key: &str, timeout: Duration) -> Result<Option<Vec<u8>>, BusError> {
+        let subscriber = self
+            .served(key)?
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| BusError::Declare {
+                transport: T,
+                key: key.into(),
+                detail: format!("{e:?}"),
+            })?;
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            let got = subscriber.receive().map_err(|e| BusError::Receive {
+                key: key.into(),
+                detail: format!("{e:?}"),
+            })?;
+            if let Some(s) = got {
+                return Ok(Some(s.payload().to_vec()));
+            }
+            if std::time::Instant::now() >= deadline {
+                return Ok(None);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
     }
 
     fn presence(&self, prefix: &str, _signal: Arc<Signal>) -> Result<Box<dyn Presence>, BusError> {

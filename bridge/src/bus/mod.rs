@@ -172,6 +172,17 @@ pub enum BusError {
     Timeout { what: String, waited: Duration },
     #[error("the tick graph cannot be hosted: {0}")]
     Graph(String),
+    #[error(transparent)]
+    World(Box<crate::world::WorldCheckError>),
+}
+
+impl From<crate::world::WorldCheckError> for BusError {
+    fn from(e: crate::world::WorldCheckError) -> Self {
+        match e {
+            crate::world::WorldCheckError::Bus(b) => b,
+            e => BusError::World(Box::new(e)),
+        }
+    }
 }
 
 /// A received payload: bytes from a wire transport, or the value itself in-process.
@@ -224,6 +235,13 @@ pub trait RawPublisher: Send {
 /// on polled transports, see [`Transport::polled`]).
 pub trait RawSubscriber: Send {
     fn try_recv(&mut self) -> Result<Option<Payload>, BusError>;
+    /// Samples dropped since the last call because their key expression was not exactly this
+    /// subscriber's key (a put on a wildcard such as `auv/<sim>/*` matches a subscription
+    /// without naming its key), with the first such key. Transports whose keys cannot hold
+    /// wildcards never drop any.
+    fn take_foreign(&mut self) -> Option<(u64, String)> {
+        None
+    }
 }
 
 /// Which tokens under a prefix are alive now.
@@ -279,6 +297,12 @@ pub trait Transport: Send + Sync {
         signal: Arc<Signal>,
     ) -> Result<Box<dyn RawSubscriber>, BusError>;
     fn declare_token(&self, key: &str) -> Result<Token, BusError>;
+    /// Answers every [`Transport::fetch`] of `key` with `bytes` until the token is dropped
+    /// (Zenoh: a queryable; iceoryx2: a service whose history holds the value).
+    fn serve(&self, key: &str, bytes: Vec<u8>) -> Result<Token, BusError>;
+    /// The bytes served on `key`, waiting up to `timeout` for a server to answer; `None`
+    /// when none did.
+    fn fetch(&self, key: &str, timeout: Duration) -> Result<Option<Vec<u8>>, BusError>;
     /// Watches the tokens whose keys start with `prefix` (which ends with `/`).
     fn presence(&self, prefix: &str, signal: Arc<Signal>) -> Result<Box<dyn Presence>, BusError>;
 }
@@ -308,9 +332,17 @@ pub struct DropCounts {
     pub wrong_stamp: u64,
     /// A batch already consumed.
     pub duplicate: u64,
+    /// A sample whose key expression was not the subscriber's own key: a put on a wildcard
+    /// (`auv/<sim>/*`, `auv/**`) that matched the subscription.
+    pub wrong_key: u64,
 }
 
 impl DropCounts {
+    /// True when nothing was dropped (reports leave the counts out then).
+    pub fn is_zero(&self) -> bool {
+        self.total() == 0
+    }
+
     pub fn total(&self) -> u64 {
         self.truncated
             + self.malformed
@@ -319,6 +351,7 @@ impl DropCounts {
             + self.out_of_range
             + self.wrong_stamp
             + self.duplicate
+            + self.wrong_key
     }
 
     pub fn add(&mut self, o: &DropCounts) {
@@ -329,6 +362,7 @@ impl DropCounts {
         self.out_of_range += o.out_of_range;
         self.wrong_stamp += o.wrong_stamp;
         self.duplicate += o.duplicate;
+        self.wrong_key += o.wrong_key;
     }
 }
 
@@ -375,6 +409,16 @@ impl DropLog {
     pub fn duplicate(&mut self, key: &str) {
         self.counts.duplicate += 1;
         self.once(6, key, &"duplicate batch");
+    }
+
+    /// `n` samples put on `foreign` (a wildcard) that matched the subscription on `key`.
+    pub fn wrong_key(&mut self, key: &str, n: u64, foreign: &str) {
+        self.counts.wrong_key += n;
+        self.once(
+            7,
+            key,
+            &format!("sample put on `{foreign}`, not on this key"),
+        );
     }
 }
 
@@ -935,6 +979,9 @@ impl<T: Message> Subscriber<T> {
 
     /// The next good batch, if one is queued.
     pub fn try_recv(&mut self) -> Result<Option<Batch<T>>, BusError> {
+        if let Some((n, foreign)) = self.raw.take_foreign() {
+            self.log.wrong_key(&self.key, n, &foreign);
+        }
         loop {
             match self.raw.try_recv()? {
                 None => return Ok(None),

@@ -200,6 +200,7 @@ impl RawPublisher for Pub {
 
 struct Sub {
     queue: Arc<Mutex<VecDeque<Vec<u8>>>>,
+    foreign: Arc<Mutex<Option<(u64, String)>>>,
     _sub: zenoh::pubsub::Subscriber<()>,
 }
 
@@ -212,6 +213,21 @@ impl RawSubscriber for Sub {
             .pop_front()
             .map(Payload::Bytes))
     }
+
+    fn take_foreign(&mut self) -> Option<(u64, String)> {
+        self.foreign
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take()
+    }
+}
+
+/// True when `key` names one resource: no chunk is or holds a wildcard (`*`, `**`, `$*`).
+/// A subscription matches any put whose key expression intersects it, so a sample put on
+/// `auv/<sim>/*` reaches the subscriber of `auv/<sim>/action`; receivers take only samples
+/// put on their own key, and tokens only on concrete keys.
+pub fn is_concrete(key: &str) -> bool {
+    !key.contains('*') && !key.contains('$')
 }
 
 struct Watch {
@@ -271,12 +287,23 @@ impl Transport for ZenohTransport {
         signal: Arc<Signal>,
     ) -> Result<Box<dyn RawSubscriber>, BusError> {
         let queue: Arc<Mutex<VecDeque<Vec<u8>>>> = Arc::default();
-        let q = queue.clone();
+        let foreign: Arc<Mutex<Option<(u64, String)>>> = Arc::default();
+        let (q, f) = (queue.clone(), foreign.clone());
         let newest = qos == Qos::Newest;
+        let own = key.to_string();
         let sub = self
             .session
             .declare_subscriber(key.to_string())
             .callback(move |sample| {
+                let put_on = sample.key_expr().as_str();
+                if put_on != own {
+                    let mut f = f.lock().unwrap_or_else(|p| p.into_inner());
+                    let (n, _) = f.get_or_insert_with(|| (0, put_on.to_string()));
+                    *n += 1;
+                    drop(f);
+                    signal.notify();
+                    return;
+                }
                 let bytes = sample.payload().to_bytes().into_owned();
                 {
                     let mut q = q.lock().unwrap_or_else(|p| p.into_inner());
@@ -293,7 +320,11 @@ impl Transport for ZenohTransport {
                 key: key.into(),
                 detail: e.to_string(),
             })?;
-        Ok(Box::new(Sub { queue, _sub: sub }))
+        Ok(Box::new(Sub {
+            queue,
+            foreign,
+            _sub: sub,
+        }))
     }
 
     fn declare_token(&self, key: &str) -> Result<Token, BusError> {
@@ -310,6 +341,54 @@ impl Transport for ZenohTransport {
         Ok(Box::new(t))
     }
 
+    fn serve(&self, key: &str, bytes: Vec<u8>) -> Result<Token, BusError> {
+        let own = key.to_string();
+        let q = self
+            .session
+            .declare_queryable(key.to_string())
+            .complete(true)
+            .callback(move |query| {
+                let _ = query.reply(own.clone(), bytes.clone()).wait();
+            })
+            .wait()
+            .map_err(|e| BusError::Declare {
+                transport: T,
+                key: key.into(),
+                detail: e.to_string(),
+            })?;
+        Ok(Box::new(q))
+    }
+
+    fn fetch(&self, key: &str, timeout: std::time::Duration) -> Result<Option<Vec<u8>>, BusError> {
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            // Short queries, repeated: a server's queryable may reach this session's
+            // router a moment after the token that says the server is there.
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            let replies = self
+                .session
+                .get(key.to_string())
+                .timeout(left.min(std::time::Duration::from_millis(500)))
+                .wait()
+                .map_err(|e| BusError::Receive {
+                    key: key.into(),
+                    detail: e.to_string(),
+                })?;
+            while let Ok(r) = replies.recv() {
+                // Only a reply on the key itself: a queryable on a wildcard answers too.
+                if let Ok(s) = r.result() {
+                    if s.key_expr().as_str() == key {
+                        return Ok(Some(s.payload().to_bytes().into_owned()));
+                    }
+                }
+            }
+            if std::time::Instant::now() >= deadline {
+                return Ok(None);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    }
+
     fn presence(&self, prefix: &str, signal: Arc<Signal>) -> Result<Box<dyn Presence>, BusError> {
         let alive: Arc<Mutex<BTreeSet<String>>> = Arc::default();
         let a = alive.clone();
@@ -321,6 +400,10 @@ impl Transport for ZenohTransport {
             .history(true)
             .callback(move |sample| {
                 let key = sample.key_expr().as_str().to_string();
+                if !is_concrete(&key) {
+                    tracing::warn!(key, "ignored a liveliness token on a wildcard key");
+                    return;
+                }
                 {
                     let mut a = a.lock().unwrap_or_else(|p| p.into_inner());
                     match sample.kind() {
