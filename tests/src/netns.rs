@@ -197,19 +197,9 @@ impl Hosts {
     /// its certificate from `pki` naming every client-side address; returns once each client
     /// namespace reaches it.
     pub fn start_router(&mut self, exe: &str, pki: &crate::pki::Pki, dir: &std::path::Path) {
-        use crate::pki::{path, shipped};
+        use crate::pki::path;
         let router_ips: Vec<&str> = self.clients.iter().map(|(_, r, _)| r.as_str()).collect();
-        let (cert, key) = pki.issue_for("router", &router_ips);
-        let cfg = shipped(
-            "bridge/zenoh-router.json5",
-            &[
-                ("/etc/auv/tls/ca.pem", path(&pki.ca())),
-                ("/etc/auv/tls/router-key.pem", path(&key)),
-                ("/etc/auv/tls/router-cert.pem", path(&cert)),
-            ],
-            dir,
-            "router.json5",
-        );
+        let cfg = crate::pki::router_config(pki, &router_ips, dir);
         let (ns, listen) = (self.router.clone(), format!("tls/0.0.0.0:{PORT}"));
         let args = ["router", "--zenoh-config", &path(&cfg), "--listen", &listen];
         self.spawn(exe, &ns, &args, Stdio::null());
@@ -228,17 +218,6 @@ pub fn client_config(
     dir: &std::path::Path,
     name: &str,
 ) -> String {
-    use crate::pki::{path, shipped};
-    let (cert, key) = pki.issue(cn);
-    path(&shipped(
-        "bridge/zenoh-client.json5",
-        &[
-            ("/etc/auv/tls/ca.pem", path(&pki.ca())),
-            ("/etc/auv/tls/agent-key.pem", path(&key)),
-            ("/etc/auv/tls/agent-cert.pem", path(&cert)),
-            ("tls/localhost:7447", format!("tls/{router_ip}:{PORT}")),
-        ],
-        dir,
-        &format!("{name}.json5"),
-    ))
+    let endpoint = format!("tls/{router_ip}:{PORT}");
+    crate::pki::path(&crate::pki::client_config_at(pki, cn, &endpoint, dir, name))
 }

@@ -102,3 +102,52 @@ pub fn shipped(file: &str, subst: &[(&str, String)], dir: &Path, name: &str) -> 
 pub fn path(p: &Path) -> String {
     p.to_str().unwrap().to_string()
 }
+
+/// The shipped `bridge/zenoh-client.json5` for a node whose certificate (from `pki`) names
+/// role `cn`, connecting to the router at `endpoint` (`tls/HOST:PORT`); the file's path.
+pub fn client_config_at(pki: &Pki, cn: &str, endpoint: &str, dir: &Path, name: &str) -> PathBuf {
+    let (cert, key) = pki.issue(cn);
+    shipped(
+        "bridge/zenoh-client.json5",
+        &[
+            ("/etc/auv/tls/ca.pem", path(&pki.ca())),
+            ("/etc/auv/tls/agent-key.pem", path(&key)),
+            ("/etc/auv/tls/agent-cert.pem", path(&cert)),
+            ("tls/localhost:7447", endpoint.to_string()),
+        ],
+        dir,
+        &format!("{name}.json5"),
+    )
+}
+
+/// The shipped `bridge/zenoh-router.json5` with a router certificate of `pki` naming `hosts`;
+/// the file's path.
+pub fn router_config(pki: &Pki, hosts: &[&str], dir: &Path) -> PathBuf {
+    let (cert, key) = pki.issue_for("router", hosts);
+    shipped(
+        "bridge/zenoh-router.json5",
+        &[
+            ("/etc/auv/tls/ca.pem", path(&pki.ca())),
+            ("/etc/auv/tls/router-key.pem", path(&key)),
+            ("/etc/auv/tls/router-cert.pem", path(&cert)),
+        ],
+        dir,
+        "router.json5",
+    )
+}
+
+/// The reference router in this process on an ephemeral TLS port of localhost, with
+/// certificates of `pki`: (router, port).
+pub fn reference_router(pki: &Pki, dir: &Path) -> (auv_bridge::router::Router, u16) {
+    use auv_bridge::router::{Router, RouterArgs};
+    let file = router_config(pki, &["localhost"], dir);
+    // Held until the router listens (see `PortReservation`).
+    let port = auv_bridge::bus::zenoh_bus::reserve_port().unwrap();
+    let args = RouterArgs {
+        zenoh_config: Some(file),
+        listen: vec![format!("tls/localhost:{}", port.port())],
+        connect: vec![],
+    };
+    let router = Router::open_config(args.config().unwrap()).expect("the reference router opens");
+    (router, port.port())
+}

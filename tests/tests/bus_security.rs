@@ -11,9 +11,8 @@
 //! fails silently on the sender's side, so every assertion is on what the receivers got, after
 //! a permitted message on the same key proved the route was up.
 
-use auv_bridge::bus::zenoh_bus::{reserve_port, ZenohOptions, ZenohTransport};
+use auv_bridge::bus::zenoh_bus::{ZenohOptions, ZenohTransport};
 use auv_bridge::bus::{Payload, Qos, RawSubscriber, Signal, Transport};
-use auv_bridge::router::{Router, RouterArgs};
 use auv_tests::pki::{path, shipped, temp_dir, Pki};
 use auv_tests::unique_sim;
 use std::path::{Path, PathBuf};
@@ -21,27 +20,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// The reference router on an ephemeral TLS port, with certificates of `pki`: (router, port).
-fn router(pki: &Pki, dir: &Path) -> (Router, u16) {
-    let (cert, key) = pki.issue("router");
-    let file = shipped(
-        "bridge/zenoh-router.json5",
-        &[
-            ("/etc/auv/tls/ca.pem", path(&pki.ca())),
-            ("/etc/auv/tls/router-key.pem", path(&key)),
-            ("/etc/auv/tls/router-cert.pem", path(&cert)),
-        ],
-        dir,
-        "router.json5",
-    );
-    // Held until the router listens (see `PortReservation`).
-    let port = reserve_port().unwrap();
-    let args = RouterArgs {
-        zenoh_config: Some(file),
-        listen: vec![format!("tls/localhost:{}", port.port())],
-        connect: vec![],
-    };
-    let router = Router::open_config(args.config().unwrap()).expect("the reference router opens");
-    (router, port.port())
+fn router(pki: &Pki, dir: &Path) -> (auv_bridge::router::Router, u16) {
+    auv_tests::pki::reference_router(pki, dir)
 }
 
 /// A client of the router at `port` from the reference client config, with the certificate
@@ -625,10 +605,16 @@ fn a_subscriber_takes_only_samples_put_on_its_own_key() {
     })
     .collect();
     let mut wild = wild;
+    // Until ten literal puts were taken and forty wildcard puts refused: each wildcard
+    // publisher's route comes up in its own time.
     let deadline = Instant::now() + Duration::from_secs(20);
-    let (mut good_in, mut rounds_after) = (0, 0);
-    while rounds_after < 10 {
-        assert!(Instant::now() < deadline, "no literal action arrived");
+    let mut good_in = 0;
+    while good_in < 10 || actions.drops().wrong_key < 40 {
+        assert!(
+            Instant::now() < deadline,
+            "in 20 s: {good_in} literal puts taken, drops {:?}",
+            actions.drops()
+        );
         for w in wild.iter_mut() {
             w.put_bytes(&forged).unwrap();
         }
@@ -638,20 +624,7 @@ fn a_subscriber_takes_only_samples_put_on_its_own_key() {
             assert_eq!(b.items[0].action, 2, "a wildcard put is never taken");
             good_in += 1;
         }
-        if good_in > 0 {
-            rounds_after += 1;
-        }
-    }
-    std::thread::sleep(Duration::from_millis(200));
-    while let Some(b) = actions.try_recv().unwrap() {
-        assert_eq!(b.items[0].action, 2, "a wildcard put is never taken");
-        good_in += 1;
     }
     let d = actions.drops();
-    assert!(good_in >= 10, "the literal puts arrive: {good_in}");
-    assert!(
-        d.wrong_key >= 4 * 10,
-        "the wildcard puts are counted as wrong_key: {d:?}"
-    );
     assert_eq!(d.total(), d.wrong_key, "nothing else was dropped: {d:?}");
 }

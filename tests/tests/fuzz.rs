@@ -122,23 +122,26 @@ fn all_decoders(b: &[u8]) -> u32 {
         + one::<ObservationMsg>(b)
 }
 
-#[test]
-fn decoders_never_panic() {
+/// Runs `decoders` on `cases()` arbitrary byte strings of up to `max_len` bytes, then on
+/// `cases()` mutations of `samples` (bytes flipped, the tail cut); returns (inputs, accepted).
+/// Any panic fails the test.
+fn fuzz(samples: &[Vec<u8>], max_len: usize, decoders: fn(&[u8]) -> u32) -> (u64, u64) {
     let n = cases();
-    let ran = AtomicU64::new(0);
-    let accepted = AtomicU64::new(0);
-    let samples = samples();
-    let mut runner = TestRunner::new(Config {
+    let (ran, accepted) = (AtomicU64::new(0), AtomicU64::new(0));
+    let config = || Config {
         cases: n,
         failure_persistence: None,
         ..Config::default()
-    });
-    runner
-        .run(&proptest::collection::vec(any::<u8>(), 0..256), |bytes| {
-            ran.fetch_add(1, Ordering::Relaxed);
-            accepted.fetch_add(all_decoders(&bytes) as u64, Ordering::Relaxed);
-            Ok(())
-        })
+    };
+    TestRunner::new(config())
+        .run(
+            &proptest::collection::vec(any::<u8>(), 0..max_len),
+            |bytes| {
+                ran.fetch_add(1, Ordering::Relaxed);
+                accepted.fetch_add(decoders(&bytes) as u64, Ordering::Relaxed);
+                Ok(())
+            },
+        )
         .unwrap();
     let mutations = (
         0..samples.len(),
@@ -146,12 +149,7 @@ fn decoders_never_panic() {
         proptest::collection::vec((any::<usize>(), any::<u8>()), 0..6),
         any::<bool>(),
     );
-    let mut runner = TestRunner::new(Config {
-        cases: n,
-        failure_persistence: None,
-        ..Config::default()
-    });
-    runner
+    TestRunner::new(config())
         .run(&mutations, |(which, cut, flips, truncate)| {
             ran.fetch_add(1, Ordering::Relaxed);
             let mut b = samples[which].clone();
@@ -162,17 +160,24 @@ fn decoders_never_panic() {
             if truncate {
                 b.truncate(cut % (b.len() + 1));
             }
-            accepted.fetch_add(all_decoders(&b) as u64, Ordering::Relaxed);
+            accepted.fetch_add(decoders(&b) as u64, Ordering::Relaxed);
             Ok(())
         })
         .unwrap();
     let ran = ran.load(Ordering::Relaxed);
-    eprintln!(
-        "fuzzed {ran} inputs x 8 decoders = {} decode calls, none panicked; {} accepted and valid",
-        ran * 8,
-        accepted.load(Ordering::Relaxed)
-    );
     assert_eq!(ran, 2 * n as u64);
+    (ran, accepted.load(Ordering::Relaxed))
+}
+
+#[test]
+fn decoders_never_panic() {
+    let (ran, accepted) = fuzz(&samples(), 256, all_decoders);
+    eprintln!(
+        "fuzzed {ran} inputs x 8 decoders = {} decode calls, none panicked; {accepted} accepted \
+         and valid, {} refused",
+        ran * 8,
+        ran * 8 - accepted
+    );
 }
 
 /// Valid training messages (a job, a rollout, a status) and a served world: the seeds of the
@@ -275,7 +280,6 @@ fn protocol_decoders(b: &[u8]) -> u32 {
 /// refused. `AUV_FUZZ_CASES` sets the cases of each of the two runs.
 #[test]
 fn protocol_and_world_decoders_never_panic() {
-    let n = cases();
     let samples = protocol_samples();
     for (i, s) in samples.iter().enumerate() {
         assert_eq!(
@@ -284,54 +288,11 @@ fn protocol_and_world_decoders_never_panic() {
             "sample {i} decodes as exactly its type"
         );
     }
-    let (ran, accepted) = (AtomicU64::new(0), AtomicU64::new(0));
-    let mut runner = TestRunner::new(Config {
-        cases: n,
-        failure_persistence: None,
-        ..Config::default()
-    });
-    runner
-        .run(&proptest::collection::vec(any::<u8>(), 0..512), |bytes| {
-            ran.fetch_add(1, Ordering::Relaxed);
-            accepted.fetch_add(protocol_decoders(&bytes) as u64, Ordering::Relaxed);
-            Ok(())
-        })
-        .unwrap();
-    let mutations = (
-        0..samples.len(),
-        any::<usize>(),
-        proptest::collection::vec((any::<usize>(), any::<u8>()), 0..6),
-        any::<bool>(),
-    );
-    let mut runner = TestRunner::new(Config {
-        cases: n,
-        failure_persistence: None,
-        ..Config::default()
-    });
-    runner
-        .run(&mutations, |(which, cut, flips, truncate)| {
-            ran.fetch_add(1, Ordering::Relaxed);
-            let mut b = samples[which].clone();
-            for (at, v) in flips {
-                let i = at % b.len();
-                b[i] ^= v;
-            }
-            if truncate {
-                b.truncate(cut % (b.len() + 1));
-            }
-            accepted.fetch_add(protocol_decoders(&b) as u64, Ordering::Relaxed);
-            Ok(())
-        })
-        .unwrap();
-    let (ran, accepted) = (
-        ran.load(Ordering::Relaxed),
-        accepted.load(Ordering::Relaxed),
-    );
+    let (ran, accepted) = fuzz(&samples, 512, protocol_decoders);
     eprintln!(
         "fuzzed {ran} inputs x 4 decoders = {} decode calls, none panicked; {accepted} \
          accepted, {} refused",
         ran * 4,
         ran * 4 - accepted
     );
-    assert_eq!(ran, 2 * n as u64);
 }

@@ -48,7 +48,7 @@ fn an_episode_across_four_namespaces_through_the_secured_router_is_the_in_proces
         &["--scene", SCENE, "--action-conditioned"],
     );
     // One client per plugin, as `auv run` spawns them. AUV_TEST_GROUPS=a+b,c,... groups them
-    // otherwise (docs/limitations.md: all six in one client stalls a tick in 2 runs of 10).
+    // otherwise (tests/tests/router_groupings.rs runs every grouping on loopback).
     for group in std::env::var("AUV_TEST_GROUPS")
         .unwrap_or_else(|_| "vehicle,obstacles,sonar,cpm,reward,observation".into())
         .split(',')
