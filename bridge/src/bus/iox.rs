@@ -26,6 +26,11 @@ type S = ipc_threadsafe::Service;
 const T: &str = "iceoryx2";
 /// Queue depth per subscriber: lockstep needs one; tests and replays burst more.
 const BUFFER: usize = 1024;
+/// Subscribers per key. Each publisher keeps, for every one of the up to 255 segments its
+/// dynamic data segment may grow to, a counter per sample it can have out
+/// (`MAX_SUBSCRIBERS * BUFFER`), so this and `BUFFER` set a publisher's memory: 8 × 1024
+/// gives 17 MB a publisher (32 gave 67 MB). A key of the tick graph has at most six readers.
+const MAX_SUBSCRIBERS: usize = 8;
 
 /// One iceoryx2 node of this process.
 pub struct Iceoryx2Transport {
@@ -302,7 +307,7 @@ impl Iceoryx2Transport {
                 .subscriber_max_buffer_size(BUFFER)
                 .enable_safe_overflow(true)
                 .max_publishers(16)
-                .max_subscribers(32)
+                .max_subscribers(MAX_SUBSCRIBERS)
                 .max_nodes(64)
                 .open_or_create()
         })
