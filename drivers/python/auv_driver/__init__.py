@@ -20,7 +20,7 @@ from .frames import (
     decode_batch,
     encode_batch,
 )
-from .bus import Driver, StampPairer, key, open_session
+from .bus import Driver, StampPairer, key, master_world, open_session
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -35,6 +35,7 @@ __all__ = [
     "Stamp",
     "StampPairer",
     "decode_batch",
+    "master_world",
     "encode_batch",
     "key",
     "open_session",

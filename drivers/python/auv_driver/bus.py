@@ -31,6 +31,49 @@ def open_session(
     return zenoh.open(conf)
 
 
+def master_world(session, sim: str = "auv", timeout: float = 5.0) -> dict:
+    """The world the master runs, asked for on `auv/<sim>/world` (`world-served` of
+    `schemas/schema.cddl`): a dict with `scene` (`toml`, `fixed_phase`), `obs`, `sonar`
+    (`range` in metres, ...), `cpm` and `reward`. Its digest is checked against the bytes of
+    the `world` item; no answer within `timeout`, a malformed one or a digest that does not
+    match raises `ValueError`."""
+    import hashlib
+    import io
+    import time
+
+    import cbor2
+
+    want = key(sim, "world")
+    deadline = time.monotonic() + timeout
+    sample = None
+    while sample is None:
+        # Short queries, repeated: the route to the master may come up after the session.
+        left = deadline - time.monotonic()
+        replies = session.get(want, timeout=max(0.05, min(0.5, left)))
+        sample = next((r.ok for r in replies if r.ok is not None and str(r.ok.key_expr) == want), None)
+        if sample is None:
+            if time.monotonic() >= deadline:
+                raise ValueError(f"no master answered on {want} within {timeout} s")
+            time.sleep(0.05)
+    payload = sample.payload.to_bytes()
+    fp = io.BytesIO(payload)
+    dec = cbor2.CBORDecoder(fp)
+    if fp.read(1) != b"\xa3":
+        raise ValueError(f"{want}: not a map of three items")
+    served, world_bytes = {}, b""
+    for _ in range(3):
+        name = dec.decode()
+        start = fp.tell()
+        served[name] = dec.decode()
+        if name == "world":
+            world_bytes = payload[start : fp.tell()]
+    if served.get("v") != 1:
+        raise ValueError(f"{want}: envelope version {served.get('v')}, this driver reads 1")
+    if hashlib.sha256(world_bytes).hexdigest() != served.get("digest"):
+        raise ValueError(f"{want}: the digest does not match the world")
+    return served["world"]
+
+
 class Driver:
     """An external source for node `node` (default the sonar) of simulation `sim`.
 
