@@ -14,8 +14,17 @@ fn a_python_driver_reads_the_masters_world() {
     let sim = auv_tests::unique_sim("drvworld");
     let (reserved, endpoint) = port();
     let mut master = Command::new(PEER)
-        .args(["run", "--bus", "zenoh", "--sim", &sim, "--sonar", "external"])
-        .args(["--listen", &endpoint, "--scene", "random", "--sonar-range", "12"])
+        .args([
+            "run", "--bus", "zenoh", "--sim", &sim, "--sonar", "external",
+        ])
+        .args([
+            "--listen",
+            &endpoint,
+            "--scene",
+            "random",
+            "--sonar-range",
+            "12",
+        ])
         .args(["--source-timeout", "30", "--json"])
         .env("AUV_LOG", "error")
         .stdin(Stdio::null())
