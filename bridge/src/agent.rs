@@ -74,9 +74,6 @@ pub struct AgentOptions {
     pub exit_without_master: bool,
     /// The policy reads `StepInfo::action_g`: fail clearly when the world lacks it.
     pub needs_action_g: bool,
-    /// Check the agent's world against the one the master serves once the master is seen,
-    /// and refuse to start on a difference ([`crate::world`]).
-    pub verify_world: bool,
 }
 
 impl Default for AgentOptions {
@@ -87,7 +84,6 @@ impl Default for AgentOptions {
             ready_timeout: Duration::from_secs(30),
             exit_without_master: true,
             needs_action_g: false,
-            verify_world: true,
         }
     }
 }
@@ -150,9 +146,7 @@ pub fn run_agent(
     }
     let names: Vec<&str> = names.iter().map(String::as_str).collect();
     bus.wait_for(&names, false, opts.ready_timeout)?;
-    if opts.verify_world {
-        crate::world::verify(bus, config, AGENT, opts.ready_timeout)?;
-    }
+    crate::world::verify(bus, config, AGENT, opts.ready_timeout)?;
     let _ready: Token = bus.ready_token(AGENT)?;
     tracing::info!(bus = bus.kind().name(), sim = bus.sim(), "agent ready");
 

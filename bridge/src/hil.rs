@@ -331,7 +331,10 @@ fn drain(
             latest.insert(f.stamp().env, f);
         }
     }
-    state.lock().0.drops = external.drops();
+    let drops = external.drops();
+    if !drops.is_zero() {
+        state.lock().0.drops = drops;
+    }
     Ok(any)
 }
 

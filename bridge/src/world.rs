@@ -156,7 +156,8 @@ pub fn verify(
 /// The first field in which two worlds differ, with both values: `None` when they are equal.
 /// The scene is named by its name (and said to differ in its file when the names agree).
 pub fn first_difference(a: &SimConfig, b: &SimConfig) -> Option<(String, String, String)> {
-    if a == b && canonical(a) == canonical(b) {
+    // The same bytes are the same digest: the one test of sameness.
+    if canonical(a) == canonical(b) {
         return None;
     }
     if a.scene.source != b.scene.source {
@@ -171,8 +172,8 @@ pub fn first_difference(a: &SimConfig, b: &SimConfig) -> Option<(String, String,
             )
         });
     }
-    let va = serde_json::to_value(a).ok()?;
-    let vb = serde_json::to_value(b).ok()?;
+    let va = serde_json::to_value(a).expect("a world serialises");
+    let vb = serde_json::to_value(b).expect("a world serialises");
     let mut path = Vec::new();
     diff(&va, &vb, &mut path).or_else(|| Some(("world".into(), "?".into(), "?".into())))
 }

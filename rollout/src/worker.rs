@@ -47,6 +47,22 @@ enum Input {
     Status(Status),
 }
 
+/// The message of a sample put on exactly `key` (a put on a wildcard matches the subscription
+/// too); anything else, or what does not decode, is counted in `dropped`.
+fn take<T: serde::de::DeserializeOwned + wire::Versioned>(
+    s: &zenoh::sample::Sample,
+    key: &str,
+    dropped: &std::sync::atomic::AtomicU64,
+) -> Option<T> {
+    let msg = (s.key_expr().as_str() == key)
+        .then(|| wire::decode_versioned::<T>(&s.payload().to_bytes()).ok())
+        .flatten();
+    if msg.is_none() {
+        dropped.fetch_add(1, Ordering::Relaxed);
+    }
+    msg
+}
+
 /// Newest-wins: a job that finds the worker busy replaces the one waiting.
 fn offer(tx: &SyncSender<Input>, pending: &std::sync::Mutex<Option<Input>>, inp: Input) {
     match tx.try_send(inp) {
@@ -89,15 +105,8 @@ pub fn run(opts: &WorkerOptions, stop: Arc<AtomicBool>) -> Result<WorkerReport, 
     let _jobs = z
         .declare_subscriber(job_key.clone())
         .callback(move |s| {
-            // Only the job key itself: a put on a wildcard matches the subscription too.
-            let job = (s.key_expr().as_str() == job_key)
-                .then(|| wire::decode_versioned::<Job>(&s.payload().to_bytes()).ok())
-                .flatten();
-            match job {
-                Some(job) => offer(&t, &p, Input::Job(Box::new(job))),
-                None => {
-                    d.fetch_add(1, Ordering::Relaxed);
-                }
+            if let Some(job) = take::<Job>(&s, &job_key, &d) {
+                offer(&t, &p, Input::Job(Box::new(job)));
             }
         })
         .wait()
@@ -107,14 +116,9 @@ pub fn run(opts: &WorkerOptions, stop: Arc<AtomicBool>) -> Result<WorkerReport, 
     let _status = z
         .declare_subscriber(status_key.clone())
         .callback(move |s| {
-            let st = (s.key_expr().as_str() == status_key)
-                .then(|| wire::decode_versioned::<Status>(&s.payload().to_bytes()).ok())
-                .flatten();
-            match st {
-                Some(st) if st.finished => offer(&t, &p, Input::Status(st)),
-                Some(_) => {}
-                None => {
-                    d.fetch_add(1, Ordering::Relaxed);
+            if let Some(st) = take::<Status>(&s, &status_key, &d) {
+                if st.finished {
+                    offer(&t, &p, Input::Status(st));
                 }
             }
         })

@@ -226,7 +226,7 @@ impl RawSubscriber for Sub {
 /// A subscription matches any put whose key expression intersects it, so a sample put on
 /// `auv/<sim>/*` reaches the subscriber of `auv/<sim>/action`; receivers take only samples
 /// put on their own key, and tokens only on concrete keys.
-pub fn is_concrete(key: &str) -> bool {
+fn is_concrete(key: &str) -> bool {
     !key.contains('*') && !key.contains('$')
 }
 
